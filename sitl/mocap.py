@@ -1,0 +1,244 @@
+"""Motion-capture measurement model: what an OptiTrack system reports of the truth.
+
+At ``rate_hz`` in sim time the model takes the true rigid-body poses and makes one
+frame of them: Gaussian position noise, a small random rotation (a rotation
+vector with Gaussian components, applied in the body frame), now and then an
+outlier (a position jump of ``outlier_size`` in a random direction, as a
+mislabelled marker gives), and frames dropped at random. Each frame is queued
+for delivery at capture time + ``latency`` (sim time); :mod:`sitl.natnet_server`
+puts due frames on the wire. All randomness comes from one seeded generator, so
+a run is reproducible.
+
+Defaults follow the FMA setup of the seed's lab (Hehn & D'Andrea 2011): motion
+capture at 200 Hz, ~30 ms total latency; noise 1 mm / 0.5 deg is issue 5's
+accuracy baseline.
+
+Fault injection (issue 3, "Fault injection in the SITL"): :meth:`set_silenced`
+stops delivery (captures go on, so frame numbers show the gap) and
+:meth:`set_offset` shifts one body's reported position.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from planner import frames
+from planner.config import param
+from sitl.errors import SitlError
+
+Pose = tuple[np.ndarray, np.ndarray]  # position (3,), quaternion (w, x, y, z), our frame
+
+
+@dataclass(frozen=True)
+class MocapConfig:
+    """``[mocap]`` of ``sitl.toml``: the emulated OptiTrack system and its NatNet server."""
+
+    rate_hz: float = param(
+        200.0,
+        unit="Hz",
+        lo=50.0,
+        hi=1000.0,
+        doc="capture rate (sim time)",
+        source="Hehn & D'Andrea 2011 (FMA): motion capture at 200 Hz",
+    )
+    noise_pos: float = param(
+        0.001,
+        unit="m",
+        lo=0.0,
+        hi=0.1,
+        doc="std of the position noise, per axis",
+        source="issue 5 accuracy baseline (1 mm)",
+    )
+    noise_ang: float = param(
+        0.0087,
+        unit="rad",
+        lo=0.0,
+        hi=0.2,
+        doc="std of the attitude noise, per body axis",
+        source="issue 5 accuracy baseline (0.5 deg)",
+    )
+    latency: float = param(
+        0.03,
+        unit="s",
+        lo=0.0,
+        hi=0.5,
+        doc="capture to delivery delay (sim time)",
+        source="Hehn & D'Andrea 2011 (FMA): ~30 ms total latency",
+    )
+    drop_prob: float = param(
+        0.0, unit="-", lo=0.0, hi=0.99, doc="probability that a frame is not delivered"
+    )
+    outlier_prob: float = param(
+        0.0, unit="-", lo=0.0, hi=0.5, doc="probability that a body's position is an outlier"
+    )
+    outlier_size: float = param(
+        0.2, unit="m", lo=0.0, hi=5.0, doc="size of an outlier's position jump"
+    )
+    up_axis: str = param(
+        "z",
+        unit="-",
+        choices=("z", "y"),
+        doc="streamed up axis: ours (z) or Motive's default (y)",
+        source="Motive streaming setting 'Up Axis'",
+    )
+    port: int = param(
+        1510,
+        unit="-",
+        lo=0,
+        hi=65535,
+        doc="NatNet command port (0: any free port)",
+        source="Motive default command port 1510",
+    )
+    address: str = param("127.0.0.1", unit="-", doc="address the NatNet server binds to")
+    natnet_version: str = param(
+        "3.1",
+        unit="-",
+        choices=("3.1", "4.1"),
+        doc="NatNet bitstream version spoken",
+        source="3.1: Motive 2.x, decoded exactly by the natnet PyPI package; 4.1: Motive 3.x",
+    )
+    client_timeout: float = param(
+        5.0,
+        unit="s",
+        lo=0.5,
+        hi=60.0,
+        doc="wall time without a request after which a unicast client is forgotten",
+    )
+
+
+@dataclass(frozen=True)
+class BodyMeasurement:
+    """One body in one frame, our frame (Z up)."""
+
+    name: str
+    body_id: int
+    p: np.ndarray
+    q: np.ndarray  # (w, x, y, z)
+    mean_error: float
+    tracking_valid: bool
+
+
+@dataclass(frozen=True)
+class MocapSample:
+    """One captured frame waiting for delivery."""
+
+    frame_number: int
+    t_capture: float
+    t_due: float
+    bodies: tuple[BodyMeasurement, ...]
+
+
+class MocapModel:
+    """Captures truth at the mocap rate and queues noisy frames for delivery."""
+
+    def __init__(self, config: MocapConfig, bodies: list[tuple[str, int]], seed: int) -> None:
+        names = [n for n, _ in bodies]
+        ids = [i for _, i in bodies]
+        if len(set(names)) != len(names) or len(set(ids)) != len(ids):
+            raise SitlError(f"mocap bodies must have unique names and ids, got {bodies!r}")
+        self.config = config
+        self.bodies = list(bodies)
+        self._rng = np.random.default_rng(seed)
+        self._k_next = 0
+        self._frame_number = 0
+        self._queue: deque[MocapSample] = deque()
+        self._silenced = False
+        self._offsets: dict[str, np.ndarray] = {}
+        self.stats = {
+            "frames_captured": 0,
+            "frames_dropped": 0,
+            "frames_silenced": 0,
+            "outliers": 0,
+            "bodies_untracked": 0,
+        }
+
+    # ------------------------------------------------------------------ timing
+
+    def next_capture_time(self, t: float) -> float:
+        """The first capture instant k / rate_hz >= t not yet captured."""
+        rate = self.config.rate_hz
+        k = max(self._k_next, math.ceil(t * rate - 1e-9))
+        return k / rate
+
+    def capture(self, t: float, poses: dict[str, Pose]) -> None:
+        """Take one frame of the truth at sim time ``t``.
+
+        A body missing from ``poses`` is reported as not tracked (Motive streams
+        such a body with the tracking-valid flag cleared and a zero pose).
+        """
+        self._k_next = math.floor(t * self.config.rate_hz + 1e-9) + 1
+        self._frame_number += 1
+        self.stats["frames_captured"] += 1
+        cfg = self.config
+        rng = self._rng
+        measured = []
+        # Draw every random number for every frame, so injections and drops
+        # never shift the noise of later frames.
+        for name, body_id in self.bodies:
+            dp = rng.normal(0.0, 1.0, 3) * cfg.noise_pos
+            dtheta = rng.normal(0.0, 1.0, 3) * cfg.noise_ang
+            outlier = rng.random() < cfg.outlier_prob
+            direction = rng.normal(0.0, 1.0, 3)
+            err = abs(rng.normal(0.0, 1.0)) * cfg.noise_pos
+            pose = poses.get(name)
+            if pose is None:
+                self.stats["bodies_untracked"] += 1
+                measured.append(
+                    BodyMeasurement(
+                        name, body_id, np.zeros(3), np.array([1.0, 0, 0, 0]), 0.0, False
+                    )
+                )
+                continue
+            p = np.asarray(pose[0], dtype=float) + dp
+            if outlier:
+                self.stats["outliers"] += 1
+                p = p + cfg.outlier_size * direction / max(np.linalg.norm(direction), 1e-12)
+            if name in self._offsets:
+                p = p + self._offsets[name]
+            q = frames.quat_multiply(np.asarray(pose[1], dtype=float), _quat_exp(dtheta))
+            q = q / np.linalg.norm(q)
+            measured.append(BodyMeasurement(name, body_id, p, q, float(err), True))
+        dropped = rng.random() < cfg.drop_prob
+        if self._silenced:
+            self.stats["frames_silenced"] += 1
+            return
+        if dropped:
+            self.stats["frames_dropped"] += 1
+            return
+        self._queue.append(
+            MocapSample(self._frame_number, float(t), float(t) + cfg.latency, tuple(measured))
+        )
+
+    def due(self, t_now: float) -> list[MocapSample]:
+        """Pop the frames whose delivery time is <= ``t_now`` (oldest first)."""
+        out = []
+        while self._queue and self._queue[0].t_due <= t_now + 1e-9:
+            out.append(self._queue.popleft())
+        return out
+
+    # ------------------------------------------------------------------ injection
+
+    def set_silenced(self, silenced: bool) -> None:
+        """Stop (True) or resume (False) delivering frames; captures go on."""
+        self._silenced = bool(silenced)
+
+    def set_offset(self, body_name: str, dp) -> None:
+        """Shift ``body_name``'s reported position by ``dp`` (m, our frame); None clears."""
+        if body_name not in {n for n, _ in self.bodies}:
+            raise SitlError(f"mocap offset: unknown body {body_name!r}")
+        if dp is None or not np.any(np.asarray(dp, dtype=float)):
+            self._offsets.pop(body_name, None)
+        else:
+            self._offsets[body_name] = np.asarray(dp, dtype=float).reshape(3)
+
+
+def _quat_exp(rotvec: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) of a rotation vector."""
+    angle = float(np.linalg.norm(rotvec))
+    if angle < 1e-12:
+        return np.array([1.0, *(0.5 * rotvec)])
+    return np.concatenate([[math.cos(angle / 2)], math.sin(angle / 2) * rotvec / angle])

@@ -1,0 +1,260 @@
+"""OptiTrack Motive emulation: a unicast NatNet server on one UDP socket.
+
+Behaviour matched to Motive in unicast mode and to the clients that talk to it
+(the NatNet SDK's PacketClient / PythonClient and the ``natnet`` PyPI package):
+
+- A client sends NAT_CONNECT from its command socket to our command port; we
+  answer NAT_SERVERINFO (app "Motive", the NatNet version spoken, clock
+  frequency 1 MHz) and from then on send every NAT_FRAMEOFDATA to that address.
+- NAT_KEEPALIVE (and any other request) refreshes a client; a client silent for
+  ``client_timeout`` wall seconds is forgotten. Wall time, not sim time, because
+  a lockstep sim runs many times faster than the client's keep-alive clock.
+- NAT_REQUEST_MODELDEF -> NAT_MODELDEF (rigid body names and ids);
+  NAT_REQUEST_FRAMEOFDATA -> the last frame again; NAT_REQUEST (a command
+  string) -> NAT_RESPONSE -1 (no remote control); NAT_DISCONNECT forgets the
+  client; an unknown id with a sound header -> NAT_UNRECOGNIZED_REQUEST.
+- Anything else (random bytes, truncated, bad size, oversize) is counted by
+  kind in :attr:`NatNetMocap.stats` and dropped; nothing a client sends can
+  raise out of :meth:`NatNetMocap.service`.
+
+Timestamps (HELPERS.md, NatNet): ``timestamp`` = capture time (s),
+``stamp_camera_mid_exposure`` = ``stamp_data_received`` = capture time and
+``stamp_transmit`` = send time, in microseconds of the caller's clock (sim
+time in lockstep).
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import time
+
+import numpy as np
+
+from planner import frames
+from sitl import natnet_protocol as proto
+from sitl.errors import SitlError
+from sitl.mocap import MocapConfig, MocapModel, MocapSample, Pose
+
+log = logging.getLogger(__name__)
+
+#: Unicast clients served at once; more NAT_CONNECTs are refused (counted).
+MAX_CLIENTS = 16
+#: Datagrams handled per service() call, so a flood cannot stall the sim loop.
+MAX_REQUESTS_PER_SERVICE = 4096
+
+
+class NatNetMocap:
+    """The SITL's motion-capture system: measurement model + NatNet server.
+
+    Integration (the SITL loop, lockstep or real time, same calls)::
+
+        mocap = NatNetMocap(config, [("vehicle", 1), ("pole", 2)], seed)
+        while running:
+            while mocap.next_capture_time(t_last) <= t:      # each capture instant
+                tc = mocap.next_capture_time(t_last); mocap.capture(tc, poses_at(tc))
+            mocap.service(t)      # answer requests, send frames due at t
+        mocap.close()
+
+    Call :meth:`service` also while the sim waits (for the first client, for a
+    setpoint): a client's NAT_CONNECT is only answered from there.
+    """
+
+    def __init__(self, config: MocapConfig, bodies: list[tuple[str, int]], seed: int) -> None:
+        self.config = config
+        self.model = MocapModel(config, bodies, seed)
+        self._version = config.natnet_version
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self._sock.bind((config.address, config.port))
+        except OSError as exc:
+            self._sock.close()
+            raise SitlError(
+                f"NatNet server cannot bind {config.address}:{config.port}: {exc.strerror or exc}"
+            ) from None
+        self._sock.setblocking(False)
+        self._clients: dict[tuple[str, int], float] = {}  # address -> last heard (monotonic)
+        self._last_sample: MocapSample | None = None
+        self._last_transmit = 0.0
+        self._server_info = proto.pack_server_info(self._version, data_port=config.port + 1)
+        self._model_def = proto.pack_model_def(self._version, self.model.bodies)
+        self._stats: dict[str, int] = {
+            "requests": 0,
+            "connects": 0,
+            "keepalives": 0,
+            "modeldef_requests": 0,
+            "frame_requests": 0,
+            "commands": 0,
+            "disconnects": 0,
+            "clients_refused": 0,
+            "clients_expired": 0,
+            "malformed": 0,
+            "malformed_truncated": 0,
+            "malformed_size": 0,
+            "malformed_oversize": 0,
+            "malformed_unknown_id": 0,
+            "frames_sent": 0,
+            "frames_unheard": 0,
+            "datagrams_sent": 0,
+            "send_errors": 0,
+        }
+
+    # ------------------------------------------------------------------ API
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """The bound (host, port) of the command socket."""
+        host, port = self._sock.getsockname()[:2]
+        return host, port
+
+    @property
+    def stats(self) -> dict[str, int]:
+        """Counters of the server and the measurement model (a copy)."""
+        return {**self._stats, **self.model.stats, "clients": len(self._clients)}
+
+    @property
+    def clients(self) -> list[tuple[str, int]]:
+        """Addresses of the connected unicast clients."""
+        return list(self._clients)
+
+    def next_capture_time(self, t: float) -> float:
+        """The first capture instant >= ``t`` not yet captured (sim time)."""
+        return self.model.next_capture_time(t)
+
+    def capture(self, t: float, poses: dict[str, Pose]) -> None:
+        """Capture the true poses (our frame, q = (w, x, y, z)) at sim time ``t``."""
+        self.model.capture(t, poses)
+
+    def set_silenced(self, silenced: bool) -> None:
+        """Fault injection ``mocap_silence``: no frames leave while silenced."""
+        self.model.set_silenced(silenced)
+
+    def set_offset(self, body_name: str, dp) -> None:
+        """Fault injection ``mocap_offset``: shift a body's reported position (m)."""
+        self.model.set_offset(body_name, dp)
+
+    def service(self, t_now: float) -> None:
+        """Answer pending requests and send the frames due at ``t_now``; never blocks."""
+        self._handle_requests()
+        self._expire_clients()
+        for sample in self.model.due(t_now):
+            self._last_sample = sample
+            self._last_transmit = t_now
+            if not self._clients:
+                self._stats["frames_unheard"] += 1
+                continue
+            self._stats["frames_sent"] += 1
+            packet = self._pack(sample, t_now)
+            for addr in list(self._clients):
+                self._send(packet, addr)
+
+    def close(self) -> None:
+        """Close the socket."""
+        self._sock.close()
+
+    def __enter__(self) -> NatNetMocap:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ internals
+
+    def _handle_requests(self) -> None:
+        for _ in range(MAX_REQUESTS_PER_SERVICE):
+            try:
+                data, addr = self._sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # e.g. ICMP errors surfacing on some platforms
+                self._stats["send_errors"] += 1
+                continue
+            try:
+                request = proto.parse_request(data)
+            except proto.RequestError as exc:
+                self._stats["malformed"] += 1
+                self._stats[f"malformed_{exc.kind}"] += 1
+                if exc.kind == "unknown_id":
+                    self._send(proto.pack_unrecognized(), addr)
+                continue
+            self._stats["requests"] += 1
+            self._dispatch(request, addr)
+
+    def _dispatch(self, request: proto.Request, addr: tuple[str, int]) -> None:
+        mid = request.message_id
+        if mid == proto.NAT_CONNECT:
+            self._stats["connects"] += 1
+            if addr not in self._clients and len(self._clients) >= MAX_CLIENTS:
+                self._stats["clients_refused"] += 1
+                return
+            if addr not in self._clients:
+                log.info("NatNet client connected from %s:%d", *addr)
+            self._clients[addr] = time.monotonic()
+            self._send(self._server_info, addr)
+            return
+        if addr in self._clients:
+            self._clients[addr] = time.monotonic()
+        if mid == proto.NAT_KEEPALIVE:
+            self._stats["keepalives"] += 1
+        elif mid == proto.NAT_REQUEST_MODELDEF:
+            self._stats["modeldef_requests"] += 1
+            self._send(self._model_def, addr)
+        elif mid == proto.NAT_REQUEST_FRAMEOFDATA:
+            self._stats["frame_requests"] += 1
+            if self._last_sample is not None:
+                self._send(self._pack(self._last_sample, self._last_transmit), addr)
+        elif mid == proto.NAT_REQUEST:
+            self._stats["commands"] += 1
+            self._send(proto.pack_response(-1), addr)
+        elif mid == proto.NAT_DISCONNECT:
+            self._stats["disconnects"] += 1
+            self._clients.pop(addr, None)
+
+    def _expire_clients(self) -> None:
+        if not self._clients:
+            return
+        limit = time.monotonic() - self.config.client_timeout
+        for addr, heard in list(self._clients.items()):
+            if heard < limit:
+                del self._clients[addr]
+                self._stats["clients_expired"] += 1
+                log.info("NatNet client %s:%d timed out", *addr)
+
+    def _send(self, packet: bytes, addr: tuple[str, int]) -> None:
+        try:
+            self._sock.sendto(packet, addr)
+            self._stats["datagrams_sent"] += 1
+        except OSError:
+            self._stats["send_errors"] += 1
+
+    def _pack(self, sample: MocapSample, t_transmit: float) -> bytes:
+        yup = self.config.up_axis == "y"
+        wire = []
+        for b in sample.bodies:
+            p, q = b.p, b.q
+            if yup and b.tracking_valid:
+                p, q = frames.vec_to_motive_yup(p), frames.quat_to_motive_yup(q)
+            wire.append(
+                proto.WireBody(
+                    b.body_id,
+                    tuple(float(x) for x in p),
+                    (float(q[1]), float(q[2]), float(q[3]), float(q[0])),
+                    b.mean_error,
+                    b.tracking_valid,
+                )
+            )
+        stamp_capture = _ticks(sample.t_capture)
+        return proto.pack_frame(
+            self._version,
+            sample.frame_number,
+            wire,
+            timestamp=sample.t_capture,
+            stamp_mid_exposure=stamp_capture,
+            stamp_data_received=stamp_capture,
+            stamp_transmit=max(_ticks(t_transmit), stamp_capture),
+        )
+
+
+def _ticks(t: float) -> int:
+    """Seconds -> ticks of the 1 MHz high-resolution clock (never negative)."""
+    return max(0, int(round(float(np.float64(t)) * proto.CLOCK_FREQUENCY)))
