@@ -1,0 +1,489 @@
+"""RunLogger: MCAP (JSON encoding) written by a thread fed from a bounded queue.
+
+The control loop's ``write`` only puts a reference into a bounded queue and never
+blocks: if the queue is full the message is dropped and counted (``dropped``,
+``dropped_by_topic``), and the writer thread reports drops in-band as a WARNING on
+`/events` and in the final ``runlog_stats`` metadata record — never silently.
+
+Crash safety: the writer closes the current MCAP chunk and flushes the file at
+least every ``flush_interval_s`` of wall time (default 0.25 s), so after
+``kill -9`` everything written more than about that long ago is on disk (the
+kernel's page cache survives the process; no fsync is needed for that), and
+:func:`runlog.read` reads a file without footer or with a truncated last record.
+"""
+
+from __future__ import annotations
+
+import atexit
+import collections
+import dataclasses
+import enum
+import importlib.metadata
+import json
+import logging
+import operator
+import os
+import platform
+import queue
+import subprocess
+import sys
+import threading
+import time
+import weakref
+from pathlib import Path
+from typing import Any
+
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import CompressionType, Writer
+
+from runlog import foxglove
+from runlog.errors import LoggerClosedError, RunlogError, TopicError
+from runlog.message import Message, encode_json
+
+_log = logging.getLogger(__name__)
+
+CLOCKS = ("sim", "unix")
+EVENTS_TOPIC = "/events"
+PACKAGE = "pole-acrobatics"
+_STOP = object()
+_META = object()
+
+
+def to_ns(t_s: float) -> int:
+    """Seconds (sim or Unix time) to integer nanoseconds, the MCAP log time."""
+    return round(t_s * 1e9)
+
+
+def unix_ns() -> int:
+    """Current Unix time in nanoseconds (log time of files with clock="unix")."""
+    return time.time_ns()
+
+
+_LEVELS = {
+    "UNKNOWN": 0,
+    "DEBUG": 1,
+    "INFO": 2,
+    "WARN": 3,
+    "WARNING": 3,
+    "ERROR": 4,
+    "FATAL": 5,
+    "CRITICAL": 5,
+}
+
+
+def log_level(level: str | int) -> int:
+    """foxglove.LogLevel value of a level name ("INFO", "WARNING", ...) or int 0..5."""
+    if isinstance(level, str):
+        value = _LEVELS.get(level.upper())
+        if value is None:
+            raise RunlogError(f"unknown log level {level!r}; use one of {sorted(_LEVELS)}")
+        return value
+    value = int(level)
+    if not 0 <= value <= 5:
+        raise RunlogError(f"log level {level!r} out of range 0..5")
+    return value
+
+
+@dataclasses.dataclass
+class _Topic:
+    schema_name: str
+    schema: bytes
+    cls: type | None
+    channel_id: int | None = None
+    sequence: int = 0
+
+
+def _json_config_default(obj: Any) -> Any:
+    """Make configs JSON: dataclasses, paths, numpy, enums; anything else as str."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return dataclasses.asdict(obj)
+    if isinstance(obj, enum.Enum):
+        return obj.value
+    if hasattr(obj, "tolist"):
+        return obj.tolist()
+    if isinstance(obj, set | frozenset | tuple):
+        return list(obj)
+    return str(obj)
+
+
+def _git_commit() -> str | None:
+    """The commit of the source tree this package runs from, if it is a git checkout."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=2.0,
+            check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=2.0,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return f"{out}-dirty" if dirty else out or None
+
+
+def _package_version() -> str:
+    try:
+        return importlib.metadata.version(PACKAGE)
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
+
+
+_open_loggers: weakref.WeakSet[RunLogger] = weakref.WeakSet()
+
+
+@atexit.register
+def _close_open_loggers() -> None:
+    for logger in list(_open_loggers):
+        logger.close()
+
+
+class RunLogger:
+    """Write one MCAP log file: typed messages, events and the `run` record.
+
+    ``clock`` names the time base of every ``log_time_ns`` in the file: "sim"
+    (lockstep: SITL sim time) or "unix" (real time). ``run`` is the run's
+    description (resolved config, seed, ...); package version, git commit, clock,
+    host and command line are added to it, and it is written as the `run`
+    metadata record, every value as JSON text.
+
+    ``write`` and ``event`` are thread-safe and never block; a message object
+    must not be mutated after it was passed to ``write``.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        clock: str = "sim",
+        run: dict[str, Any] | None = None,
+        *,
+        queue_size: int = 50_000,
+        chunk_size: int = 256 * 1024,
+        flush_interval_s: float = 0.25,
+        compression: str = "zstd",
+    ) -> None:
+        if clock not in CLOCKS:
+            raise RunlogError(f"clock must be one of {CLOCKS}, got {clock!r}")
+        if queue_size < 1:
+            raise RunlogError(f"queue_size must be >= 1, got {queue_size}")
+        if not flush_interval_s > 0:
+            raise RunlogError(f"flush_interval_s must be > 0, got {flush_interval_s}")
+        comp = {
+            "zstd": CompressionType.ZSTD,
+            "lz4": CompressionType.LZ4,
+            "none": CompressionType.NONE,
+        }
+        if compression not in comp:
+            raise RunlogError(f"compression must be one of {sorted(comp)}, got {compression!r}")
+        self.path = Path(path)
+        self.clock = clock
+        self.flush_interval_s = float(flush_interval_s)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._file = open(self.path, "wb")  # noqa: SIM115 (owned until close())
+        except OSError as exc:
+            raise RunlogError(f"cannot open log file {self.path}: {exc.strerror}") from exc
+        self._writer = Writer(
+            self._file,
+            chunk_size=chunk_size,
+            compression=comp[compression],
+        )
+        self._writer.start(profile="", library=f"runlog ({PACKAGE} {_package_version()})")
+        self.run = self._run_record(run or {})
+        self._writer.add_metadata(
+            "run", {k: json.dumps(v, default=_json_config_default) for k, v in self.run.items()}
+        )
+        self._writer.add_metadata("clock", {"name": clock, "unit": "ns"})
+        self._writer.flush()
+
+        self._queue: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
+        # Events survive a full queue: a small side buffer drained first.
+        self._priority: collections.deque[Any] = collections.deque()
+        self._priority_max = 1000
+        self._topics: dict[str, _Topic] = {}
+        self._topics_lock = threading.Lock()
+        self._closed = False
+        self._close_lock = threading.Lock()
+        self.dropped = 0
+        self.dropped_by_topic: collections.Counter[str] = collections.Counter()
+        self.written = 0
+        self.errors = 0
+        self.writer_cpu_s = 0.0
+        self._dropped_reported = 0
+        self._last_log_time = 0
+        self._thread = threading.Thread(target=self._run, name=f"runlog:{self.path.name}")
+        self._thread.daemon = True
+        self._thread.start()
+        _open_loggers.add(self)
+
+    def _run_record(self, run: dict[str, Any]) -> dict[str, Any]:
+        record: dict[str, Any] = {
+            "version": _package_version(),
+            "git_commit": _git_commit(),
+            "clock": self.clock,
+            "start_unix_ns": time.time_ns(),
+            "host": platform.node(),
+            "python": platform.python_version(),
+            "argv": list(sys.argv),
+        }
+        record.update(run)
+        record["clock"] = self.clock
+        return record
+
+    # ------------------------------------------------------------------ API
+
+    def register(self, topic: str, schema_name: str, schema: dict[str, Any]) -> None:
+        """Declare a topic whose messages are plain dicts with the given JSON schema."""
+        with self._topics_lock:
+            if topic in self._topics:
+                known = self._topics[topic]
+                if known.schema_name != schema_name:
+                    raise TopicError(
+                        f"topic {topic!r} already registered with schema {known.schema_name!r}"
+                    )
+                return
+            self._topics[topic] = _Topic(schema_name, json.dumps(schema).encode(), None)
+
+    def write(self, topic: str, msg: Message | dict[str, Any], log_time_ns: int) -> bool:
+        """Queue one message; returns False (and counts it) if it was dropped.
+
+        ``msg`` is a :class:`Message` instance, or a dict on a topic declared with
+        :meth:`register`. ``log_time_ns`` is on the file's clock (see ``to_ns``).
+        """
+        if self._closed:
+            raise LoggerClosedError(f"write to {topic!r} after {self.path} was closed")
+        spec = self._topics.get(topic)
+        if spec is None:
+            spec = self._add_topic(topic, msg)
+        elif spec.cls is not None and type(msg) is not spec.cls and not isinstance(msg, dict):
+            raise TopicError(
+                f"topic {topic!r} carries {spec.cls.__qualname__}, got {type(msg).__qualname__}"
+            )
+        t = operator.index(log_time_ns)
+        if t < 0:
+            raise RunlogError(f"log_time_ns must be >= 0, got {t} on {topic!r}")
+        try:
+            self._queue.put_nowait((spec, topic, msg, t))
+        except queue.Full:
+            self.dropped += 1
+            self.dropped_by_topic[topic] += 1
+            return False
+        return True
+
+    def event(
+        self,
+        text: str,
+        log_time_ns: int,
+        level: str | int = "INFO",
+        name: str = "",
+        *,
+        file: str | None = None,
+        line: int | None = None,
+    ) -> bool:
+        """Log an `/events` entry (foxglove.Log); file and line default to the caller's."""
+        if file is None or line is None:
+            caller = sys._getframe(1)
+            file = caller.f_code.co_filename if file is None else file
+            line = caller.f_lineno if line is None else line
+        t = operator.index(log_time_ns)
+        msg = foxglove.Log(
+            timestamp=foxglove.Time.from_ns(t),
+            level=log_level(level),
+            message=str(text),
+            name=name,
+            file=file,
+            line=int(line),
+        )
+        if self._closed:
+            raise LoggerClosedError(f"event {text!r} after {self.path} was closed")
+        spec = self._topics.get(EVENTS_TOPIC) or self._add_topic(EVENTS_TOPIC, msg)
+        if len(self._priority) >= self._priority_max:
+            self.dropped += 1
+            self.dropped_by_topic[EVENTS_TOPIC] += 1
+            return False
+        self._priority.append((spec, EVENTS_TOPIC, msg, t))
+        try:  # wake the writer; if the queue is full it is awake anyway
+            self._queue.put_nowait(None)
+        except queue.Full:
+            pass
+        return True
+
+    def add_metadata(self, name: str, data: dict[str, Any]) -> None:
+        """Add a metadata record (values stored as JSON text), e.g. the plan's summary."""
+        if self._closed:
+            raise LoggerClosedError(f"metadata {name!r} after {self.path} was closed")
+        record = {k: json.dumps(v, default=_json_config_default) for k, v in data.items()}
+        self._priority.append((_META, name, record))
+        try:
+            self._queue.put_nowait(None)
+        except queue.Full:
+            pass
+
+    @property
+    def queue_depth(self) -> int:
+        return self._queue.qsize()
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "written": self.written,
+            "dropped": self.dropped,
+            "dropped_by_topic": dict(self.dropped_by_topic),
+            "errors": self.errors,
+            "writer_cpu_s": round(self.writer_cpu_s, 6),
+        }
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Write everything queued, the statistics and the MCAP summary; close the file."""
+        with self._close_lock:
+            if self._closed:
+                return
+            self._closed = True
+        self._queue.put(_STOP)  # blocks only until the writer frees a slot
+        self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            _log.error("runlog writer of %s did not finish in %.1f s", self.path, timeout_s)
+            return
+        while True:  # a write racing with close() is counted, not lost silently
+            try:
+                late = self._queue.get_nowait()
+            except queue.Empty:
+                break
+            if isinstance(late, tuple):
+                self.dropped += 1
+                self.dropped_by_topic[late[1]] += 1
+        try:
+            self._writer.add_metadata(
+                "runlog_stats", {k: json.dumps(v) for k, v in self.stats().items()}
+            )
+            self._writer.finish()
+        except (OSError, ValueError) as exc:
+            _log.error("runlog could not finish %s: %s", self.path, exc)
+        finally:
+            self._file.close()
+            _open_loggers.discard(self)
+        if self.dropped:
+            _log.warning(
+                "runlog dropped %d messages in %s (queue full): %s",
+                self.dropped,
+                self.path,
+                dict(self.dropped_by_topic),
+            )
+
+    def __enter__(self) -> RunLogger:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -------------------------------------------------------- writer thread
+
+    def _add_topic(self, topic: str, msg: Any) -> _Topic:
+        if not isinstance(msg, Message):
+            raise TopicError(
+                f"topic {topic!r} is not registered: write a Message dataclass, "
+                f"or call register(topic, schema_name, schema) before writing dicts"
+            )
+        cls = type(msg)
+        with self._topics_lock:
+            spec = self._topics.get(topic)
+            if spec is None:
+                schema = json.dumps(cls.json_schema()).encode()
+                spec = _Topic(cls.schema_name(), schema, cls)
+                self._topics[topic] = spec
+        return spec
+
+    def _channel(self, spec: _Topic, topic: str) -> int:
+        schema_id = self._writer.register_schema(
+            name=spec.schema_name, encoding=SchemaEncoding.JSONSchema, data=spec.schema
+        )
+        spec.channel_id = self._writer.register_channel(
+            topic=topic, message_encoding=MessageEncoding.JSON, schema_id=schema_id
+        )
+        return spec.channel_id
+
+    def _write_one(self, item: tuple[Any, ...]) -> None:
+        if item[0] is _META:
+            self._writer.add_metadata(item[1], item[2])
+            return
+        spec, topic, msg, t = item
+        try:
+            data = encode_json(msg)
+        except (TypeError, ValueError) as exc:
+            self.errors += 1
+            if self.errors <= 10:
+                _log.error("runlog cannot encode a message on %s: %s", topic, exc)
+            return
+        channel = spec.channel_id if spec.channel_id is not None else self._channel(spec, topic)
+        self._writer.add_message(
+            channel_id=channel, log_time=t, data=data, publish_time=t, sequence=spec.sequence
+        )
+        spec.sequence += 1
+        self.written += 1
+        if t > self._last_log_time:
+            self._last_log_time = t
+
+    def _report_drops(self) -> None:
+        """Drops are reported in-band: a WARNING on /events at the latest log time."""
+        if self.dropped == self._dropped_reported:
+            return
+        new = self.dropped - self._dropped_reported
+        self._dropped_reported = self.dropped
+        msg = foxglove.Log(
+            timestamp=foxglove.Time.from_ns(self._last_log_time),
+            level=foxglove.LogLevel.WARNING,
+            message=f"runlog dropped {new} messages (total {self.dropped}): queue full",
+            name="runlog",
+            file=__file__,
+            line=0,
+        )
+        spec = self._topics.get(EVENTS_TOPIC) or self._add_topic(EVENTS_TOPIC, msg)
+        self._write_one((spec, EVENTS_TOPIC, msg, self._last_log_time))
+
+    def _run(self) -> None:
+        cpu0 = time.thread_time()
+        last_flush = time.monotonic()
+        dirty = False
+        stop = False
+        get = self._queue.get
+        get_nowait = self._queue.get_nowait
+        priority = self._priority
+        while not stop:
+            try:
+                item = get(timeout=self.flush_interval_s)
+            except queue.Empty:
+                item = None
+            try:
+                while True:
+                    while priority:
+                        self._write_one(priority.popleft())
+                        dirty = True
+                    if item is _STOP:
+                        stop = True
+                        break
+                    if item is not None:
+                        self._write_one(item)
+                        dirty = True
+                    if time.monotonic() - last_flush >= self.flush_interval_s:
+                        break
+                    try:
+                        item = get_nowait()
+                    except queue.Empty:
+                        break
+                self._report_drops()
+                now = time.monotonic()
+                if dirty and (stop or now - last_flush >= self.flush_interval_s):
+                    self._writer.flush()
+                    last_flush = now
+                    dirty = False
+            except OSError as exc:  # disk full, file gone: count, keep draining
+                self.errors += 1
+                if self.errors <= 10:
+                    _log.error("runlog cannot write %s: %s", self.path, exc)
+            self.writer_cpu_s = time.thread_time() - cpu0

@@ -1,0 +1,140 @@
+"""Schemas derived from type hints, JSON encoding, NaN -> null, round trip."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+
+import jsonschema
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from runlog_types import Everything, Mode, TruthPole, Vec
+
+from runlog import Message, SchemaError, encode_json, foxglove
+
+
+def _everything(**over) -> Everything:
+    kw = dict(
+        f=1.5,
+        i=3,
+        b=True,
+        s="x",
+        lf=[1.0, 2.0],
+        li=[1, 2],
+        t3=(0.0, 1.0, 2.0),
+        tv=(1.0,),
+        mixed=(1, "a"),
+        opt=None,
+        opt_vec=Vec(1.0, 2.0),
+        nested=Vec(3.0, 4.0),
+        vecs=[Vec(0.0, 1.0)],
+        lit="free",
+        mode=Mode.FREE,
+        d={"a": 1.0},
+    )
+    kw.update(over)
+    return Everything(**kw)
+
+
+ALL_TYPES = [
+    Everything,
+    TruthPole,
+    foxglove.Log,
+    foxglove.FrameTransform,
+    foxglove.SceneUpdate,
+    foxglove.SceneEntity,
+]
+
+
+@pytest.mark.parametrize("cls", ALL_TYPES)
+def test_derived_schema_is_valid_json_schema(cls: type[Message]) -> None:
+    schema = cls.json_schema()
+    jsonschema.Draft202012Validator.check_schema(schema)
+    assert schema["title"] == cls.schema_name()
+    assert set(schema["required"]) == set(schema["properties"])
+
+
+def test_schema_maps_each_hint() -> None:
+    props = Everything.json_schema()["properties"]
+    assert props["f"]["type"] == ["number", "null"]
+    assert props["i"] == {"type": "integer"}
+    assert props["t3"]["minItems"] == props["t3"]["maxItems"] == 3
+    assert props["mixed"]["prefixItems"] == [{"type": "integer"}, {"type": "string"}]
+    assert props["opt_vec"]["anyOf"][1] == {"type": "null"}
+    assert props["lit"] == {"enum": ["attached", "free"]}
+    assert props["mode"] == {"enum": ["attached", "free"]}
+    assert props["unit"]["unit"] == "m/s"
+    assert props["nested"]["properties"]["x"]["type"] == ["number", "null"]
+
+
+def test_encoded_message_validates_and_round_trips() -> None:
+    msg = _everything(f=math.nan, lf=[math.inf, 1.0], opt=-math.inf)
+    data = json.loads(encode_json(msg))
+    jsonschema.validate(data, Everything.json_schema())
+    assert data["f"] is None and data["lf"] == [None, 1.0] and data["opt"] is None
+    back = Everything.from_dict(data)
+    assert math.isnan(back.f) and math.isnan(back.lf[0]) and back.opt is None
+    assert back.nested == Vec(3.0, 4.0) and back.mode is Mode.FREE and back.t3 == (0.0, 1.0, 2.0)
+
+
+def test_numpy_values_are_encoded_as_plain_json() -> None:
+    msg = TruthPole(
+        t=np.float64(0.5),
+        p=np.array([1.0, np.nan, 3.0]),
+        v=np.zeros(3, dtype=np.float32),
+        n=[np.float32(0.0), 0.0, 1.0],
+        omega=np.array([1, 2, 3]),
+        attached=np.bool_(True),
+    )
+    data = json.loads(encode_json(msg))
+    jsonschema.validate(data, TruthPole.json_schema())
+    assert data["p"] == [1.0, None, 3.0] and data["omega"] == [1, 2, 3] and data["attached"] is True
+
+
+def test_unsupported_hint_is_a_schema_error_naming_the_field() -> None:
+    @dataclass
+    class Bad(Message):
+        x: complex
+
+    with pytest.raises(SchemaError, match=r"Bad\.x"):
+        Bad.json_schema()
+
+
+def test_non_dataclass_message_is_a_schema_error() -> None:
+    class NotData(Message):
+        x: float
+
+    with pytest.raises(SchemaError, match="NotData"):
+        NotData.json_schema()
+
+
+def test_frozen_and_slots_subclasses_work() -> None:
+    @dataclass(frozen=True, slots=True)
+    class Frozen(Message):
+        a: float
+        b: list[int] = field(default_factory=list)
+
+    assert json.loads(encode_json(Frozen(1.0, [2]))) == {"a": 1.0, "b": [2]}
+    assert Frozen.json_schema()["properties"]["b"]["items"] == {"type": "integer"}
+
+
+floats = st.floats(allow_nan=True, allow_infinity=True)
+
+
+@given(st.lists(floats, max_size=8), floats)
+def test_any_float_encodes_to_valid_json(values: list[float], t: float) -> None:
+    msg = TruthPole(t=t, p=values, v=[], n=[], omega=[], attached=False)
+    raw = encode_json(msg)
+    data = json.loads(raw)  # strict JSON: no NaN/Infinity tokens
+    assert b"NaN" not in raw and b"Infinity" not in raw
+    jsonschema.validate(data, TruthPole.json_schema())
+    for got, want in zip(data["p"], values, strict=True):
+        assert got == (want if math.isfinite(want) else None)
+
+
+def test_log_level_enum_matches_foxglove() -> None:
+    names = [o["title"] for o in foxglove.Log.json_schema()["properties"]["level"]["oneOf"]]
+    assert names == ["UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL"]

@@ -1,0 +1,228 @@
+"""RunLogger: every message validates against its channel's schema, round trip,
+metadata, events, drop counting, bad input."""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import jsonschema
+import pytest
+from runlog_types import Everything, Mode, TruthPole, Vec
+
+import runlog
+from runlog import LoggerClosedError, RunlogError, RunLogger, TopicError, foxglove, to_ns
+
+
+def _pole(t: float, nan: bool = False) -> TruthPole:
+    return TruthPole(
+        t=t,
+        p=[t, math.nan if nan else 0.0, 1.0],
+        v=[0.1, 0.0, 0.0],
+        n=[0.0, 0.0, 1.0],
+        omega=[0.0, 0.5, 0.0],
+        attached=t < 1.0,
+    )
+
+
+DICT_SCHEMA = {
+    "type": "object",
+    "properties": {"seq": {"type": "integer"}, "roll": {"type": ["number", "null"]}},
+    "required": ["seq", "roll"],
+    "additionalProperties": False,
+}
+
+
+def test_every_message_validates_against_its_channel_schema(tmp_path) -> None:
+    path = tmp_path / "run.mcap"
+    with RunLogger(path, clock="sim", run={"config": {"vehicle": {"mass": 1.2}}, "seed": 7}) as log:
+        log.register("/telemetry/ATTITUDE", "mavlink.ATTITUDE", DICT_SCHEMA)
+        for k in range(200):
+            t = k * 0.01
+            log.write("/truth/pole", _pole(t, nan=k % 7 == 0), to_ns(t))
+            log.write(
+                "/telemetry/ATTITUDE", {"seq": k, "roll": math.nan if k == 3 else 0.1}, to_ns(t)
+            )
+            log.write(
+                "/tf",
+                foxglove.frame_transform(to_ns(t), "vehicle", [t, 0, 1], [1, 0, 0, 0]),
+                to_ns(t),
+            )
+            log.write(
+                "/scene",
+                foxglove.vehicle_pole_scene(
+                    to_ns(t), [t, 0, 1], [1, 0, 0, 0], [t, 0, 1.6], [0.3, 0, 0.95], attached=k < 100
+                ),
+                to_ns(t),
+            )
+        log.write(
+            "/everything",
+            Everything(
+                f=math.inf,
+                i=1,
+                b=False,
+                s="s",
+                lf=[],
+                li=[],
+                t3=(1, 2, 3),
+                tv=(),
+                mixed=(1, "x"),
+                opt=None,
+                opt_vec=None,
+                nested=Vec(1, 2),
+                vecs=[],
+                lit="attached",
+                mode=Mode.ATTACHED,
+                d={"k": math.nan},
+            ),
+            to_ns(2.0),
+        )
+        log.event("phase throw", to_ns(1.0), level="INFO", name="offboard")
+        log.event("abort: tilt", to_ns(1.5), level="ERROR", name="offboard")
+    reader = runlog.LogReader(path)
+    counts: dict[str, int] = {}
+    for rec in reader:
+        schema_name, schema = reader.schemas[rec.topic]
+        jsonschema.Draft202012Validator(schema).validate(rec.data)
+        counts[rec.topic] = counts.get(rec.topic, 0) + 1
+    assert reader.complete
+    assert counts == {
+        "/truth/pole": 200,
+        "/telemetry/ATTITUDE": 200,
+        "/tf": 200,
+        "/scene": 200,
+        "/everything": 1,
+        "/events": 2,
+    }
+    assert reader.schemas["/events"][0] == "foxglove.Log"
+    assert reader.schemas["/tf"][0] == "foxglove.FrameTransform"
+    assert reader.schemas["/scene"][0] == "foxglove.SceneUpdate"
+    assert reader.schemas["/truth/pole"][0] == "pole_acrobatics.TruthPole"
+
+
+def test_round_trip_preserves_values_times_and_order(tmp_path) -> None:
+    path = tmp_path / "rt.mcap"
+    sent = [_pole(k * 0.0025) for k in range(500)]
+    with RunLogger(path) as log:
+        for m in sent:
+            log.write("/truth/pole", m, to_ns(m.t))
+    got = list(runlog.read(path))
+    assert [t for _, t, _ in got] == [to_ns(m.t) for m in sent]
+    assert [TruthPole.from_dict(d) for _, _, d in got] == sent
+
+
+def test_run_and_clock_metadata(tmp_path) -> None:
+    path = tmp_path / "meta.mcap"
+    with RunLogger(path, clock="unix", run={"config": {"a": [1, 2]}, "seed": 3}) as log:
+        log.add_metadata("plan", {"T": 2.5, "format": "pole-throw-plan/1"})
+    run = runlog.read_run(path)
+    assert run["config"] == {"a": [1, 2]} and run["seed"] == 3 and run["clock"] == "unix"
+    assert run["version"] and "git_commit" in run
+    meta = runlog.read_metadata(path)
+    assert meta["clock"]["name"] == "unix"
+    assert runlog.decode_metadata(meta["plan"]) == {"T": 2.5, "format": "pole-throw-plan/1"}
+    assert runlog.decode_metadata(meta["runlog_stats"])["dropped"] == 0
+
+
+def test_event_fields_follow_foxglove_log(tmp_path) -> None:
+    path = tmp_path / "ev.mcap"
+    with RunLogger(path) as log:
+        log.event("armed", 1_500_000_001, level="WARN", name="sitl")
+        log.event("landed", 2_000_000_000, level=1, name="sitl", file="x.py", line=9)
+    events = [d for _, _, d in runlog.read(path)]
+    assert events[0]["timestamp"] == {"sec": 1, "nsec": 500_000_001}
+    assert events[0]["level"] == foxglove.LogLevel.WARNING
+    assert events[0]["file"].endswith("test_writer.py") and events[0]["line"] > 0
+    assert events[1] == {
+        "timestamp": {"sec": 2, "nsec": 0},
+        "level": 1,
+        "message": "landed",
+        "name": "sitl",
+        "file": "x.py",
+        "line": 9,
+    }
+
+
+class _Blocker:
+    """A value whose JSON conversion blocks the writer thread until released."""
+
+    def __init__(self) -> None:
+        self.entered = threading.Event()
+        self.release = threading.Event()
+
+    def tolist(self) -> list[float]:
+        self.entered.set()
+        self.release.wait(10.0)
+        return [0.0]
+
+
+def test_full_queue_drops_are_counted_and_reported(tmp_path) -> None:
+    path = tmp_path / "drops.mcap"
+    blocker = _Blocker()
+    log = RunLogger(path, queue_size=2)
+    log.register("/x", "test.X", {"type": "object"})
+    assert log.write("/x", {"v": blocker}, 0)
+    assert blocker.entered.wait(10.0)  # the writer is stuck inside the first message
+    results = [log.write("/truth/pole", _pole(k * 0.01), to_ns(k * 0.01)) for k in range(10)]
+    assert results == [True, True] + [False] * 8
+    assert log.dropped == 8 and log.dropped_by_topic == {"/truth/pole": 8}
+    assert log.event("still logged", to_ns(0.5))  # events bypass the full queue
+    blocker.release.set()
+    log.close()
+    assert log.written == 1 + 2 + 1 + 1  # blocked, queued, event, drop warning
+    recs = list(runlog.read(path))
+    warnings = [d["message"] for topic, _, d in recs if topic == "/events" and d["level"] == 3]
+    assert warnings == ["runlog dropped 8 messages (total 8): queue full"]
+    assert "still logged" in [d["message"] for topic, _, d in recs if topic == "/events"]
+    stats = runlog.decode_metadata(runlog.read_metadata(path)["runlog_stats"])
+    assert stats["dropped"] == 8 and stats["dropped_by_topic"] == {"/truth/pole": 8}
+
+
+def test_bad_use_raises_clear_errors(tmp_path) -> None:
+    with pytest.raises(RunlogError, match="clock"):
+        RunLogger(tmp_path / "a.mcap", clock="wall")
+    (tmp_path / "file").write_text("not a directory")
+    with pytest.raises(RunlogError, match="cannot open"):
+        RunLogger(tmp_path / "file" / "b.mcap")
+    log = RunLogger(tmp_path / "b.mcap")
+    with pytest.raises(TopicError, match="not registered"):
+        log.write("/raw", {"a": 1}, 0)
+    log.write("/truth/pole", _pole(0.0), 0)
+    with pytest.raises(TopicError, match="TruthPole"):
+        log.write("/truth/pole", Vec(1, 2), 0)
+    with pytest.raises(RunlogError, match=">= 0"):
+        log.write("/truth/pole", _pole(0.0), -1)
+    with pytest.raises(RunlogError, match="level"):
+        log.event("x", 0, level="LOUD")
+    log.close()
+    with pytest.raises(LoggerClosedError):
+        log.write("/truth/pole", _pole(0.0), 0)
+    log.close()  # idempotent
+
+
+def test_unencodable_value_is_counted_not_fatal(tmp_path) -> None:
+    path = tmp_path / "err.mcap"
+    with RunLogger(path) as log:
+        log.register("/x", "test.X", {"type": "object"})
+        log.write("/x", {"v": object()}, 0)
+        log.write("/x", {"v": 1}, 1)
+    assert log.errors == 1
+    assert [d for _, _, d in runlog.read(path)] == [{"v": 1}]
+
+
+def test_concurrent_writers_lose_nothing(tmp_path) -> None:
+    path = tmp_path / "mt.mcap"
+    with RunLogger(path) as log:
+
+        def worker(k: int) -> None:
+            for i in range(500):
+                log.write(f"/w{k}", _pole(i * 0.001), i)
+
+        threads = [threading.Thread(target=worker, args=(k,)) for k in range(4)]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join()
+    assert log.dropped == 0
+    topics = [topic for topic, _, _ in runlog.read(path)]
+    assert sorted(set(topics)) == ["/w0", "/w1", "/w2", "/w3"] and len(topics) == 2000
