@@ -338,6 +338,14 @@ class ThrowConfig:
 
     T: float = param(2.5, unit="s", lo=0.2, hi=20.0, doc="maneuver duration")
     nodes: int = param(100, unit="-", lo=10, hi=2000, doc="number of time intervals")
+    substeps: int = param(
+        1,
+        unit="-",
+        lo=1,
+        hi=16,
+        doc="RK4 substeps per interval of the multiple-shooting transcription",
+        source="1 meets the 1 cm / 0.01 rad re-integration check at 100 nodes (planner/throw.py)",
+    )
     s_T: tuple[float, ...] = param(
         (1.5, 2.0, 0.3, 5.5, -0.48, 0.48, 2.5),
         unit="m, m, m/s, m/s, rad, rad, rad/s",

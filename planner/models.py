@@ -127,8 +127,10 @@ def drag(v, n, omega, L, c_z, c_xy, c_rot):
             xi = mid + half * x
             u_xy = v_perp + xi * w  # (14)
             s_xy = lib.sqrt(_dot(u_xy, u_xy) + 1e-18) if lib is ca else np.sqrt(_dot(u_xy, u_xy))
-            s_full = lib.sqrt(vn * vn + _dot(u_xy, u_xy) + 1e-18) if lib is ca else np.sqrt(
-                vn * vn + _dot(u_xy, u_xy)
+            s_full = (
+                lib.sqrt(vn * vn + _dot(u_xy, u_xy) + 1e-18)
+                if lib is ca
+                else np.sqrt(vn * vn + _dot(u_xy, u_xy))
             )
             F_xy = F_xy + (wt * half) * s_xy * u_xy
             # (xi n) x (|v| v) with v = vn n + u_xy: the axial part drops out.
@@ -229,9 +231,7 @@ def pole_lagrangian(q, q_dot, p_q, v_q, L, mass):
     n_dot = (v_p - v_q) / L
     om = _cross(n, n_dot)
     return (
-        0.5 * mass * _dot(v_p, v_p)
-        + 0.5 * pole_inertia(mass, L) * _dot(om, om)
-        - mass * G * p_p[2]
+        0.5 * mass * _dot(v_p, v_p) + 0.5 * pole_inertia(mass, L) * _dot(om, om) - mass * G * p_p[2]
     )
 
 
@@ -337,10 +337,14 @@ def contact_forces_2d(s, u, L, mass):
     a_q = u[0]
     sa, ca_, st, ct = lib.sin(alpha), lib.cos(alpha), lib.sin(theta), lib.cos(theta)
     F_x = 0.25 * (
-        (1 + 3 * sa**2) * mass * a_q * st - 4 * mass * L * alpha_dot**2 * sa + 3 * mass * a_q * ca_ * sa * ct
+        (1 + 3 * sa**2) * mass * a_q * st
+        - 4 * mass * L * alpha_dot**2 * sa
+        + 3 * mass * a_q * ca_ * sa * ct
     )
     F_z = 0.25 * (
-        (1 + 3 * ca_**2) * mass * a_q * ct - 4 * mass * L * alpha_dot**2 * ca_ + 3 * mass * a_q * ca_ * sa * st
+        (1 + 3 * ca_**2) * mass * a_q * ct
+        - 4 * mass * L * alpha_dot**2 * ca_
+        + 3 * mass * a_q * ca_ * sa * st
     )
     return F_x, F_z
 

@@ -1,0 +1,221 @@
+"""Where the pole goes after release: free flight (23)-(25) with drag (10)-(15).
+
+:func:`predict_flight` integrates ``pole_free_flight`` from any pole state
+``s_p = (p, v, n, Omega)`` (e.g. :func:`release_state` of a plan's end) and
+reports the apex of the centre of mass, the time and place where a tip crosses
+a given height (the catch) and where the pole lands.
+
+Speed: the estimator calls this at 50 Hz, so the integration is a fixed-step
+RK4 compiled once into a CasADi function (``mapaccum`` over a chunk of steps,
+one call per chunk) and the events are located inside their step by
+regula falsi on the same RK4 step with a shorter dt, so event times carry the
+integrator's accuracy rather than the step's. One prediction of the seed's
+throw takes about a millisecond (bench/README.md).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from planner.config import PoleConfig
+from planner.errors import PlannerError
+from planner.models import attached_to_free, pole_free_flight
+
+#: Fixed RK4 step, s. The pole turns at a few rad/s; RK4's error per 0.65 s
+#: flight at 5 ms is below 1e-7 m (tests/planner/test_flight.py).
+DT = 0.005
+_CHUNK = 40  # RK4 steps per CasADi call
+TIPS = ("lower", "release", "far")
+
+
+@functools.lru_cache(maxsize=1)
+def _functions() -> tuple[ca.Function, ca.Function]:
+    x = ca.SX.sym("s_p", 12)
+    prm = ca.SX.sym("pole", 5)  # L, mass, c_z, c_xy, c_rot
+    dt = ca.SX.sym("dt")
+
+    def f(s):
+        return pole_free_flight(s, prm[0], prm[1], prm[2], prm[3], prm[4])
+
+    k1 = f(x)
+    k2 = f(x + dt / 2 * k1)
+    k3 = f(x + dt / 2 * k2)
+    k4 = f(x + dt * k3)
+    step = ca.Function("rk4", [x, prm, dt], [x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
+    return step, step.mapaccum("rk4_chunk", _CHUNK)
+
+
+@dataclass(frozen=True)
+class FlightPrediction:
+    """Events of one free flight; times in s after the given state, positions in ``I``.
+
+    ``tip_*`` are None without a ``tip_height`` or if the tip never descends
+    through it before landing; ``landing_*`` is None if the pole is still in the
+    air at ``max_time``.
+    """
+
+    apex_time: float
+    apex_position: np.ndarray  # centre of mass at its highest point
+    tip_height: float | None
+    tip_time: float | None
+    tip_position: np.ndarray | None  # the tip's point where it crosses tip_height
+    tip_state: np.ndarray | None  # s_p at the crossing
+    ground: float
+    landing_time: float | None
+    landing_position: np.ndarray | None  # the lowest point of the pole as it touches ground
+    landing_state: np.ndarray | None
+    t: np.ndarray  # samples of the trajectory (every DT, up to landing)
+    states: np.ndarray  # (len(t), 12)
+
+
+def release_state(x_q: float, z_q: float, vx_q: float, vz_q: float, alpha: float,
+                  alpha_dot: float, L: float) -> np.ndarray:  # fmt: skip
+    """s_p of the pole leaving the vehicle of the 2D model in the xz-plane (y = 0).
+
+    ``attached_to_free`` with a = L sin(alpha) (51), b = 0, a' = L cos(alpha) alpha'.
+    """
+    a = L * math.sin(alpha)
+    return attached_to_free(
+        np.array([x_q, 0.0, z_q]),
+        np.array([vx_q, 0.0, vz_q]),
+        a, 0.0, L * math.cos(alpha) * alpha_dot, 0.0, L,
+    )  # fmt: skip
+
+
+def plan_release_state(plan) -> np.ndarray:
+    """s_p at the end of a :class:`planner.plan.Plan` (the release)."""
+    x, z, vx, vz, _theta, alpha, alpha_dot = (float(v) for v in plan.state[-1])
+    return release_state(x, z, vx, vz, alpha, alpha_dot, plan.L)
+
+
+def tip_point(s_p: np.ndarray, L: float, tip: str = "lower") -> np.ndarray:
+    """A tip of the pole: ``"release"`` p - L n (the end that sat on the vehicle),
+    ``"far"`` p + L n, ``"lower"`` whichever is lower now."""
+    p, n = s_p[0:3], s_p[6:9]
+    if tip == "release" or (tip == "lower" and n[2] >= 0):
+        return p - L * n
+    return p + L * n
+
+
+def _tip_z(s_p: np.ndarray, L: float, tip: str):
+    if tip == "release":
+        return s_p[..., 2] - L * s_p[..., 8]
+    if tip == "far":
+        return s_p[..., 2] + L * s_p[..., 8]
+    return s_p[..., 2] - L * np.abs(s_p[..., 8])
+
+
+def _refine(step, prm, x0: np.ndarray, g0: float, g1: float, dt: float, event) -> tuple:
+    """Regula falsi (Illinois) for the time in (0, dt] where event(step(x0, tau)) = 0."""
+    lo, hi, glo, ghi = 0.0, dt, g0, g1
+    x = None
+    tau = hi
+    for _ in range(40):
+        tau = hi - ghi * (hi - lo) / (ghi - glo) if ghi != glo else 0.5 * (lo + hi)
+        x = np.asarray(step(x0, prm, tau)).ravel()
+        g = event(x)
+        if abs(g) < 1e-10 or hi - lo < 1e-10:
+            break
+        if (g > 0) == (glo > 0):
+            lo, glo = tau, g
+            ghi *= 0.5
+        else:
+            hi, ghi = tau, g
+            glo *= 0.5
+    return tau, x
+
+
+def predict_flight(
+    s_p,
+    pole: PoleConfig,
+    tip_height: float | None = None,
+    ground: float = 0.0,
+    tip: str = "lower",
+    max_time: float = 10.0,
+    drag: bool = True,
+) -> FlightPrediction:
+    """Predict the pole's free flight from ``s_p = (p, v, n, Omega)`` (24).
+
+    Apex of the centre of mass (v_z = 0; time 0 if already descending), the
+    first downward crossing of ``tip_height`` by ``tip`` (see :func:`tip_point`;
+    the seed's throw turns the pole by ~1.6 rad in flight, so the end that was
+    on the vehicle ends on top and ``"lower"`` is the catch end), and landing
+    (the lowest point of the pole reaches ``ground``). ``drag=False`` uses
+    c = 0 (ballistic).
+    """
+    if tip not in TIPS:
+        raise PlannerError(f"tip = {tip!r}: expected one of {', '.join(TIPS)}")
+    x = np.asarray(s_p, dtype=float).ravel()
+    if x.shape != (12,) or not np.all(np.isfinite(x)):
+        raise PlannerError("s_p must be 12 finite values (p, v, n, Omega)")
+    nn = np.linalg.norm(x[6:9])
+    if not 0.5 < nn < 1.5:
+        raise PlannerError(f"s_p: |n| = {nn:.3g}, expected a unit vector")
+    x[6:9] /= nn
+    c = (pole.c_z, pole.c_xy, pole.c_rot) if drag else (0.0, 0.0, 0.0)
+    prm = np.array([pole.L, pole.mass, *c])
+    L = pole.L
+    step, chunk = _functions()
+
+    # Event functions take one state (12,) or a chunk of states (K, 12).
+    def z_low(s):
+        return s[..., 2] - L * np.abs(s[..., 8]) - ground
+
+    events = {"apex": lambda s: s[..., 5]}
+    if tip_height is not None:
+        events["tip"] = lambda s: _tip_z(s, L, tip) - tip_height
+    events["land"] = z_low
+    found: dict[str, tuple[float, np.ndarray]] = {}
+    if x[5] <= 0:
+        found["apex"] = (0.0, x.copy())
+    if z_low(x) <= 0:
+        found["land"] = (0.0, x.copy())
+    if tip_height is not None and events["tip"](x) <= 0:
+        found["tip"] = (math.nan, x.copy())  # starts below: no downward crossing
+
+    pieces = [x[None, :]]
+    t = 0.0
+    n_keep = 1
+    while "land" not in found and t < max_time:
+        traj = np.vstack([x[None, :], np.asarray(chunk(x, prm, DT)).T])  # (_CHUNK + 1, 12)
+        n_keep = _CHUNK
+        for name, ev in events.items():
+            if name in found:
+                continue
+            g = ev(traj)
+            hits = np.flatnonzero((g[:-1] > 0) & (g[1:] <= 0))
+            if hits.size:
+                j = int(hits[0])
+                tau, xe = _refine(step, prm, traj[j], g[j], g[j + 1], DT, ev)
+                found[name] = (t + j * DT + tau, xe)
+                if name == "land":
+                    n_keep = j + 1
+        pieces.append(traj[1 : n_keep + 1])
+        t += _CHUNK * DT
+        x = traj[-1]
+    xs = np.vstack(pieces)
+    ts = DT * np.arange(len(xs))
+    tip_found = found.get("tip")
+    if tip_found is not None and math.isnan(tip_found[0]):
+        tip_found = None
+    land = found.get("land")
+    apex = found.get("apex", (float(ts[-1]), xs[-1]))
+    return FlightPrediction(
+        apex_time=apex[0],
+        apex_position=apex[1][0:3].copy(),
+        tip_height=tip_height,
+        tip_time=None if tip_found is None else tip_found[0],
+        tip_position=None if tip_found is None else tip_point(tip_found[1], L, tip),
+        tip_state=None if tip_found is None else tip_found[1],
+        ground=ground,
+        landing_time=None if land is None else land[0],
+        landing_position=None if land is None else tip_point(land[1], L, "lower"),
+        landing_state=None if land is None else land[1],
+        t=ts,
+        states=xs,
+    )
