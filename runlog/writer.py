@@ -1,7 +1,8 @@
 """RunLogger: MCAP (JSON encoding) written by a thread fed from a bounded queue.
 
-The control loop's ``write`` only puts a reference into a bounded queue and never
-blocks: if the queue is full the message is dropped and counted (``dropped``,
+The control loop's ``write`` only appends a reference to a bounded deque (no lock,
+~1 us) and never blocks; the writer thread wakes every 20 ms, encodes and writes.
+If the queue is full the message is dropped and counted (``dropped``,
 ``dropped_by_topic``), and the writer thread reports drops in-band as a WARNING on
 `/events` and in the final ``runlog_stats`` metadata record — never silently.
 
@@ -24,7 +25,6 @@ import logging
 import operator
 import os
 import platform
-import queue
 import subprocess
 import sys
 import threading
@@ -45,7 +45,6 @@ _log = logging.getLogger(__name__)
 CLOCKS = ("sim", "unix")
 EVENTS_TOPIC = "/events"
 PACKAGE = "pole-acrobatics"
-_STOP = object()
 _META = object()
 
 
@@ -203,7 +202,11 @@ class RunLogger:
         self._writer.add_metadata("clock", {"name": clock, "unit": "ns"})
         self._writer.flush()
 
-        self._queue: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
+        # deque append/popleft are atomic under the GIL: no lock on the hot path.
+        self._buffer: collections.deque[Any] = collections.deque()
+        self._queue_size = queue_size
+        self._poll_s = min(0.02, self.flush_interval_s / 2)
+        self._stop = threading.Event()
         # Events survive a full queue: a small side buffer drained first.
         self._priority: collections.deque[Any] = collections.deque()
         self._priority_max = 1000
@@ -269,12 +272,11 @@ class RunLogger:
         t = operator.index(log_time_ns)
         if t < 0:
             raise RunlogError(f"log_time_ns must be >= 0, got {t} on {topic!r}")
-        try:
-            self._queue.put_nowait((spec, topic, msg, t))
-        except queue.Full:
+        if len(self._buffer) >= self._queue_size:
             self.dropped += 1
             self.dropped_by_topic[topic] += 1
             return False
+        self._buffer.append((spec, topic, msg, t))
         return True
 
     def event(
@@ -309,10 +311,6 @@ class RunLogger:
             self.dropped_by_topic[EVENTS_TOPIC] += 1
             return False
         self._priority.append((spec, EVENTS_TOPIC, msg, t))
-        try:  # wake the writer; if the queue is full it is awake anyway
-            self._queue.put_nowait(None)
-        except queue.Full:
-            pass
         return True
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
@@ -321,14 +319,10 @@ class RunLogger:
             raise LoggerClosedError(f"metadata {name!r} after {self.path} was closed")
         record = {k: json.dumps(v, default=_json_config_default) for k, v in data.items()}
         self._priority.append((_META, name, record))
-        try:
-            self._queue.put_nowait(None)
-        except queue.Full:
-            pass
 
     @property
     def queue_depth(self) -> int:
-        return self._queue.qsize()
+        return len(self._buffer)
 
     def stats(self) -> dict[str, Any]:
         return {
@@ -345,19 +339,15 @@ class RunLogger:
             if self._closed:
                 return
             self._closed = True
-        self._queue.put(_STOP)  # blocks only until the writer frees a slot
+        self._stop.set()
         self._thread.join(timeout_s)
         if self._thread.is_alive():
             _log.error("runlog writer of %s did not finish in %.1f s", self.path, timeout_s)
             return
-        while True:  # a write racing with close() is counted, not lost silently
-            try:
-                late = self._queue.get_nowait()
-            except queue.Empty:
-                break
-            if isinstance(late, tuple):
-                self.dropped += 1
-                self.dropped_by_topic[late[1]] += 1
+        while self._buffer:  # a write racing with close() is counted, not lost silently
+            late = self._buffer.popleft()
+            self.dropped += 1
+            self.dropped_by_topic[late[1]] += 1
         try:
             self._writer.add_metadata(
                 "runlog_stats", {k: json.dumps(v) for k, v in self.stats().items()}
@@ -447,38 +437,29 @@ class RunLogger:
         self._write_one((spec, EVENTS_TOPIC, msg, self._last_log_time))
 
     def _run(self) -> None:
+        # Polling instead of waking on every put: at the demo's ~1000 msg/s this
+        # keeps the thread at ~1/poll_s wake-ups per second, a fraction of the CPU.
         cpu0 = time.thread_time()
         last_flush = time.monotonic()
         dirty = False
-        stop = False
-        get = self._queue.get
-        get_nowait = self._queue.get_nowait
+        buf = self._buffer
         priority = self._priority
-        while not stop:
+        while True:
+            stopping = self._stop.wait(self._poll_s)
             try:
-                item = get(timeout=self.flush_interval_s)
-            except queue.Empty:
-                item = None
-            try:
-                while True:
+                while buf or priority:
                     while priority:
                         self._write_one(priority.popleft())
-                        dirty = True
-                    if item is _STOP:
-                        stop = True
-                        break
-                    if item is not None:
-                        self._write_one(item)
-                        dirty = True
+                    if buf:
+                        self._write_one(buf.popleft())
+                    dirty = True
                     if time.monotonic() - last_flush >= self.flush_interval_s:
-                        break
-                    try:
-                        item = get_nowait()
-                    except queue.Empty:
-                        break
+                        self._writer.flush()
+                        last_flush = time.monotonic()
+                        dirty = False
                 self._report_drops()
                 now = time.monotonic()
-                if dirty and (stop or now - last_flush >= self.flush_interval_s):
+                if dirty and (stopping or now - last_flush >= self.flush_interval_s):
                     self._writer.flush()
                     last_flush = now
                     dirty = False
@@ -487,3 +468,5 @@ class RunLogger:
                 if self.errors <= 10:
                     _log.error("runlog cannot write %s: %s", self.path, exc)
             self.writer_cpu_s = time.thread_time() - cpu0
+            if stopping and not buf and not priority:
+                return

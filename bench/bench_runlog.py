@@ -1,0 +1,204 @@
+"""Benchmark of runlog's RunLogger (issue 6).
+
+1. Sustained rate: messages/s through write() -> MCAP on disk, for realistic
+   message types (setpoint, mocap body, pole estimate, telemetry dict), measured
+   from the first write until close() returned (everything on disk). Target >= 20,000/s.
+2. CPU share at the demo's rate: ~1000 msg/s (100 Hz setpoints, 400 Hz mocap,
+   100 Hz estimates, ~400 Hz telemetry) paced in real time for a few seconds; the
+   writer thread's CPU time (time.thread_time inside the thread) over the wall
+   time. Target < 5 % of one core. The producer's own cost per write() is
+   reported too (process CPU minus writer CPU, per message).
+
+Usage: python bench/bench_runlog.py [--seconds 5] [--append bench/README.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import ClassVar
+
+from runlog import Message, RunLogger, foxglove, to_ns
+
+
+@dataclass
+class Setpoint(Message):
+    SCHEMA_NAME: ClassVar[str] = "bench.Setpoint"
+    t: float
+    omega: list[float]
+    a_q: float
+    thrust: float
+    phase: str
+
+
+@dataclass
+class MocapBody(Message):
+    SCHEMA_NAME: ClassVar[str] = "bench.MocapBody"
+    t_capture: float
+    t_receive: float
+    frame_number: int
+    p: list[float]
+    q: list[float]
+    tracking_valid: bool
+
+
+@dataclass
+class PoleEstimate(Message):
+    SCHEMA_NAME: ClassVar[str] = "bench.PoleEstimate"
+    t: float
+    mode: str
+    p: list[float]
+    v: list[float]
+    n: list[float]
+    omega: list[float]
+    P_diag: list[float]
+    nis: float
+
+
+TELEMETRY_SCHEMA = {"type": "object"}
+
+
+def _messages(k: int, t: float) -> list[tuple[str, object]]:
+    """The demo's mix for one 400 Hz tick k."""
+    out: list[tuple[str, object]] = [
+        ("/mocap/vehicle", MocapBody(t, t + 0.003, k, [t, 0.0, 1.0], [1.0, 0.0, 0.0, 0.0], True))
+    ]
+    if k % 4 == 0:
+        out.append(("/setpoint", Setpoint(t, [0.0, 0.3, 0.0], 9.81, 0.52, "throw")))
+        out.append(
+            (
+                "/estimate/pole",
+                PoleEstimate(
+                    t,
+                    "attached",
+                    [t, 0, 1.6],
+                    [0.1, 0, 0],
+                    [0, 0, 1],
+                    [0, 0.1, 0],
+                    [1e-4] * 10,
+                    math.nan if k % 400 == 0 else 1.2,
+                ),
+            )
+        )
+        out.append(("/telemetry/ATTITUDE", {"seq": k, "roll": 0.0, "pitch": 0.1, "yaw": 0.0}))
+        out.append(("/telemetry/LOCAL_POSITION_NED", {"seq": k, "x": t, "y": 0.0, "z": -1.0}))
+        out.append(("/telemetry/ATTITUDE_QUATERNION", {"seq": k, "q1": 1.0, "q2": 0.0}))
+    if k % 40 == 0:
+        out.append(("/tf", foxglove.frame_transform(to_ns(t), "vehicle", [t, 0, 1], [1, 0, 0, 0])))
+    return out
+
+
+def _register(log: RunLogger) -> None:
+    for name in ("ATTITUDE", "LOCAL_POSITION_NED", "ATTITUDE_QUATERNION"):
+        log.register(f"/telemetry/{name}", f"mavlink.{name}", TELEMETRY_SCHEMA)
+
+
+def sustained_rate(path: Path, n_ticks: int) -> dict[str, float]:
+    batches = [_messages(k, k / 400.0) for k in range(n_ticks)]
+    n = sum(len(b) for b in batches)
+    log = RunLogger(path, queue_size=n + 10)
+    _register(log)
+    start = time.perf_counter()
+    for k, batch in enumerate(batches):
+        t_ns = to_ns(k / 400.0)
+        for topic, msg in batch:
+            log.write(topic, msg, t_ns)
+    produced = time.perf_counter()
+    log.close()
+    end = time.perf_counter()
+    assert log.dropped == 0 and log.written == n
+    return {
+        "messages": n,
+        "rate": n / (end - start),
+        "write_us": (produced - start) / n * 1e6,
+        "bytes": path.stat().st_size,
+    }
+
+
+def demo_rate_cpu(path: Path, seconds: float) -> dict[str, float]:
+    log = RunLogger(path)
+    _register(log)
+    proc0 = time.process_time()
+    start = time.perf_counter()
+    k = 0
+    n = 0
+    while True:
+        target = start + k / 400.0
+        now = time.perf_counter()
+        if now - start >= seconds:
+            break
+        if target > now:
+            time.sleep(target - now)
+        for topic, msg in _messages(k, k / 400.0):
+            log.write(topic, msg, to_ns(k / 400.0))
+            n += 1
+        k += 1
+    wall = time.perf_counter() - start
+    log.close()
+    proc = time.process_time() - proc0
+    return {
+        "messages": n,
+        "rate": n / wall,
+        "writer_cpu_share": log.writer_cpu_s / wall,
+        "process_cpu_share": proc / wall,
+        "dropped": log.dropped,
+    }
+
+
+def machine() -> str:
+    try:
+        model = next(
+            line.split(":", 1)[1].strip()
+            for line in subprocess.run(
+                ["lscpu"], capture_output=True, text=True
+            ).stdout.splitlines()
+            if line.startswith("Model name")
+        )
+    except (OSError, StopIteration):
+        model = platform.processor() or "unknown CPU"
+    return (
+        f"{model}, nproc {os.cpu_count()}, Python {platform.python_version()}, {platform.system()}"
+    )
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=5.0, help="duration of the demo-rate run")
+    parser.add_argument("--ticks", type=int, default=20_000, help="400 Hz ticks in the rate run")
+    parser.add_argument(
+        "--append", type=Path, help="append a results section to this Markdown file"
+    )
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        rate = sustained_rate(Path(tmp) / "rate.mcap", args.ticks)
+        demo = demo_rate_cpu(Path(tmp) / "demo.mcap", args.seconds)
+    lines = [
+        f"- sustained: {rate['messages']} messages in "
+        f"{rate['messages'] / rate['rate']:.2f} s = **{rate['rate']:,.0f} msg/s** "
+        f"(target >= 20,000; {rate['rate'] / 20_000:.1f}x), write() {rate['write_us']:.1f} us "
+        f"per call in the producer, {rate['bytes'] / rate['messages']:.0f} B/msg on disk (zstd)",
+        f"- demo rate: {demo['rate']:,.0f} msg/s for {args.seconds:.0f} s: writer thread "
+        f"**{100 * demo['writer_cpu_share']:.2f} % of one core** (target < 5 %; "
+        f"{5 / max(100 * demo['writer_cpu_share'], 1e-9):.1f}x margin), whole process "
+        f"{100 * demo['process_cpu_share']:.2f} %, dropped {demo['dropped']}",
+    ]
+    print("\n".join(lines))
+    if args.append:
+        stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+        with open(args.append, "a") as f:
+            f.write(f"\n## runlog (`bench/bench_runlog.py`, {stamp})\n\n")
+            f.write(f"Machine: {machine()}.\n\n")
+            f.write("\n".join(lines) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
