@@ -1,0 +1,646 @@
+"""NatNet (OptiTrack Motive) unicast client: mocap frames as typed records.
+
+One UDP socket does everything, as NatNet unicast expects: NAT_CONNECT and the
+keep-alives go out from it and Motive sends NAT_FRAMEOFDATA back to it.
+:meth:`MocapClient.poll` drains it without blocking and returns the new frames.
+
+Why a thin decoder of our own and not the ``natnet`` PyPI package (0.3), which
+the tests use as the independent client of our SITL server:
+
+- its parser raises ``struct.error`` on a truncated or corrupted packet; under
+  ``run_async`` that ends its receive thread, under ``update_sync`` it escapes
+  into the caller's loop, and nothing is counted;
+- it offers callbacks on its own threads (or ``update_sync`` that sends a
+  keep-alive before every single datagram) but no non-blocking poll that gives
+  each frame its receive time on our clock, which the lockstep loop needs;
+- it opens a second, unused data socket in unicast and prints warnings to stdout;
+- it does not read NatNet 4.x's precision timestamp (so its frame ``param`` is
+  read from the wrong bytes on Motive 3.x).
+
+Decoded: NatNet 3.0 to 4.x (Motive 2.x and 3.x), byte layout as in OptiTrack's
+NatNet SDK (PacketClient.cpp, PythonClient NatNetClient.py). Only rigid bodies
+are kept; other datasets are parsed past (or skipped by their byte size in 4.1+).
+
+Capture time (HELPERS.md, NatNet): ``t_capture = t_receive - (stamp_transmit -
+stamp_camera_mid_exposure) / clock_frequency``: Motive's own latency, measured
+on its clock, subtracted from our receive time. Exact in lockstep, where
+``t_receive`` is the tick's sim time and the SITL stamps sim time.
+
+Frames are checked in sequence by frame number: a gap counts as dropped
+frames, a repeated number as a duplicate and an older one as out of order
+(both discarded), a large backward jump as a server restart. Tracking-invalid
+bodies are kept with ``tracking_valid = False`` and counted; a datagram that
+does not decode is counted as malformed and dropped. Nothing a sender does can
+raise out of :meth:`MocapClient.poll`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import select
+import socket
+import struct
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import numpy as np
+
+from flightstack.errors import FlightstackError
+from planner import frames
+from runlog import Message
+
+log = logging.getLogger(__name__)
+
+NAT_CONNECT = 0
+NAT_SERVERINFO = 1
+NAT_RESPONSE = 3
+NAT_REQUEST_MODELDEF = 4
+NAT_MODELDEF = 5
+NAT_FRAMEOFDATA = 7
+NAT_MESSAGESTRING = 8
+NAT_DISCONNECT = 9
+NAT_KEEPALIVE = 10
+NAT_UNRECOGNIZED_REQUEST = 100
+
+#: Oldest NatNet version decoded: 3.0 brought the high-resolution timestamps.
+MIN_VERSION = (3, 0)
+#: A backward jump of the frame number larger than this is a server restart.
+RESET_GAP = 1000
+#: Motive's own latency above this is not believed (unsynchronised stamps).
+MAX_LATENCY = 1.0
+_RESEND = 0.25  # s, wall: connect and model-definition requests are retried
+_MAX_DATAGRAMS_PER_POLL = 10_000
+
+
+class MocapError(FlightstackError):
+    """The motion-capture server cannot be reached or speaks what we cannot decode."""
+
+
+# --------------------------------------------------------------------------- records
+
+
+@dataclass(frozen=True)
+class RigidBodyPose:
+    """One rigid body of one frame, in our frame (Z up), q = (w, x, y, z)."""
+
+    id: int
+    name: str
+    p: np.ndarray
+    q: np.ndarray
+    tracking_valid: bool
+    mean_error: float
+
+
+@dataclass(frozen=True)
+class MocapFrame:
+    """One NatNet frame: capture and receive time on our clock, bodies by name."""
+
+    frame_number: int
+    t_capture: float
+    t_receive: float
+    bodies: dict[str, RigidBodyPose]
+
+    def log_records(self) -> list[tuple[str, MocapBody]]:
+        """``(topic, message)`` per body for the run log (``/mocap/<body>``)."""
+        return [(f"/mocap/{name}", MocapBody.of(self, b)) for name, b in self.bodies.items()]
+
+
+@dataclass
+class MocapBody(Message):
+    """Run-log record of one received rigid body (topic ``/mocap/<body>``)."""
+
+    SCHEMA_NAME: ClassVar[str] = "pole_acrobatics.MocapBody"
+    body: str
+    id: int
+    frame_number: int
+    t_capture: float = field(metadata={"unit": "s", "description": "capture time, our clock"})
+    t_receive: float = field(metadata={"unit": "s", "description": "receive time, our clock"})
+    p: list[float] = field(metadata={"unit": "m", "description": "position, our frame"})
+    q: list[float] = field(metadata={"description": "attitude quaternion (w, x, y, z)"})
+    tracking_valid: bool
+    mean_error: float = field(metadata={"unit": "m", "description": "Motive mean marker error"})
+
+    @classmethod
+    def of(cls, frame: MocapFrame, pose: RigidBodyPose) -> MocapBody:
+        return cls(
+            body=pose.name,
+            id=pose.id,
+            frame_number=frame.frame_number,
+            t_capture=frame.t_capture,
+            t_receive=frame.t_receive,
+            p=[float(x) for x in pose.p],
+            q=[float(x) for x in pose.q],
+            tracking_valid=pose.tracking_valid,
+            mean_error=pose.mean_error,
+        )
+
+
+@dataclass(frozen=True)
+class ServerInfo:
+    """NAT_SERVERINFO: application, its version and the NatNet version it streams."""
+
+    app_name: str
+    app_version: tuple[int, int, int, int]
+    natnet_version: tuple[int, int, int, int]
+    clock_frequency: int
+
+
+# --------------------------------------------------------------------------- decoding
+
+
+class _Malformed(ValueError):
+    """The datagram does not decode."""
+
+
+class _Reader:
+    """Little-endian cursor over a payload; every overrun is :class:`_Malformed`."""
+
+    def __init__(self, data: bytes, offset: int = 0) -> None:
+        self.data = data
+        self.pos = offset
+
+    def take(self, fmt: struct.Struct) -> tuple:
+        if self.pos + fmt.size > len(self.data):
+            raise _Malformed(f"truncated at byte {self.pos}")
+        values = fmt.unpack_from(self.data, self.pos)
+        self.pos += fmt.size
+        return values
+
+    def i32(self) -> int:
+        return self.take(_I32)[0]
+
+    def count(self, limit: int = 100_000) -> int:
+        n = self.i32()
+        if not 0 <= n <= limit:
+            raise _Malformed(f"count {n} at byte {self.pos - 4}")
+        return n
+
+    def skip(self, n: int) -> None:
+        if n < 0 or self.pos + n > len(self.data):
+            raise _Malformed(f"cannot skip {n} bytes at byte {self.pos}")
+        self.pos += n
+
+    def string(self) -> str:
+        end = self.data.find(b"\0", self.pos)
+        if end < 0:
+            raise _Malformed(f"unterminated string at byte {self.pos}")
+        text = self.data[self.pos : end].decode("utf-8", errors="replace")
+        self.pos = end + 1
+        return text
+
+
+_HEADER = struct.Struct("<HH")
+_I32 = struct.Struct("<i")
+_RB = struct.Struct("<i3f4ffh")
+_SUFFIX_TIMES = struct.Struct("<IIdQQQ")
+_SERVER_INFO = struct.Struct("<256s4B4B")
+_SERVER_CLOCK = struct.Struct("<Q")
+
+
+def _packet(message_id: int, payload: bytes = b"") -> bytes:
+    return _HEADER.pack(message_id, len(payload)) + payload
+
+
+def decode_server_info(payload: bytes) -> ServerInfo:
+    """NAT_SERVERINFO payload (sSender, plus the clock frequency from NatNet 3.0)."""
+    r = _Reader(payload)
+    name, *versions = r.take(_SERVER_INFO)
+    app = name.split(b"\0", 1)[0].decode("utf-8", errors="replace")
+    natnet = tuple(versions[4:])
+    clock = (
+        r.take(_SERVER_CLOCK)[0] if natnet[:2] >= MIN_VERSION and r.pos + 8 <= len(payload) else 0
+    )
+    return ServerInfo(app, tuple(versions[:4]), natnet, clock)  # type: ignore[arg-type]
+
+
+def decode_model_def(payload: bytes, version: tuple[int, ...]) -> dict[int, str]:
+    """Rigid-body names by id from NAT_MODELDEF (other descriptions are parsed past).
+
+    Without per-dataset sizes (before 4.1) an unknown description type ends the
+    parse; the names read so far are kept.
+    """
+    v = version[:2]
+    sized = v >= (4, 1)
+    r = _Reader(payload)
+    names: dict[int, str] = {}
+    for _ in range(r.count()):
+        kind = r.i32()
+        end = None
+        if sized:
+            size = r.count(len(payload))
+            end = r.pos + size
+            if end > len(payload):
+                raise _Malformed("dataset overruns the packet")
+        if kind == 1:
+            start = r.pos
+            name, body_id = r.string(), r.i32()
+            names[body_id] = name
+            if end is None:
+                r.pos = start
+                _skip_rigid_body_description(r, v)
+        elif end is None:
+            if not _skip_description(r, kind, v):
+                break
+        if end is not None:
+            r.pos = end
+    return names
+
+
+def _skip_rigid_body_description(r: _Reader, v: tuple[int, ...]) -> None:
+    r.string()
+    r.skip(4 + 4 + 12)  # id, parent id, offset
+    n = r.count()
+    r.skip(n * (12 + 4))  # marker offsets, active labels
+    if v >= (4, 0):
+        for _ in range(n):
+            r.string()
+
+
+def _skip_description(r: _Reader, kind: int, v: tuple[int, ...]) -> bool:
+    """Parse past one unsized description; False for a type we do not know."""
+    if kind == 0:  # marker set
+        r.string()
+        for _ in range(r.count()):
+            r.string()
+    elif kind == 2:  # skeleton
+        r.string()
+        r.skip(4)
+        for _ in range(r.count()):
+            _skip_rigid_body_description(r, v)
+    elif kind == 3:  # force plate
+        r.skip(4)
+        r.string()
+        r.skip(4 * (2 + 3 + 144 + 12 + 2))
+        for _ in range(r.count()):
+            r.string()
+    elif kind == 4:  # device
+        r.skip(4)
+        r.string()
+        r.string()
+        r.skip(8)
+        for _ in range(r.count()):
+            r.string()
+    elif kind == 5:  # camera
+        r.string()
+        r.skip(28)
+    else:
+        return False
+    return True
+
+
+@dataclass(frozen=True)
+class _RawBody:
+    body_id: int
+    position: tuple[float, float, float]
+    quat_xyzw: tuple[float, float, float, float]
+    mean_error: float
+    tracking_valid: bool
+
+
+@dataclass(frozen=True)
+class _RawFrame:
+    frame_number: int
+    bodies: list[_RawBody]
+    timestamp: float
+    stamp_mid_exposure: int
+    stamp_data_received: int
+    stamp_transmit: int
+
+
+def decode_frame(payload: bytes, version: tuple[int, ...]) -> _RawFrame:
+    """NAT_FRAMEOFDATA payload (NatNet >= 3.0), rigid bodies and timestamps."""
+    v = version[:2]
+    sized = v >= (4, 1)
+    r = _Reader(payload)
+    frame_number = r.i32()
+
+    def dataset() -> tuple[int, int | None]:
+        n = r.count()
+        if not sized:
+            return n, None
+        size = r.count(len(payload))
+        if r.pos + size > len(payload):
+            raise _Malformed("dataset overruns the packet")
+        return n, r.pos + size
+
+    def skip_to(end: int | None, nbytes: int = 0) -> bool:
+        """Jump to a sized dataset's end, or past ``nbytes``; True if it jumped."""
+        if end is not None:
+            r.pos = end
+            return True
+        r.skip(nbytes)
+        return False
+
+    n, end = dataset()  # marker sets: name, positions
+    if not skip_to(end):
+        for _ in range(n):
+            r.string()
+            r.skip(12 * r.count())
+    n, end = dataset()  # legacy unlabeled markers
+    skip_to(end, 12 * n)
+    n, end = dataset()  # rigid bodies
+    bodies = []
+    for _ in range(n):
+        bid, x, y, z, qx, qy, qz, qw, err, params = r.take(_RB)
+        bodies.append(_RawBody(bid, (x, y, z), (qx, qy, qz, qw), err, bool(params & 0x01)))
+    skip_to(end)
+    n, end = dataset()  # skeletons: id, rigid bodies
+    if not skip_to(end):
+        for _ in range(n):
+            r.skip(4)
+            r.skip(_RB.size * r.count())
+    if sized:  # assets (4.1+)
+        skip_to(dataset()[1])
+    n, end = dataset()  # labeled markers: id, position, size, params, residual
+    skip_to(end, 26 * n)
+    for _ in range(2):  # force plates, devices: id, channels of frames of floats
+        n, end = dataset()
+        if not skip_to(end):
+            for _ in range(n):
+                r.skip(4)
+                for _ in range(r.count()):
+                    r.skip(4 * r.count())
+    _tc, _tcs, timestamp, mid, received, transmit = r.take(_SUFFIX_TIMES)
+    if v >= (4, 0):
+        r.skip(8)  # precision timestamp (s, fraction)
+    r.skip(2)  # frame params
+    return _RawFrame(frame_number, bodies, timestamp, mid, received, transmit)
+
+
+# --------------------------------------------------------------------------- client
+
+
+class MocapClient:
+    """Unicast NatNet client on one non-blocking UDP socket.
+
+    ``now`` is the flight stack's clock (sim time in lockstep); keep-alives and
+    connect retries run on the wall clock, which is what the server's client
+    timeout measures.
+    """
+
+    def __init__(
+        self,
+        server: tuple[str, int] = ("127.0.0.1", 1510),
+        now: Callable[[], float] = time.monotonic,
+        up_axis: str = "z",
+        keepalive_interval: float = 1.0,
+    ) -> None:
+        if up_axis not in ("z", "y"):
+            raise MocapError(f"mocap up_axis = {up_axis!r} must be 'z' or 'y'")
+        host, port = server
+        try:
+            ip = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)[0][4][0]
+        except (OSError, IndexError) as exc:
+            raise MocapError(f"mocap server {host}:{port}: cannot resolve: {exc}") from None
+        self._server = (ip, int(port))
+        self._now = now
+        self._yup = up_axis == "y"
+        self._keepalive_interval = keepalive_interval
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.bind(("127.0.0.1" if ip.startswith("127.") else "0.0.0.0", 0))
+        self._sock.setblocking(False)
+        self._info: ServerInfo | None = None
+        self._names: dict[int, str] | None = None
+        self._last_number: int | None = None
+        self._last_keepalive = time.monotonic()
+        self._last_modeldef_request = -math.inf
+        self._connected = False
+        self._pending: list[MocapFrame] = []
+        self._stats = dict.fromkeys(
+            (
+                "datagrams", "frames", "dropped", "duplicates", "out_of_order", "resets",
+                "invalid", "bad_values", "malformed", "foreign", "unknown_bodies",
+                "no_stamps", "before_connect", "other", "socket_errors", "keepalives_sent",
+                "reconnects",
+            ),
+            0,
+        )  # fmt: skip
+
+    # ------------------------------------------------------------------ API
+
+    @property
+    def server_info(self) -> ServerInfo | None:
+        return self._info
+
+    @property
+    def body_names(self) -> dict[int, str]:
+        """Rigid-body names by id, from the server's model definitions."""
+        return dict(self._names or {})
+
+    @property
+    def stats(self) -> dict[str, int]:
+        """Counters: frames, dropped, duplicates, out_of_order, invalid, malformed, ..."""
+        return dict(self._stats)
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        host, port = self._sock.getsockname()[:2]
+        return host, port
+
+    def fileno(self) -> int:
+        """The socket, for a caller's ``select``."""
+        return self._sock.fileno()
+
+    def connect(self, timeout: float = 2.0) -> ServerInfo:
+        """NAT_CONNECT, wait for NAT_SERVERINFO, then fetch the model definitions.
+
+        Raises :class:`MocapError` if no server answers within ``timeout`` (wall s)
+        or it streams a NatNet version older than 3.0.
+        """
+        deadline = time.monotonic() + timeout
+        where = f"{self._server[0]}:{self._server[1]}"
+        self._await(lambda: self._info is not None, NAT_CONNECT, b"Ping\0", deadline)
+        if self._info is None:
+            raise MocapError(f"no NatNet server answered at {where} within {timeout:g} s")
+        if self._info.natnet_version[:2] < MIN_VERSION:
+            version = ".".join(map(str, self._info.natnet_version))
+            raise MocapError(f"NatNet server at {where} speaks NatNet {version}; need >= 3.0")
+        self._await(lambda: self._names is not None, NAT_REQUEST_MODELDEF, b"", deadline)
+        if self._names is None:
+            raise MocapError(f"NatNet server at {where} sent no model definitions")
+        self._connected = True
+        self._last_keepalive = time.monotonic()
+        log.info("mocap: %s NatNet %s, bodies %s", self._info.app_name,
+                 ".".join(map(str, self._info.natnet_version)), self._names)  # fmt: skip
+        return self._info
+
+    def poll(self) -> list[MocapFrame]:
+        """Frames received since the last call, oldest first; never blocks."""
+        self._keepalive()
+        out, self._pending = self._pending, []
+        for _ in range(_MAX_DATAGRAMS_PER_POLL):
+            try:
+                data, addr = self._sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # ICMP port unreachable while the server is down
+                self._stats["socket_errors"] += 1
+                break
+            frame = self._handle(data, addr, self._now())
+            if frame is not None:
+                out.append(frame)
+        return out
+
+    def close(self) -> None:
+        """Tell the server we are leaving and close the socket."""
+        if self._sock.fileno() >= 0:
+            self._send(NAT_DISCONNECT)
+            self._sock.close()
+
+    def __enter__(self) -> MocapClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ internals
+
+    def _send(self, message_id: int, payload: bytes = b"") -> None:
+        try:
+            self._sock.sendto(_packet(message_id, payload), self._server)
+        except OSError:
+            self._stats["socket_errors"] += 1
+
+    def _await(self, done: Callable[[], bool], request: int, payload: bytes, deadline: float):
+        next_send = 0.0
+        while not done():
+            t = time.monotonic()
+            if t >= deadline:
+                return
+            if t >= next_send:
+                self._send(request, payload)
+                next_send = t + _RESEND
+            ready, _, _ = select.select(
+                [self._sock], [], [], max(0.0, min(deadline, next_send) - t)
+            )
+            if ready:
+                self._drain_into_pending()
+
+    def _drain_into_pending(self) -> None:
+        while True:
+            try:
+                data, addr = self._sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                self._stats["socket_errors"] += 1
+                return
+            frame = self._handle(data, addr, self._now())
+            if frame is not None:
+                self._pending.append(frame)
+
+    def _keepalive(self) -> None:
+        if not self._connected:
+            return
+        t = time.monotonic()
+        since = t - self._last_keepalive
+        if since < self._keepalive_interval:
+            return
+        self._last_keepalive = t
+        if since > 3.0 * self._keepalive_interval:
+            # We were not polled for a while: the server may have forgotten us.
+            self._stats["reconnects"] += 1
+            self._send(NAT_CONNECT, b"Ping\0")
+        else:
+            self._stats["keepalives_sent"] += 1
+            self._send(NAT_KEEPALIVE)
+
+    def _handle(self, data: bytes, addr: tuple, t_receive: float) -> MocapFrame | None:
+        self._stats["datagrams"] += 1
+        if (addr[0], addr[1]) != self._server:
+            self._stats["foreign"] += 1
+            return None
+        try:
+            if len(data) < _HEADER.size:
+                raise _Malformed("no header")
+            message_id, size = _HEADER.unpack_from(data)
+            if size != len(data) - _HEADER.size:
+                raise _Malformed(f"header says {size} bytes, got {len(data) - 4}")
+            payload = data[_HEADER.size :]
+            if message_id == NAT_FRAMEOFDATA:
+                return self._on_frame(payload, t_receive)
+            if message_id == NAT_SERVERINFO:
+                self._info = decode_server_info(payload)
+            elif message_id == NAT_MODELDEF:
+                if self._info is None:
+                    self._stats["before_connect"] += 1
+                else:
+                    self._names = decode_model_def(payload, self._info.natnet_version)
+            elif message_id in (NAT_RESPONSE, NAT_MESSAGESTRING, NAT_UNRECOGNIZED_REQUEST):
+                self._stats["other"] += 1
+            else:
+                raise _Malformed(f"unknown message id {message_id}")
+        except (_Malformed, struct.error, UnicodeError) as exc:
+            self._stats["malformed"] += 1
+            log.debug("mocap: dropped malformed datagram: %s", exc)
+        return None
+
+    def _on_frame(self, payload: bytes, t_receive: float) -> MocapFrame | None:
+        if self._info is None or self._names is None:
+            self._stats["before_connect"] += 1
+            return None
+        raw = decode_frame(payload, self._info.natnet_version)
+        number = raw.frame_number
+        if self._last_number is not None:
+            step = number - self._last_number
+            if step == 0:
+                self._stats["duplicates"] += 1
+                return None
+            if step < 0:
+                if step > -RESET_GAP:
+                    self._stats["out_of_order"] += 1
+                    return None
+                self._stats["resets"] += 1
+            elif step > 1:
+                self._stats["dropped"] += step - 1
+        self._last_number = number
+        self._stats["frames"] += 1
+        t_capture = t_receive - self._latency(raw)
+        bodies: dict[str, RigidBodyPose] = {}
+        for b in raw.bodies:
+            pose = self._pose(b)
+            bodies[pose.name] = pose
+        return MocapFrame(number, t_capture, t_receive, bodies)
+
+    def _latency(self, raw: _RawFrame) -> float:
+        """Motive's capture-to-transmit time from its stamps (0 if unusable)."""
+        freq = self._info.clock_frequency if self._info else 0
+        if freq > 0 and raw.stamp_transmit:
+            for stamp in (raw.stamp_mid_exposure, raw.stamp_data_received):
+                latency = (raw.stamp_transmit - stamp) / freq
+                if 0.0 <= latency <= MAX_LATENCY:
+                    return latency
+        self._stats["no_stamps"] += 1
+        return 0.0
+
+    def _pose(self, b: _RawBody) -> RigidBodyPose:
+        name = (self._names or {}).get(b.body_id)
+        if name is None:
+            self._stats["unknown_bodies"] += 1
+            name = f"rigid_body_{b.body_id}"
+            self._request_modeldef()
+        p = np.array(b.position, dtype=float)
+        qx, qy, qz, qw = b.quat_xyzw
+        q = np.array([qw, qx, qy, qz], dtype=float)
+        valid = b.tracking_valid
+        norm = float(np.linalg.norm(q)) if np.all(np.isfinite(q)) else math.nan
+        if valid and not (np.all(np.isfinite(p)) and abs(norm - 1.0) < 1e-3):
+            self._stats["bad_values"] += 1
+            valid = False
+        if valid:
+            q = q / norm
+            if self._yup:
+                p, q = frames.vec_from_motive_yup(p), frames.quat_from_motive_yup(q)
+        else:
+            self._stats["invalid"] += 1
+        err = float(b.mean_error) if math.isfinite(b.mean_error) else math.nan
+        return RigidBodyPose(b.body_id, name, p, q, valid, err)
+
+    def _request_modeldef(self) -> None:
+        t = time.monotonic()
+        if t - self._last_modeldef_request >= 1.0:
+            self._last_modeldef_request = t
+            self._send(NAT_REQUEST_MODELDEF)
