@@ -146,6 +146,7 @@ def load_spec(cls: type[T], path: Path | str | None, overrides: dict | None = No
             raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     if overrides:
         data = _merge(data, overrides)
+        where += " (with command-line overrides)"
     return _build(cls, data, where)
 
 
