@@ -1,0 +1,500 @@
+"""The SITL's quad-pole world: N vehicles with emulated inner loops and one pole.
+
+Physics (issue 3, equation numbers of the seed): each vehicle is a rigid body
+``p'' = R e_z a_q - g e_z``, ``R' = R [Omega]x`` (quaternion state), driven by
+an emulated inner loop (rate and thrust lags, angular-acceleration limit,
+thrust mapping with a mismatch factor), resting on a flat ground. The pole is
+either on a vehicle ((26)-(29), (47)-(48), normal force (63) in 3D), free
+((16), (22), (25) with drag (10)-(15)) or resting on the ground. Fixed-step RK4
+at ``rate_hz``; the step functions live in :mod:`sitl.dynamics`.
+
+Mode changes are found at substep resolution: a compiled call advances all
+substeps of a :meth:`World.step`, and if a per-substep output shows an event
+(F_N < 0, tilt beyond the cup, a touchdown) the states after that substep are
+taken, the transition applied and the rest of the step run from there.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from planner import frames, models
+from planner.config import PoleConfig, VehicleConfig, param
+from planner.errors import ConfigError
+from sitl import dynamics as dyn
+from sitl import truth
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PhysicsConfig:
+    """The ``[physics]`` table of ``sitl.toml``: the emulated world."""
+
+    rate_hz: float = param(
+        1000.0, unit="Hz", lo=500.0, hi=2000.0, doc="fixed RK4 step rate of the physics"
+    )
+    thrust_mismatch: float = param(
+        1.0,
+        unit="-",
+        lo=0.5,
+        hi=1.5,
+        doc="real a_q / a_q of the vehicle config's thrust mapping (a thrust curve is never exact)",
+    )
+    drag_mismatch: float = param(
+        1.0, unit="-", lo=0.0, hi=3.0, doc="real pole drag / the pole config's drag (0: no drag)"
+    )
+    ground_z: float = param(0.0, unit="m", lo=-10.0, hi=10.0, doc="height of the flat ground")
+    start: str = param(
+        "hover",
+        unit="-",
+        choices=("hover", "ground"),
+        doc="hover: vehicles hover at the start point, the pole balanced on vehicle 1, all held "
+        "still until the autopilot releases them; ground: disarmed on the ground, pole lying "
+        "beside vehicle 1",
+    )
+    start_position: tuple[float, ...] = param(
+        (0.0, 0.0, 1.0), unit="m", doc="start point of vehicle 1 (z ignored for start = ground)"
+    )
+    vehicle_spacing: float = param(
+        2.0, unit="m", lo=0.0, hi=50.0, doc="vehicles 2..N start this far apart along +y"
+    )
+    pole_ground_offset: tuple[float, ...] = param(
+        (0.0, -0.5),
+        unit="m",
+        doc="start = ground: (x, y) of the lying pole's centre from vehicle 1",
+    )
+    hard_landing_speed: float = param(
+        1.0, unit="m/s", lo=0.1, hi=10.0, doc="touchdown speed above which a landing is hard"
+    )
+    jit: bool = param(
+        True,
+        unit="-",
+        doc="compile the step functions with the C compiler at start (about 1 s); false uses "
+        "CasADi's virtual machine (about 3x slower)",
+    )
+
+    def validate(self) -> None:
+        if len(self.start_position) != 3:
+            raise ConfigError(f"start_position = {self.start_position!r} must have 3 numbers")
+        if len(self.pole_ground_offset) != 2:
+            raise ConfigError(f"pole_ground_offset = {self.pole_ground_offset!r} needs 2 numbers")
+
+
+@dataclass(frozen=True)
+class WorldEvent:
+    """A mode change of the world, found at substep resolution.
+
+    ``kind``: ``release`` (F_N < 0, the pole leaves its carrier), ``fell_off``
+    (tilt from the vertical beyond ``PoleConfig.cup_tilt_limit``), ``pole_ground``
+    (the free pole's lower tip reached the ground; it rests), ``vehicle_ground``
+    (touchdown; ``hard`` in the text above ``hard_landing_speed``),
+    ``vehicle_liftoff``. ``vehicle`` is the 0-based index, or None.
+    """
+
+    t: float
+    kind: str
+    vehicle: int | None
+    text: str
+
+
+@dataclass(frozen=True)
+class VehicleTruth:
+    """One vehicle, our frame, SI: q is (w, x, y, z) body (FLU) to world, omega FLU body rates."""
+
+    t: float
+    p: np.ndarray
+    v: np.ndarray
+    q: np.ndarray
+    omega: np.ndarray
+    acc: np.ndarray
+    on_ground: bool
+    a_q: float = 0.0
+
+
+@dataclass(frozen=True)
+class PoleTruth:
+    """The pole, our frame, SI; n points from the support to the centre (24), (27).
+
+    ``F_N`` (N) is the normal force at the end of the last substep, 0 unless
+    attached. ``a, b, a_dot, b_dot`` are L n_x, L n_y and their rates (27) in
+    every mode.
+    """
+
+    t: float
+    p: np.ndarray
+    v: np.ndarray
+    n: np.ndarray
+    omega: np.ndarray
+    attached: bool
+    carrier: int | None
+    F_N: float
+    a: float
+    b: float
+    a_dot: float
+    b_dot: float
+    resting: bool
+
+
+@dataclass
+class _Vehicle:
+    x: np.ndarray  # dynamics layout: p, v, q, omega, a_q
+    rates_cmd: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    thrust_norm: float = 0.0
+    armed: bool = False
+    held: bool = False
+    on_ground: bool = False
+    thrust_scale: float = 1.0
+    u: np.ndarray = field(default_factory=lambda: np.zeros(dyn.NU))
+
+
+_ATTACHED, _FREE, _RESTING = "attached", "free", "resting"
+
+
+def _first(mask: np.ndarray) -> int | None:
+    idx = int(np.argmax(mask))
+    return idx if mask[idx] else None
+
+
+class World:
+    """Vehicles and one pole, stepped in lockstep by the SITL's clock.
+
+    Indices are 0-based (vehicle i is MAVLink system i + 1). See the module
+    docstring for the physics and :class:`PhysicsConfig` for the start.
+    """
+
+    def __init__(
+        self,
+        vehicle: VehicleConfig,
+        pole: PoleConfig,
+        physics: PhysicsConfig,
+        n_vehicles: int = 1,
+        seed: int = 0,
+    ) -> None:
+        if n_vehicles < 1:
+            raise ValueError(f"n_vehicles = {n_vehicles} must be at least 1")
+        self.vehicle_config = vehicle
+        self.pole_config = pole
+        self.physics = physics
+        self.n_vehicles = n_vehicles
+        self.seed = seed  # the physics has no noise; kept for the run metadata
+        self.rate_hz = float(physics.rate_hz)
+        self.h = 1.0 / self.rate_hz
+        self._k = 0  # substeps done; t = k h without drift
+        dm = physics.drag_mismatch
+        self._params = dyn.params_vector(
+            self.h, vehicle.rate_tau, vehicle.thrust_tau, vehicle.ang_accel_max,
+            pole.L, pole.mass, pole.c_z * dm, pole.c_xy * dm, pole.c_rot * dm,
+        )  # fmt: skip
+        self._steppers: dict[tuple[str, int, int], dyn.Stepper] = {}
+        self._sin2_limit = math.sin(pole.cup_tilt_limit) ** 2
+        self._vehicles: list[_Vehicle] = []
+        x0, y0, z0 = physics.start_position
+        hover = physics.start == "hover"
+        for i in range(n_vehicles):
+            x = np.zeros(dyn.NV)
+            x[0:3] = (x0, y0 + i * physics.vehicle_spacing, z0 if hover else physics.ground_z)
+            x[6] = 1.0
+            veh = _Vehicle(x=x, armed=hover, held=hover, on_ground=not hover)
+            if hover:
+                x[13] = models.G
+                veh.thrust_norm = vehicle.accel_to_thrust(models.G / physics.thrust_mismatch)
+            self._vehicles.append(veh)
+            self._update_input(i)
+        self._xa = np.zeros(4)  # a, b, a_dot, b_dot while attached
+        self._xf = np.zeros(dyn.NF)  # s_p while free or resting
+        self._F_N = 0.0
+        if hover:
+            self._mode, self._carrier = _ATTACHED, 0
+            self._F_N = pole.mass * models.G
+        else:
+            self._mode, self._carrier = _RESTING, None
+            dx, dy = physics.pole_ground_offset
+            self._xf[0:3] = (x0 + dx, y0 + dy, physics.ground_z)
+            self._xf[6:9] = (1.0, 0.0, 0.0)
+        for kind in ("vehicle", "attached", "free"):
+            dyn.step_function(kind, physics.jit)  # compile now, not in the first step
+
+    # ------------------------------------------------------------------ inputs
+
+    @property
+    def t(self) -> float:
+        """Sim time, s."""
+        return self._k / self.rate_hz
+
+    def _check_index(self, i: int) -> _Vehicle:
+        if not 0 <= i < self.n_vehicles:
+            raise IndexError(f"vehicle index {i} outside 0..{self.n_vehicles - 1}")
+        return self._vehicles[i]
+
+    def _update_input(self, i: int) -> None:
+        veh = self._vehicles[i]
+        mm = self.physics.thrust_mismatch
+        if veh.armed:
+            a = mm * veh.thrust_scale * self.vehicle_config.thrust_to_accel(veh.thrust_norm)
+            veh.u[0] = min(max(a, 0.0), self.vehicle_config.thrust_full * mm)
+            veh.u[1:4] = veh.rates_cmd
+        else:
+            veh.u[:] = 0.0  # motors off: no thrust, no rate control
+
+    def command(self, i: int, rates_flu, thrust_norm: float) -> None:
+        """Inner-loop setpoint of vehicle i: FLU body rates (rad/s), thrust in [0, 1] (clipped)."""
+        veh = self._check_index(i)
+        rates = np.asarray(rates_flu, dtype=float).reshape(3)
+        if not (np.all(np.isfinite(rates)) and math.isfinite(thrust_norm)):
+            raise ValueError(f"non-finite setpoint for vehicle {i}: {rates}, {thrust_norm}")
+        veh.rates_cmd = rates.copy()
+        veh.thrust_norm = min(max(float(thrust_norm), 0.0), 1.0)
+        self._update_input(i)
+
+    def set_armed(self, i: int, armed: bool) -> None:
+        """Motors on or off (disarmed: zero thrust, through the thrust lag)."""
+        self._check_index(i).armed = bool(armed)
+        self._update_input(i)
+
+    def set_thrust_scale(self, i: int, s: float) -> None:
+        """Fault injection: real thrust scaled by s (>= 0)."""
+        if not (math.isfinite(s) and s >= 0.0):
+            raise ValueError(f"thrust scale {s} must be finite and >= 0")
+        self._check_index(i).thrust_scale = float(s)
+        self._update_input(i)
+
+    def set_held(self, i: int, held: bool) -> None:
+        """The experimenter's hand: vehicle i held still at its pose, the pole on it upright."""
+        veh = self._check_index(i)
+        veh.held = bool(held)
+        if held:
+            veh.x[3:6] = 0.0
+            veh.x[10:13] = 0.0
+            if self._mode == _ATTACHED and self._carrier == i:
+                self._xa[:] = 0.0
+                self._F_N = self.pole_config.mass * models.G
+
+    def push_pole(self, d_omega_y: float) -> None:
+        """Fault injection: add d_omega_y (rad/s) to the pole's tilt rate about the world y axis.
+
+        Attached: n' gains d e_y x n, so a_dot += L d n_z (= L d upright); free:
+        Omega gains the part of d e_y normal to n. Ignored while held or resting.
+        """
+        if self._mode == _ATTACHED:
+            if self._vehicles[self._carrier].held:
+                log.debug("push_pole ignored: the pole is held")
+                return
+            L = self.pole_config.L
+            zeta = models.zeta(self._xa[0], self._xa[1], L)
+            self._xa[2] += d_omega_y * zeta
+        elif self._mode == _FREE:
+            n = self._xf[6:9]
+            e_y = np.array([0.0, 1.0, 0.0])
+            self._xf[9:12] += d_omega_y * (e_y - n[1] * n)
+
+    def set_vehicle_state(
+        self,
+        i: int,
+        p,
+        v=(0.0, 0.0, 0.0),
+        q=(1.0, 0.0, 0.0, 0.0),
+        omega=(0.0, 0.0, 0.0),
+        a_q: float | None = None,
+    ) -> None:
+        """Scenario setup: put vehicle i in the air at this state (a_q defaults to g)."""
+        veh = self._check_index(i)
+        q = np.asarray(q, dtype=float)
+        a = models.G if a_q is None else a_q
+        veh.x[:] = np.concatenate([p, v, q / np.linalg.norm(q), omega, [a]])
+        veh.on_ground = False
+
+    def set_pole_attached(self, i: int, a=0.0, b=0.0, a_dot=0.0, b_dot=0.0) -> None:
+        """Scenario setup: put the pole on vehicle i with deflection (27) (a, b) and rates."""
+        self._check_index(i)
+        if a * a + b * b >= self._sin2_limit * self.pole_config.L**2:
+            raise ValueError(f"deflection ({a}, {b}) is beyond the cup's tilt limit")
+        self._mode, self._carrier = _ATTACHED, i
+        self._xa[:] = (a, b, a_dot, b_dot)
+
+    def set_pole_free(self, s_p) -> None:
+        """Scenario setup: the pole in free flight at s_p = (p, v, n, Omega) (24)."""
+        s = np.asarray(s_p, dtype=float).reshape(dyn.NF).copy()
+        s[6:9] /= np.linalg.norm(s[6:9])
+        self._mode, self._carrier = _FREE, None
+        self._xf[:] = s
+
+    # ------------------------------------------------------------------ stepping
+
+    def _stepper(self, kind: str, n: int, owner: int) -> dyn.Stepper:
+        """A stepper of its own per vehicle (owner i, the free pole -1): results stay apart."""
+        st = self._steppers.get((kind, n, owner))
+        if st is None:
+            st = dyn.Stepper(kind, self.physics.jit, n, self._params)
+            self._steppers[(kind, n, owner)] = st
+        return st
+
+    def step(self, dt: float) -> list[WorldEvent]:
+        """Advance by dt (a positive multiple of 1 / rate_hz); returns the events on the way."""
+        n_float = dt * self.rate_hz
+        n = round(n_float)
+        if n < 1 or abs(n - n_float) > 1e-6 * max(1.0, n_float):
+            raise ValueError(f"dt = {dt} s is not a positive multiple of 1/rate_hz = {self.h} s")
+        events: list[WorldEvent] = []
+        while n > 0:
+            done = self._advance(min(n, dyn.MAX_CHUNK), events)
+            n -= done
+        return events
+
+    def _advance(self, n: int, events: list[WorldEvent]) -> int:
+        """Run up to n substeps, stopping after the first with an event; returns the count."""
+        ground_z = self.physics.ground_z
+        runs = []  # (vehicle index or None, stepper)
+        k_event = n
+        for i, veh in enumerate(self._vehicles):
+            carrying = self._mode == _ATTACHED and self._carrier == i
+            st = self._stepper("attached" if carrying else "vehicle", n, i)
+            frozen = 1.0 if (veh.on_ground or veh.held) else 0.0
+            if carrying:
+                st.x0[: dyn.NV] = veh.x
+                st.x0[dyn.NV :] = self._xa
+            else:
+                st.x0[:] = veh.x
+            st.inputs[0][:] = veh.u[:, None]
+            st.inputs[1][:] = frozen
+            st.run()
+            runs.append((i, st))
+            if veh.held:
+                continue
+            Y = st.Y
+            k = _first(Y[1] > 0.0) if veh.on_ground else _first(Y[0] < ground_z)
+            if k is not None:
+                k_event = min(k_event, k + 1)
+            if carrying:
+                for mask in (Y[2] < 0.0, Y[3] > self._sin2_limit):
+                    k = _first(mask)
+                    if k is not None:
+                        k_event = min(k_event, k + 1)
+        if self._mode == _FREE:
+            st = self._stepper("free", n, -1)
+            st.x0[:] = self._xf
+            st.run()
+            runs.append((None, st))
+            k = _first(st.Y[0] < ground_z)
+            if k is not None:
+                k_event = min(k_event, k + 1)
+        j = k_event - 1  # column of the last substep taken
+        self._k += k_event
+        t = self.t
+        for i, st in runs:
+            if i is None:
+                self._xf[:] = st.X[:, j]
+                if st.Y[0, j] < ground_z:
+                    self._pole_to_rest(t, events)
+                continue
+            veh = self._vehicles[i]
+            carrying = self._mode == _ATTACHED and self._carrier == i
+            veh.x[:] = st.X[: dyn.NV, j]
+            if carrying:
+                self._xa[:] = st.X[dyn.NV :, j]
+                self._F_N = float(st.Y[2, j])
+            if veh.held:
+                continue
+            if veh.on_ground and st.Y[1, j] > 0.0:
+                veh.on_ground = False
+                events.append(WorldEvent(t, "vehicle_liftoff", i, "thrust exceeds weight"))
+            elif not veh.on_ground and st.Y[0, j] < ground_z:
+                self._touchdown(i, t, events)
+            if carrying:
+                if self._F_N < 0.0:
+                    self._leave(i, t, "release", f"F_N = {self._F_N:.4f} N", events)
+                elif st.Y[3, j] > self._sin2_limit:
+                    tilt = math.degrees(math.asin(math.sqrt(min(st.Y[3, j], 1.0))))
+                    self._leave(i, t, "fell_off", f"tilt {tilt:.1f} deg from vertical", events)
+        return k_event
+
+    def _touchdown(self, i: int, t: float, events: list[WorldEvent]) -> None:
+        veh = self._vehicles[i]
+        speed = float(np.linalg.norm(veh.x[3:6]))
+        hard = speed > self.physics.hard_landing_speed
+        R = frames.quat_to_rotmat(veh.x[6:10])
+        yaw = math.atan2(R[1, 0], R[0, 0])
+        veh.x[2] = self.physics.ground_z
+        veh.x[3:6] = 0.0
+        veh.x[6:10] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))  # settles level on its legs
+        veh.x[10:13] = 0.0
+        veh.on_ground = True
+        text = f"touchdown at {speed:.2f} m/s" + (" (hard)" if hard else "")
+        events.append(WorldEvent(t, "vehicle_ground", i, text))
+
+    def _leave(self, i: int, t: float, kind: str, text: str, events: list[WorldEvent]) -> None:
+        """The pole leaves vehicle i: the free state from (26), (27), (29), (43), continuous."""
+        x = self._vehicles[i].x
+        a, b, a_dot, b_dot = self._xa
+        self._xf[:] = models.attached_to_free(
+            x[0:3], x[3:6], a, b, a_dot, b_dot, self.pole_config.L
+        )
+        self._mode, self._carrier = _FREE, None
+        self._F_N = 0.0
+        events.append(WorldEvent(t, kind, i, text))
+
+    def _pole_to_rest(self, t: float, events: list[WorldEvent]) -> None:
+        """The lower tip hit the ground: the pole falls over and lies flat, at rest."""
+        L = self.pole_config.L
+        p, v, n = self._xf[0:3], self._xf[3:6].copy(), self._xf[6:9]
+        up = n if n[2] >= 0 else -n
+        tip = p - L * up
+        d = np.array([up[0], up[1], 0.0])
+        d = d / np.linalg.norm(d) if np.linalg.norm(d) > 1e-9 else np.array([1.0, 0.0, 0.0])
+        self._xf[0:3] = (tip[0] + L * d[0], tip[1] + L * d[1], self.physics.ground_z)
+        self._xf[3:6] = 0.0
+        self._xf[6:9] = d
+        self._xf[9:12] = 0.0
+        self._mode = _RESTING
+        speed = float(np.linalg.norm(v))
+        events.append(WorldEvent(t, "pole_ground", None, f"hit the ground at {speed:.2f} m/s"))
+
+    # ------------------------------------------------------------------ truth
+
+    def vehicle(self, i: int) -> VehicleTruth:
+        """Truth of vehicle i (copies)."""
+        veh = self._check_index(i)
+        x = veh.x
+        frozen = veh.on_ground or veh.held
+        R = frames.quat_to_rotmat(x[6:10])
+        acc = np.zeros(3) if frozen else models.vehicle_acceleration(R, x[13])
+        return VehicleTruth(
+            self.t, x[0:3].copy(), x[3:6].copy(), x[6:10].copy(), x[10:13].copy(), acc,
+            veh.on_ground, float(x[13]),
+        )  # fmt: skip
+
+    def pole(self) -> PoleTruth:
+        """Truth of the pole."""
+        L = self.pole_config.L
+        if self._mode == _ATTACHED:
+            x = self._vehicles[self._carrier].x
+            a, b, a_dot, b_dot = (float(v) for v in self._xa)
+            s = models.attached_to_free(x[0:3], x[3:6], a, b, a_dot, b_dot, L)
+            return PoleTruth(
+                self.t, s[0:3], s[3:6], s[6:9], s[9:12], True, self._carrier, self._F_N,
+                a, b, a_dot, b_dot, False,
+            )  # fmt: skip
+        s = self._xf.copy()
+        n_dot = np.cross(s[9:12], s[6:9])
+        return PoleTruth(
+            self.t, s[0:3], s[3:6], s[6:9], s[9:12], False, None, 0.0,
+            float(L * s[6]), float(L * s[7]), float(L * n_dot[0]), float(L * n_dot[1]),
+            self._mode == _RESTING,
+        )  # fmt: skip
+
+    def truth_messages(
+        self,
+    ) -> list[tuple[str, truth.TruthVehicle | truth.TruthPole | truth.TruthContact]]:
+        """Topics ``/truth/vehicle`` (vehicle 0), ``/truth/vehicle2``, .., pole and contact."""
+        out = []
+        for i in range(self.n_vehicles):
+            topic = "/truth/vehicle" if i == 0 else f"/truth/vehicle{i + 1}"
+            out.append((topic, truth.vehicle_message(self.vehicle(i))))
+        pole = self.pole()
+        out.append(("/truth/pole", truth.pole_message(pole)))
+        out.append(("/truth/contact", truth.contact_message(pole)))
+        return out
