@@ -1,0 +1,378 @@
+"""The emulated OptiTrack system: measurement model and the unicast NatNet server.
+
+The independent-client test uses the ``natnet`` PyPI package (issue 3, "Readable
+by an independent NatNet client"); the bad-input test floods the server with
+10,000 malformed requests and then connects.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import struct
+import threading
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from natnet import NatNetClient
+
+from planner import frames
+from planner.config import load_spec
+from planner.errors import ConfigError
+from sitl import natnet_protocol as proto
+from sitl.mocap import MocapConfig, MocapModel
+from sitl.natnet_server import MAX_CLIENTS, NatNetMocap
+
+BODIES = [("vehicle", 1), ("pole", 2), ("vehicle2", 3)]
+
+
+def truth(t: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Distinct, moving, tilted poses for every body."""
+    out = {}
+    for i, (name, _id) in enumerate(BODIES):
+        p = np.array([0.5 * i + 0.3 * math.sin(t), -0.2 * i, 1.0 + 0.1 * t])
+        q = frames.quat_from_axis_angle([1.0, 0.5 * i, 0.2], 0.3 + 0.2 * i + 0.1 * t)
+        out[name] = (p, q)
+    return out
+
+
+def exact(**kw) -> MocapConfig:
+    return MocapConfig(port=0, noise_pos=0.0, noise_ang=0.0, **kw)
+
+
+class RealTimePump:
+    """Drives a server in real time on a thread (sim time = wall time since start)."""
+
+    def __init__(self, mocap: NatNetMocap) -> None:
+        self.mocap = mocap
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        t0, last = time.monotonic(), -1.0
+        while not self._stop.is_set():
+            t = time.monotonic() - t0
+            while (tc := self.mocap.next_capture_time(last + 1e-9)) <= t:
+                self.mocap.capture(tc, truth(tc))
+                last = tc
+            self.mocap.service(t)
+            time.sleep(0.001)
+
+    def __enter__(self) -> RealTimePump:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(5)
+
+
+def raw_socket() -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    s.settimeout(2.0)
+    return s
+
+
+def request(message_id: int, payload: bytes = b"") -> bytes:
+    return struct.pack("<HH", message_id, len(payload)) + payload
+
+
+def recv_id(sock: socket.socket) -> tuple[int, bytes]:
+    data, _ = sock.recvfrom(65536)
+    return struct.unpack_from("<H", data)[0], data
+
+
+# --------------------------------------------------------------------------- natnet package
+
+
+@pytest.mark.parametrize("version", ["3.1", "4.1"])
+def test_natnet_package_reads_names_positions_and_quaternions(version: str) -> None:
+    mocap = NatNetMocap(exact(latency=0.0, natnet_version=version), BODIES, seed=1)
+    client = NatNetClient(
+        server_ip_address="127.0.0.1",
+        local_ip_address="127.0.0.1",
+        command_port=mocap.address[1],
+        use_multicast=False,
+    )
+    received, descriptions = [], []
+    client.on_data_frame_received_event.handlers.append(received.append)
+    client.on_data_description_received_event.handlers.append(descriptions.append)
+    try:
+        with RealTimePump(mocap):
+            client.connect(timeout=5.0)
+            client.request_modeldef()
+            client.run_async()
+            deadline = time.monotonic() + 5.0
+            while (len(received) < 20 or not descriptions) and time.monotonic() < deadline:
+                time.sleep(0.02)
+            client.stop_async()
+            info = client.server_info
+    finally:
+        client.shutdown()
+        mocap.close()
+
+    assert info.application_name == "Motive"
+    assert str(info.nat_net_protocol_version) == f"{version}.0.0"
+    assert descriptions, "no NAT_MODELDEF received"
+    names = {d.id_num: d.name for d in descriptions[0].rigid_bodies}
+    assert names == {i: n for n, i in BODIES}
+    assert len(received) >= 20
+    for frame in received:
+        want = truth(frame.suffix.timestamp)
+        assert len(frame.rigid_bodies) == len(BODIES)
+        assert frame.suffix.stamp_camera_mid_exposure == round(frame.suffix.timestamp * 1e6)
+        assert frame.suffix.stamp_transmit >= frame.suffix.stamp_camera_mid_exposure
+        for rb in frame.rigid_bodies:
+            p, q = want[names[rb.id_num]]
+            assert rb.tracking_valid
+            np.testing.assert_allclose(rb.pos, p, atol=1e-6)
+            np.testing.assert_allclose(rb.rot, [q[1], q[2], q[3], q[0]], atol=1e-6)
+    numbers = [f.prefix.frame_number for f in received]
+    assert numbers == sorted(numbers) and len(set(numbers)) == len(numbers)
+
+
+def test_natnet_package_sees_motive_y_up_when_configured() -> None:
+    mocap = NatNetMocap(exact(latency=0.0, up_axis="y"), BODIES, seed=1)
+    client = NatNetClient("127.0.0.1", "127.0.0.1", command_port=mocap.address[1],
+                          use_multicast=False)  # fmt: skip
+    received = []
+    client.on_data_frame_received_event.handlers.append(received.append)
+    try:
+        with RealTimePump(mocap):
+            client.connect(timeout=5.0)
+            client.run_async()
+            deadline = time.monotonic() + 5.0
+            while len(received) < 5 and time.monotonic() < deadline:
+                time.sleep(0.02)
+            client.stop_async()
+    finally:
+        client.shutdown()
+        mocap.close()
+    assert received
+    frame = received[-1]
+    p, q = truth(frame.suffix.timestamp)["pole"]
+    rb = next(b for b in frame.rigid_bodies if b.id_num == 2)
+    np.testing.assert_allclose(rb.pos, frames.vec_to_motive_yup(p), atol=1e-6)
+    qy = frames.quat_to_motive_yup(q)
+    np.testing.assert_allclose(rb.rot, [qy[1], qy[2], qy[3], qy[0]], atol=1e-6)
+    assert rb.pos[1] == pytest.approx(p[2], abs=1e-6)  # height is Motive's y
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def test_ten_thousand_malformed_requests_are_counted_and_connect_still_works() -> None:
+    rng = np.random.default_rng(7)
+    mocap = NatNetMocap(exact(), BODIES, seed=1)
+    attacker = raw_socket()
+    sent = {"truncated": 0, "size": 0, "oversize": 0, "unknown_id": 0}
+    try:
+        for batch in range(500):
+            for i in range(20):
+                kind = (batch * 20 + i) % 5
+                if kind == 0:  # random bytes, never a consistent header
+                    n = int(rng.integers(5, 600))
+                    data = bytearray(rng.bytes(n))
+                    struct.pack_into(
+                        "<H", data, 2, (n - 4 + 1 + int(rng.integers(0, 60000))) % 65536
+                    )
+                    sent["size"] += 1
+                elif kind == 1:  # no header at all
+                    data = rng.bytes(int(rng.integers(0, 4)))
+                    sent["truncated"] += 1
+                elif kind == 2:  # a real request cut short: header promises more
+                    data = request(proto.NAT_CONNECT, b"Ping\0")[: int(rng.integers(4, 9))]
+                    sent["size"] += 1
+                elif kind == 3:  # sound header, unknown message id
+                    mid = int(rng.choice([1, 3, 5, 7, 8, 11, 99, 100, 65535]))
+                    data = request(mid, rng.bytes(int(rng.integers(0, 32))))
+                    sent["unknown_id"] += 1
+                else:  # oversize
+                    data = request(proto.NAT_CONNECT, rng.bytes(int(rng.integers(2045, 9000))))
+                    sent["oversize"] += 1
+                attacker.sendto(bytes(data), mocap.address)
+            mocap.service(0.0)
+        stats = mocap.stats
+        assert stats["malformed"] == 10_000
+        for kind, n in sent.items():
+            assert stats[f"malformed_{kind}"] == n, kind
+        assert stats["requests"] == 0 and stats["clients"] == 0
+
+        # Still a NatNet server: connect, model definitions, frames.
+        client = raw_socket()
+        client.sendto(request(proto.NAT_CONNECT, b"Ping\0"), mocap.address)
+        mocap.service(0.0)
+        mid, data = recv_id(client)
+        assert mid == proto.NAT_SERVERINFO
+        assert data[4:10] == b"Motive"
+        client.sendto(request(proto.NAT_REQUEST_MODELDEF), mocap.address)
+        mocap.service(0.0)
+        assert recv_id(client)[0] == proto.NAT_MODELDEF
+        mocap.capture(0.0, truth(0.0))
+        mocap.service(mocap.config.latency)
+        assert recv_id(client)[0] == proto.NAT_FRAMEOFDATA
+    finally:
+        attacker.close()
+        mocap.close()
+
+
+def test_requests_are_answered_like_motive() -> None:
+    mocap = NatNetMocap(exact(latency=0.0), BODIES, seed=1)
+    s = raw_socket()
+    try:
+        s.sendto(request(proto.NAT_CONNECT, b"Ping\0"), mocap.address)
+        mocap.service(0.0)
+        mid, info = recv_id(s)
+        assert mid == proto.NAT_SERVERINFO and len(info) == 4 + 256 + 8 + 8 + 2 + 1 + 4
+        assert tuple(info[264:268]) == (3, 1, 0, 0)
+        assert struct.unpack_from("<Q", info, 268)[0] == 1_000_000
+
+        s.sendto(request(proto.NAT_REQUEST_FRAMEOFDATA), mocap.address)
+        mocap.service(0.0)  # nothing captured yet: no frame to repeat
+        mocap.capture(0.0, truth(0.0))
+        mocap.service(0.0)
+        mid, frame = recv_id(s)
+        assert mid == proto.NAT_FRAMEOFDATA
+        s.sendto(request(proto.NAT_REQUEST_FRAMEOFDATA), mocap.address)
+        mocap.service(0.0)
+        assert recv_id(s)[1] == frame  # the last frame again, same stamps
+
+        s.sendto(request(proto.NAT_REQUEST, b"TimelinePlay\0"), mocap.address)
+        mocap.service(0.0)
+        mid, resp = recv_id(s)
+        assert mid == proto.NAT_RESPONSE and struct.unpack_from("<i", resp, 4)[0] == -1
+        s.sendto(request(42, b"x"), mocap.address)
+        mocap.service(0.0)
+        assert recv_id(s)[0] == proto.NAT_UNRECOGNIZED_REQUEST
+
+        s.sendto(request(proto.NAT_DISCONNECT), mocap.address)
+        mocap.service(0.0)
+        assert mocap.stats["clients"] == 0
+        mocap.capture(1 / 200, truth(1 / 200))
+        mocap.service(1.0)
+        assert mocap.stats["frames_unheard"] == 1
+        s.settimeout(0.05)
+        with pytest.raises(TimeoutError):
+            s.recvfrom(65536)
+    finally:
+        s.close()
+        mocap.close()
+
+
+def test_silent_clients_are_forgotten_and_the_client_table_is_bounded() -> None:
+    mocap = NatNetMocap(exact(client_timeout=1.0), BODIES, seed=1)
+    socks = [raw_socket() for _ in range(MAX_CLIENTS + 2)]
+    try:
+        for s in socks:
+            s.sendto(request(proto.NAT_CONNECT, b"Ping\0"), mocap.address)
+        mocap.service(0.0)
+        assert mocap.stats["clients"] == MAX_CLIENTS
+        assert mocap.stats["clients_refused"] == 2
+        time.sleep(0.6)
+        socks[0].sendto(request(proto.NAT_KEEPALIVE, b"\0"), mocap.address)
+        mocap.service(0.0)
+        time.sleep(0.6)
+        mocap.service(0.0)
+        assert mocap.clients == [socks[0].getsockname()]
+        assert mocap.stats["clients_expired"] == MAX_CLIENTS - 1
+    finally:
+        for s in socks:
+            s.close()
+        mocap.close()
+
+
+# --------------------------------------------------------------------------- model
+
+
+@settings(max_examples=200, deadline=None)
+@given(rate=st.floats(50.0, 1000.0), t=st.floats(0.0, 1e4))
+def test_next_capture_time_is_the_next_grid_instant(rate: float, t: float) -> None:
+    model = MocapModel(MocapConfig(rate_hz=rate), BODIES, seed=0)
+    tc = model.next_capture_time(t)
+    k = round(tc * rate)
+    assert tc >= t - 1e-9 and tc < t + 1.0 / rate + 1e-9
+    assert tc == pytest.approx(k / rate, abs=1e-9)
+    model.capture(tc, truth(tc))
+    assert model.next_capture_time(tc) == pytest.approx((k + 1) / rate, rel=1e-12, abs=1e-9)
+
+
+def test_model_is_seeded_and_queues_frames_for_capture_plus_latency() -> None:
+    cfg = MocapConfig(drop_prob=0.3, outlier_prob=0.1, latency=0.05)
+
+    def run(seed: int) -> list:
+        model = MocapModel(cfg, BODIES, seed=seed)
+        for k in range(200):
+            model.capture(k / 200, truth(k / 200))
+        return model.due(10.0)
+
+    a, b, c = run(3), run(3), run(4)
+    assert [s.frame_number for s in a] == [s.frame_number for s in b]
+    assert all(np.array_equal(x.bodies[1].p, y.bodies[1].p) for x, y in zip(a, b, strict=True))
+    assert [s.frame_number for s in a] != [s.frame_number for s in c]
+    assert all(s.t_due == pytest.approx(s.t_capture + 0.05) for s in a)
+    assert 0.15 < 1 - len(a) / 200 < 0.45  # drop_prob 0.3
+
+    model = MocapModel(MocapConfig(latency=0.05), BODIES, seed=3)
+    model.capture(0.0, truth(0.0))
+    assert model.due(0.049) == []
+    assert [s.frame_number for s in model.due(0.05)] == [1]
+
+
+def test_outliers_jump_by_outlier_size() -> None:
+    cfg = MocapConfig(noise_pos=0.0, noise_ang=0.0, outlier_prob=0.2, outlier_size=0.3)
+    model = MocapModel(cfg, BODIES, seed=5)
+    for k in range(300):
+        model.capture(k / 200, truth(k / 200))
+    jumps = [
+        float(np.linalg.norm(b.p - truth(s.t_capture)[b.name][0]))
+        for s in model.due(10.0)
+        for b in s.bodies
+    ]
+    big = [j for j in jumps if j > 1e-9]
+    assert model.stats["outliers"] == len(big) > 0
+    np.testing.assert_allclose(big, 0.3, atol=1e-9)
+    assert 0.1 < len(big) / len(jumps) < 0.3
+
+
+def test_injections_silence_offset_and_untracked_bodies() -> None:
+    model = MocapModel(exact(latency=0.0), BODIES, seed=1)
+    model.set_silenced(True)
+    model.capture(0.0, truth(0.0))
+    model.set_silenced(False)
+    model.set_offset("pole", [0.1, 0.0, 0.0])
+    poses = truth(0.005)
+    del poses["vehicle2"]
+    model.capture(0.005, poses)
+    (sample,) = model.due(1.0)
+    assert sample.frame_number == 2  # the silenced frame still used a number
+    by_name = {b.name: b for b in sample.bodies}
+    np.testing.assert_allclose(by_name["pole"].p, poses["pole"][0] + [0.1, 0, 0])
+    np.testing.assert_allclose(by_name["vehicle"].p, poses["vehicle"][0])
+    assert not by_name["vehicle2"].tracking_valid
+    model.set_offset("pole", None)
+    model.capture(0.010, truth(0.010))
+    np.testing.assert_allclose(model.due(1.0)[0].bodies[1].p, truth(0.010)["pole"][0])
+    assert model.stats["frames_silenced"] == 1 and model.stats["bodies_untracked"] == 1
+
+
+def test_config_is_validated_with_one_line_errors() -> None:
+    with pytest.raises(ConfigError, match="rate_hz"):
+        load_spec(MocapConfig, None, {"rate_hz": 20.0})
+    with pytest.raises(ConfigError, match="up_axis"):
+        load_spec(MocapConfig, None, {"up_axis": "x"})
+    assert load_spec(MocapConfig, None, {"latency": 0.01}).latency == 0.01
+
+
+def test_port_in_use_is_a_one_line_error() -> None:
+    from sitl.errors import SitlError
+
+    first = NatNetMocap(exact(), BODIES, seed=1)
+    try:
+        with pytest.raises(SitlError, match="cannot bind 127.0.0.1:"):
+            NatNetMocap(MocapConfig(port=first.address[1]), BODIES, seed=1)
+    finally:
+        first.close()
