@@ -1,0 +1,297 @@
+"""``experiment.toml``: everything the offboard experiment needs beyond the planner's files.
+
+Declared once per field with :func:`planner.config.param` (unit, range, doc,
+source) and validated at load time by :func:`planner.config.load_spec`; a bad
+file fails with one line naming the file, the field, the value and the range.
+Tables: [control], [balance], [throw], [recover], [safety], [mocap], [link]
+(the link's own ``LinkConfig``) and [estimator] (the estimator's
+``EstimatorConfig``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from planner.config import (
+    PoleConfig,
+    VehicleConfig,
+    load_planner_configs,
+    load_spec,
+    param,
+    resolve_file,
+    section,
+)
+from planner.errors import ConfigError
+
+try:  # the link and the estimator own their tables; keep a seam until they land
+    from flightstack.link import LinkConfig
+except ImportError:  # pragma: no cover - only while the link module is missing
+
+    @dataclass(frozen=True)
+    class LinkConfig:  # type: ignore[no-redef]
+        """Placeholder until ``flightstack.link.LinkConfig`` exists."""
+
+
+try:
+    from flightstack.estimation import EstimatorConfig
+except ImportError:  # pragma: no cover - only while the estimator is missing
+
+    @dataclass(frozen=True)
+    class EstimatorConfig:  # type: ignore[no-redef]
+        """Placeholder until ``flightstack.estimation.EstimatorConfig`` exists."""
+
+
+# --------------------------------------------------------------------------- control
+
+
+@dataclass(frozen=True)
+class BalanceWeights:
+    """LQR weights of the balance (hover) controller, state (p, v, phi, a, b, a', b')."""
+
+    pos_xy: float = param(20.0, unit="1/m^2", lo=0.0, hi=1e6, doc="horizontal position error")
+    pos_z: float = param(40.0, unit="1/m^2", lo=0.0, hi=1e6, doc="height error")
+    vel_xy: float = param(4.0, unit="s^2/m^2", lo=0.0, hi=1e6, doc="horizontal velocity error")
+    vel_z: float = param(4.0, unit="s^2/m^2", lo=0.0, hi=1e6, doc="vertical velocity error")
+    tilt: float = param(1.0, unit="1/rad^2", lo=0.0, hi=1e6, doc="roll/pitch error")
+    yaw: float = param(5.0, unit="1/rad^2", lo=0.0, hi=1e6, doc="yaw error")
+    pole: float = param(200.0, unit="1/m^2", lo=0.0, hi=1e6, doc="pole deflection a, b, eq. (27)")
+    pole_rate: float = param(5.0, unit="s^2/m^2", lo=0.0, hi=1e6, doc="pole deflection rates")
+    thrust: float = param(0.2, unit="s^4/m^2", lo=1e-6, hi=1e6, doc="thrust input a_q")
+    rate: float = param(1.0, unit="s^2/rad^2", lo=1e-6, hi=1e6, doc="body-rate inputs")
+
+
+@dataclass(frozen=True)
+class ThrowWeights:
+    """TVLQR weights on the deviation from the plan, 2D state (51)-(60)."""
+
+    x: float = param(200.0, unit="1/m^2", lo=0.0, hi=1e7, doc="x_q deviation")
+    z: float = param(200.0, unit="1/m^2", lo=0.0, hi=1e7, doc="z_q deviation")
+    vx: float = param(20.0, unit="s^2/m^2", lo=0.0, hi=1e7, doc="vx_q deviation")
+    vz: float = param(20.0, unit="s^2/m^2", lo=0.0, hi=1e7, doc="vz_q deviation")
+    theta: float = param(10.0, unit="1/rad^2", lo=0.0, hi=1e7, doc="pitch deviation")
+    alpha: float = param(200.0, unit="1/rad^2", lo=0.0, hi=1e7, doc="pole tilt deviation")
+    alpha_dot: float = param(5.0, unit="s^2/rad^2", lo=0.0, hi=1e7, doc="pole tilt rate deviation")
+    thrust: float = param(0.05, unit="s^4/m^2", lo=1e-6, hi=1e6, doc="thrust correction")
+    rate: float = param(0.2, unit="s^2/rad^2", lo=1e-6, hi=1e6, doc="pitch-rate correction")
+    final_scale: float = param(
+        5.0, unit="-", lo=0.0, hi=1e4, doc="terminal cost = final_scale x stage cost at T"
+    )
+
+
+@dataclass(frozen=True)
+class RecoverGains:
+    """Gains of the large-angle tracking controller used after the release."""
+
+    pos_wn: float = param(2.5, unit="rad/s", lo=0.1, hi=20.0, doc="position loop natural frequency")
+    pos_zeta: float = param(0.9, unit="-", lo=0.2, hi=3.0, doc="position loop damping ratio")
+    att_gain: float = param(8.0, unit="1/s", lo=0.5, hi=50.0, doc="attitude error to body rate")
+    max_tilt: float = param(0.7, unit="rad", lo=0.05, hi=1.4, doc="largest commanded tilt")
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """[control]: loop rate and controller design parameters."""
+
+    rate_hz: float = param(
+        100.0,
+        unit="Hz",
+        lo=20.0,
+        hi=500.0,
+        doc="setpoint rate; in lockstep it must equal the SITL's clock.tick_hz",
+        source="issue 4: default 100 Hz, up to 500 Hz",
+    )
+    model_lag: bool = param(
+        True,
+        unit="-",
+        doc="design the LQRs on the model augmented with the rate and thrust lags",
+        source="VehicleConfig.rate_tau, thrust_tau (Hehn & D'Andrea 2011: ~20 ms)",
+    )
+    balance: BalanceWeights = section(BalanceWeights)
+    throw: ThrowWeights = section(ThrowWeights)
+    recover: RecoverGains = section(RecoverGains)
+
+
+# --------------------------------------------------------------------------- phases
+
+
+@dataclass(frozen=True)
+class BalanceConfig:
+    """[balance]: hover with the pole until it has settled, then throw."""
+
+    min_time_s: float = param(2.0, unit="s", lo=0.0, hi=60.0, doc="shortest balance phase")
+    timeout_s: float = param(
+        20.0, unit="s", lo=1.0, hi=600.0, doc="abort if not settled within this time"
+    )
+    settle_time_s: float = param(
+        1.0, unit="s", lo=0.0, hi=30.0, doc="criteria must hold continuously this long"
+    )
+    pos_tol_m: float = param(
+        0.03, unit="m", lo=0.001, hi=1.0, doc="position error to the hover point"
+    )
+    vel_tol: float = param(0.05, unit="m/s", lo=0.001, hi=1.0, doc="vehicle speed")
+    pole_tilt_tol: float = param(0.02, unit="rad", lo=0.001, hi=0.5, doc="pole tilt from vertical")
+    pole_rate_tol: float = param(0.1, unit="rad/s", lo=0.001, hi=5.0, doc="pole tilt rate")
+
+
+@dataclass(frozen=True)
+class ThrowPhaseConfig:
+    """[throw]: when the release must be seen."""
+
+    release_window_s: float = param(
+        0.25,
+        unit="s",
+        lo=0.0,
+        hi=2.0,
+        doc="after the plan's T, keep u_T this long waiting for the release, then abort",
+    )
+    release_separation_m: float = param(
+        0.03,
+        unit="m",
+        lo=0.005,
+        hi=0.5,
+        doc="pole centre farther than L + this from the vehicle means released",
+    )
+    release_earliest_s: float = param(
+        0.5, unit="s", lo=0.0, hi=20.0, doc="releases are not accepted before T minus this"
+    )
+
+
+@dataclass(frozen=True)
+class RecoverConfig:
+    """[recover]: get away from the free pole, decelerate to hover, then land."""
+
+    back_off_m: float = param(
+        1.0, unit="m", lo=0.0, hi=5.0, doc="move this far against the throw direction (-x)"
+    )
+    clearance_m: float = param(
+        0.5, unit="m", lo=0.05, hi=5.0, doc="least distance kept to the predicted pole path"
+    )
+    decel_max: float = param(
+        7.0,
+        unit="m/s^2",
+        lo=0.5,
+        hi=15.0,
+        doc="peak deceleration of the recovery trajectory (below g - a_q_min)",
+    )
+    min_duration_s: float = param(1.0, unit="s", lo=0.2, hi=10.0, doc="shortest recovery")
+    hover_s: float = param(1.0, unit="s", lo=0.0, hi=30.0, doc="hover at the end before landing")
+    predict_s: float = param(2.0, unit="s", lo=0.2, hi=10.0, doc="horizon of the pole prediction")
+    land_timeout_s: float = param(
+        30.0, unit="s", lo=1.0, hi=600.0, doc="abort if not landed and disarmed within this"
+    )
+
+
+# --------------------------------------------------------------------------- safety
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """[safety]: limits of the monitors; a violation aborts (land through MAVLink)."""
+
+    fence_min: tuple[float, ...] = param(
+        (-5.0, -5.0, -0.5), unit="m", doc="geofence box lower corner (x, y, z), mocap frame"
+    )
+    fence_max: tuple[float, ...] = param(
+        (8.0, 5.0, 12.0), unit="m", doc="geofence box upper corner (x, y, z), mocap frame"
+    )
+    tilt_max: float = param(
+        1.2, unit="rad", lo=0.1, hi=3.2, doc="largest vehicle tilt (thrust axis from vertical)"
+    )
+    pole_tilt_max: float = param(
+        0.0,
+        unit="rad",
+        lo=0.0,
+        hi=1.5,
+        doc="pole lost beyond this tilt while attached; 0 = the pole's cup_tilt_limit",
+    )
+    pole_low_m: float = param(
+        0.15,
+        unit="m",
+        lo=0.0,
+        hi=3.0,
+        doc="pole lost when its centre is this much below L cos(tilt) over the vehicle",
+    )
+    mocap_silence_s: float = param(
+        0.05, unit="s", lo=0.005, hi=5.0, doc="longest gap between mocap frames", source="issue 4"
+    )
+    heartbeat_timeout_s: float = param(
+        1.0,
+        unit="s",
+        lo=0.1,
+        hi=10.0,
+        doc="vehicle heartbeat silence = link loss",
+        source="issue 4",
+    )
+    saturation_max_s: float = param(
+        0.5, unit="s", lo=0.01, hi=10.0, doc="longest run of saturated setpoints"
+    )
+    divergence_checks: bool = param(
+        True, unit="-", doc="abort when the estimator reports divergence"
+    )
+
+    def validate(self) -> None:
+        if any(lo >= hi for lo, hi in zip(self.fence_min, self.fence_max, strict=True)):
+            raise ConfigError(
+                f"fence_min = {list(self.fence_min)} must be below "
+                f"fence_max = {list(self.fence_max)}"
+            )
+
+
+# --------------------------------------------------------------------------- mocap
+
+
+@dataclass(frozen=True)
+class MocapConfig:
+    """[mocap]: the NatNet server and the rigid bodies."""
+
+    server: str = param(
+        "127.0.0.1:1510", unit="-", doc="NatNet server host:command port", source="Motive default"
+    )
+    up_axis: str = param(
+        "z", unit="-", choices=("z", "y"), doc="Motive's up axis; 'y' is Motive's own default"
+    )
+    vehicle_body: str = param("vehicle", unit="-", doc="rigid body name of the vehicle")
+    pole_body: str = param("pole", unit="-", doc="rigid body name of the pole")
+    odometry_hz: float = param(
+        50.0,
+        unit="Hz",
+        lo=0.0,
+        hi=200.0,
+        doc="ODOMETRY forwarding rate to the vehicle (0 = off)",
+        source="PX4 external vision: 30-50 Hz",
+    )
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """``experiment.toml``: the offboard experiment."""
+
+    control: ControlConfig = section(ControlConfig)
+    balance: BalanceConfig = section(BalanceConfig)
+    throw: ThrowPhaseConfig = section(ThrowPhaseConfig)
+    recover: RecoverConfig = section(RecoverConfig)
+    safety: SafetyConfig = section(SafetyConfig)
+    mocap: MocapConfig = section(MocapConfig)
+    link: LinkConfig = section(LinkConfig)
+    estimator: EstimatorConfig = section(EstimatorConfig)
+
+
+@dataclass(frozen=True)
+class FlightConfigs:
+    """Everything ``flightstack fly`` reads."""
+
+    experiment: ExperimentConfig
+    vehicle: VehicleConfig
+    pole: PoleConfig
+    path: Path | None
+
+
+def load_experiment_config(config: Path | str | None = None, overrides: dict | None = None):
+    """Load experiment.toml (plus vehicle.toml, pole.toml) from ``--config DIR|FILE``."""
+    path = resolve_file(config, "experiment.toml")
+    exp = load_spec(ExperimentConfig, path, overrides)
+    planner_cfgs = load_planner_configs(config)
+    return FlightConfigs(
+        experiment=exp, vehicle=planner_cfgs.vehicle, pole=planner_cfgs.pole, path=path
+    )

@@ -1,0 +1,189 @@
+"""Recovery after the release: clear the predicted pole path, decelerate to hover.
+
+The reference is a quintic (minimum-jerk) polynomial per axis from the state at
+the release (position, velocity, acceleration) to rest at a target point; the
+target is backed off against the throw direction and chosen among a few
+candidates (behind, behind-left, behind-right, further behind) as the first
+whose trajectory keeps ``clearance`` to the predicted free-flight pole,
+(23)-(25) with drag, over the prediction horizon.
+
+Tracking uses a large-angle controller (the vehicle leaves the throw pitched
+by ~0.5 rad, outside any hover linearisation): desired acceleration from the
+reference plus PD feedback, thrust a_q its projection on the body z axis, and
+body rates from the attitude error to the desired thrust direction.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from flightstack.config import RecoverConfig, RecoverGains
+from flightstack.control.state import Command, ControlState, saturate
+from planner.config import PoleConfig, VehicleConfig
+from planner.models import G, pole_free_flight
+
+E_Z = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass
+class Quintic:
+    """p(t) per axis with given (p, v, a) at 0 and at ``T``; held constant after T."""
+
+    coeffs: np.ndarray  # (3, 6), ascending powers
+    T: float
+    p1: np.ndarray
+
+    @classmethod
+    def fit(cls, p0, v0, a0, p1, T: float) -> Quintic:
+        p0, v0, a0, p1 = (np.asarray(x, dtype=float) for x in (p0, v0, a0, p1))
+        M = np.array(
+            [
+                [1, 0, 0, 0, 0, 0],
+                [0, 1, 0, 0, 0, 0],
+                [0, 0, 2, 0, 0, 0],
+                [1, T, T**2, T**3, T**4, T**5],
+                [0, 1, 2 * T, 3 * T**2, 4 * T**3, 5 * T**4],
+                [0, 0, 2, 6 * T, 12 * T**2, 20 * T**3],
+            ]
+        )
+        rhs = np.stack([p0, v0, a0, p1, np.zeros(3), np.zeros(3)])
+        return cls(np.linalg.solve(M, rhs).T, T, p1)
+
+    def at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position, velocity, acceleration at t (rest at p1 after T)."""
+        if t >= self.T:
+            return self.p1.copy(), np.zeros(3), np.zeros(3)
+        t = max(t, 0.0)
+        c = self.coeffs
+        pw = t ** np.arange(6)
+        p = c @ pw
+        v = c[:, 1:] @ (np.arange(1, 6) * t ** np.arange(5))
+        a = c[:, 2:] @ (np.arange(2, 6) * np.arange(1, 5) * t ** np.arange(4))
+        return p, v, a
+
+    def peak_acceleration(self, samples: int = 50) -> float:
+        return max(np.linalg.norm(self.at(t)[2]) for t in np.linspace(0, self.T, samples))
+
+
+def predict_pole(s_p: np.ndarray, pole: PoleConfig, horizon: float, dt: float = 0.02):
+    """Free-flight pole states (23)-(25) with drag over ``horizon`` (RK4), until it lands."""
+    f = lambda x: pole_free_flight(x, pole.L, pole.mass, pole.c_z, pole.c_xy, pole.c_rot)  # noqa: E731
+    out = [np.asarray(s_p, dtype=float)]
+    x = out[0]
+    for _ in range(int(horizon / dt)):
+        k1 = f(x)
+        k2 = f(x + 0.5 * dt * k1)
+        k3 = f(x + 0.5 * dt * k2)
+        k4 = f(x + dt * k3)
+        x = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        x[6:9] /= np.linalg.norm(x[6:9])
+        out.append(x)
+        if x[2] < -pole.L:
+            break
+    return np.arange(len(out)) * dt, np.array(out)
+
+
+def segment_distance(p: np.ndarray, c: np.ndarray, n: np.ndarray, L: float) -> float:
+    """Distance from point p to the pole segment c +- L n."""
+    s = float(np.clip(np.dot(p - c, n), -L, L))
+    return float(np.linalg.norm(p - (c + s * n)))
+
+
+def clearance(
+    traj: Quintic, t_pole: np.ndarray, s_pole: np.ndarray, L: float, needed: float
+) -> float:
+    """How well the vehicle reference keeps clear of the predicted pole.
+
+    At the release the pole's lower tip is on the vehicle, so the distance
+    starts at 0; a path keeps clear when that distance grows without a dip until
+    it reaches ``needed`` and never falls below it afterwards. Returns the least
+    distance after it first reached ``needed`` (>= needed: clear), or the
+    distance at the first dip before that (< needed: not clear).
+    """
+    d = [
+        segment_distance(traj.at(t)[0], s[0:3], s[6:9], L)
+        for t, s in zip(t_pole, s_pole, strict=True)
+    ]
+    for i in range(1, len(d)):
+        if d[i] >= needed:
+            return min(d[i:])
+        if d[i] < d[i - 1] - 1e-9:
+            return d[i]
+    return d[-1]
+
+
+def plan_recovery(
+    p0: np.ndarray,
+    v0: np.ndarray,
+    a0: np.ndarray,
+    pole_state: np.ndarray | None,
+    cfg: RecoverConfig,
+    pole: PoleConfig,
+) -> tuple[Quintic, float]:
+    """The recovery reference and its clearance to the predicted pole (inf without one)."""
+    # Duration: a rest-to-rest quintic decelerating from v0 peaks at about
+    # 1.9 |v0| / T (and more with a0); size T so that stays below decel_max.
+    speed = float(np.linalg.norm(v0))
+    T = max(cfg.min_duration_s, 1.9 * speed / cfg.decel_max)
+    # Stop where constant deceleration would, so the vehicle is not asked to
+    # fly back down against its own momentum.
+    drift = 0.5 * np.asarray(v0, dtype=float) * T
+    back = -cfg.back_off_m
+    candidates = [
+        (back, 0.0),
+        (back, cfg.back_off_m),
+        (back, -cfg.back_off_m),
+        (2 * back, 0.0),
+        (2 * back, 2 * cfg.back_off_m),
+        (2 * back, -2 * cfg.back_off_m),
+    ]
+    if pole_state is None:
+        dx, dy = candidates[0]
+        return Quintic.fit(p0, v0, a0, p0 + drift + [dx, dy, 0.0], T), math.inf
+    t_pole, s_pole = predict_pole(pole_state, pole, cfg.predict_s)
+    best, best_c = None, -1.0
+    for dx, dy in candidates:
+        traj = Quintic.fit(p0, v0, a0, p0 + drift + np.array([dx, dy, 0.0]), T)
+        c = clearance(traj, t_pole, s_pole, pole.L, cfg.clearance_m)
+        if c >= cfg.clearance_m:
+            return traj, c
+        if c > best_c:
+            best, best_c = traj, c
+    return best, best_c
+
+
+class RecoveryController:
+    """Track a position/velocity/acceleration reference at any attitude."""
+
+    def __init__(self, vehicle: VehicleConfig, gains: RecoverGains) -> None:
+        self.vehicle = vehicle
+        self.kp = gains.pos_wn**2
+        self.kd = 2.0 * gains.pos_zeta * gains.pos_wn
+        self.k_att = gains.att_gain
+        self.max_tilt = gains.max_tilt
+        self.yaw_ref = 0.0
+
+    def compute(
+        self, s: ControlState, p_ref: np.ndarray, v_ref: np.ndarray, a_ref: np.ndarray
+    ) -> Command:
+        acc = a_ref + self.kp * (p_ref - s.p) + self.kd * (v_ref - s.v) + G * E_Z
+        acc[2] = max(acc[2], 0.2 * G)  # never ask to be pushed down
+        horiz = math.hypot(acc[0], acc[1])
+        lim = acc[2] * math.tan(self.max_tilt)
+        if horiz > lim:
+            acc[:2] *= lim / horiz
+        b3_des = acc / np.linalg.norm(acc)
+        b3 = s.R[:, 2]
+        a_q = float(acc @ b3)
+        # Reduced-attitude error in the body frame: rotate b3 toward b3_des.
+        err_world = np.cross(b3, b3_des)
+        err_body = s.R.T @ err_world
+        # Yaw: the heading error about the body z axis, small-angle.
+        yaw_err = math.remainder(self.yaw_ref - s.yaw, 2 * math.pi)
+        omega = np.array(
+            [self.k_att * err_body[0], self.k_att * err_body[1], self.k_att * yaw_err * b3[2]]
+        )
+        return saturate(a_q, omega, self.vehicle)

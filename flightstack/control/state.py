@@ -1,0 +1,117 @@
+"""What the controllers see: the vehicle and pole state, the command, the input lag.
+
+The controllers never read mocap or MAVLink; the experiment turns the
+estimator's output into a :class:`ControlState` once per tick.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from planner.config import VehicleConfig
+from planner.models import G
+
+
+@dataclass
+class ControlState:
+    """Vehicle (p, v, R body-to-world FLU) and pole deflection (a, b, a', b'), eq. (27)."""
+
+    t: float
+    p: np.ndarray
+    v: np.ndarray
+    R: np.ndarray
+    a: float = 0.0
+    b: float = 0.0
+    a_dot: float = 0.0
+    b_dot: float = 0.0
+    pole_attached: bool = True
+
+    @property
+    def thrust_axis(self) -> np.ndarray:
+        return self.R[:, 2]
+
+    @property
+    def tilt(self) -> float:
+        """Angle of the thrust axis from the vertical."""
+        return math.acos(max(-1.0, min(1.0, float(self.R[2, 2]))))
+
+    @property
+    def yaw(self) -> float:
+        return math.atan2(self.R[1, 0], self.R[0, 0])
+
+
+@dataclass
+class Command:
+    """One rate + thrust setpoint: a_q (m/s^2), FLU body rates (rad/s)."""
+
+    a_q: float
+    omega: np.ndarray
+    saturated: bool = False
+
+
+def yaw_rotation(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rotation_error(R: np.ndarray, R_ref: np.ndarray) -> np.ndarray:
+    """phi with R = R_ref exp([phi]x): the body-frame attitude error of the hover model."""
+    return Rotation.from_matrix(R_ref.T @ R).as_rotvec()
+
+
+def saturate(cmd_a_q: float, omega: np.ndarray, vehicle: VehicleConfig) -> Command:
+    """Clip to the vehicle's bounds (a_q in [a_q_min, a_q_max], |Omega_i| <= omega_max)."""
+    a = float(np.clip(cmd_a_q, vehicle.a_q_min, vehicle.a_q_max))
+    w = np.clip(np.asarray(omega, dtype=float), -vehicle.omega_max, vehicle.omega_max)
+    if not (math.isfinite(a) and np.all(np.isfinite(w))):
+        # A NaN must never reach the vehicle: level out at hover thrust instead.
+        return Command(a_q=G, omega=np.zeros(3), saturated=True)
+    sat = a != cmd_a_q or bool(np.any(w != omega))
+    return Command(a_q=a, omega=w, saturated=sat)
+
+
+@dataclass
+class InputLag:
+    """The vehicle's first-order rate and thrust loops, driven by our own commands.
+
+    Gives the lag states of the augmented LQR models exactly as the ZOH model
+    has them: w_{k+1} = e^{-dt/tau} w_k + (1 - e^{-dt/tau}) u_k.
+    """
+
+    rate_tau: float
+    thrust_tau: float
+    a_q: float = G
+    omega: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    _t: float | None = None
+    _target_a: float = G
+    _target_w: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def reset(self, a_q: float = G, omega: np.ndarray | None = None) -> None:
+        self.a_q = a_q
+        self.omega = np.zeros(3) if omega is None else np.asarray(omega, dtype=float).copy()
+        self._target_a, self._target_w = self.a_q, self.omega.copy()
+        self._t = None
+
+    def advance(self, t: float) -> None:
+        """Let the last command act until time t (call before reading the states)."""
+        if self._t is None or t <= self._t:
+            self._t = t if self._t is None else self._t
+            return
+        dt = t - self._t
+        self._t = t
+        self.a_q = self._target_a + (self.a_q - self._target_a) * _decay(dt, self.thrust_tau)
+        self.omega = self._target_w + (self.omega - self._target_w) * _decay(dt, self.rate_tau)
+
+    def command(self, t: float, cmd: Command) -> None:
+        """Record the command sent at t (it acts from t on)."""
+        self.advance(t)
+        self._target_a = cmd.a_q
+        self._target_w = np.asarray(cmd.omega, dtype=float).copy()
+
+
+def _decay(dt: float, tau: float) -> float:
+    return math.exp(-dt / tau) if tau > 0 else 0.0

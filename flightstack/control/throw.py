@@ -1,0 +1,182 @@
+"""Throw: the plan's inputs as feed-forward plus time-varying LQR on the deviation.
+
+The 2D model (51)-(60) (``planner.models.throw_dynamics_2d``), optionally
+augmented with the first-order thrust and rate lags of the vehicle config, is
+linearised along the plan with CasADi (exact Jacobians at every setpoint tick),
+discretised with a zero-order hold, and the finite-horizon gains come from the
+backward Riccati recursion. With the lag in the model the feed-forward is the
+command that makes the *lagged* inputs follow the plan exactly at the ticks
+(``u_k = (u(t_{k+1}) - e u(t_k)) / (1 - e)``, ``e = exp(-dt / tau)``), so the
+vehicle flies the plan's inputs and not a delayed copy.
+
+The throw lives in the xz-plane; lateral position (y), roll and yaw are held
+by the balance (hover) controller's gains on those states.
+"""
+
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+import numpy as np
+
+from flightstack.config import ThrowWeights
+from flightstack.control.balance import BalanceController
+from flightstack.control.lqr import c2d, tvlqr
+from flightstack.control.state import Command, ControlState, rotation_error, saturate
+from planner.config import VehicleConfig
+from planner.models import G, throw_dynamics_2d
+
+
+def plan_to_2d(s: ControlState, origin: np.ndarray, L: float) -> np.ndarray:
+    """The 2D throw state (51)-(60) of a 3D state, positions relative to ``origin``."""
+    b3 = s.R[:, 2]
+    theta = math.atan2(b3[0], b3[2])
+    alpha = math.asin(max(-1.0, min(1.0, s.a / L)))  # (51)
+    alpha_dot = s.a_dot / (L * math.cos(alpha))  # a = L sin(alpha)
+    return np.array(
+        [
+            s.p[0] - origin[0],
+            s.p[2] - origin[2],
+            s.v[0],
+            s.v[2],
+            theta,
+            alpha,
+            alpha_dot,
+        ]
+    )
+
+
+def pitch_rotation(theta: float) -> np.ndarray:
+    c, si = math.cos(theta), math.sin(theta)
+    return np.array([[c, 0.0, si], [0.0, 1.0, 0.0], [-si, 0.0, c]])
+
+
+class ThrowController:
+    """Track a :class:`planner.plan.Plan` (anything with ``T``, ``state_at``, ``input_at``)."""
+
+    def __init__(
+        self,
+        plan,
+        vehicle: VehicleConfig,
+        L: float,
+        weights: ThrowWeights,
+        dt: float,
+        hover: BalanceController,
+        model_lag: bool = True,
+    ) -> None:
+        self.vehicle = vehicle
+        self.L = L
+        self.dt = dt
+        self.hover = hover
+        self.T = float(plan.T)
+        self.N = max(1, int(round(self.T / dt)))
+        self.lagged = model_lag and vehicle.rate_tau > 0 and vehicle.thrust_tau > 0
+        t = np.arange(self.N + 1) * dt
+        self.t = t
+        self.s_ref = np.array([plan.state_at(tk) for tk in t])
+        self.u_ref = np.array([plan.input_at(tk) for tk in t])
+        self.u_cmd_ref = self._feedforward(plan)
+        self.K = self._gains(weights)
+        self.origin = np.zeros(3)
+        self.y_ref = 0.0
+        self.yaw_ref = 0.0
+
+    # ------------------------------------------------------------------ design
+
+    def _taus(self) -> np.ndarray:
+        return np.array([self.vehicle.thrust_tau, self.vehicle.rate_tau])
+
+    def _feedforward(self, plan) -> np.ndarray:
+        if not self.lagged:
+            return self.u_ref.copy()
+        e = np.exp(-self.dt / self._taus())
+        u_next = np.array([plan.input_at(tk + self.dt) for tk in self.t])
+        return (u_next - e * self.u_ref) / (1.0 - e)
+
+    def _gains(self, w: ThrowWeights) -> np.ndarray:
+        s = ca.SX.sym("s", 7)
+        lag = ca.SX.sym("w", 2)  # lagged (a_q, Omega_y) the vehicle actually flies
+        u = ca.SX.sym("u", 2)
+        q = [w.x, w.z, w.vx, w.vz, w.theta, w.alpha, w.alpha_dot]
+        if self.lagged:
+            taus = self._taus()
+            f = ca.vertcat(throw_dynamics_2d(s, lag, self.L), (u - lag) / ca.DM(taus))
+            x = ca.vertcat(s, lag)
+            q += [0.0, 0.0]
+        else:
+            f = throw_dynamics_2d(s, u, self.L)
+            x = s
+        jac = ca.Function("throw_jacobians", [x, u], [ca.jacobian(f, x), ca.jacobian(f, u)])
+        Q = np.diag(q)
+        R = np.diag([w.thrust, w.rate])
+        As, Bs = [], []
+        for k in range(self.N):
+            xk = np.concatenate([self.s_ref[k], self.u_ref[k]]) if self.lagged else self.s_ref[k]
+            A, B = (np.asarray(m) for m in jac(xk, self.u_cmd_ref[k]))
+            Ad, Bd = c2d(A, B, self.dt)
+            As.append(Ad)
+            Bs.append(Bd)
+        return tvlqr(As, Bs, Q, R, w.final_scale * Q)
+
+    # ------------------------------------------------------------------ run
+
+    def start(self, s: ControlState) -> None:
+        """Begin the throw here: the plan's origin is the current position."""
+        self.origin = s.p.copy()
+        self.y_ref = float(s.p[1])
+        self.yaw_ref = s.yaw
+
+    def index(self, t_rel: float) -> int:
+        return int(min(max(math.floor(t_rel / self.dt + 1e-6), 0), self.N))
+
+    def deviation(self, t_rel: float, s: ControlState, lag_a_q: float, lag_omega_y: float):
+        k = self.index(t_rel)
+        x = plan_to_2d(s, self.origin, self.L) - self.s_ref[k]
+        if self.lagged:
+            x = np.concatenate([x, [lag_a_q, lag_omega_y] - self.u_ref[k]])
+        return x
+
+    def compute(
+        self,
+        t_rel: float,
+        s: ControlState,
+        lag_a_q: float = G,
+        lag_omega: np.ndarray | None = None,
+    ) -> Command:
+        """Setpoint at ``t_rel`` seconds into the throw; after T the release command."""
+        lag_omega = np.zeros(3) if lag_omega is None else lag_omega
+        k = self.index(t_rel)
+        if k >= self.N:
+            # Past T the pole must go: F_N (64) is ~0 at T by design, so the
+            # least thrust makes it clearly negative within a few ms instead of
+            # leaving the release to the sign of small tracking errors.
+            a_q, omega_y = self.vehicle.a_q_min, self.u_ref[self.N][1]
+        else:
+            dx = self.deviation(t_rel, s, lag_a_q, lag_omega[1])
+            a_q, omega_y = self.u_cmd_ref[k] - self.K[k] @ dx
+        omega_x, omega_z = self._lateral(s, lag_omega)
+        return saturate(a_q, np.array([omega_x, omega_y, omega_z]), self.vehicle)
+
+    def _lateral(self, s: ControlState, lag_omega: np.ndarray) -> tuple[float, float]:
+        """Roll and yaw rates from the hover gains on (y, vy, roll, yaw, b, b')."""
+        b3 = s.R[:, 2]
+        R_ref = self._yawed(pitch_rotation(math.atan2(b3[0], b3[2])))
+        phi = rotation_error(s.R, R_ref)
+        x = np.zeros(self.hover.gains[True].shape[1])
+        x[1] = s.p[1] - self.y_ref
+        x[4] = s.v[1]
+        x[6] = phi[0]
+        x[8] = phi[2]
+        x[10] = s.b
+        x[12] = s.b_dot
+        if x.size > 13:
+            x[14] = lag_omega[0]
+            x[16] = lag_omega[2]
+        u = -self.hover.gains[True] @ x
+        return float(u[1]), float(u[3])
+
+    def _yawed(self, R: np.ndarray) -> np.ndarray:
+        c, si = math.cos(self.yaw_ref), math.sin(self.yaw_ref)
+        Rz = np.array([[c, -si, 0.0], [si, c, 0.0], [0.0, 0.0, 1.0]])
+        return Rz @ R

@@ -1,0 +1,330 @@
+"""Property tests of the controllers on the seed's models (no SITL, no sockets)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from flightstack.config import ControlConfig, RecoverConfig
+from flightstack.control import (
+    BalanceController,
+    ControlState,
+    InputLag,
+    Quintic,
+    RecoveryController,
+    ThrowController,
+    plan_recovery,
+    plan_to_2d,
+    saturate,
+)
+from flightstack.control.recover import predict_pole, segment_distance
+from planner.config import PoleConfig, ThrowConfig, VehicleConfig
+from planner.models import G, attached_to_free, f_qp, normal_force_3d, throw_dynamics_2d
+
+DT = 0.01
+VEHICLE = VehicleConfig()
+POLE = PoleConfig()
+CONTROL = ControlConfig()
+
+
+@pytest.fixture(scope="module")
+def plan():
+    from planner.throw import plan_throw
+
+    return plan_throw(VEHICLE, POLE, ThrowConfig())
+
+
+@pytest.fixture(scope="module")
+def balance():
+    return BalanceController(VEHICLE, POLE, CONTROL.balance, DT)
+
+
+def rk4(f, x, h):
+    k1 = f(x)
+    k2 = f(x + 0.5 * h * k1)
+    k3 = f(x + 0.5 * h * k2)
+    k4 = f(x + h * k3)
+    return x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+class QuadPoleSim:
+    """f_qp (49)-(50) with the vehicle's first-order rate/thrust lags, RK4 at 1 kHz."""
+
+    def __init__(
+        self, x0: np.ndarray, vehicle: VehicleConfig = VEHICLE, L: float = POLE.L, pole: bool = True
+    ):
+        self.x = np.asarray(x0, dtype=float).copy()
+        self.pole = pole
+        self.act = np.array([G, 0.0, 0.0, 0.0])
+        self.vehicle = vehicle
+        self.L = L
+        self.t = 0.0
+
+    def state(self) -> ControlState:
+        x = self.x
+        return ControlState(
+            self.t, x[0:3].copy(), x[3:6].copy(), x[6:15].reshape(3, 3).copy(), *x[15:19]
+        )
+
+    def step(self, a_q: float, omega: np.ndarray, dt: float = DT, substeps: int = 10):
+        """Advance dt; returns the time at which F_N first went negative, or None."""
+        u = np.array([a_q, *omega])
+        v = self.vehicle
+
+        def f(z):
+            act = z[19:]
+            lag = np.r_[(u[0] - act[0]) / v.thrust_tau, (u[1:] - act[1:]) / v.rate_tau]
+            return np.r_[f_qp(z[:19], act, self.L), lag]
+
+        h = dt / substeps
+        for _ in range(substeps):
+            z = rk4(f, np.r_[self.x, self.act], h)
+            self.x, self.act = z[:19], z[19:]
+            U, _, Wt = np.linalg.svd(self.x[6:15].reshape(3, 3))
+            self.x[6:15] = (U @ Wt).ravel()
+            self.t += h
+            if not self.pole:
+                self.x[15:19] = 0.0  # no pole on the vehicle: (47)-(48) do not apply
+                continue
+            if normal_force_3d(self.x, self.act, self.L, 1.0) < 0:
+                return self.t
+        return None
+
+
+def hover_state(p=(0.0, 0.0, 1.0), a=0.0, b=0.0, a_dot=0.0, b_dot=0.0, v=(0.0, 0.0, 0.0)):
+    x = np.zeros(19)
+    x[0:3] = p
+    x[3:6] = v
+    x[6:15] = np.eye(3).ravel()
+    x[15:19] = (a, b, a_dot, b_dot)
+    return x
+
+
+# --------------------------------------------------------------------------- balance
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    L=st.floats(0.2, 1.5),
+    rate_tau=st.floats(0.005, 0.06),
+    pole_w=st.floats(10.0, 2000.0),
+    pos_w=st.floats(1.0, 100.0),
+    model_lag=st.booleans(),
+)
+def test_hover_closed_loop_is_stable(L, rate_tau, pole_w, pos_w, model_lag):
+    vehicle = dataclasses.replace(VEHICLE, rate_tau=rate_tau, thrust_tau=rate_tau)
+    pole = dataclasses.replace(POLE, L=L)
+    w = dataclasses.replace(CONTROL.balance, pole=pole_w, pos_xy=pos_w)
+    ctl = BalanceController(vehicle, pole, w, DT, model_lag=model_lag)
+    for with_pole in (True, False):
+        eig = np.abs(np.linalg.eigvals(ctl.closed_loop(with_pole)))
+        assert eig.max() < 1.0, (with_pole, eig.max())
+    # The open loop is unstable (the inverted pole, eq. (47)): the gain does work.
+    Ad, _ = ctl.models[True]
+    assert np.abs(np.linalg.eigvals(Ad)).max() > 1.0
+
+
+@settings(max_examples=6, deadline=None)
+@given(
+    dp=st.tuples(*[st.floats(-0.2, 0.2)] * 3),
+    a=st.floats(-0.06, 0.06),
+    b=st.floats(-0.06, 0.06),
+    a_dot=st.floats(-0.1, 0.1),
+)
+def test_lqr_reduces_perturbation_on_nonlinear_model(balance, dp, a, b, a_dot):
+    p_ref = np.array([0.0, 0.0, 1.0])
+    balance.set_reference(p_ref)
+    sim = QuadPoleSim(hover_state(p_ref + np.array(dp), a=a, b=b, a_dot=a_dot))
+    lag = InputLag(VEHICLE.rate_tau, VEHICLE.thrust_tau)
+    x0 = np.linalg.norm(balance.deviation(sim.state())[:13])
+    tilt_max = 0.0
+    for _ in range(int(4.0 / DT)):
+        s = sim.state()
+        lag.advance(s.t)
+        cmd = balance.compute(s, lag.a_q, lag.omega)
+        lag.command(s.t, cmd)
+        sim.step(cmd.a_q, cmd.omega)
+        tilt_max = max(tilt_max, math.asin(min(1.0, math.hypot(sim.x[15], sim.x[16]) / POLE.L)))
+    x1 = np.linalg.norm(balance.deviation(sim.state())[:13])
+    assert x1 < 0.1 * x0 + 1e-3
+    assert tilt_max < POLE.cup_tilt_limit
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    dp=st.tuples(*[st.floats(-20.0, 20.0)] * 3),
+    dv=st.tuples(*[st.floats(-20.0, 20.0)] * 3),
+    a=st.floats(-0.6, 0.6),
+    phi=st.tuples(*[st.floats(-1.0, 1.0)] * 3),
+)
+def test_saturation_respected(balance, dp, dv, a, phi):
+    from planner.models import rotation_from_vector
+
+    balance.set_reference(np.zeros(3))
+    s = ControlState(0.0, np.array(dp), np.array(dv), rotation_from_vector(phi), a=a)
+    cmd = balance.compute(s)
+    assert VEHICLE.a_q_min <= cmd.a_q <= VEHICLE.a_q_max
+    assert np.all(np.abs(cmd.omega) <= VEHICLE.omega_max)
+    raw = saturate(1e3, np.array([0.0, 50.0, -50.0]), VEHICLE)
+    assert raw.saturated and raw.a_q == VEHICLE.a_q_max and raw.omega[1] == VEHICLE.omega_max
+    nan = saturate(float("nan"), np.zeros(3), VEHICLE)
+    assert nan.saturated and math.isfinite(nan.a_q)
+
+
+# --------------------------------------------------------------------------- throw
+
+
+def _simulate_2d(ctl: ThrowController, s0: np.ndarray, feedback: bool) -> np.ndarray:
+    """The 2D model (51)-(60) with the input lags, from ``s0``; the state at T."""
+    v = VEHICLE
+    taus = np.array([v.thrust_tau, v.rate_tau])
+    x = np.concatenate([s0, [G, 0.0]])
+
+    for k in range(ctl.N):
+        if feedback:
+            dx = np.concatenate([x[:7] - ctl.s_ref[k], x[7:] - ctl.u_ref[k]])
+            u = ctl.u_cmd_ref[k] - ctl.K[k] @ dx
+        else:
+            u = ctl.u_cmd_ref[k]
+        u = np.array(
+            [np.clip(u[0], v.a_q_min, v.a_q_max), np.clip(u[1], -v.omega_max, v.omega_max)]
+        )
+
+        def f(z, u=u):
+            return np.r_[throw_dynamics_2d(z[:7], z[7:], POLE.L), (u - z[7:]) / taus]
+
+        for _ in range(5):
+            x = rk4(f, x, DT / 5)
+    return x[:7]
+
+
+@settings(max_examples=5, deadline=None)
+@given(
+    dx=st.floats(-0.1, 0.1),
+    dz=st.floats(-0.1, 0.1),
+    dalpha=st.floats(-0.05, 0.05),
+    dtheta=st.floats(-0.05, 0.05),
+)
+def test_tvlqr_rejects_initial_offset_better_than_open_loop(plan, balance, dx, dz, dalpha, dtheta):
+    ctl = ThrowController(plan, VEHICLE, POLE.L, CONTROL.throw, DT, balance)
+    s0 = np.array([dx, dz, 0.0, 0.0, dtheta, dalpha, 0.0])
+    scale = np.array([1.0, 1.0, 0.3, 0.3, 0.1, 0.1, 0.3])  # m, m/s, rad, rad/s
+    err_fb = np.linalg.norm((_simulate_2d(ctl, s0, True) - ctl.s_ref[-1]) / scale)
+    err_ol = np.linalg.norm((_simulate_2d(ctl, s0, False) - ctl.s_ref[-1]) / scale)
+    assert err_fb < 0.5 * err_ol
+    assert err_fb < 0.5
+
+
+def test_feedforward_alone_flies_the_plan_through_the_lag(plan, balance):
+    """With the lag in the design, the feed-forward makes the lagged inputs fly the plan."""
+    ctl = ThrowController(plan, VEHICLE, POLE.L, CONTROL.throw, DT, balance)
+    naive = ThrowController(plan, VEHICLE, POLE.L, CONTROL.throw, DT, balance, model_lag=False)
+    s_T = ctl.s_ref[-1]
+    compensated = _simulate_2d(ctl, np.zeros(7), feedback=False)
+    naive.lagged = True  # simulate through the same lag, but fly the raw plan inputs
+    uncompensated = _simulate_2d(naive, np.zeros(7), feedback=False)
+    assert np.linalg.norm(compensated[:2] - s_T[:2]) < np.linalg.norm(uncompensated[:2] - s_T[:2])
+    assert np.linalg.norm(compensated[:2] - s_T[:2]) < 0.05
+
+
+def test_throw_on_the_3d_model_releases_as_planned(plan, balance):
+    """The full loop on f_qp with lags: release near T and near s_T (issue 4's criterion)."""
+    ctl = ThrowController(plan, VEHICLE, POLE.L, CONTROL.throw, DT, balance)
+    origin = np.array([0.3, -0.2, 1.5])
+    sim = QuadPoleSim(hover_state(origin + [0.01, 0.01, -0.01], a=0.005))
+    ctl.start(ControlState(0.0, origin, np.zeros(3), np.eye(3)))
+    lag = InputLag(VEHICLE.rate_tau, VEHICLE.thrust_tau)
+    release = None
+    while release is None and sim.t < plan.T + 0.2:
+        s = sim.state()
+        lag.advance(s.t)
+        cmd = ctl.compute(s.t, s, lag.a_q, lag.omega)
+        assert VEHICLE.a_q_min <= cmd.a_q <= VEHICLE.a_q_max
+        lag.command(s.t, cmd)
+        release = sim.step(cmd.a_q, cmd.omega)
+    assert release is not None and abs(release - plan.T) <= 0.1
+    err = plan_to_2d(sim.state(), origin, POLE.L) - plan.final_state()
+    assert abs(err[0]) <= 0.05 and abs(err[1]) <= 0.05
+    assert math.hypot(err[2], err[3]) <= 0.15
+    assert abs(err[4]) <= 0.05 and abs(err[5]) <= 0.05 and abs(err[6]) <= 0.25
+    assert abs(sim.x[1] - origin[1]) < 0.02  # lateral position held
+
+
+# --------------------------------------------------------------------------- recovery
+
+
+@settings(max_examples=20, deadline=None)
+@given(
+    p0=st.tuples(*[st.floats(-2, 2)] * 3),
+    v0=st.tuples(*[st.floats(-6, 6)] * 3),
+    a0=st.tuples(*[st.floats(-10, 10)] * 3),
+    T=st.floats(0.5, 3.0),
+)
+def test_quintic_meets_its_boundary_conditions(p0, v0, a0, T):
+    p1 = np.array(p0) + 1.0
+    q = Quintic.fit(p0, v0, a0, p1, T)
+    p, v, a = q.at(0.0)
+    assert np.allclose(p, p0) and np.allclose(v, v0) and np.allclose(a, a0, atol=1e-9)
+    p, v, a = q.at(T - 1e-9)
+    assert np.allclose(p, p1, atol=1e-6) and np.allclose(v, 0, atol=1e-5)
+
+
+def _release_of_plan(plan, origin):
+    s_T = plan.final_state()
+    x_q, z_q, vx, vz, theta, alpha, alpha_dot = s_T
+    L = POLE.L
+    a = L * math.sin(alpha)
+    a_dot = L * math.cos(alpha) * alpha_dot
+    p_q = origin + np.array([x_q, 0.0, z_q])
+    v_q = np.array([vx, 0.0, vz])
+    acc = np.array([4.48 * math.sin(theta), 0.0, 4.48 * math.cos(theta) - G])
+    return p_q, v_q, acc, attached_to_free(p_q, v_q, a, 0.0, a_dot, 0.0, L)
+
+
+@pytest.mark.parametrize("back_off", [0.5, 1.0])
+def test_recovery_keeps_clear_of_the_predicted_pole(plan, back_off):
+    cfg = dataclasses.replace(RecoverConfig(), back_off_m=back_off)
+    p_q, v_q, acc, s_p = _release_of_plan(plan, np.array([0.0, 0.0, 1.5]))
+    traj, c = plan_recovery(p_q, v_q, acc, s_p, cfg, POLE)
+    assert c >= cfg.clearance_m
+    t_pole, s_pole = predict_pole(s_p, POLE, cfg.predict_s)
+    d = [
+        segment_distance(traj.at(t)[0], s[0:3], s[6:9], POLE.L)
+        for t, s in zip(t_pole, s_pole, strict=True)
+    ]
+    first = next(i for i, di in enumerate(d) if di >= cfg.clearance_m)
+    assert np.all(np.diff(d[: first + 1]) >= 0)  # separating from the release on
+    assert min(d[first:]) >= cfg.clearance_m  # and clear ever after
+    assert traj.peak_acceleration() <= 1.3 * cfg.decel_max + np.linalg.norm(acc)
+
+
+def test_recovery_controller_brings_the_vehicle_to_rest(plan):
+    """From the release state (pitched, 5.5 m/s up) to hover at the target, no pole."""
+    origin = np.array([0.0, 0.0, 1.5])
+    p_q, v_q, acc, s_p = _release_of_plan(plan, origin)
+    traj, _ = plan_recovery(p_q, v_q, acc, s_p, RecoverConfig(), POLE)
+    ctl = RecoveryController(VEHICLE, CONTROL.recover)
+    x = hover_state(p_q, v=v_q)
+    theta = plan.final_state()[4]
+    x[6:15] = np.array(
+        [[math.cos(theta), 0, math.sin(theta)], [0, 1, 0], [-math.sin(theta), 0, math.cos(theta)]]
+    ).ravel()
+    sim = QuadPoleSim(x, pole=False)
+    sim.act = np.array([4.48, 0.0, 2.5, 0.0])
+    max_err = 0.0
+    while sim.t < traj.T + 2.0:
+        s = sim.state()
+        s.pole_attached = False
+        p_ref, v_ref, a_ref = traj.at(s.t)
+        cmd = ctl.compute(s, p_ref, v_ref, a_ref)
+        assert VEHICLE.a_q_min <= cmd.a_q <= VEHICLE.a_q_max
+        sim.step(cmd.a_q, cmd.omega, substeps=5)
+        max_err = max(max_err, float(np.linalg.norm(sim.x[0:3] - p_ref)))
+    assert np.linalg.norm(sim.x[0:3] - traj.p1) < 0.05
+    assert np.linalg.norm(sim.x[3:6]) < 0.05
+    assert max_err < 0.5
