@@ -1,0 +1,139 @@
+"""The control loop's clocks: one loop body, two time sources (issue 4 "Timing").
+
+``now = clock.next_tick()`` starts every tick. :class:`LockstepClock` takes time from
+the SITL's SYSTEM_TIME tick markers through the link (HELPERS.md "Lockstep
+protocol"): each marker is returned exactly once, in order, ``now =
+time_boot_ms / 1000``. :class:`RealTimeClock` schedules absolute deadlines
+``t0 + k / rate`` on ``time.monotonic`` (no drift: an overrun does not shift later
+ticks), sleeping until shortly before a deadline and spinning the rest, and keeps
+each tick's lateness for jitter statistics.
+
+Both return times on the link's clock base (sim seconds, or monotonic seconds), so
+``link.heartbeat_age(now)`` and the records' ``t`` agree.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Protocol
+
+import numpy as np
+
+
+class TickSource(Protocol):
+    """What LockstepClock needs of a link (MavlinkLink and MavsdkLink provide it)."""
+
+    def enable_lockstep(self) -> None: ...
+
+    def wait_tick(self, timeout_s: float | None = None) -> int: ...
+
+
+class Clock(Protocol):
+    lockstep: bool
+
+    def next_tick(self) -> float: ...
+
+    def now(self) -> float: ...
+
+
+class LockstepClock:
+    """Sim time from the SITL's tick markers (blocks until the next one)."""
+
+    lockstep = True
+
+    def __init__(self, link: TickSource, timeout_s: float | None = None) -> None:
+        self._link = link
+        self._timeout_s = timeout_s
+        self._now = 0.0
+        self.ticks = 0
+        link.enable_lockstep()
+
+    def next_tick(self) -> float:
+        """Block until the next SYSTEM_TIME marker; return its sim time (s).
+
+        Raises ``LinkError`` when no marker arrives within the link's tick timeout.
+        """
+        ms = self._link.wait_tick(self._timeout_s)
+        self._now = ms / 1000.0
+        self.ticks += 1
+        return self._now
+
+    def now(self) -> float:
+        return self._now
+
+
+class RealTimeClock:
+    """Drift-free ``rate_hz`` ticks on ``time.monotonic``.
+
+    ``spin_s``: the last part of each wait is a busy spin, because ``time.sleep``
+    overshoots by tens to hundreds of microseconds. A tick that starts more than one
+    period late skips the missed deadlines (counted in ``overruns``), so the phase of
+    the schedule is kept and no burst of catch-up ticks follows.
+    """
+
+    lockstep = False
+
+    def __init__(self, rate_hz: float, spin_s: float = 0.0005, keep: int = 100_000) -> None:
+        if not (math.isfinite(rate_hz) and rate_hz > 0):
+            raise ValueError(f"rate_hz = {rate_hz!r} must be a positive number")
+        self.rate_hz = float(rate_hz)
+        self.period = 1.0 / self.rate_hz
+        self.spin_s = spin_s
+        self._keep = keep
+        self._t0: float | None = None
+        self._k = 0
+        self.ticks = 0
+        self.overruns = 0
+        self.lateness: list[float] = []  # actual start - deadline, per tick (s)
+
+    @property
+    def t0(self) -> float | None:
+        """Monotonic time of the first tick (the schedule's origin)."""
+        return self._t0
+
+    def now(self) -> float:
+        return time.monotonic()
+
+    def next_tick(self) -> float:
+        """Wait for the next deadline; return the monotonic time the tick started."""
+        if self._t0 is None:
+            self._t0 = time.monotonic()
+            self.ticks = 1
+            self._record(0.0)
+            return self._t0
+        self._k += 1
+        deadline = self._t0 + self._k * self.period
+        remaining = deadline - time.monotonic()
+        if remaining > self.spin_s:
+            time.sleep(remaining - self.spin_s)
+        while True:
+            now = time.monotonic()
+            if now >= deadline:
+                break
+        late = now - deadline
+        if late > self.period:
+            skipped = int(late / self.period)
+            self._k += skipped
+            self.overruns += skipped
+        self.ticks += 1
+        self._record(late)
+        return now
+
+    def _record(self, late: float) -> None:
+        if len(self.lateness) < self._keep:
+            self.lateness.append(late)
+
+    def jitter_stats(self) -> dict[str, float]:
+        """Lateness of tick starts against their deadlines, in milliseconds."""
+        if not self.lateness:
+            return {"ticks": 0}
+        ms = np.asarray(self.lateness) * 1000.0
+        return {
+            "ticks": float(len(ms)),
+            "mean_ms": float(ms.mean()),
+            "p50_ms": float(np.percentile(ms, 50)),
+            "p99_ms": float(np.percentile(ms, 99)),
+            "max_ms": float(ms.max()),
+            "overruns": float(self.overruns),
+        }

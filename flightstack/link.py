@@ -1,0 +1,927 @@
+"""The MAVLink link to one vehicle (pymavlink backend), shaped like a MAVSDK core.
+
+One :class:`MavlinkLink` owns the transport (``udpin:``, ``udpout:``, ``tcp:`` or a
+serial device), our HEARTBEAT as an onboard computer, the vehicle's heartbeat
+watch, commands with COMMAND_ACK, retries and timeouts, setpoint streaming and
+ODOMETRY forwarding. The state machine and controllers call it; they never touch
+sockets. Frame conversions go through :mod:`planner.frames` only; thrust through
+``VehicleConfig.accel_to_thrust``.
+
+Clocks. The link keeps time on one base, :meth:`MavlinkLink.now`: ``time.monotonic``
+in real time, sim seconds in lockstep (the latest SYSTEM_TIME tick marker, see
+HELPERS.md "Lockstep protocol"). In lockstep the link queues every marker in
+arrival order and stops decoding after a marker that the clock has not taken
+yet, so the state the loop sees at tick k is exactly what the SITL sent up to
+marker k; :meth:`MavlinkLink.wait_tick` (used by ``clock.LockstepClock``) hands
+the markers out one by one. Exactly one SET_ATTITUDE_TARGET goes out per marker.
+
+Blocking commands (:meth:`arm`, :meth:`set_offboard`, ...) keep the setpoint stream
+alive while they wait, as MAVSDK's offboard plugin does: in real time the last
+setpoint is re-sent at ``setpoint_rate_hz``; in lockstep it is sent for every tick
+that passes during the wait, and the command timeout runs in sim time, so a lost
+or delayed ACK neither stalls the SITL nor makes a run depend on the wall clock.
+Non-blocking use: :meth:`send_command` returns a :class:`PendingCommand` that
+:meth:`poll` completes.
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import math
+import os
+import select
+import socket
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from flightstack.errors import FlightstackError
+from flightstack.telemetry import (
+    LANDED_STATES,
+    MAV_RESULTS,
+    CommandResult,
+    LinkStats,
+    Setpoint,
+    Telemetry,
+    TelemetryAttitude,
+    TelemetryAttitudeQuaternion,
+    TelemetryCommandAck,
+    TelemetryExtendedSysState,
+    TelemetryHeartbeat,
+    TelemetryLocalPositionNed,
+    TelemetryStatusText,
+    TelemetrySystemTime,
+    VehicleLinkState,
+    px4_custom_mode,
+    px4_mode_name,
+)
+from planner import frames
+from planner.config import VehicleConfig, param
+
+log = logging.getLogger(__name__)
+
+MAV_AUTOPILOT_PX4 = 12
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_CMD_DO_SET_MODE = 176
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+#: SET_ATTITUDE_TARGET type_mask: ignore the attitude, use body rates + thrust.
+TYPE_MASK_RATES_THRUST = 128
+
+
+class LinkError(FlightstackError):
+    """The link cannot do its job (no vehicle, port in use, lockstep stalled)."""
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    """``[link]`` of ``experiment.toml``: MAVLink link rates, timeouts and our identity."""
+
+    setpoint_rate_hz: float = param(
+        100.0,
+        unit="Hz",
+        lo=10.0,
+        hi=500.0,
+        doc="SET_ATTITUDE_TARGET rate; equals the SITL's clock.tick_hz in lockstep",
+    )
+    odometry_rate_hz: float = param(
+        50.0,
+        unit="Hz",
+        lo=1.0,
+        hi=200.0,
+        doc="ODOMETRY (mocap pose to the vehicle) rate",
+        source="PX4 external vision: 30-50 Hz",
+    )
+    heartbeat_timeout_s: float = param(
+        1.0, unit="s", lo=0.1, hi=10.0, doc="vehicle heartbeat silence that counts as link loss"
+    )
+    command_timeout_s: float = param(
+        0.5, unit="s", lo=0.01, hi=10.0, doc="wait for COMMAND_ACK before a retry"
+    )
+    command_retries: int = param(
+        3, unit="-", lo=0, hi=20, doc="re-sends of a COMMAND_LONG without ACK (attempts = 1 + this)"
+    )
+    sysid: int = param(245, unit="-", lo=1, hi=255, doc="our MAVLink system id")
+    compid: int = param(
+        191, unit="-", lo=1, hi=255, doc="our MAVLink component id (MAV_COMP_ID_ONBOARD_COMPUTER)"
+    )
+    tick_timeout_s: float = param(
+        5.0,
+        unit="s",
+        lo=0.1,
+        hi=600.0,
+        doc="lockstep: wall time without a SYSTEM_TIME tick marker before the link gives up",
+    )
+
+
+# --------------------------------------------------------------------------- transports
+
+
+class _Transport:
+    """Non-blocking byte transport. ``datagram``: each recv is one whole packet."""
+
+    datagram = True
+    url = ""
+    ready = True
+
+    def fileno(self) -> int:
+        raise NotImplementedError
+
+    def recv(self) -> tuple[bytes, Any] | None:
+        raise NotImplementedError
+
+    def send(self, data: bytes) -> bool:
+        raise NotImplementedError
+
+    def accept_peer(self, addr: Any) -> None:
+        """The sender ``addr`` spoke valid MAVLink as our vehicle: reply to it."""
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+
+def _split_host_port(rest: str, url: str) -> tuple[str, int]:
+    host, sep, port = rest.rpartition(":")
+    if not sep or not port.isdigit() or int(port) > 65535:
+        raise LinkError(f"bad connection URL {url!r}: expected HOST:PORT")
+    return host or "0.0.0.0", int(port)
+
+
+class _Udp(_Transport):
+    def __init__(self, url: str, host: str, port: int, listen: bool) -> None:
+        self.url = url
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        # Deep buffer: lockstep must never lose a tick marker while the loop computes.
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
+        self._peer: tuple[str, int] | None = None
+        try:
+            if listen:
+                self._sock.bind((host, port))
+            else:
+                self._peer = (socket.gethostbyname(host), port)
+                self._sock.bind(("0.0.0.0" if host not in ("127.0.0.1", "localhost") else host, 0))
+        except OSError as exc:
+            self._sock.close()
+            raise LinkError(f"cannot open {url}: {exc.strerror or exc}") from None
+        self._fixed_peer = not listen
+        self._sock.setblocking(False)
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        return self._sock.getsockname()
+
+    def fileno(self) -> int:
+        return self._sock.fileno()
+
+    def recv(self) -> tuple[bytes, Any] | None:
+        try:
+            return self._sock.recvfrom(65535)
+        except (BlockingIOError, InterruptedError):
+            return None
+        except ConnectionRefusedError:  # ICMP from an earlier send to a closed port
+            return b"", None
+
+    @property
+    def ready(self) -> bool:
+        return self._peer is not None
+
+    def accept_peer(self, addr: Any) -> None:
+        if not self._fixed_peer and addr is not None:
+            self._peer = addr
+
+    def send(self, data: bytes) -> bool:
+        if self._peer is None:
+            return False
+        try:
+            self._sock.sendto(data, self._peer)
+            return True
+        except OSError:
+            return False
+
+    def close(self) -> None:
+        self._sock.close()
+
+
+class _Tcp(_Transport):
+    datagram = False
+
+    def __init__(self, url: str, host: str, port: int) -> None:
+        self.url = url
+        try:
+            self._sock = socket.create_connection((host, port), timeout=5.0)
+        except OSError as exc:
+            raise LinkError(f"cannot connect to {url}: {exc.strerror or exc}") from None
+        self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self._sock.setblocking(False)
+
+    def fileno(self) -> int:
+        return self._sock.fileno()
+
+    def recv(self) -> tuple[bytes, Any] | None:
+        try:
+            data = self._sock.recv(65536)
+        except (BlockingIOError, InterruptedError):
+            return None
+        except OSError:
+            return None
+        return (data, None) if data else None
+
+    def send(self, data: bytes) -> bool:
+        try:
+            self._sock.sendall(data)
+            return True
+        except OSError:
+            return False
+
+    def close(self) -> None:
+        self._sock.close()
+
+
+class _Serial(_Transport):
+    datagram = False
+
+    def __init__(self, url: str, device: str, baud: int) -> None:
+        import termios
+        import tty
+
+        self.url = url
+        speed = getattr(termios, f"B{baud}", None)
+        if speed is None:
+            raise LinkError(f"bad connection URL {url!r}: unsupported baud rate {baud}")
+        try:
+            self._fd = os.open(device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        except OSError as exc:
+            raise LinkError(f"cannot open {url}: {exc.strerror or exc}") from None
+        tty.setraw(self._fd)
+        attrs = termios.tcgetattr(self._fd)
+        attrs[4] = attrs[5] = speed
+        termios.tcsetattr(self._fd, termios.TCSANOW, attrs)
+
+    def fileno(self) -> int:
+        return self._fd
+
+    def recv(self) -> tuple[bytes, Any] | None:
+        try:
+            data = os.read(self._fd, 4096)
+        except BlockingIOError:
+            return None
+        except OSError:
+            return None
+        return (data, None) if data else None
+
+    def send(self, data: bytes) -> bool:
+        try:
+            os.write(self._fd, data)
+            return True
+        except OSError as exc:
+            if exc.errno != errno.EAGAIN:
+                log.warning("serial write failed: %s", exc)
+            return False
+
+    def close(self) -> None:
+        os.close(self._fd)
+
+
+def open_transport(url: str) -> _Transport:
+    """Open ``udpin:HOST:PORT``, ``udpout:HOST:PORT``, ``tcp:HOST:PORT`` or ``DEVICE[:BAUD]``."""
+    if url.startswith("udpin:"):
+        return _Udp(url, *_split_host_port(url[6:], url), listen=True)
+    if url.startswith("udpout:"):
+        return _Udp(url, *_split_host_port(url[7:], url), listen=False)
+    if url.startswith("udp:"):  # MAVProxy/mavutil convention: udp: listens
+        return _Udp(url, *_split_host_port(url[4:], url), listen=True)
+    if url.startswith("tcp:"):
+        return _Tcp(url, *_split_host_port(url[4:], url))
+    device = url[7:] if url.startswith("serial:") else url
+    if device.startswith("/dev/") or device.upper().startswith("COM"):
+        path, sep, baud = device.rpartition(":")
+        if sep and baud.isdigit():
+            return _Serial(url, path, int(baud))
+        return _Serial(url, device, 57600)
+    raise LinkError(
+        f"bad connection URL {url!r}: use udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT "
+        "or a serial device /dev/ttyX[:BAUD]"
+    )
+
+
+# --------------------------------------------------------------------------- commands
+
+
+@dataclass
+class PendingCommand:
+    """A COMMAND_LONG in flight; :meth:`MavlinkLink.poll` retries and completes it."""
+
+    command: int
+    name: str
+    params: tuple[float, ...]
+    started: float
+    deadline: float
+    attempts: int = 1
+    result: CommandResult | None = None
+
+    @property
+    def done(self) -> bool:
+        return self.result is not None
+
+
+class _Sink:
+    """Write target for pymavlink's MAVLink object (we send packed bytes ourselves)."""
+
+    def write(self, data: bytes) -> None:  # pragma: no cover - never used
+        raise RuntimeError("MAVLink.send is not used; the link packs and sends itself")
+
+
+# --------------------------------------------------------------------------- the link
+
+
+class MavlinkLink:
+    """MAVLink link to one PX4-style vehicle (pymavlink backend).
+
+    ``link_cfg.setpoint_rate_hz`` is the loop rate the caller drives; in lockstep the
+    SITL's tick rate rules and must be equal.
+    """
+
+    backend = "pymavlink"
+
+    def __init__(
+        self,
+        url: str = "udpin:127.0.0.1:14540",
+        vehicle: VehicleConfig | None = None,
+        target_system: int = 1,
+        link_cfg: LinkConfig | None = None,
+        target_component: int = 1,
+    ) -> None:
+        self.url = url
+        self.vehicle = vehicle or VehicleConfig()
+        self.cfg = link_cfg or LinkConfig()
+        self.target_system = target_system
+        self.target_component = target_component
+        self.state = VehicleLinkState()
+        self.stats = LinkStats()
+        self._mav = mavlink2.MAVLink(
+            _Sink(), srcSystem=self.cfg.sysid, srcComponent=self.cfg.compid
+        )
+        self._mav.robust_parsing = True
+        self._transport = open_transport(url)
+        self._boot = time.monotonic()
+        self._lockstep = False
+        self._sim_time = 0.0
+        self._ticks: list[int] = []  # tick markers (time_boot_ms) not yet taken by the clock
+        self._tick_ms: int | None = None  # the marker the loop is answering now
+        self._tick_answered = True
+        self._decoded: list[tuple[Any, Any]] = []  # decoded, not yet applied (msg, addr)
+        self._pending: list[Telemetry] = []  # applied, not yet returned by poll()
+        self._commands: list[PendingCommand] = []
+        self._last_seq: dict[tuple[int, int], int] = {}
+        self._last_hb_sent_sim = -math.inf
+        self._last_hb_sent_wall = -math.inf
+        self._last_odom_time = -math.inf
+        self._last_setpoint: tuple[np.ndarray, float] | None = None
+        self._last_setpoint_wall = -math.inf
+        self._closed = False
+
+    # ------------------------------------------------------------------ time
+
+    @property
+    def lockstep(self) -> bool:
+        return self._lockstep
+
+    def enable_lockstep(self) -> None:
+        """Take time from the SITL's SYSTEM_TIME tick markers (called by LockstepClock)."""
+        self._lockstep = True
+
+    def now(self) -> float:
+        """The link's clock: latest tick time (lockstep) or ``time.monotonic()``."""
+        return self._sim_time if self._lockstep else time.monotonic()
+
+    @property
+    def tick_time_boot_ms(self) -> int | None:
+        """The lockstep tick being answered (its ``time_boot_ms`` goes into the setpoint)."""
+        return self._tick_ms
+
+    def _time_boot_ms(self, t: float) -> int:
+        if self._lockstep and self._tick_ms is not None:
+            return self._tick_ms
+        base = 0.0 if self._lockstep else self._boot
+        return max(0, round((t - base) * 1000.0))
+
+    @property
+    def local_address(self) -> tuple[str, int] | None:
+        """Bound (host, port) of a UDP transport (useful with port 0)."""
+        return getattr(self._transport, "local_address", None)
+
+    # ------------------------------------------------------------------ connect
+
+    def connect(self, timeout_s: float = 5.0) -> None:
+        """Wait for the vehicle's HEARTBEAT (autopilot PX4), then announce ourselves."""
+        wall_deadline = time.monotonic() + timeout_s
+        other: str | None = None
+        while True:
+            self._service_heartbeat(force_wall=True)
+            self._pump(stop_at_marker=False)
+            if self.state.connected:
+                break
+            for rec in self._pending:
+                if isinstance(rec, TelemetryHeartbeat) and rec.sysid == self.target_system:
+                    other = f"system {rec.sysid} is not PX4 (autopilot {rec.autopilot})"
+            remaining = wall_deadline - time.monotonic()
+            if remaining <= 0:
+                why = f" ({other})" if other else ""
+                raise LinkError(f"no vehicle heartbeat on {self.url} within {timeout_s:g} s{why}")
+            self._wait_readable(min(remaining, 0.1))
+        self._send_heartbeat()
+
+    # ------------------------------------------------------------------ receive
+
+    def poll(self) -> list[Telemetry]:
+        """Non-blocking: drain the transport, update :attr:`state`, return new records.
+
+        Also services our heartbeat and pending commands. In lockstep, whatever
+        follows the current tick's marker belongs to the next tick: that is decoded
+        by :meth:`wait_tick`, so the state never runs ahead of the tick.
+        """
+        if not self._lockstep or self._tick_ms is None:
+            self._pump(stop_at_marker=self._lockstep)
+        self._service()
+        out, self._pending = self._pending, []
+        return out
+
+    def wait_tick(self, timeout_s: float | None = None) -> int:
+        """Lockstep: block until the next SYSTEM_TIME marker; return its ``time_boot_ms``.
+
+        Markers are handed out in arrival order, each exactly once. Raises
+        :class:`LinkError` after ``timeout_s`` (default ``tick_timeout_s``) wall seconds.
+        """
+        timeout_s = self.cfg.tick_timeout_s if timeout_s is None else timeout_s
+        deadline = time.monotonic() + timeout_s
+        while not self._ticks:
+            self._pump(stop_at_marker=True)
+            if self._ticks:
+                break
+            self._service()
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise LinkError(f"no SYSTEM_TIME tick marker on {self.url} within {timeout_s:g} s")
+            self._wait_readable(min(remaining, 0.05))
+        return self._take_tick()
+
+    def _take_tick(self) -> int:
+        ms = self._ticks.pop(0)
+        if not self._tick_answered:
+            self.stats.ticks_unanswered += 1
+        self._tick_ms = ms
+        self._tick_answered = False
+        self._sim_time = ms / 1000.0
+        self.stats.ticks += 1
+        return ms
+
+    def _wait_readable(self, timeout_s: float) -> None:
+        if self._decoded:
+            return
+        try:
+            select.select([self._transport.fileno()], [], [], max(0.0, timeout_s))
+        except (OSError, ValueError):
+            time.sleep(max(0.0, timeout_s))
+
+    def _read_transport(self) -> bool:
+        """Decode one datagram/chunk into ``_decoded``; False when nothing is waiting."""
+        got = self._transport.recv()
+        if got is None:
+            return False
+        data, addr = got
+        if not data:
+            return True
+        try:
+            msgs = self._mav.parse_buffer(data) or []
+        except Exception:  # pymavlink raises assorted errors on hostile bytes
+            msgs = []
+            self.stats.bad_packets += 1
+            self._reset_parser()
+        if self._transport.datagram and self._mav.buf_len() > 0:
+            # A datagram is a whole packet: leftovers are a truncated frame.
+            self.stats.bad_packets += 1
+            self._reset_parser()
+        for m in msgs:
+            self._decoded.append((m, addr))
+        return True
+
+    def _reset_parser(self) -> None:
+        self._mav.buf = bytearray()
+        self._mav.buf_index = 0
+        self._mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+
+    def _pump(self, stop_at_marker: bool) -> None:
+        while True:
+            if stop_at_marker and self._ticks:
+                return
+            if not self._decoded and not self._read_transport():
+                return
+            while self._decoded:
+                msg, addr = self._decoded.pop(0)
+                try:
+                    self._apply(msg, addr)
+                except Exception as exc:  # a hostile value must not kill the loop
+                    self.stats.invalid_values += 1
+                    log.debug("dropped %s: %s", msg.get_type(), exc)
+                if stop_at_marker and self._ticks:
+                    return
+
+    def _apply(self, msg: Any, addr: Any) -> None:
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            self.stats.bad_packets += 1
+            return
+        sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
+        if sysid != self.target_system:
+            self.stats.foreign_messages += 1
+            return
+        self._transport.accept_peer(addr)
+        self.stats.count_received(mtype)
+        seq = msg.get_seq()
+        self._count_seq(sysid, compid, seq)
+        t = self.now()
+        st = self.state
+        rec: Telemetry | None = None
+        if mtype == "SYSTEM_TIME":
+            rec = TelemetrySystemTime(
+                t, sysid, compid, seq, int(msg.time_boot_ms), int(msg.time_unix_usec)
+            )
+            st.time_boot_s = max(st.time_boot_s, msg.time_boot_ms / 1000.0)
+            if self._lockstep:
+                self._ticks.append(int(msg.time_boot_ms))
+        elif mtype == "HEARTBEAT":
+            if msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
+                return  # another component of the system (camera, companion)
+            armed = bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+            mode = (
+                px4_mode_name(msg.custom_mode)
+                if msg.base_mode & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+                else "UNKNOWN"
+            )
+            rec = TelemetryHeartbeat(
+                t, sysid, compid, seq, msg.type, msg.autopilot, msg.base_mode,
+                msg.custom_mode, msg.system_status, armed, mode,
+            )  # fmt: skip
+            if msg.autopilot != MAV_AUTOPILOT_PX4:
+                self._pending.append(rec)
+                return
+            st.connected, st.sysid, st.armed, st.flight_mode = True, sysid, armed, mode
+            st.custom_mode, st.system_status = msg.custom_mode, msg.system_status
+            st.last_heartbeat_time = t
+        elif mtype == "ATTITUDE":
+            rates = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=float)
+            angles = (msg.roll, msg.pitch, msg.yaw)
+            if not (np.all(np.isfinite(rates)) and all(map(math.isfinite, angles))):
+                self.stats.invalid_values += 1
+                return
+            rec = TelemetryAttitude(t, sysid, compid, seq, msg.time_boot_ms, *angles, *rates)
+            st.omega = frames.rates_frd_to_flu(rates)
+            if "ATTITUDE_QUATERNION" not in self.stats.received:
+                q_ned = frames.rotmat_to_quat(frames.rotmat_from_euler_zyx(*angles))
+                st.attitude = frames.quat_from_ned_frd(q_ned)
+            st.attitude_time = t
+            self._stamp(msg.time_boot_ms)
+        elif mtype == "ATTITUDE_QUATERNION":
+            q = np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=float)
+            rates = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=float)
+            norm = float(np.linalg.norm(q))
+            if not (np.all(np.isfinite(q)) and np.all(np.isfinite(rates))) or abs(norm - 1) > 0.1:
+                self.stats.invalid_values += 1
+                return
+            rec = TelemetryAttitudeQuaternion(
+                t, sysid, compid, seq, msg.time_boot_ms, q.tolist(), *rates
+            )
+            st.attitude = frames.quat_from_ned_frd(q / norm)
+            st.omega = frames.rates_frd_to_flu(rates)
+            st.attitude_time = t
+            self._stamp(msg.time_boot_ms)
+        elif mtype == "LOCAL_POSITION_NED":
+            pv = np.array([msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz], dtype=float)
+            if not np.all(np.isfinite(pv)):
+                self.stats.invalid_values += 1
+                return
+            rec = TelemetryLocalPositionNed(t, sysid, compid, seq, msg.time_boot_ms, *pv)
+            st.position = frames.vec_from_ned(pv[:3])
+            st.velocity = frames.vec_from_ned(pv[3:])
+            st.position_time = t
+            self._stamp(msg.time_boot_ms)
+        elif mtype == "EXTENDED_SYS_STATE":
+            name = LANDED_STATES.get(msg.landed_state, f"UNKNOWN({msg.landed_state})")
+            rec = TelemetryExtendedSysState(
+                t, sysid, compid, seq, msg.vtol_state, msg.landed_state, name
+            )
+            st.landed_state = name
+        elif mtype == "COMMAND_ACK":
+            name = MAV_RESULTS.get(msg.result, f"UNKNOWN({msg.result})")
+            rec = TelemetryCommandAck(t, sysid, compid, seq, msg.command, msg.result, name)
+            self._on_ack(msg.command, msg.result)
+        elif mtype == "STATUSTEXT":
+            text = msg.text
+            if not isinstance(text, str):
+                text = bytes(text).decode(errors="replace")
+            rec = TelemetryStatusText(t, sysid, compid, seq, msg.severity, text.rstrip("\x00"))
+        if rec is not None:
+            self._pending.append(rec)
+
+    def _stamp(self, time_boot_ms: int) -> None:
+        self.state.time_boot_s = max(self.state.time_boot_s, time_boot_ms / 1000.0)
+
+    def _count_seq(self, sysid: int, compid: int, seq: int) -> None:
+        key = (sysid, compid)
+        last = self._last_seq.get(key)
+        self._last_seq[key] = seq
+        if last is None:
+            return
+        d = (seq - last) % 256
+        if d == 0:
+            self.stats.seq_duplicates += 1
+        elif d < 128:
+            self.stats.seq_lost += d - 1
+        else:
+            self.stats.seq_reordered += 1
+            self._last_seq[key] = last  # keep counting from the newest
+
+    # ------------------------------------------------------------------ heartbeat
+
+    def heartbeat_age(self, now: float) -> float:
+        """Seconds since the vehicle's last HEARTBEAT (inf before the first)."""
+        return now - self.state.last_heartbeat_time
+
+    def heartbeat_lost(self, now: float) -> bool:
+        return self.heartbeat_age(now) > self.cfg.heartbeat_timeout_s
+
+    def _send_heartbeat(self) -> None:
+        msg = mavlink2.MAVLink_heartbeat_message(
+            mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
+            mavlink2.MAV_AUTOPILOT_INVALID,
+            0,
+            0,
+            mavlink2.MAV_STATE_ACTIVE,
+            3,
+        )
+        self._send(msg)
+        self._last_hb_sent_sim = self._sim_time
+        self._last_hb_sent_wall = time.monotonic()
+
+    def _service_heartbeat(self, force_wall: bool = False) -> None:
+        # Lockstep: 1 Hz of sim time only, so a run does not depend on the wall clock;
+        # before the first tick (the SITL waits for us) wall time drives it.
+        if self._lockstep and self._tick_ms is not None and not force_wall:
+            if self._sim_time - self._last_hb_sent_sim >= 1.0:
+                self._send_heartbeat()
+        elif time.monotonic() - self._last_hb_sent_wall >= 1.0:
+            self._send_heartbeat()
+
+    def _service(self) -> None:
+        self._service_heartbeat()
+        self._service_commands()
+
+    # ------------------------------------------------------------------ send
+
+    def _send(self, msg: Any) -> bool:
+        if not self._transport.ready:
+            return False  # udpin before the vehicle has spoken: nobody to send to
+        try:
+            buf = msg.pack(self._mav)
+        except Exception as exc:
+            raise LinkError(f"cannot encode {msg.get_type()}: {exc}") from None
+        self._mav.seq = (self._mav.seq + 1) % 256
+        ok = self._transport.send(buf)
+        if ok:
+            self.stats.count_sent(msg.get_type())
+        else:
+            self.stats.send_errors += 1
+        return ok
+
+    def send_rates_thrust(self, t: float, omega_flu, a_q: float) -> Setpoint:
+        """Send SET_ATTITUDE_TARGET (type_mask 128): FLU rates -> FRD, a_q -> thrust.
+
+        Rates are clipped to ``±omega_max`` and a_q to ``[a_q_min, a_q_max]`` of the
+        vehicle config (``saturated`` says so); non-finite input is replaced by a
+        level hover command and counted. In lockstep only one setpoint goes out per
+        tick marker; a second one in the same tick is held (``sent = False``).
+        """
+        v = self.vehicle
+        omega = np.asarray(omega_flu, dtype=float).reshape(3)
+        a_req = float(a_q)
+        if not (np.all(np.isfinite(omega)) and math.isfinite(a_req)):
+            self.stats.setpoints_nonfinite += 1
+            log.warning("non-finite setpoint %s, %s replaced by level hover", omega, a_req)
+            omega_sent = np.zeros(3)
+            a_sent = 9.81
+            saturated = True
+        else:
+            omega_sent = np.clip(omega, -v.omega_max, v.omega_max)
+            a_sent = min(max(a_req, v.a_q_min), v.a_q_max)
+            saturated = bool(np.any(omega_sent != omega) or a_sent != a_req)
+        self._last_setpoint = (omega_sent, a_sent)
+        sp = self._encode_setpoint(t, omega_sent, a_sent)
+        return Setpoint(
+            t=float(t),
+            time_boot_ms=sp[0],
+            omega=omega.tolist(),
+            a_q=a_req,
+            omega_sent=omega_sent.tolist(),
+            a_q_sent=a_sent,
+            thrust=sp[1],
+            rates_frd=sp[2],
+            saturated=saturated,
+            sent=sp[3],
+        )
+
+    def _encode_setpoint(
+        self, t: float, omega_flu: np.ndarray, a_q: float
+    ) -> tuple[int, float, list[float], bool]:
+        rates = frames.rates_flu_to_frd(omega_flu)
+        thrust = float(min(1.0, max(0.0, self.vehicle.accel_to_thrust(a_q))))
+        ms = self._time_boot_ms(t)
+        if self._lockstep and self._tick_answered:
+            self.stats.setpoints_suppressed += 1
+            return ms, thrust, rates.tolist(), False
+        msg = mavlink2.MAVLink_set_attitude_target_message(
+            ms & 0xFFFFFFFF,
+            self.target_system,
+            self.target_component,
+            TYPE_MASK_RATES_THRUST,
+            [1.0, 0.0, 0.0, 0.0],
+            float(rates[0]),
+            float(rates[1]),
+            float(rates[2]),
+            thrust,
+        )
+        self._send(msg)
+        self._tick_answered = True
+        self._last_setpoint_wall = time.monotonic()
+        return ms, thrust, rates.tolist(), True
+
+    def _keepalive(self) -> None:
+        """Keep the stream alive during a blocking wait (re-send the last setpoint)."""
+        if self._last_setpoint is None:
+            return
+        if self._lockstep:
+            while self._ticks or not self._tick_answered:
+                if self._tick_answered:
+                    self._take_tick()
+                self._encode_setpoint(self._sim_time, *self._last_setpoint)
+                self.stats.keepalive_setpoints += 1
+                self._pump(stop_at_marker=True)
+        elif time.monotonic() - self._last_setpoint_wall >= 1.0 / self.cfg.setpoint_rate_hz:
+            self._encode_setpoint(time.monotonic(), *self._last_setpoint)
+            self.stats.keepalive_setpoints += 1
+
+    def send_odometry(self, t: float, p, q, v, quality: int = 100) -> bool:
+        """Forward the mocap pose as ODOMETRY at about ``odometry_rate_hz``.
+
+        Pose in MAV_FRAME_LOCAL_FRD (our frame flipped, heading not north-aligned),
+        velocity in MAV_FRAME_BODY_FRD, as PX4's external-vision docs ask. Returns
+        False when skipped by the rate limit or on non-finite input.
+        """
+        if t - self._last_odom_time < 0.999 / self.cfg.odometry_rate_hz:
+            return False
+        p_frd = frames.vec_to_ned(p)
+        q_frd = frames.quat_to_ned_frd(q)
+        v_world_frd = frames.vec_to_ned(v)
+        if not (np.all(np.isfinite(p_frd)) and np.all(np.isfinite(q_frd))):
+            self.stats.invalid_values += 1
+            return False
+        norm = float(np.linalg.norm(q_frd))
+        if norm < 1e-6:
+            self.stats.invalid_values += 1
+            return False
+        q_frd = q_frd / norm
+        v_body = frames.quat_to_rotmat(q_frd).T @ v_world_frd
+        nan21 = [math.nan] * 21
+        base = 0.0 if self._lockstep else self._boot
+        msg = mavlink2.MAVLink_odometry_message(
+            max(0, round((t - base) * 1e6)),
+            mavlink2.MAV_FRAME_LOCAL_FRD,
+            mavlink2.MAV_FRAME_BODY_FRD,
+            *map(float, p_frd),
+            [float(x) for x in q_frd],
+            *map(float, v_body),
+            math.nan,
+            math.nan,
+            math.nan,
+            nan21,
+            nan21,
+            0,
+            mavlink2.MAV_ESTIMATOR_TYPE_MOCAP,
+            int(quality),
+        )
+        self._last_odom_time = t
+        return self._send(msg)
+
+    # ------------------------------------------------------------------ commands
+
+    def send_command(self, name: str, command: int, *params: float) -> PendingCommand:
+        """Send a COMMAND_LONG now; :meth:`poll` retries it and completes the result."""
+        p = tuple(float(x) for x in params) + (0.0,) * (7 - len(params))
+        now = self.now()
+        pc = PendingCommand(command, name, p, now, now + self.cfg.command_timeout_s)
+        self._send_command_long(pc)
+        self._commands.append(pc)
+        return pc
+
+    def _send_command_long(self, pc: PendingCommand) -> None:
+        msg = mavlink2.MAVLink_command_long_message(
+            self.target_system,
+            self.target_component,
+            pc.command,
+            pc.attempts - 1,  # confirmation: 0 first, then counts re-sends
+            *pc.params,
+        )
+        self._send(msg)
+
+    def _on_ack(self, command: int, result: int) -> None:
+        for pc in self._commands:
+            if pc.command == command and not pc.done:
+                if result == mavlink2.MAV_RESULT_IN_PROGRESS:
+                    pc.deadline = self.now() + self.cfg.command_timeout_s
+                    return
+                self._finish(pc, result)
+                return
+
+    def _finish(self, pc: PendingCommand, result: int) -> None:
+        name = "TIMEOUT" if result < 0 else MAV_RESULTS.get(result, f"UNKNOWN({result})")
+        pc.result = CommandResult(
+            pc.command, pc.name, result, name, pc.attempts, self.now() - pc.started
+        )
+        self._commands.remove(pc)
+
+    def _service_commands(self) -> None:
+        now = self.now()
+        for pc in list(self._commands):
+            if now < pc.deadline:
+                continue
+            if pc.attempts > self.cfg.command_retries:
+                self.stats.command_timeouts += 1
+                self._finish(pc, -1)
+                continue
+            pc.attempts += 1
+            pc.deadline = now + self.cfg.command_timeout_s
+            self.stats.command_retries += 1
+            self._send_command_long(pc)
+
+    def wait(self, pc: PendingCommand) -> CommandResult:
+        """Block until ``pc`` is acknowledged or timed out, keeping setpoints streaming."""
+        # A wall-clock bound too: in lockstep a dead SITL sends no ticks.
+        wall_limit = time.monotonic() + (self.cfg.command_retries + 1) * (
+            self.cfg.command_timeout_s + self.cfg.tick_timeout_s
+        )
+        while not pc.done:
+            # Lockstep without a setpoint to hold: markers queue up for the clock (the
+            # loop answers them afterwards) and decoding goes on past them to the ACK.
+            self._pump(stop_at_marker=self._lockstep and self._last_setpoint is not None)
+            self._keepalive()
+            self._service()
+            if pc.done:
+                break
+            if time.monotonic() > wall_limit:
+                self.stats.command_timeouts += 1
+                self._finish(pc, -1)
+                break
+            self._wait_readable(0.002 if not self._lockstep else 0.05)
+        assert pc.result is not None
+        return pc.result
+
+    def command(self, name: str, command: int, *params: float) -> CommandResult:
+        return self.wait(self.send_command(name, command, *params))
+
+    def arm(self) -> CommandResult:
+        return self.command("arm", MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+
+    def disarm(self) -> CommandResult:
+        return self.command("disarm", MAV_CMD_COMPONENT_ARM_DISARM, 0.0)
+
+    def set_mode(self, mode: str) -> CommandResult:
+        """MAV_CMD_DO_SET_MODE with PX4's (main, sub) of ``mode`` ("OFFBOARD", "AUTO.LAND")."""
+        main, sub = px4_custom_mode(mode)
+        return self.command(
+            f"set_mode {mode}", MAV_CMD_DO_SET_MODE, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub
+        )
+
+    def set_offboard(self) -> CommandResult:
+        return self.set_mode("OFFBOARD")
+
+    def hold(self) -> CommandResult:
+        return self.set_mode("AUTO.LOITER")
+
+    def land(self) -> CommandResult:
+        return self.set_mode("AUTO.LAND")
+
+    # ------------------------------------------------------------------ close
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._transport.close()
+
+    def __enter__(self) -> MavlinkLink:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,127 @@
+"""Clocks: lockstep follows the tick markers exactly; real time does not drift."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+from link_double import ScriptedVehicle
+
+from flightstack.clock import LockstepClock, RealTimeClock
+from flightstack.link import LinkConfig, LinkError, MavlinkLink
+from planner.config import VehicleConfig
+
+
+def _link(**cfg) -> MavlinkLink:
+    return MavlinkLink(
+        "udpin:127.0.0.1:0", VehicleConfig(), target_system=1, link_cfg=LinkConfig(**cfg)
+    )
+
+
+@pytest.mark.parametrize("burst", [1, 3])
+def test_lockstep_clock_follows_every_marker_in_order(burst):
+    """burst=3: the vehicle sends three ticks without waiting (a SITL running on after
+    its wall timeout); the clock must still hand out each marker once, in order, with
+    the state of exactly that tick."""
+    n = 60
+    with (
+        _link() as link,
+        ScriptedVehicle(link.local_address[1], lockstep=True, ticks=n, burst=burst) as veh,
+    ):
+        link.connect(timeout_s=3.0)
+        clock = LockstepClock(link)
+        times, xs = [], []
+        for _ in range(n):
+            now = clock.next_tick()
+            link.poll()
+            times.append(now)
+            xs.append(link.state.position[0])
+            sp = link.send_rates_thrust(now, [0.0, 0.0, 0.0], 9.81)
+            assert sp.sent and sp.time_boot_ms == round(now * 1000)
+        assert times == [k * 10 / 1000 for k in range(1, n + 1)]  # time_boot_ms / 1000
+        assert xs == [float(k) for k in range(1, n + 1)]  # never ahead of the tick
+        deadline = time.monotonic() + 2
+        while len(veh.setpoints) < n and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert [m.time_boot_ms for _, m in veh.setpoints] == veh.markers_sent
+
+
+def test_lockstep_sends_one_setpoint_per_marker():
+    with _link() as link, ScriptedVehicle(link.local_address[1], lockstep=True, ticks=5) as veh:
+        link.connect(timeout_s=3.0)
+        clock = LockstepClock(link)
+        now = clock.next_tick()
+        assert link.send_rates_thrust(now, [0, 0, 0], 9.81).sent
+        second = link.send_rates_thrust(now, [0, 0, 0], 9.81)
+        assert not second.sent and link.stats.setpoints_suppressed == 1
+        clock.next_tick()
+        assert link.tick_time_boot_ms == 20
+        time.sleep(0.05)
+        assert len(veh.setpoints) == 1
+
+
+def test_lockstep_command_keeps_ticking_in_sim_time():
+    """A lost ACK in lockstep: the link answers every tick with the held setpoint and
+    retries after command_timeout_s of sim time, so the sim never stalls."""
+    with (
+        _link(command_timeout_s=0.05, command_retries=3) as link,
+        ScriptedVehicle(link.local_address[1], lockstep=True, ticks=200, drop_acks=1) as veh,
+    ):
+        link.connect(timeout_s=3.0)
+        clock = LockstepClock(link)
+        now = clock.next_tick()
+        link.send_rates_thrust(now, [0, 0, 0], 9.81)
+        res = link.arm()
+        assert res.ok and res.attempts == 2
+        assert link.stats.keepalive_setpoints >= 4  # ~0.05 s of sim time at 10 ms ticks
+        assert link.stats.ticks_unanswered == 0
+        after = clock.next_tick()
+        assert after == pytest.approx(link.now())
+        link.send_rates_thrust(after, [0, 0, 0], 9.81)
+        time.sleep(0.05)
+        stamps = [m.time_boot_ms for _, m in veh.setpoints]
+        assert stamps == veh.markers_sent[: len(stamps)]  # one per marker, in order
+
+
+def test_lockstep_tick_timeout_is_a_link_error():
+    with (
+        _link(tick_timeout_s=0.2) as link,
+        ScriptedVehicle(link.local_address[1], lockstep=True, ticks=1),
+    ):
+        link.connect(timeout_s=3.0)
+        clock = LockstepClock(link)
+        clock.next_tick()
+        with pytest.raises(LinkError, match="no SYSTEM_TIME tick marker"):
+            clock.next_tick()
+
+
+def test_realtime_clock_has_no_drift():
+    clock = RealTimeClock(100.0)
+    t_first = clock.next_tick()
+    for _ in range(200):
+        t_last = clock.next_tick()
+    elapsed = t_last - t_first
+    # Absolute deadlines: never early, and sleep/compute errors do not accumulate.
+    assert elapsed >= 200 * 0.01 - 1e-9
+    assert elapsed < 2.5
+    assert clock.ticks == 201 and len(clock.lateness) == 201
+    assert all(late >= 0 for late in clock.lateness)
+
+
+def test_realtime_clock_skips_missed_deadlines_after_an_overrun():
+    clock = RealTimeClock(100.0)
+    t0 = clock.next_tick()
+    clock.next_tick()
+    time.sleep(0.055)  # a stall of 5+ periods
+    clock.next_tick()
+    assert clock.overruns >= 4
+    t = clock.next_tick()
+    # Still on the original grid: the next tick is a whole number of periods after t0.
+    k = (t - t0) / clock.period
+    assert k >= 7
+    assert clock.jitter_stats()["ticks"] == 4
+
+
+def test_realtime_clock_rejects_bad_rate():
+    with pytest.raises(ValueError, match="rate_hz"):
+        RealTimeClock(0.0)

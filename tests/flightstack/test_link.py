@@ -1,0 +1,273 @@
+"""MavlinkLink against the scripted vehicle double (link_double.py): real UDP, real bytes."""
+
+from __future__ import annotations
+
+import math
+import socket
+import struct
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from link_double import PX4_OFFBOARD, ScriptedVehicle
+from pymavlink.dialects.v20 import common as mavlink2
+
+from flightstack.link import LinkConfig, LinkError, MavlinkLink, open_transport
+from flightstack.telemetry import (
+    TelemetryHeartbeat,
+    TelemetryLocalPositionNed,
+    px4_custom_mode,
+    px4_mode_name,
+)
+from planner import frames
+from planner.config import VehicleConfig
+
+FAST = LinkConfig(command_timeout_s=0.1, command_retries=3)
+
+
+def _link(cfg: LinkConfig = FAST) -> MavlinkLink:
+    return MavlinkLink("udpin:127.0.0.1:0", VehicleConfig(), target_system=1, link_cfg=cfg)
+
+
+def _port(link: MavlinkLink) -> int:
+    return link.local_address[1]
+
+
+def _poll_until(link: MavlinkLink, cond, timeout: float = 3.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < deadline, "condition not reached"
+        link.poll()
+        time.sleep(0.002)
+
+
+def test_connect_sees_px4_heartbeat_and_announces_us_as_onboard_computer():
+    with _link() as link, ScriptedVehicle(_port(link)) as veh:
+        link.connect(timeout_s=3.0)
+        assert link.state.connected and link.state.flight_mode == "MANUAL"
+        assert not link.state.armed
+        _poll_until(link, lambda: len(veh.client_heartbeats) >= 1)
+        hb = veh.client_heartbeats[0]
+        assert hb.type == mavlink2.MAV_TYPE_ONBOARD_CONTROLLER
+        assert hb.autopilot == mavlink2.MAV_AUTOPILOT_INVALID
+        assert (hb.get_srcSystem(), hb.get_srcComponent()) == (245, 191)
+
+
+def test_connect_without_vehicle_fails_with_one_line_reason():
+    with _link() as link:
+        msg = r"no vehicle heartbeat on udpin:127.0.0.1:0 within 0.3 s"
+        with pytest.raises(LinkError, match=msg):
+            link.connect(timeout_s=0.3)
+
+
+def test_connect_names_a_non_px4_autopilot():
+    ardupilot = mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA
+    with _link() as link, ScriptedVehicle(_port(link), autopilot=ardupilot):
+        with pytest.raises(LinkError, match="not PX4"):
+            link.connect(timeout_s=0.4)
+
+
+def test_bad_urls_and_busy_port_are_link_errors():
+    with pytest.raises(LinkError, match="bad connection URL"):
+        open_transport("carrier-pigeon:1")
+    with pytest.raises(LinkError, match="expected HOST:PORT"):
+        open_transport("udpin:127.0.0.1")
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        with pytest.raises(LinkError, match="cannot open udpin"):
+            open_transport(f"udpin:127.0.0.1:{port}")
+
+
+def test_telemetry_is_converted_to_our_frames_and_logged_with_seq():
+    with _link() as link, ScriptedVehicle(_port(link)):
+        link.connect(timeout_s=3.0)
+        records = []
+        _poll_until(link, lambda: records.extend(link.poll()) or link.stats.received.get(
+            "LOCAL_POSITION_NED", 0) >= 3)  # fmt: skip
+        st_ = link.state
+        # The double sends NED (k, 2, -3): ours is (k, -2, 3).
+        assert st_.position[1] == pytest.approx(-2.0) and st_.position[2] == pytest.approx(3.0)
+        # FRD pitch rate +k rad/s is FLU -k.
+        assert st_.omega[1] < 0
+        pos = [r for r in records if isinstance(r, TelemetryLocalPositionNed)]
+        assert pos and all(r.TOPIC == "/telemetry/LOCAL_POSITION_NED" for r in pos)
+        seqs = [r.seq for r in pos]
+        assert len(set(seqs)) == len(seqs)
+        assert any(isinstance(r, TelemetryHeartbeat) for r in records)
+        assert link.stats.seq_lost == 0
+        assert pos[0].to_dict()["y"] == pytest.approx(2.0)  # a runlog Message
+
+
+def test_setpoint_bytes_pin_frd_signs_and_thrust_mapping():
+    vehicle = VehicleConfig()
+    with _link() as link, ScriptedVehicle(_port(link)) as veh:
+        link.connect(timeout_s=3.0)
+        omega = np.array([0.5, 1.5, -2.0])  # FLU: roll right... pitch +y (nose down in FLU)
+        sp = link.send_rates_thrust(link.now(), omega, 12.0)
+        _poll_until(link, lambda: veh.setpoints)
+        raw, _ = veh.setpoints[-1]
+        # Decode the bytes ourselves: MAVLink 2 header (10 bytes), then the payload
+        # in wire order: time_boot_ms u32, q f32[4], rates f32[3], thrust f32, ids, mask.
+        assert raw[0] == 0xFD and raw[7] | raw[8] << 8 | raw[9] << 16 == 82
+        payload = raw[10 : 10 + raw[1]] + bytes(39 - raw[1])  # MAVLink 2 trims zeros
+        ms, qw, qx, qy, qz, p, q, r, thrust, tsys, tcomp, mask = struct.unpack(
+            "<I4f3ffBBB", payload[:39]
+        )
+        assert mask == 128 and (tsys, tcomp) == (1, 1)
+        assert (qw, qx, qy, qz) == (1.0, 0.0, 0.0, 0.0)
+        assert (p, q, r) == pytest.approx((0.5, -1.5, 2.0))
+        assert thrust == pytest.approx(vehicle.accel_to_thrust(12.0), abs=1e-6)
+        assert vehicle.thrust_to_accel(thrust) == pytest.approx(12.0, rel=1e-5)
+        assert sp.thrust == pytest.approx(thrust, abs=1e-6)
+        assert sp.rates_frd == pytest.approx([p, q, r])
+        assert sp.omega == omega.tolist() and not sp.saturated
+
+
+def test_positive_seed_pitch_rate_is_negative_frd_pitch_rate():
+    # DESIGN.md: a positive seed pitch rate Omega_y tilts thrust toward +x; in FRD that
+    # is a negative pitch rate (nose down towards north).
+    assert frames.rates_flu_to_frd([0, 1.0, 0])[1] == -1.0
+
+
+def test_setpoints_are_clipped_to_the_vehicle_bounds_and_nan_becomes_hover():
+    v = VehicleConfig()
+    with _link() as link, ScriptedVehicle(_port(link)) as veh:
+        link.connect(timeout_s=3.0)
+        sp = link.send_rates_thrust(link.now(), [100.0, 0, 0], 100.0)
+        assert sp.saturated and sp.omega_sent[0] == v.omega_max and sp.a_q_sent == v.a_q_max
+        sp = link.send_rates_thrust(link.now(), [math.nan, 0, 0], 9.0)
+        assert sp.omega_sent == [0.0, 0.0, 0.0] and sp.a_q_sent == pytest.approx(9.81)
+        assert link.stats.setpoints_nonfinite == 1
+        _poll_until(link, lambda: len(veh.setpoints) >= 2)
+        assert all(math.isfinite(m.body_roll_rate) for _, m in veh.setpoints)
+
+
+def test_arm_offboard_hold_land_disarm_against_the_double():
+    with _link() as link, ScriptedVehicle(_port(link)) as veh:
+        link.connect(timeout_s=3.0)
+        res = link.arm()
+        assert res.ok and res.result_name == "ACCEPTED" and res.attempts == 1
+        _poll_until(link, lambda: link.state.armed)
+        for call, mode in (
+            (link.set_offboard, "OFFBOARD"),
+            (link.hold, "AUTO.LOITER"),
+            (link.land, "AUTO.LAND"),
+        ):
+            assert call().ok
+            _poll_until(link, lambda m=mode: link.state.flight_mode == m)
+        assert link.disarm().ok
+        _poll_until(link, lambda: not link.state.armed)
+        assert veh.custom_mode == px4_custom_mode("AUTO.LAND")[0] << 16 | 6 << 24
+
+
+def test_command_retried_after_dropped_ack():
+    with _link() as link, ScriptedVehicle(_port(link), drop_acks=2) as veh:
+        link.connect(timeout_s=3.0)
+        res = link.arm()
+        assert res.ok and res.attempts == 3
+        assert link.stats.command_retries == 2
+        confirmations = [c.confirmation for c in veh.commands]
+        assert confirmations == [0, 1, 2]
+
+
+def test_command_timeout_and_denial_are_results_not_exceptions():
+    cfg = LinkConfig(command_timeout_s=0.05, command_retries=2)
+    with (
+        _link(cfg) as link,
+        ScriptedVehicle(_port(link), drop_acks=100, deny=(mavlink2.MAV_CMD_DO_SET_MODE,)) as veh,
+    ):
+        link.connect(timeout_s=3.0)
+        res = link.arm()
+        assert not res.ok and res.result_name == "TIMEOUT" and res.attempts == 3
+        assert len(veh.commands) == 3
+        veh.drop_acks = 0
+        res = link.set_offboard()
+        assert not res.ok and res.result_name == "DENIED" and res.attempts == 1
+
+
+def test_setpoints_keep_streaming_while_a_command_waits():
+    cfg = LinkConfig(command_timeout_s=0.1, command_retries=2, setpoint_rate_hz=100)
+    with _link(cfg) as link, ScriptedVehicle(_port(link), drop_acks=2) as veh:
+        link.connect(timeout_s=3.0)
+        link.send_rates_thrust(link.now(), [0, 0, 0], 9.81)
+        before = len(veh.setpoints)
+        assert link.arm().ok  # ~0.2 s of waiting
+        _poll_until(link, lambda: len(veh.setpoints) > before + 5)
+        assert link.stats.keepalive_setpoints > 5
+
+
+def test_heartbeat_watchdog_sees_silence():
+    with _link() as link, ScriptedVehicle(_port(link), silent_after=0.3):
+        link.connect(timeout_s=3.0)
+        assert not link.heartbeat_lost(time.monotonic())
+        end = time.monotonic() + 0.3 + link.cfg.heartbeat_timeout_s + 0.2
+        while time.monotonic() < end:  # the loop polls all the while
+            link.poll()
+            time.sleep(0.01)
+        now = time.monotonic()
+        assert link.heartbeat_age(now) > link.cfg.heartbeat_timeout_s
+        assert link.heartbeat_lost(now)
+
+
+def test_odometry_is_frd_rate_limited_and_body_velocity():
+    with _link(LinkConfig(odometry_rate_hz=50)) as link, ScriptedVehicle(_port(link)) as veh:
+        link.connect(timeout_s=3.0)
+        yaw90 = frames.quat_from_axis_angle([0, 0, 1], math.pi / 2)  # nose to our +y
+        t0 = link.now()
+        sent = [link.send_odometry(t0 + i * 0.005, [1.0, 2.0, 3.0], yaw90, [0.0, 1.0, 0.0])
+                for i in range(20)]  # fmt: skip
+        assert sum(sent) == 5  # 200 Hz in, 50 Hz out
+        _poll_until(link, lambda: len(veh.odometry) >= 5)
+        m = veh.odometry[0]
+        assert (m.frame_id, m.child_frame_id) == (20, 12)  # LOCAL_FRD, BODY_FRD
+        assert (m.x, m.y, m.z) == pytest.approx((1.0, -2.0, -3.0))
+        # Flying along the nose: body-frame velocity is forward.
+        assert (m.vx, m.vy, m.vz) == pytest.approx((1.0, 0.0, 0.0), abs=1e-6)
+        assert m.estimator_type == mavlink2.MAV_ESTIMATOR_TYPE_MOCAP
+
+
+def test_malformed_datagrams_are_counted_and_dropped():
+    rng = np.random.default_rng(4)
+    with _link() as link, ScriptedVehicle(_port(link)) as veh:
+        link.connect(timeout_s=3.0)
+        good = mavlink2.MAVLink_local_position_ned_message(1, 7.0, 0, 0, 0, 0, 0).pack(veh.mav)
+        for i in range(300):
+            kind = i % 3
+            if kind == 0:
+                veh.send_raw(rng.bytes(int(rng.integers(1, 300))))
+            elif kind == 1:
+                veh.send_raw(good[: int(rng.integers(1, len(good) - 1))])  # truncated
+            else:
+                bad = bytearray(good)
+                bad[-1] ^= 0xFF  # CRC
+                veh.send_raw(bytes(bad))
+        _poll_until(link, lambda: link.stats.bad_packets >= 200)
+        n = link.stats.received.get("HEARTBEAT", 0)
+        _poll_until(link, lambda: link.stats.received.get("HEARTBEAT", 0) > n)  # still alive
+
+
+def test_nan_telemetry_is_counted_not_applied():
+    with _link() as link, ScriptedVehicle(_port(link)) as veh:
+        link.connect(timeout_s=3.0)
+        veh.send(mavlink2.MAVLink_local_position_ned_message(1, math.nan, 0, 0, 0, 0, 0))
+        veh.send(mavlink2.MAVLink_attitude_quaternion_message(1, 0, 0, 0, 0, 0, 0, 0))
+        _poll_until(link, lambda: link.stats.invalid_values >= 2)
+        assert np.all(np.isfinite(link.state.attitude))
+
+
+@given(st.integers(min_value=0, max_value=255), st.integers(min_value=0, max_value=255))
+@settings(max_examples=200, deadline=None)
+def test_px4_mode_encoding_roundtrip(main, sub):
+    name = px4_mode_name(main << 16 | sub << 24)
+    if name.startswith("UNKNOWN") or "UNKNOWN" in name:
+        return
+    m, s = px4_custom_mode(name)
+    assert m == main and (s == sub if main == 4 else s == 0)
+
+
+def test_offboard_mode_decodes():
+    assert px4_mode_name(PX4_OFFBOARD) == "OFFBOARD"
+    assert px4_mode_name(4 << 16 | 3 << 24) == "AUTO.LOITER"
