@@ -1,0 +1,392 @@
+"""The flight stack's NatNet client against the SITL's server, over real UDP.
+
+Lockstep as in HELPERS.md: each 100 Hz tick the server captures what is due,
+sends the frames due at the tick, and the client polls with ``now`` = the
+tick's sim time, so capture times must come out exact.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import struct
+import threading
+import time
+
+import jsonschema
+import numpy as np
+import pytest
+
+from flightstack.mocap import MocapBody, MocapClient, MocapError, MocapFrame
+from planner import frames
+from sitl.mocap import MocapConfig
+from sitl.natnet_server import NatNetMocap
+
+BODIES = [("vehicle", 1), ("pole", 2)]
+TICK = 0.01
+#: NatNet 3.1 frame: header, frame number, marker sets, legacy markers, then this count.
+RB_COUNT_AT = 4 + 4 + 4 + 4
+
+
+def truth(t: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    return {
+        "vehicle": (
+            np.array([0.2 * math.sin(2 * t), -0.1 * t, 1.5 + 0.05 * math.cos(3 * t)]),
+            frames.quat_from_axis_angle([0.1, 1.0, 0.3], 0.2 * math.sin(t)),
+        ),
+        "pole": (
+            np.array([0.1 * t, 0.3, 2.0 + 0.2 * t]),
+            frames.quat_from_axis_angle([1.0, -0.4, 0.2], 0.5 + 0.3 * t),
+        ),
+    }
+
+
+class Relay:
+    """A UDP hop between client and server that can corrupt, repeat and reorder.
+
+    The client talks to ``address`` as if it were the server, so whatever the
+    relay sends comes from the server's address as the client knows it.
+    """
+
+    def __init__(self, server: tuple[str, int]) -> None:
+        self.server = server
+        self.front = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.front.bind(("127.0.0.1", 0))
+        self.front.setblocking(False)
+        self.back = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.back.bind(("127.0.0.1", 0))
+        self.back.setblocking(False)
+        self.client: tuple[str, int] | None = None
+        self.frames: list[bytes] = []
+        self.transform = None
+
+    @property
+    def address(self) -> tuple[str, int]:
+        return self.front.getsockname()
+
+    def pump(self) -> None:
+        for data, addr in _drain(self.front):
+            self.client = addr
+            self.back.sendto(data, self.server)
+        for data, _ in _drain(self.back):
+            out = [data]
+            if struct.unpack_from("<H", data)[0] == 7:
+                self.frames.append(data)
+                if self.transform is not None:
+                    out = self.transform(data)
+            for d in out:
+                self.front.sendto(d, self.client)
+
+    def inject(self, data: bytes) -> None:
+        self.front.sendto(data, self.client)
+
+    def close(self) -> None:
+        self.front.close()
+        self.back.close()
+
+
+def _drain(sock: socket.socket) -> list[tuple[bytes, tuple]]:
+    out = []
+    while True:
+        try:
+            out.append(sock.recvfrom(65536))
+        except BlockingIOError:
+            return out
+
+
+class Rig:
+    """Server + client (optionally through a relay) in lockstep."""
+
+    def __init__(
+        self, config: MocapConfig, relay: bool = False, up_axis: str = "z", keepalive: float = 1.0
+    ) -> None:
+        self.mocap = NatNetMocap(config, BODIES, seed=11)
+        self.relay = Relay(self.mocap.address) if relay else None
+        self.t = 0.0
+        self.last_capture = -1.0
+        self.truth: dict[int, tuple[float, dict]] = {}  # frame number -> (t, poses)
+        self.frames: list[MocapFrame] = []
+        target = self.relay.address if self.relay else self.mocap.address
+        self.client = MocapClient(
+            server=target, now=lambda: self.t, up_axis=up_axis, keepalive_interval=keepalive
+        )
+        self._connect()
+
+    def _connect(self) -> None:
+        done = threading.Event()
+
+        def serve() -> None:
+            while not done.is_set():
+                self.mocap.service(self.t)
+                if self.relay:
+                    self.relay.pump()
+                time.sleep(0.001)
+
+        thread = threading.Thread(target=serve, daemon=True)
+        thread.start()
+        try:
+            self.client.connect(timeout=5.0)
+        finally:
+            done.set()
+            thread.join(5)
+
+    def step(self, ticks: int, poses=truth) -> list[MocapFrame]:
+        new = []
+        for _ in range(ticks):
+            t = round(self.t / TICK + 1) * TICK
+            while (tc := self.mocap.next_capture_time(self.last_capture + 1e-9)) <= t + 1e-12:
+                p = poses(tc)
+                self.mocap.capture(tc, p)
+                self.truth[self.mocap.stats["frames_captured"]] = (tc, p)
+                self.last_capture = tc
+            self.mocap.service(t)
+            if self.relay:
+                self.relay.pump()
+            self.t = t
+            new += self.client.poll()
+        self.frames += new
+        return new
+
+    def close(self) -> None:
+        self.client.close()
+        self.mocap.close()
+        if self.relay:
+            self.relay.close()
+
+
+@pytest.fixture
+def rigs():
+    made: list[Rig] = []
+
+    def make(config: MocapConfig, **kw) -> Rig:
+        made.append(Rig(config, **kw))
+        return made[-1]
+
+    yield make
+    for rig in made:
+        rig.close()
+
+
+def exact(**kw) -> MocapConfig:
+    return MocapConfig(port=0, noise_pos=0.0, noise_ang=0.0, **kw)
+
+
+def rotvec_error(q_true: np.ndarray, q_meas: np.ndarray) -> np.ndarray:
+    dq = frames.quat_multiply(frames.quat_conjugate(q_true), q_meas)
+    dq = dq if dq[0] >= 0 else -dq
+    return 2.0 * dq[1:]
+
+
+# --------------------------------------------------------------------------- timing
+
+
+@pytest.mark.parametrize("version", ["3.1", "4.1"])
+def test_capture_times_are_exact_in_lockstep_and_poses_match(rigs, version: str) -> None:
+    rig = rigs(exact(natnet_version=version))
+    assert rig.client.server_info.natnet_version[:2] == tuple(map(int, version.split(".")))
+    assert rig.client.body_names == {1: "vehicle", 2: "pole"}
+    rig.step(100)
+    assert len(rig.frames) >= 190  # 200 Hz for 1 s, minus the 30 ms still in flight
+    for f in rig.frames:
+        t_capture, poses = rig.truth[f.frame_number]
+        assert f.t_capture == pytest.approx(t_capture, abs=1.5e-6)  # 1 MHz stamps
+        # Delivered on the first tick at or after capture + latency.
+        assert t_capture + 0.03 - 1e-9 <= f.t_receive < t_capture + 0.03 + TICK
+        for name, (p, q) in poses.items():
+            body = f.bodies[name]
+            assert body.tracking_valid and body.name == name
+            np.testing.assert_allclose(body.p, p, atol=2e-6)
+            np.testing.assert_allclose(body.q, q, atol=2e-6)
+    numbers = [f.frame_number for f in rig.frames]
+    assert numbers == list(range(numbers[0], numbers[0] + len(numbers)))
+    assert rig.client.stats["dropped"] == 0 and rig.client.stats["malformed"] == 0
+
+
+def test_noise_statistics_match_the_config(rigs) -> None:
+    cfg = MocapConfig(port=0, noise_pos=0.002, noise_ang=0.01)
+    rig = rigs(cfg)
+    rig.step(500)
+    dp, dth = [], []
+    for f in rig.frames:
+        _t, poses = rig.truth[f.frame_number]
+        for name, (p, q) in poses.items():
+            dp.append(f.bodies[name].p - p)
+            dth.append(rotvec_error(q, f.bodies[name].q))
+    dp, dth = np.array(dp), np.array(dth)
+    assert len(dp) > 1800
+    np.testing.assert_allclose(dp.std(axis=0), cfg.noise_pos, rtol=0.1)
+    np.testing.assert_allclose(dth.std(axis=0), cfg.noise_ang, rtol=0.1)
+    assert np.all(np.abs(dp.mean(axis=0)) < 4 * cfg.noise_pos / math.sqrt(len(dp)))
+    assert np.all(np.abs(dth.mean(axis=0)) < 4 * cfg.noise_ang / math.sqrt(len(dth)))
+
+
+# --------------------------------------------------------------------------- sequence
+
+
+def test_dropped_frames_are_counted_from_frame_number_gaps(rigs) -> None:
+    rig = rigs(exact(drop_prob=0.2))
+    rig.step(300)
+    numbers = [f.frame_number for f in rig.frames]
+    gaps = numbers[-1] - numbers[0] + 1 - len(numbers)
+    assert rig.client.stats["dropped"] == gaps
+    assert 0.1 < gaps / (numbers[-1] - numbers[0] + 1) < 0.3
+    # Every frame the server dropped before the last one received shows as a gap.
+    server_dropped = rig.mocap.stats["frames_dropped"]
+    assert gaps <= server_dropped <= gaps + (numbers[0] - 1) + (len(rig.truth) - numbers[-1])
+
+
+def test_silence_shows_as_a_gap_and_streaming_resumes(rigs) -> None:
+    rig = rigs(exact())
+    rig.step(20)
+    t_silence = rig.t
+    rig.mocap.set_silenced(True)
+    in_flight = rig.step(20)  # captured before the silence, still delivered
+    assert all(f.t_capture <= t_silence + 1e-9 for f in in_flight)
+    rig.mocap.set_silenced(False)
+    rig.step(20)
+    assert rig.client.stats["dropped"] == rig.mocap.stats["frames_silenced"] > 30
+
+
+def test_duplicates_and_out_of_order_frames_are_dropped_and_counted(rigs) -> None:
+    rig = rigs(exact(), relay=True)
+    rig.step(10)
+    held: list[bytes] = []
+
+    def swap_pairs(data: bytes) -> list[bytes]:
+        held.append(data)
+        if len(held) == 2:
+            a, b = held
+            held.clear()
+            return [b, a, b]  # reordered, and the newer one repeated
+        return []
+
+    rig.relay.transform = swap_pairs
+    new = rig.step(10)
+    rig.relay.transform = None
+    rig.step(5)
+    s = rig.client.stats
+    assert s["out_of_order"] == s["duplicates"] == 10  # 20 frames = 10 swapped pairs
+    numbers = [f.frame_number for f in new]
+    assert numbers == sorted(set(numbers))
+    assert s["dropped"] == 10  # each pair's older frame arrived too late
+
+
+def test_untracked_body_is_flagged_and_counted(rigs) -> None:
+    rig = rigs(exact())
+
+    def pole_lost(t: float) -> dict:
+        poses = truth(t)
+        del poses["pole"]
+        return poses
+
+    new = rig.step(10, poses=pole_lost)
+    assert new and all(not f.bodies["pole"].tracking_valid for f in new)
+    assert all(f.bodies["vehicle"].tracking_valid for f in new)
+    assert rig.client.stats["invalid"] == len(new)
+
+
+# --------------------------------------------------------------------------- frames
+
+
+def test_y_up_round_trip_through_planner_frames(rigs) -> None:
+    ours = rigs(exact(up_axis="y"), up_axis="y")
+    ours.step(20)
+    raw = rigs(exact(up_axis="y"), up_axis="z")  # a client that leaves Motive's frame alone
+    raw.step(20)
+    for f in ours.frames:
+        for name, (p, q) in ours.truth[f.frame_number][1].items():
+            np.testing.assert_allclose(f.bodies[name].p, p, atol=2e-6)
+            np.testing.assert_allclose(f.bodies[name].q, q, atol=2e-6)
+    for f in raw.frames:
+        for name, (p, q) in raw.truth[f.frame_number][1].items():
+            np.testing.assert_allclose(f.bodies[name].p, frames.vec_to_motive_yup(p), atol=2e-6)
+            np.testing.assert_allclose(f.bodies[name].q, frames.quat_to_motive_yup(q), atol=2e-6)
+            assert f.bodies[name].p[1] == pytest.approx(p[2], abs=2e-6)
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def test_malformed_datagrams_are_counted_and_the_client_keeps_working(rigs) -> None:
+    rig = rigs(exact(), relay=True)
+    rig.step(5)
+    real = rig.relay.frames[-1]
+    rng = np.random.default_rng(3)
+    junk = [rng.bytes(int(rng.integers(0, 300))) for _ in range(200)]  # random bytes
+    junk += [real[:n] for n in range(0, len(real) - 1, 3)]  # truncated, header says more
+    for n in range(4, len(real) - 6, 5):  # truncated with a consistent header
+        junk.append(struct.pack("<HH", 7, n - 4) + real[4:n])
+    huge = bytearray(real)
+    struct.pack_into("<i", huge, RB_COUNT_AT, 10**6)
+    junk.append(bytes(huge))  # absurd rigid-body count
+    junk.append(struct.pack("<HH", 77, 3) + b"abc")  # unknown message id
+    for i, data in enumerate(junk):
+        rig.relay.inject(data)
+        if i % 50 == 49:  # stay within the socket's receive buffer
+            assert rig.client.poll() == []
+    rig.step(5)
+    s = rig.client.stats
+    assert s["malformed"] == len(junk) > 250
+    assert rig.step(5), "no frames after the junk"
+    assert rig.frames[-1].bodies["pole"].tracking_valid
+
+    # Bad values in a well-formed frame: NaN position -> tracking invalid.
+    nan_frame = bytearray(rig.relay.frames[-1])
+    struct.pack_into("<f", nan_frame, RB_COUNT_AT + 8, math.nan)  # first body's x
+    struct.pack_into("<i", nan_frame, 4, struct.unpack_from("<i", nan_frame, 4)[0] + 1)
+    rig.relay.inject(bytes(nan_frame))
+    (f,) = rig.client.poll()
+    assert not f.bodies["vehicle"].tracking_valid and rig.client.stats["bad_values"] == 1
+
+    # A stranger's datagrams never reach the decoder.
+    stranger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    stranger.sendto(real, rig.client.local_address)
+    stranger.close()
+    rig.step(1)
+    assert rig.client.stats["foreign"] == 1
+
+
+def test_connect_to_nobody_is_a_one_line_error() -> None:
+    silent = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    silent.bind(("127.0.0.1", 0))
+    try:
+        client = MocapClient(server=silent.getsockname())
+        with pytest.raises(MocapError, match=r"no NatNet server answered at 127\.0\.0\.1:\d+"):
+            client.connect(timeout=0.3)
+        client.close()
+    finally:
+        silent.close()
+    with pytest.raises(MocapError, match="up_axis"):
+        MocapClient(up_axis="x")
+
+
+def test_keepalives_and_reconnect_from_the_same_socket(rigs) -> None:
+    rig = rigs(exact(), keepalive=0.2)
+    connects = rig.mocap.stats["connects"]
+    time.sleep(0.25)
+    rig.step(1)
+    assert rig.client.stats["keepalives_sent"] == 1
+    time.sleep(0.7)  # starved for > 3 intervals: the client connects again
+    rig.step(2)
+    assert rig.client.stats["reconnects"] == 1
+    s = rig.mocap.stats
+    assert s["keepalives"] == 1 and s["connects"] == connects + 1 and s["clients"] == 1
+    assert rig.mocap.clients == [rig.client.local_address]
+    assert rig.step(2)
+
+
+# --------------------------------------------------------------------------- run log
+
+
+def test_mocap_records_follow_their_schema(rigs) -> None:
+    rig = rigs(exact())
+    (frame, *_rest) = rig.step(5)
+    records = frame.log_records()
+    assert [topic for topic, _ in records] == ["/mocap/vehicle", "/mocap/pole"]
+    for _topic, msg in records:
+        assert isinstance(msg, MocapBody)
+        data = msg.to_dict()
+        jsonschema.validate(data, MocapBody.json_schema())
+        assert data["frame_number"] == frame.frame_number
+        assert data["t_capture"] == frame.t_capture and data["t_receive"] == frame.t_receive
+        assert len(data["p"]) == 3 and len(data["q"]) == 4
