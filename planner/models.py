@@ -28,10 +28,13 @@ G = 9.81  #: gravity, m/s^2
 # Drag integrals (10), (11), (15): the integrand |v(xi)| v(xi) is smooth in xi
 # except near xi*, the point of the pole whose speed is smallest (where it is
 # zero the integrand has a |x| x kink). Splitting [-L, L] at xi* and using
-# Gauss-Legendre on each part keeps the quadrature spectrally accurate: with 6
-# nodes per part the relative error against scipy's adaptive quad is below 1e-6
-# on random states, and below 1e-9 away from a zero-speed point
-# (tests/planner/test_models.py::test_drag_quadrature_accuracy).
+# Gauss-Legendre on each part makes a kink at xi* harmless. Measured against
+# scipy's adaptive quad on random states (tests/planner/test_models.py::
+# test_drag_quadrature_accuracy): with 6 nodes per part the median relative
+# error is ~1e-7 and the worst ~2e-5; the worst are states whose slowest point
+# moves slowly but not at zero speed (a nearly singular sqrt), where GL converges
+# only algebraically (8 nodes: 4e-6, 12: 3e-7). That is far below the
+# uncertainty of the drag coefficients themselves.
 GL_NODES = 6
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(GL_NODES)
 
