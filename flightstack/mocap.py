@@ -28,10 +28,11 @@ on its clock, subtracted from our receive time. Exact in lockstep, where
 
 Frames are checked in sequence by frame number: a gap counts as dropped
 frames, a repeated number as a duplicate and an older one as out of order
-(both discarded), a large backward jump as a server restart. Tracking-invalid
-bodies are kept with ``tracking_valid = False`` and counted; a datagram that
-does not decode is counted as malformed and dropped. Nothing a sender does can
-raise out of :meth:`MocapClient.poll`.
+(both discarded); a large backward jump, or several older frames in a row
+(after a corrupted frame number), restarts the sequence (``resets``).
+Tracking-invalid bodies are kept with ``tracking_valid = False`` and counted; a
+datagram that does not decode is counted as malformed and dropped. Nothing a
+sender does can raise out of :meth:`MocapClient.poll`.
 """
 
 from __future__ import annotations
@@ -69,6 +70,11 @@ NAT_UNRECOGNIZED_REQUEST = 100
 MIN_VERSION = (3, 0)
 #: A backward jump of the frame number larger than this is a server restart.
 RESET_GAP = 1000
+#: A forward jump larger than this (~1.4 h at 200 Hz) is a new sequence, not drops.
+MAX_GAP = 1_000_000
+#: This many older frames in a row mean the last accepted number was bogus
+#: (a corrupted frame number): follow the stream again.
+RESYNC_AFTER = 5
 #: Motive's own latency above this is not believed (unsynchronised stamps).
 MAX_LATENCY = 1.0
 _RESEND = 0.25  # s, wall: connect and model-definition requests are retried
@@ -373,6 +379,20 @@ def decode_frame(payload: bytes, version: tuple[int, ...]) -> _RawFrame:
 # --------------------------------------------------------------------------- client
 
 
+def parse_address(text: str, default_port: int = 1510) -> tuple[str, int]:
+    """``"host:port"`` (or ``"host"``) as in ``--natnet`` and ``[mocap] server``."""
+    host, sep, port = text.strip().rpartition(":")
+    if not sep:
+        host, port = port, str(default_port)
+    try:
+        number = int(port)
+    except ValueError:
+        number = -1
+    if not host or not 0 < number < 65536:
+        raise MocapError(f"mocap server {text!r} must be host:port with a port in 1..65535")
+    return host, number
+
+
 class MocapClient:
     """Unicast NatNet client on one non-blocking UDP socket.
 
@@ -405,19 +425,33 @@ class MocapClient:
         self._info: ServerInfo | None = None
         self._names: dict[int, str] | None = None
         self._last_number: int | None = None
+        self._behind = 0  # consecutive frames older than the last accepted one
         self._last_keepalive = time.monotonic()
         self._last_modeldef_request = -math.inf
         self._connected = False
         self._pending: list[MocapFrame] = []
         self._stats = dict.fromkeys(
             (
-                "datagrams", "frames", "dropped", "duplicates", "out_of_order", "resets",
-                "invalid", "bad_values", "malformed", "foreign", "unknown_bodies",
-                "no_stamps", "before_connect", "other", "socket_errors", "keepalives_sent",
+                "datagrams",
+                "frames",
+                "dropped",
+                "duplicates",
+                "out_of_order",
+                "resets",
+                "invalid",
+                "bad_values",
+                "malformed",
+                "foreign",
+                "unknown_bodies",
+                "no_stamps",
+                "before_connect",
+                "other",
+                "socket_errors",
+                "keepalives_sent",
                 "reconnects",
             ),
             0,
-        )  # fmt: skip
+        )
 
     # ------------------------------------------------------------------ API
 
@@ -463,8 +497,12 @@ class MocapClient:
             raise MocapError(f"NatNet server at {where} sent no model definitions")
         self._connected = True
         self._last_keepalive = time.monotonic()
-        log.info("mocap: %s NatNet %s, bodies %s", self._info.app_name,
-                 ".".join(map(str, self._info.natnet_version)), self._names)  # fmt: skip
+        log.info(
+            "mocap: %s NatNet %s, bodies %s",
+            self._info.app_name,
+            ".".join(map(str, self._info.natnet_version)),
+            self._names,
+        )
         return self._info
 
     def poll(self) -> list[MocapFrame]:
@@ -563,7 +601,11 @@ class MocapClient:
             if message_id == NAT_FRAMEOFDATA:
                 return self._on_frame(payload, t_receive)
             if message_id == NAT_SERVERINFO:
-                self._info = decode_server_info(payload)
+                info = decode_server_info(payload)
+                if self._connected and info.natnet_version != self._info.natnet_version:
+                    # A corrupted or foreign answer must not switch our decoder.
+                    raise _Malformed(f"server info changed the version to {info.natnet_version}")
+                self._info = info
             elif message_id == NAT_MODELDEF:
                 if self._info is None:
                     self._stats["before_connect"] += 1
@@ -590,13 +632,17 @@ class MocapClient:
                 self._stats["duplicates"] += 1
                 return None
             if step < 0:
-                if step > -RESET_GAP:
+                self._behind += 1
+                if step > -RESET_GAP and self._behind < RESYNC_AFTER:
                     self._stats["out_of_order"] += 1
                     return None
+                self._stats["resets"] += 1
+            elif step > MAX_GAP:
                 self._stats["resets"] += 1
             elif step > 1:
                 self._stats["dropped"] += step - 1
         self._last_number = number
+        self._behind = 0
         self._stats["frames"] += 1
         t_capture = t_receive - self._latency(raw)
         bodies: dict[str, RigidBodyPose] = {}

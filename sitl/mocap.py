@@ -110,6 +110,14 @@ class MocapConfig:
     )
 
 
+def default_bodies(vehicles: int = 1) -> list[tuple[str, int]]:
+    """Rigid bodies of the world (HELPERS.md, NatNet): ``vehicle`` 1, ``pole`` 2,
+    then ``vehicle2`` 3, ``vehicle3`` 4, ..."""
+    if vehicles < 1:
+        raise SitlError(f"mocap: vehicles = {vehicles} must be >= 1")
+    return [("vehicle", 1), ("pole", 2)] + [(f"vehicle{i}", i + 1) for i in range(2, vehicles + 1)]
+
+
 @dataclass(frozen=True)
 class BodyMeasurement:
     """One body in one frame, our frame (Z up)."""

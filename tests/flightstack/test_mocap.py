@@ -16,8 +16,20 @@ import time
 import jsonschema
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from flightstack.mocap import MocapBody, MocapClient, MocapError, MocapFrame
+from flightstack.mocap import (
+    RESYNC_AFTER,
+    MocapBody,
+    MocapClient,
+    MocapError,
+    MocapFrame,
+    decode_frame,
+    decode_model_def,
+    decode_server_info,
+    parse_address,
+)
 from planner import frames
 from sitl.mocap import MocapConfig
 from sitl.natnet_server import NatNetMocap
@@ -271,6 +283,21 @@ def test_duplicates_and_out_of_order_frames_are_dropped_and_counted(rigs) -> Non
     assert s["dropped"] == 10  # each pair's older frame arrived too late
 
 
+def test_a_bogus_frame_number_costs_a_few_frames_then_the_stream_resyncs(rigs) -> None:
+    rig = rigs(exact(), relay=True)
+    rig.step(5)
+    bogus = bytearray(rig.relay.frames[-1])
+    struct.pack_into("<i", bogus, 4, struct.unpack_from("<i", bogus, 4)[0] + 500)
+    rig.relay.inject(bytes(bogus))
+    assert len(rig.client.poll()) == 1  # it looks like a frame after a gap
+    new = rig.step(RESYNC_AFTER)
+    s = rig.client.stats
+    assert s["out_of_order"] == RESYNC_AFTER - 1 and s["resets"] == 1
+    assert len(new) == RESYNC_AFTER + 1  # 2 frames per tick, the first RESYNC_AFTER - 1 lost
+    first = new[-1].frame_number + 1
+    assert [f.frame_number for f in rig.step(2)] == list(range(first, first + 4))
+
+
 def test_untracked_body_is_flagged_and_counted(rigs) -> None:
     rig = rigs(exact())
 
@@ -390,3 +417,59 @@ def test_mocap_records_follow_their_schema(rigs) -> None:
         assert data["frame_number"] == frame.frame_number
         assert data["t_capture"] == frame.t_capture and data["t_receive"] == frame.t_receive
         assert len(data["p"]) == 3 and len(data["q"]) == 4
+
+
+# --------------------------------------------------------------------------- decoder properties
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.binary(max_size=400), version=st.sampled_from([(3, 0), (3, 1), (4, 0), (4, 1)]))
+def test_decoders_reject_garbage_only_with_value_errors(data: bytes, version) -> None:
+    for decode in (
+        lambda d: decode_frame(d, version),
+        lambda d: decode_model_def(d, version),
+        decode_server_info,
+    ):
+        try:
+            decode(data)
+        except ValueError:
+            pass
+
+
+@pytest.fixture(scope="module")
+def relayed():
+    rig = Rig(exact(), relay=True)
+    rig.step(5)
+    yield rig
+    rig.close()
+
+
+@settings(max_examples=60, deadline=None)
+@given(flips=st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 7)), min_size=1, max_size=8))
+def test_bit_flipped_frames_never_break_poll(relayed, flips) -> None:
+    rig = relayed
+    corrupt = bytearray(rig.relay.frames[-1])
+    for pos, bit in flips:
+        corrupt[pos % len(corrupt)] ^= 1 << bit
+    before = rig.client.stats
+    rig.relay.inject(bytes(corrupt))
+    frames_out = rig.client.poll()
+    after = rig.client.stats
+    assert after["datagrams"] == before["datagrams"] + 1
+    kinds = ("frames", "malformed", "duplicates", "out_of_order", "other")
+    outcome = {k: after[k] - before[k] for k in kinds}
+    assert sum(outcome.values()) == 1, outcome
+    assert len(frames_out) == outcome["frames"]
+    for f in frames_out:
+        for b in f.bodies.values():
+            if b.tracking_valid:
+                assert np.all(np.isfinite(b.p)) and abs(np.linalg.norm(b.q) - 1) < 1e-9
+    assert rig.step(RESYNC_AFTER), "the stream goes on"
+
+
+def test_parse_address() -> None:
+    assert parse_address("127.0.0.1:1510") == ("127.0.0.1", 1510)
+    assert parse_address("mocap.lab") == ("mocap.lab", 1510)
+    for bad in ("host:0", "host:x", ":1510", "h:70000"):
+        with pytest.raises(MocapError, match="host:port"):
+            parse_address(bad)

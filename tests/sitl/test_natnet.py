@@ -23,7 +23,7 @@ from planner import frames
 from planner.config import load_spec
 from planner.errors import ConfigError
 from sitl import natnet_protocol as proto
-from sitl.mocap import MocapConfig, MocapModel
+from sitl.mocap import MocapConfig, MocapModel, default_bodies
 from sitl.natnet_server import MAX_CLIENTS, NatNetMocap
 
 BODIES = [("vehicle", 1), ("pole", 2), ("vehicle2", 3)]
@@ -137,8 +137,9 @@ def test_natnet_package_reads_names_positions_and_quaternions(version: str) -> N
 
 def test_natnet_package_sees_motive_y_up_when_configured() -> None:
     mocap = NatNetMocap(exact(latency=0.0, up_axis="y"), BODIES, seed=1)
-    client = NatNetClient("127.0.0.1", "127.0.0.1", command_port=mocap.address[1],
-                          use_multicast=False)  # fmt: skip
+    client = NatNetClient(
+        "127.0.0.1", "127.0.0.1", command_port=mocap.address[1], use_multicast=False
+    )
     received = []
     client.on_data_frame_received_event.handlers.append(received.append)
     try:
@@ -376,3 +377,8 @@ def test_port_in_use_is_a_one_line_error() -> None:
             NatNetMocap(MocapConfig(port=first.address[1]), BODIES, seed=1)
     finally:
         first.close()
+
+
+def test_default_bodies_name_more_vehicles_after_the_pole() -> None:
+    assert default_bodies(1) == [("vehicle", 1), ("pole", 2)]
+    assert default_bodies(3)[2:] == [("vehicle2", 3), ("vehicle3", 4)]
