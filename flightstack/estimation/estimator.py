@@ -1,0 +1,318 @@
+"""The estimator the offboard loop uses: vehicle filter + pole EKF + release detection.
+
+Per mocap frame (:meth:`PoleVehicleEstimator.update_mocap`), at its capture time:
+the vehicle filter is predicted through the buffered commands and corrected with
+the vehicle body; the pole EKF of the current mode is predicted (attached: by
+(47)-(48) driven by the vehicle's acceleration over the same interval) and
+updated with the pole body. :meth:`~PoleVehicleEstimator.estimate` carries both
+forward to ``now`` (latency compensation, see ``vehicle.py``).
+
+Contact vs free flight, from the measurements and the known inputs only:
+
+- *Force trigger*: the normal force (63) (3D) that the attached estimate and the
+  vehicle's thrust imply drops below ``release_force``: the pole cannot be
+  pulled, so it leaves now. The mode switches to ``free`` at once, the free
+  state handed over continuously by ``attached_to_free`` (26), (27), (29), (43)
+  with its covariance mapped through that function's Jacobian. For
+  ``release_window`` s the attached filter keeps running as the competing
+  hypothesis; both are scored on the same observable (the pole's absolute
+  position and axis), and if the attached one wins by a log-likelihood ratio of
+  ``release_revert_llr`` the release is undone (the pole stayed in its cup).
+- *Gap fallback*: the measured lower tip p_p - L n is farther than
+  ``release_gap`` from the vehicle for ``release_gap_frames`` frames (pole
+  knocked off, thrust far off): free flight, no way back.
+
+Gating: each filter rejects a frame whose NIS exceeds the ``gate_probability``
+chi-square quantile; ``reset_after`` consecutive rejections restart that filter
+from the measurement, and a reset raises :attr:`~PoleVehicleEstimator.diverged`
+for ``divergence_hold`` s.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from flightstack.estimation.config import EstimatorConfig
+from flightstack.estimation.pole_ekf import (
+    AttachedPoleEKF,
+    FreePoleEKF,
+    PoleEstimate,
+    _Fast,
+    axis_of,
+    pole_functions,
+)
+from flightstack.estimation.prediction import PolePrediction, predict_pole
+from flightstack.estimation.vehicle import InputHistory, VehicleEstimate, VehicleFilter
+from planner.config import PoleConfig, VehicleConfig
+
+ATTACHED = "attached"
+FREE = "free"
+
+
+@dataclass(frozen=True)
+class Divergence:
+    """Whether the estimate can be trusted; truthy when it cannot."""
+
+    diverged: bool
+    reason: str = ""
+
+    def __bool__(self) -> bool:
+        return self.diverged
+
+
+@dataclass(frozen=True)
+class EstimatorEvent:
+    """Something the run log's ``/events`` should show (release, revert, reset)."""
+
+    t: float
+    level: str  # "INFO" | "WARNING"
+    message: str
+
+
+class PoleVehicleEstimator:
+    """Vehicle and pole estimates from mocap frames, latency compensated to ``now``.
+
+    Usage (the offboard loop, every tick)::
+
+        est = PoleVehicleEstimator(vehicle_cfg, pole_cfg, est_cfg)
+        for frame in mocap.poll():
+            est.update_mocap(frame)
+        est.set_angular_rate(t_tel, omega_flu)     # from telemetry, when it arrives
+        vehicle, pole = est.estimate(now)
+        ... compute the setpoint ...
+        est.set_inputs(now, a_q, omega_flu)        # what was commanded
+    """
+
+    def __init__(self, vehicle: VehicleConfig, pole: PoleConfig, cfg: EstimatorConfig):
+        self.vehicle_cfg = vehicle
+        self.pole_cfg = pole
+        self.cfg = cfg
+        self.inputs = InputHistory()
+        self.vehicle = VehicleFilter(vehicle, cfg, self.inputs)
+        self.attached = AttachedPoleEKF(pole, cfg)
+        self.free = FreePoleEKF(pole, cfg)
+        self._handover = _Fast(pole_functions(pole).handover)
+        self.mode: str | None = None  # None until the first pole frame
+        self.t_frame: float | None = None
+        self.t_pole: float | None = None  # newest accepted pole measurement
+        self.release_time: float | None = None
+        self._validating = False
+        self._llr = 0.0
+        self._gap_count = 0
+        self.last_gap = math.nan
+        self.last_normal_force = math.nan
+        self.pole_resets = 0
+        self._last_reset_t: float | None = None
+        self.frames = 0
+        self.frames_out_of_order = 0
+        self.frames_without_pole = 0
+        self.prediction: PolePrediction | None = None
+        self.tip_height: float | None = None  # None: the rule of cfg.tip_height_offset
+        self._tip_at_release: float | None = None
+        self._events: list[EstimatorEvent] = []
+
+    # ------------------------------------------------------------------ inputs
+
+    def set_inputs(self, t: float, a_q: float, omega_flu) -> None:
+        """The setpoint commanded at ``t``: mass-normalised thrust and FLU body rates."""
+        self.inputs.set_inputs(t, a_q, omega_flu)
+
+    def set_angular_rate(self, t: float, omega_flu) -> None:
+        """The vehicle's measured body rate (telemetry), FLU, at time ``t``."""
+        self.inputs.rate = (float(t), np.asarray(omega_flu, dtype=float).reshape(3))
+
+    def pop_events(self) -> list[EstimatorEvent]:
+        """Events since the last call (for ``/events``)."""
+        out, self._events = self._events, []
+        return out
+
+    def _event(self, t: float, level: str, message: str) -> None:
+        self._events.append(EstimatorEvent(t, level, message))
+
+    # ------------------------------------------------------------------ frames
+
+    def update_mocap(self, frame) -> None:
+        """Process one mocap frame (``flightstack.mocap.MocapFrame``) at its capture time."""
+        t = float(frame.t_capture)
+        if self.t_frame is not None and t <= self.t_frame:
+            self.frames_out_of_order += 1
+            return
+        self.frames += 1
+        vb = frame.bodies.get(self.cfg.vehicle_body)
+        pb = frame.bodies.get(self.cfg.pole_body)
+        v_ok = vb is not None and vb.tracking_valid
+        p_ok = pb is not None and pb.tracking_valid
+        if not self.vehicle.initialised:
+            if not v_ok:
+                return
+            self.vehicle.reset(t, np.asarray(vb.p, dtype=float), np.asarray(vb.q, dtype=float))
+            self.t_frame = t
+            segments: list = []
+            v_accepted = True
+        else:
+            self.t_frame = t
+            segments = self.vehicle.advance(t)
+            v_accepted = v_ok and self.vehicle.correct(
+                np.asarray(vb.p, dtype=float), np.asarray(vb.q, dtype=float)
+            )
+        if not p_ok:
+            self.frames_without_pole += 1
+            self._predict_pole(segments, t)
+            return
+        p_meas = np.asarray(pb.p, dtype=float)
+        n_meas = axis_of(pb.q)
+        if v_accepted:
+            p_q, P_q = np.asarray(vb.p, dtype=float), self.cfg.noise_pos**2 * np.eye(3)
+        else:
+            p_q, P_q = self.vehicle.x_prior[0:3], self.vehicle.P_prior[0:3, 0:3]
+        if self.mode is None:
+            self.mode = ATTACHED
+            self.attached.reset(t, (p_meas - p_q)[0:2], self.cfg.noise_pos * 2)
+            self.t_pole = t
+            return
+        if self.mode == ATTACHED:
+            self._attached_frame(t, segments, p_meas, n_meas, p_q, P_q)
+        else:
+            self._free_frame(t, segments, p_meas, n_meas, p_q, P_q)
+
+    def _predict_pole(self, segments, t: float) -> None:
+        if self.mode == ATTACHED or self._validating:
+            self.attached.predict(segments, t)
+        if self.mode == FREE:
+            self.free.predict(t)
+
+    def _attached_update(self, p_meas, n_meas, p_q, P_q) -> bool:
+        R_d = self.cfg.noise_pos**2 * np.eye(3) + P_q
+        return self.attached.apply(self.attached.innovation(p_meas - p_q, n_meas, R_d))
+
+    def _attached_frame(self, t, segments, p_meas, n_meas, p_q, P_q) -> None:
+        self.attached.predict(segments, t)
+        if self._attached_update(p_meas, n_meas, p_q, P_q):
+            self.t_pole = t
+        if self.attached.consecutive_rejections >= self.cfg.reset_after:
+            self._reset_pole(t, "attached", p_meas, n_meas, p_q)
+        L = self.pole_cfg.L
+        self.last_gap = float(np.linalg.norm(p_meas - L * n_meas - p_q))
+        self._gap_count = self._gap_count + 1 if self.last_gap > self.cfg.release_gap else 0
+        R, a_q = self.vehicle.thrust_now()
+        self.last_normal_force = self.attached.normal_force(R, a_q)
+        if self._gap_count >= self.cfg.release_gap_frames:
+            self._release(t, validate=False)
+            self.free.reset(t, p_meas, n_meas)
+            self._event(t, "WARNING", f"pole left the vehicle (tip {self.last_gap:.3f} m away)")
+        elif self.last_normal_force < self.cfg.release_force:
+            self._release(t, validate=True)
+            self._event(
+                t, "INFO", f"pole released (normal force {self.last_normal_force:.2f} m/s^2)"
+            )
+
+    def _release(self, t: float, validate: bool) -> None:
+        """Hand the attached state over to the free filter, continuously (26)-(29), (43)."""
+        xv, Pv = self.vehicle.kf.x, self.vehicle.kf.P
+        s_p, J = self._handover(xv[0:3], xv[3:6], self.attached.x)
+        P_in = np.zeros((10, 10))
+        P_in[0:6, 0:6] = Pv[0:6, 0:6]
+        P_in[6:10, 6:10] = self.attached.P
+        self.free.start(t, s_p, J @ P_in @ J.T)
+        self._tip_at_release = float(s_p[2] - self.pole_cfg.L * abs(s_p[8]))
+        self.prediction = None
+        self.mode = FREE
+        self.release_time = t
+        self._validating = validate and self.cfg.release_window > 0
+        self._llr = 0.0
+        self._gap_count = 0
+
+    def _free_frame(self, t, segments, p_meas, n_meas, p_q, P_q) -> None:
+        self.free.predict(t)
+        inn_free = self.free.innovation(p_meas, n_meas)
+        if self._validating:
+            self.attached.predict(segments, t)
+            inn_att = self.attached.absolute_innovation(
+                self.vehicle.x_prior[0:3], self.vehicle.P_prior[0:3, 0:3], p_meas, n_meas
+            )
+            att_ok = self._attached_update(p_meas, n_meas, p_q, P_q)
+        if self.free.apply(inn_free):
+            self.t_pole = t
+        if self.free.consecutive_rejections >= self.cfg.reset_after:
+            self._reset_pole(t, "free", p_meas, n_meas, p_q)
+        if not self._validating:
+            return
+        if att_ok and not self.free.rejected:
+            self._llr += inn_att.log_likelihood - inn_free.log_likelihood
+        if self._llr > self.cfg.release_revert_llr:
+            self.mode = ATTACHED
+            self._validating = False
+            self.release_time = None
+            self.prediction = None
+            self._event(t, "WARNING", "release undone: the pole is still on the vehicle")
+        elif (
+            t - self.release_time >= self.cfg.release_window
+            or self.attached.consecutive_rejections >= self.cfg.reset_after
+        ):
+            self._validating = False  # the attached hypothesis is dropped
+
+    def _reset_pole(self, t, which: str, p_meas, n_meas, p_q) -> None:
+        if which == "attached":
+            self.attached.reset(t, (p_meas - p_q)[0:2], self.cfg.noise_pos * 2)
+        else:
+            self.free.reset(t, p_meas, n_meas)
+        self.pole_resets += 1
+        self._last_reset_t = t
+        self._event(
+            t, "WARNING", f"pole EKF ({which}) reset after {self.cfg.reset_after} rejected frames"
+        )
+
+    # ------------------------------------------------------------------ output
+
+    def estimate(self, now: float) -> tuple[VehicleEstimate, PoleEstimate]:
+        """Vehicle and pole predicted to ``now`` (same clock as the frames' capture times)."""
+        veh, segments = self.vehicle.predict_to(now)
+        if self.mode is None or not veh.valid:
+            return veh, PoleEstimate(
+                now, ATTACHED, np.full(12, np.nan), None, np.full((4, 4), np.nan), None, False,
+                valid=False,
+            )  # fmt: skip
+        if self.mode == ATTACHED:
+            x, P = self.attached.predicted(segments)
+            s_p = self._handover(veh.p, veh.v, x)[0]
+            f = self.attached
+            pole = PoleEstimate(now, ATTACHED, s_p, x, P, f.nis, f.rejected)
+        else:
+            s_p, P = self.free.predicted(max(now, self.free.t))
+            f = self.free
+            pole = PoleEstimate(now, FREE, s_p, None, P, f.nis, f.rejected)
+            self._update_prediction(now, s_p)
+        return veh, pole
+
+    def _update_prediction(self, now: float, s_p: np.ndarray) -> None:
+        if self.prediction is not None and now - self.prediction.t < 1.0 / self.cfg.prediction_rate:
+            return
+        height = self.tip_height
+        if height is None and self._tip_at_release is not None:
+            height = self._tip_at_release + self.cfg.tip_height_offset
+        self.prediction = predict_pole(
+            now, s_p, self.pole_cfg, height, self.cfg.ground, self.cfg.prediction_horizon
+        )
+
+    @property
+    def diverged(self) -> Divergence:
+        """For the safety monitor "estimator divergence" (see the module docstring)."""
+        now = self.t_frame
+        if now is None or self.mode is None:
+            return Divergence(False)
+        for name, t_reset in (("pole", self._last_reset_t), ("vehicle", self.vehicle.last_reset_t)):
+            if t_reset is not None and now - t_reset <= self.cfg.divergence_hold:
+                return Divergence(
+                    True, f"{name} estimate reset at t = {t_reset:.3f} s after "
+                    f"{self.cfg.reset_after} consecutive rejected mocap frames",
+                )  # fmt: skip
+        if self.t_pole is not None and now - self.t_pole > self.cfg.max_extrapolation:
+            return Divergence(True, f"no accepted pole frame for {now - self.t_pole:.3f} s")
+        if self.mode == FREE:
+            std = math.sqrt(float(np.max(np.diag(self.free.P)[0:3])))
+            if std > self.cfg.max_pos_std:
+                return Divergence(True, f"pole position std {std:.3f} m > {self.cfg.max_pos_std}")
+        return Divergence(False)

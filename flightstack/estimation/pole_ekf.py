@@ -1,0 +1,491 @@
+"""The pole EKF: attached to the vehicle (47)-(48) or in free flight (16), (22), (25).
+
+Both modes use filterpy's :class:`~filterpy.kalman.ExtendedKalmanFilter` for the
+measurement update (its Joseph-form covariance update) with our own predict:
+the nominal state is integrated by RK4 on the planner's model and the
+covariance by the model's Jacobian, both from CasADi functions built once per
+pole (``ca.jacobian`` on SX symbols) and evaluated through CasADi's zero-copy
+numeric buffers (a plain ``Function`` call costs ~20 us of Python conversion,
+the buffer ~0.2 us; bench/README.md).
+
+Attached: ``x = (a, b, a', b')``; process (47)-(48) driven by the vehicle's
+acceleration, discrete Jacobian of the RK4 step; white noise on (a'', b'').
+Free: ``x = s_p = (p, v, n, Omega)`` (24); process (16), (22), (25) with drag;
+covariance by Phi = I + A dt + (A dt)^2 / 2 with A the exact Jacobian of f_p at
+the step's start (at dt = 5 ms the neglected (A dt)^3 term is ~1e-7 of P).
+
+Measurement in both modes: the pole body's position (relative to the vehicle's
+in the same frame when attached: the latency and the common error cancel) and
+its axis n = R_pole e_z, the latter as its two components in an orthonormal
+basis ``B`` of the plane normal to the predicted axis (z_n = B^T n_meas,
+h_n = B^T n), so the axis contributes exactly its two degrees of freedom with
+the per-axis rotation noise of the mocap and the NIS is chi-square with 5 (3 +
+2) degrees of freedom.
+
+Unit norm of n (free mode): renormalisation with covariance projection. After
+each predict and update n <- n/|n| and Omega <- Omega - (n.Omega) n (the axial
+rate carries no energy (37) and is unobservable), and P <- J P J^T with J the
+Jacobian of that map. P then has rank 10, the dimension of the constraint
+manifold, with exactly zero variance along n and along the axial rate; the
+model keeps |n| and n.Omega, so F maps that tangent space into itself. Chosen
+over a tangent-plane error state because the 12 model coordinates, the CasADi
+Jacobians and filterpy's update are used unchanged; the two differ only at
+second order in the errors (well below 1e-6 rad at sub-degree errors).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+from typing import ClassVar
+
+import casadi as ca
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+from scipy.stats import chi2
+
+from flightstack.estimation.config import EstimatorConfig
+from planner import models
+from planner.config import PoleConfig
+from runlog import Message
+
+TOPIC_POLE = "/estimate/pole"
+
+
+# --------------------------------------------------------------------------- CasADi functions
+
+
+class _Fast:
+    """A CasADi Function evaluated in place through its numeric buffer."""
+
+    def __init__(self, fn: ca.Function):
+        self._fn = fn
+        self._buf, self._run = fn.buffer()
+        self.args = [np.zeros(fn.numel_in(i)) for i in range(fn.n_in())]
+        self.res = [np.zeros(fn.numel_out(i)) for i in range(fn.n_out())]
+        self._shapes = [(fn.size1_out(i), fn.size2_out(i)) for i in range(fn.n_out())]
+        for i, a in enumerate(self.args):
+            self._buf.set_arg(i, memoryview(a))
+        for i, r in enumerate(self.res):
+            self._buf.set_res(i, memoryview(r))
+
+    def __call__(self, *args) -> list[np.ndarray]:
+        for dst, src in zip(self.args, args, strict=True):
+            dst[:] = src
+        self._run()
+        out = []
+        for r, (m, n) in zip(self.res, self._shapes, strict=True):
+            out.append(r.copy() if n == 1 else r.reshape((m, n), order="F").copy())
+        return out
+
+
+@dataclass(frozen=True)
+class PoleFunctions:
+    """CasADi functions of one pole (built once, see :func:`pole_functions`)."""
+
+    att_step: ca.Function  # (x4, acc3, dt) -> (x_next, F = dx_next/dx)
+    att_axis: ca.Function  # (x4) -> (n, dn/dx)
+    att_force: ca.Function  # (x4, R row-major 9, a_q) -> F_N / m_p
+    free_step: ca.Function  # (s_p, dt) -> (s_p next, A = df_p/ds_p at s_p)
+    handover: ca.Function  # (p_q, v_q, x4) -> (s_p, d s_p / d(p_q, v_q, x4))
+
+
+@functools.lru_cache(maxsize=8)
+def pole_functions(pole: PoleConfig) -> PoleFunctions:
+    """Build the CasADi functions from ``planner.models`` for ``pole``."""
+    L, mass = pole.L, pole.mass
+    x = ca.SX.sym("x", 4)
+    acc = ca.SX.sym("acc", 3)
+    dt = ca.SX.sym("dt")
+
+    def f_att(s):
+        a_dd, b_dd = models.pole_attached_accel(s[0], s[1], s[2], s[3], acc, L)  # (47)-(48)
+        return ca.vertcat(s[2], s[3], a_dd, b_dd)
+
+    k1 = f_att(x)
+    k2 = f_att(x + dt / 2 * k1)
+    k3 = f_att(x + dt / 2 * k2)
+    k4 = f_att(x + dt * k3)
+    xn = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    att_step = ca.Function("att_step", [x, acc, dt], [xn, ca.densify(ca.jacobian(xn, x))])
+
+    n = models.pole_axis(x[0], x[1], L)  # (27)
+    att_axis = ca.Function("att_axis", [x], [n, ca.densify(ca.jacobian(n, x))])
+
+    r = ca.SX.sym("R", 9)
+    a_q = ca.SX.sym("a_q")
+    s_qp = ca.vertcat(ca.SX.zeros(6), r, x)
+    u_q = ca.vertcat(a_q, ca.SX.zeros(3))
+    fn = models.normal_force_3d(s_qp, u_q, L, 1.0)  # (63) in 3D, per pole mass
+    att_force = ca.Function("att_force", [x, r, a_q], [fn])
+
+    s = ca.SX.sym("s_p", 12)
+
+    def f_p(z):
+        return models.pole_free_flight(z, L, mass, pole.c_z, pole.c_xy, pole.c_rot)
+
+    j1 = f_p(s)
+    j2 = f_p(s + dt / 2 * j1)
+    j3 = f_p(s + dt / 2 * j2)
+    j4 = f_p(s + dt * j3)
+    sn = s + dt / 6 * (j1 + 2 * j2 + 2 * j3 + j4)
+    A = ca.densify(ca.jacobian(j1, s))
+    sn_c, A_c = ca.cse([sn, A])
+    free_step = ca.Function("free_step", [s, dt], [sn_c, A_c])
+
+    p_q = ca.SX.sym("p_q", 3)
+    v_q = ca.SX.sym("v_q", 3)
+    sp = models.attached_to_free(p_q, v_q, x[0], x[1], x[2], x[3], L)
+    handover = ca.Function(
+        "handover", [p_q, v_q, x], [sp, ca.densify(ca.jacobian(sp, ca.vertcat(p_q, v_q, x)))]
+    )
+    return PoleFunctions(att_step, att_axis, att_force, free_step, handover)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def tangent_basis(n: np.ndarray) -> np.ndarray:
+    """3x2 orthonormal basis of the plane normal to the unit vector n."""
+    ref = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.8 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(n, ref)
+    e1 /= np.linalg.norm(e1)
+    return np.column_stack([e1, np.cross(n, e1)])
+
+
+def axis_of(q: np.ndarray) -> np.ndarray:
+    """The pole body's z axis R(q) e_z, i.e. n (the pole's axis)."""
+    w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
+    return np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
+
+
+@functools.lru_cache(maxsize=16)
+def gate_threshold(probability: float, dof: int) -> float:
+    return float(chi2.ppf(probability, dof))
+
+
+@dataclass
+class Innovation:
+    """One measurement against one filter: residual, its covariance, NIS, log-likelihood."""
+
+    z: np.ndarray
+    hx: np.ndarray
+    H: np.ndarray
+    R: np.ndarray
+    y: np.ndarray
+    S: np.ndarray
+    nis: float
+
+    @property
+    def log_likelihood(self) -> float:
+        sign, logdet = np.linalg.slogdet(self.S)
+        return -0.5 * (self.nis + logdet + len(self.y) * math.log(2 * math.pi))
+
+
+class _PoleFilter:
+    """filterpy EKF + gate + consecutive-rejection counter shared by both modes."""
+
+    dim: int
+
+    def __init__(self, cfg: EstimatorConfig):
+        self.cfg = cfg
+        self.ekf = ExtendedKalmanFilter(dim_x=self.dim, dim_z=5)
+        self.ekf.x = np.zeros(self.dim)
+        self.t = 0.0
+        self.nis: float | None = None
+        self.rejected = False
+        self.consecutive_rejections = 0
+        self.updates = 0
+        self.rejections = 0
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.ekf.x
+
+    @property
+    def P(self) -> np.ndarray:
+        return self.ekf.P
+
+    def apply(self, inn: Innovation) -> bool:
+        """Gate and, if accepted, update; returns whether it was accepted."""
+        self.nis = inn.nis
+        self.rejected = inn.nis > gate_threshold(self.cfg.gate_probability, len(inn.y))
+        if self.rejected:
+            self.rejections += 1
+            self.consecutive_rejections += 1
+            return False
+        self.consecutive_rejections = 0
+        self.updates += 1
+        self.ekf.update(inn.z, HJacobian=lambda _x: inn.H, Hx=lambda _x: inn.hx, R=inn.R)
+        self._after_update()
+        return True
+
+    def _after_update(self) -> None:
+        pass
+
+    @staticmethod
+    def _innovation(z, hx, H, R, P) -> Innovation:
+        y = z - hx
+        S = H @ P @ H.T + R
+        return Innovation(z, hx, H, R, y, S, float(y @ np.linalg.solve(S, y)))
+
+
+# --------------------------------------------------------------------------- attached
+
+
+class AttachedPoleEKF(_PoleFilter):
+    """Pole balanced on the vehicle: x = (a, b, a', b'), eqs. (26)-(29), (47)-(48)."""
+
+    dim = 4
+
+    def __init__(self, pole: PoleConfig, cfg: EstimatorConfig):
+        super().__init__(cfg)
+        self.pole = pole
+        fns = pole_functions(pole)
+        self._step = _Fast(fns.att_step)
+        self._axis = _Fast(fns.att_axis)
+        self._force = _Fast(fns.att_force)
+        self._max_ab = 0.98 * pole.L
+
+    def reset(self, t: float, ab: np.ndarray, ab_std: float) -> None:
+        """Start from a measured deflection, rates unknown (1 rad/s of tilt rate)."""
+        self.ekf.x = np.array([ab[0], ab[1], 0.0, 0.0])
+        self._clamp()
+        rate_std = self.pole.L * 1.0
+        self.ekf.P = np.diag([ab_std**2, ab_std**2, rate_std**2, rate_std**2])
+        self.t = t
+        self.consecutive_rejections = 0
+
+    def _clamp(self) -> None:
+        r = math.hypot(self.ekf.x[0], self.ekf.x[1])
+        if r > self._max_ab:  # zeta = 0 is the model's singularity (pole horizontal)
+            self.ekf.x[0:2] *= self._max_ab / r
+
+    def step(self, x: np.ndarray, P: np.ndarray, h: float, acc: np.ndarray):
+        """One RK4 step of (47)-(48) with white noise on (a'', b'')."""
+        xn, F = self._step(x, acc, h)
+        q = self.cfg.attached_accel_noise**2
+        Q = np.zeros((4, 4))
+        Q[0, 0] = Q[1, 1] = q * h**3 / 3
+        Q[0, 2] = Q[2, 0] = Q[1, 3] = Q[3, 1] = q * h**2 / 2
+        Q[2, 2] = Q[3, 3] = q * h
+        return xn, F @ P @ F.T + Q
+
+    def predict(self, segments: list[tuple[float, np.ndarray]], t: float) -> None:
+        x, P = self.ekf.x, self.ekf.P
+        for h, acc in segments:
+            x, P = self.step(x, P, h, acc)
+        self.ekf.x, self.ekf.P, self.t = x, P, t
+        self._clamp()
+
+    def predicted(self, segments) -> tuple[np.ndarray, np.ndarray]:
+        x, P = self.ekf.x, self.ekf.P
+        for h, acc in segments:
+            x, P = self.step(x, P, h, acc)
+        return x, P
+
+    def axis(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n, J = self._axis(x)
+        return n, J
+
+    def innovation(
+        self, d: np.ndarray | None, n_meas: np.ndarray, R_d: np.ndarray | None
+    ) -> Innovation:
+        """Against the pole's offset from the vehicle d = p_p - p_q (if given, with
+        covariance R_d) and its axis; h = (L n(a, b), B^T n(a, b)), (26)-(27)."""
+        n, J = self.axis(self.ekf.x)
+        B = tangent_basis(n)
+        ang = self.cfg.noise_ang**2
+        zn, Hn = B.T @ n_meas, B.T @ J
+        if d is None:
+            return self._innovation(zn, np.zeros(2), Hn, ang * np.eye(2), self.ekf.P)
+        L = self.pole.L
+        R = np.zeros((5, 5))
+        R[0:3, 0:3] = R_d
+        R[3:5, 3:5] = ang * np.eye(2)
+        z = np.concatenate([d, zn])
+        hx = np.concatenate([L * n, [0.0, 0.0]])
+        return self._innovation(z, hx, np.vstack([L * J, Hn]), R, self.ekf.P)
+
+    def absolute_innovation(
+        self, p_q: np.ndarray, P_q: np.ndarray, p_meas: np.ndarray, n_meas: np.ndarray
+    ) -> Innovation:
+        """Against the pole's absolute position (vehicle prior p_q, P_q) and axis;
+        the same observable as the free filter's, for the release likelihood test."""
+        n, J = self.axis(self.ekf.x)
+        B = tangent_basis(n)
+        L = self.pole.L
+        R = np.zeros((5, 5))
+        R[0:3, 0:3] = self.cfg.noise_pos**2 * np.eye(3) + P_q
+        R[3:5, 3:5] = self.cfg.noise_ang**2 * np.eye(2)
+        z = np.concatenate([p_meas, B.T @ n_meas])
+        hx = np.concatenate([p_q + L * n, [0.0, 0.0]])
+        return self._innovation(z, hx, np.vstack([L * J, B.T @ J]), R, self.ekf.P)
+
+    def normal_force(self, R: np.ndarray, a_q: float) -> float:
+        """F_N / m_p of the vehicle on the pole, (63) generalised to 3D."""
+        return float(self._force(self.ekf.x, R.ravel(), a_q)[0][0])
+
+
+# --------------------------------------------------------------------------- free
+
+
+def project_unit_axis(x: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """n <- n/|n|, Omega <- Omega - (n.Omega) n and P <- J P J^T (module docstring)."""
+    n_raw = x[6:9]
+    r = float(np.linalg.norm(n_raw))
+    n = n_raw / r
+    om = x[9:12]
+    Pn = np.eye(3) - np.outer(n, n)
+    dn = Pn / r
+    J = np.eye(12)
+    J[6:9, 6:9] = dn
+    J[9:12, 9:12] = Pn
+    J[9:12, 6:9] = -(np.outer(n, om) + float(n @ om) * np.eye(3)) @ dn
+    x = x.copy()
+    x[6:9] = n
+    x[9:12] = om - float(n @ om) * n
+    P = J @ P @ J.T
+    return x, 0.5 * (P + P.T)
+
+
+class FreePoleEKF(_PoleFilter):
+    """Pole in free flight: x = s_p = (p, v, n, Omega), eqs. (16), (22), (25) with drag."""
+
+    dim = 12
+
+    def __init__(self, pole: PoleConfig, cfg: EstimatorConfig):
+        super().__init__(cfg)
+        self.pole = pole
+        self._step = _Fast(pole_functions(pole).free_step)
+
+    def start(self, t: float, s_p: np.ndarray, P: np.ndarray) -> None:
+        x, P = project_unit_axis(np.asarray(s_p, dtype=float), P)
+        self.ekf.x, self.ekf.P, self.t = x, P, t
+        self.consecutive_rejections = 0
+
+    def reset(self, t: float, p: np.ndarray, n: np.ndarray) -> None:
+        """Start from one measurement: p and n measured, v and Omega unknown."""
+        x = np.concatenate([p, np.zeros(3), n, np.zeros(3)])
+        P = np.diag(
+            [self.cfg.noise_pos**2] * 3 + [3.0**2] * 3 + [self.cfg.noise_ang**2] * 3 + [5.0**2] * 3
+        )
+        self.start(t, x, P)
+
+    def step(self, x: np.ndarray, P: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+        xn, A = self._step(x, h)
+        Ah = A * h
+        F = np.eye(12) + Ah + 0.5 * Ah @ Ah
+        n = xn[6:9]
+        Pn = np.eye(3) - np.outer(n, n)
+        qa, qw = self.cfg.free_accel_noise**2, self.cfg.free_ang_accel_noise**2
+        Q = np.zeros((12, 12))
+        Q[0:3, 0:3] = qa * h**3 / 3 * np.eye(3)
+        Q[0:3, 3:6] = Q[3:6, 0:3] = qa * h**2 / 2 * np.eye(3)
+        Q[3:6, 3:6] = qa * h * np.eye(3)
+        nx = models.skew(n)
+        Q[6:9, 6:9] = qw * h**3 / 3 * Pn
+        Q[6:9, 9:12] = -qw * h**2 / 2 * nx
+        Q[9:12, 6:9] = Q[6:9, 9:12].T
+        Q[9:12, 9:12] = qw * h * Pn
+        return project_unit_axis(xn, F @ P @ F.T + Q)
+
+    def predicted(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        x, P = self.ekf.x, self.ekf.P
+        rest = t - self.t
+        while rest > 1e-9:
+            h = min(rest, self.cfg.max_step)
+            x, P = self.step(x, P, h)
+            rest -= h
+        return x, P
+
+    def predict(self, t: float) -> None:
+        self.ekf.x, self.ekf.P = self.predicted(t)
+        self.t = t
+
+    def innovation(self, p_meas: np.ndarray, n_meas: np.ndarray) -> Innovation:
+        """h = (p, B^T n), linear in s_p for the basis B of the predicted axis."""
+        x = self.ekf.x
+        B = tangent_basis(x[6:9])
+        H = np.zeros((5, 12))
+        H[0:3, 0:3] = np.eye(3)
+        H[3:5, 6:9] = B.T
+        R = np.diag([self.cfg.noise_pos**2] * 3 + [self.cfg.noise_ang**2] * 2)
+        z = np.concatenate([p_meas, B.T @ n_meas])
+        hx = np.concatenate([x[0:3], [0.0, 0.0]])
+        return self._innovation(z, hx, H, R, self.ekf.P)
+
+    def _after_update(self) -> None:
+        self.ekf.x, self.ekf.P = project_unit_axis(self.ekf.x, self.ekf.P)
+
+
+# --------------------------------------------------------------------------- output
+
+
+@dataclass
+class PoleEstimateMsg(Message):
+    """``/estimate/pole``: the pole estimate at ``t`` (DESIGN.md, issue 5)."""
+
+    SCHEMA_NAME: ClassVar[str] = "pole_acrobatics.PoleEstimate"
+    t: float
+    mode: str  # "attached" | "free"
+    p: list[float]
+    v: list[float]
+    n: list[float]
+    omega: list[float]
+    a: float | None
+    b: float | None
+    a_dot: float | None
+    b_dot: float | None
+    cov_diag: list[float]
+    nis: float | None
+    rejected: bool
+
+
+@dataclass(frozen=True)
+class PoleEstimate:
+    """The pole at time ``t``: free-flight state s_p always, (a, b, a', b') when attached.
+
+    ``cov_diag``: variances of (a, b, a', b') when attached, of s_p when free.
+    ``nis``/``rejected``: the newest pole measurement (None before the first).
+    """
+
+    t: float
+    mode: str
+    s_p: np.ndarray  # (p, v, n, Omega), 12
+    ab: np.ndarray | None  # (a, b, a', b') when attached
+    cov: np.ndarray
+    nis: float | None
+    rejected: bool
+    valid: bool = True
+
+    @property
+    def p(self) -> np.ndarray:
+        return self.s_p[0:3]
+
+    @property
+    def v(self) -> np.ndarray:
+        return self.s_p[3:6]
+
+    @property
+    def n(self) -> np.ndarray:
+        return self.s_p[6:9]
+
+    @property
+    def omega(self) -> np.ndarray:
+        return self.s_p[9:12]
+
+    @property
+    def tilt(self) -> float:
+        """Angle of n from the vertical, rad."""
+        return math.acos(max(-1.0, min(1.0, float(self.s_p[8]))))
+
+    def message(self) -> PoleEstimateMsg:
+        ab = [None] * 4 if self.ab is None else [float(v) for v in self.ab]
+        return PoleEstimateMsg(
+            t=self.t, mode=self.mode, p=self.p.tolist(), v=self.v.tolist(),
+            n=self.n.tolist(), omega=self.omega.tolist(),
+            a=ab[0], b=ab[1], a_dot=ab[2], b_dot=ab[3],
+            cov_diag=np.diag(self.cov).tolist(), nis=self.nis, rejected=self.rejected,
+        )  # fmt: skip

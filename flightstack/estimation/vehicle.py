@@ -1,0 +1,311 @@
+"""Vehicle estimate from the vehicle rigid body's mocap frames, latency compensated.
+
+Filter: a linear Kalman filter (filterpy) on ``x = (p, v, k)``, 7 states, run at
+the frames' capture times. ``k`` scales the commanded thrust: the vehicle model
+p'' = k R e_z a_q - g e_z (the seed's vehicle dynamics, (4) of the paper) is
+linear in ``x`` for a known attitude R and thrust a_q, so a thrust-curve
+mismatch is estimated rather than left to the process noise. The thrust the
+vehicle actually produces lags the command by ``VehicleConfig.thrust_tau``
+(first order, solved exactly over each command segment).
+
+Attitude: the measured quaternion, smoothed by a complementary filter that
+propagates the previous attitude with the body rate (telemetry when fresh,
+otherwise the commanded rate through ``rate_tau``) and pulls it toward each
+measurement by ``attitude_gain``.
+
+Latency: frames are stamped with their capture time; the filter state lives at
+the newest capture time and :meth:`VehicleFilter.predict_to` carries a copy
+forward to ``now`` through the buffered commands (a delayed-state filter: in
+lockstep the mocap latency is constant and frames arrive in order, so no
+measurement ever has to be inserted into the past; an out-of-order frame is
+dropped and counted).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+from scipy.stats import chi2
+
+from flightstack.estimation.config import EstimatorConfig
+from planner import frames
+from planner.config import VehicleConfig
+from planner.models import G
+from runlog import Message
+
+TOPIC_VEHICLE = "/estimate/vehicle"
+_EZ = np.array([0.0, 0.0, 1.0])
+_GVEC = np.array([0.0, 0.0, G])
+_K_BOUNDS = (0.5, 2.0)  # thrust scale factor: beyond this the thrust mapping is wrong, not off
+
+
+@dataclass
+class VehicleEstimateMsg(Message):
+    """``/estimate/vehicle``: position, velocity, attitude and body rate at ``t``."""
+
+    SCHEMA_NAME: ClassVar[str] = "pole_acrobatics.VehicleEstimate"
+    t: float
+    p: list[float]
+    v: list[float]
+    q: list[float]  # (w, x, y, z), FLU body to our frame
+    omega: list[float]  # FLU body rates, rad/s
+    thrust_scale: float
+    cov_diag: list[float]  # variances of (p, v, k)
+
+
+@dataclass(frozen=True)
+class VehicleEstimate:
+    """The vehicle at time ``t`` (our frame, SI units)."""
+
+    t: float
+    p: np.ndarray
+    v: np.ndarray
+    q: np.ndarray  # (w, x, y, z)
+    omega: np.ndarray  # FLU body rates
+    acc: np.ndarray  # p'' from the thrust model
+    thrust_scale: float
+    cov: np.ndarray  # 7x7 of (p, v, k)
+    valid: bool = True
+
+    @property
+    def R(self) -> np.ndarray:
+        return frames.quat_to_rotmat(self.q)
+
+    def message(self) -> VehicleEstimateMsg:
+        return VehicleEstimateMsg(
+            t=self.t,
+            p=self.p.tolist(),
+            v=self.v.tolist(),
+            q=self.q.tolist(),
+            omega=self.omega.tolist(),
+            thrust_scale=self.thrust_scale,
+            cov_diag=np.diag(self.cov).tolist(),
+        )
+
+
+@dataclass
+class InputHistory:
+    """Commanded (a_q, FLU rates) and telemetry rates, with their times, for a short while."""
+
+    keep: float = 1.0  # s of history kept
+    commands: deque = field(default_factory=deque)  # (t, a_q, omega (3,))
+    rate: tuple[float, np.ndarray] | None = None  # latest telemetry body rate (t, omega)
+
+    def set_inputs(self, t: float, a_q: float, omega) -> None:
+        w = np.asarray(omega, dtype=float).reshape(3)
+        if self.commands and t < self.commands[-1][0]:
+            return  # a command from the past cannot be applied any more
+        self.commands.append((float(t), float(a_q), w))
+        while len(self.commands) > 2 and self.commands[1][0] < t - self.keep:
+            self.commands.popleft()
+
+    def command_at(self, t: float) -> tuple[float, np.ndarray] | None:
+        """The command in force at ``t`` (the first one if ``t`` precedes all)."""
+        if not self.commands:
+            return None
+        chosen = self.commands[0]
+        for c in self.commands:
+            if c[0] > t:
+                break
+            chosen = c
+        return chosen[1], chosen[2]
+
+    def breakpoints(self, t0: float, t1: float) -> list[float]:
+        """Times in (t0, t1) where the command changes, with t0 and t1 at the ends."""
+        return [t0] + [c[0] for c in self.commands if t0 < c[0] < t1] + [t1]
+
+
+@dataclass
+class _Shape:
+    """What the thrust model needs at one time: attitude, lagged thrust and rate."""
+
+    q: np.ndarray
+    a_eff: float
+    w_eff: np.ndarray
+
+
+def _quat_exp(phi: np.ndarray) -> np.ndarray:
+    th = float(np.linalg.norm(phi))
+    if th < 1e-12:
+        return np.array([1.0, 0.5 * phi[0], 0.5 * phi[1], 0.5 * phi[2]])
+    s = math.sin(0.5 * th) / th
+    return np.array([math.cos(0.5 * th), s * phi[0], s * phi[1], s * phi[2]])
+
+
+def _quat_log(q: np.ndarray) -> np.ndarray:
+    q = q if q[0] >= 0 else -q
+    v = q[1:]
+    s = float(np.linalg.norm(v))
+    if s < 1e-12:
+        return 2.0 * v
+    return 2.0 * math.atan2(s, q[0]) * v / s
+
+
+class VehicleFilter:
+    """Kalman filter of (p, v, k) with a complementary attitude filter (module docstring)."""
+
+    RATE_FRESH = 0.05  # s: a telemetry rate older than this gives way to the command
+    ATTITUDE_GAIN = 0.3  # share of each attitude measurement; ~0.4x the noise, no lag
+
+    def __init__(self, vehicle: VehicleConfig, cfg: EstimatorConfig, inputs: InputHistory):
+        self.vehicle = vehicle
+        self.cfg = cfg
+        self.inputs = inputs
+        self.kf = KalmanFilter(dim_x=7, dim_z=3)
+        self.kf.H = np.hstack([np.eye(3), np.zeros((3, 4))])
+        self.kf.R = np.eye(3) * cfg.noise_pos**2
+        self.t: float | None = None
+        self.shape: _Shape | None = None
+        self.gate = float(chi2.ppf(cfg.gate_probability, 3))
+        self.nis: float | None = None
+        self.rejected = False
+        self.consecutive_rejections = 0
+        self.resets = 0
+        self.last_reset_t: float | None = None
+        self.frames_used = 0
+        self.x_prior = np.zeros(7)
+        self.P_prior = np.eye(7)
+        self.frames_rejected = 0
+
+    @property
+    def initialised(self) -> bool:
+        return self.t is not None
+
+    # ------------------------------------------------------------------ model
+
+    def _rate(self, t: float, w_eff: np.ndarray) -> np.ndarray:
+        r = self.inputs.rate
+        if r is not None and abs(t - r[0]) <= self.RATE_FRESH:
+            return r[1]
+        return w_eff
+
+    def _advance_shape(self, shape: _Shape, t0: float, t1: float) -> tuple[_Shape, np.ndarray]:
+        """Carry attitude and lags from t0 to t1 under one command; returns the
+        new shape and the mean thrust vector R e_z a_eff over the interval."""
+        h = t1 - t0
+        cmd = self.inputs.command_at(t0)
+        a_cmd, w_cmd = (shape.a_eff, shape.w_eff) if cmd is None else cmd
+        tau_a, tau_w = self.vehicle.thrust_tau, self.vehicle.rate_tau
+        ea = math.exp(-h / tau_a) if tau_a > 0 else 0.0
+        ew = math.exp(-h / tau_w) if tau_w > 0 else 0.0
+        a1 = a_cmd + (shape.a_eff - a_cmd) * ea
+        a_mean = a_cmd + (shape.a_eff - a_cmd) * (tau_a / h * (1.0 - ea) if h > 0 else 1.0)
+        w1 = w_cmd + (shape.w_eff - w_cmd) * ew
+        w = self._rate(t0, 0.5 * (shape.w_eff + w1))
+        q_mid = frames.quat_multiply(shape.q, _quat_exp(w * 0.5 * h))
+        q1 = frames.quat_multiply(shape.q, _quat_exp(w * h))
+        c = frames.quat_to_rotmat(q_mid)[:, 2] * a_mean
+        return _Shape(q1 / np.linalg.norm(q1), a1, w1), c
+
+    def _transition(self, h: float, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        F = np.eye(7)
+        F[0:3, 3:6] = h * np.eye(3)
+        F[0:3, 6] = 0.5 * h * h * c
+        F[3:6, 6] = h * c
+        u = np.concatenate([-0.5 * h * h * _GVEC, -h * _GVEC, [0.0]])
+        qa = self.cfg.vehicle_accel_noise**2
+        Q = np.zeros((7, 7))
+        Q[0:3, 0:3] = qa * h**3 / 3 * np.eye(3)
+        Q[0:3, 3:6] = Q[3:6, 0:3] = qa * h**2 / 2 * np.eye(3)
+        Q[3:6, 3:6] = qa * h * np.eye(3)
+        Q[6, 6] = self.cfg.vehicle_thrust_scale_noise**2 * h
+        return F, u, Q
+
+    def propagate(
+        self, x: np.ndarray, P: np.ndarray, shape: _Shape, t0: float, t1: float
+    ) -> tuple[np.ndarray, np.ndarray, _Shape, list[tuple[float, np.ndarray]]]:
+        """Predict (x, P, shape) from t0 to t1; also the (h, acceleration) segments
+        the pole's attached model is driven with."""
+        segments = []
+        ts = self.inputs.breakpoints(t0, t1)
+        for ta, tb in zip(ts[:-1], ts[1:], strict=True):
+            rest = tb - ta
+            while rest > 1e-9:
+                h = min(rest, self.cfg.max_step)
+                shape, c = self._advance_shape(shape, tb - rest, tb - rest + h)
+                F, u, Q = self._transition(h, c)
+                segments.append((h, float(x[6]) * c - _GVEC))
+                x = F @ x + u
+                P = F @ P @ F.T + Q
+                rest -= h
+        return x, P, shape, segments
+
+    # ------------------------------------------------------------------ frames
+
+    def _initial_shape(self, t: float, q: np.ndarray) -> _Shape:
+        cmd = self.inputs.command_at(t)
+        a, w = (G, np.zeros(3)) if cmd is None else cmd
+        return _Shape(q, a, w.copy())
+
+    def reset(self, t: float, p: np.ndarray, q: np.ndarray) -> None:
+        """Start again from one measurement: p measured, v unknown (1 m/s), k = 1."""
+        self.kf.x = np.concatenate([p, np.zeros(3), [1.0]])
+        self.kf.P = np.diag([self.cfg.noise_pos**2] * 3 + [1.0] * 3 + [0.05**2])
+        self.t = t
+        self.shape = self._initial_shape(t, q)
+        self.consecutive_rejections = 0
+        self.x_prior, self.P_prior = self.kf.x.copy(), self.kf.P.copy()
+
+    def advance(self, t: float) -> list[tuple[float, np.ndarray]]:
+        """Predict the filter to capture time ``t`` (keeping the prior for the pole's
+        release test); returns the (h, acceleration) segments of the interval."""
+        x, P, shape, segments = self.propagate(self.kf.x, self.kf.P, self.shape, self.t, t)
+        self.kf.x, self.kf.P, self.shape, self.t = x, P, shape, t
+        self.x_prior, self.P_prior = x.copy(), P.copy()
+        return segments
+
+    def correct(self, p: np.ndarray, q: np.ndarray) -> bool:
+        """Gate and apply one vehicle pose at the filter time; returns whether it
+        was accepted. ``reset_after`` consecutive rejections restart the filter."""
+        y = p - self.kf.x[0:3]
+        S = self.kf.P[0:3, 0:3] + self.kf.R
+        self.nis = float(y @ np.linalg.solve(S, y))
+        self.rejected = self.nis > self.gate
+        if self.rejected:
+            self.frames_rejected += 1
+            self.consecutive_rejections += 1
+            if self.consecutive_rejections >= self.cfg.reset_after:
+                self.resets += 1
+                self.last_reset_t = self.t
+                self.reset(self.t, p, q)
+            return False
+        self.consecutive_rejections = 0
+        self.frames_used += 1
+        self.kf.update(p)
+        self.kf.x[6] = min(max(self.kf.x[6], _K_BOUNDS[0]), _K_BOUNDS[1])
+        # Complementary attitude filter: propagated attitude pulled toward the measurement.
+        shape = self.shape
+        err = _quat_log(frames.quat_multiply(frames.quat_conjugate(shape.q), q))
+        q_new = frames.quat_multiply(shape.q, _quat_exp(self.ATTITUDE_GAIN * err))
+        shape.q = q_new / np.linalg.norm(q_new)
+        return True
+
+    def predict_to(self, now: float) -> tuple[VehicleEstimate, list[tuple[float, np.ndarray]]]:
+        """The estimate carried forward from the newest frame to ``now``, and the
+        acceleration segments of that interval."""
+        segments: list[tuple[float, np.ndarray]] = []
+        if not self.initialised:
+            nan3 = np.full(3, np.nan)
+            return VehicleEstimate(
+                now, nan3, nan3, np.array([1.0, 0, 0, 0]), np.zeros(3), nan3, 1.0,
+                np.full((7, 7), np.nan), valid=False,
+            ), segments  # fmt: skip
+        if now > self.t:
+            x, P, shape, segments = self.propagate(self.kf.x, self.kf.P, self.shape, self.t, now)
+        else:
+            x, P, shape = self.kf.x, self.kf.P, self.shape
+        omega = self._rate(now, shape.w_eff)
+        acc = float(x[6]) * frames.quat_to_rotmat(shape.q)[:, 2] * shape.a_eff - _GVEC
+        return VehicleEstimate(
+            t=now, p=x[0:3].copy(), v=x[3:6].copy(), q=shape.q.copy(), omega=omega.copy(),
+            acc=acc, thrust_scale=float(x[6]), cov=P.copy(),
+        ), segments  # fmt: skip
+
+    def thrust_now(self) -> tuple[np.ndarray, float]:
+        """Rotation and effective mass-normalised thrust k a_eff at the filter time."""
+        return frames.quat_to_rotmat(self.shape.q), float(self.kf.x[6]) * self.shape.a_eff
