@@ -420,6 +420,9 @@ class MocapClient:
         self._yup = up_axis == "y"
         self._keepalive_interval = keepalive_interval
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        # Room for a second or more of frames when a caller is slow to poll
+        # (the kernel caps it at net.core.rmem_max).
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         self._sock.bind(("127.0.0.1" if ip.startswith("127.") else "0.0.0.0", 0))
         self._sock.setblocking(False)
         self._info: ServerInfo | None = None
@@ -478,7 +481,7 @@ class MocapClient:
         """The socket, for a caller's ``select``."""
         return self._sock.fileno()
 
-    def connect(self, timeout: float = 2.0) -> ServerInfo:
+    def connect(self, timeout: float = 5.0) -> ServerInfo:
         """NAT_CONNECT, wait for NAT_SERVERINFO, then fetch the model definitions.
 
         Raises :class:`MocapError` if no server answers within ``timeout`` (wall s)

@@ -29,8 +29,6 @@ import logging
 import socket
 import time
 
-import numpy as np
-
 from planner import frames
 from sitl import natnet_protocol as proto
 from sitl.errors import SitlError
@@ -65,6 +63,7 @@ class NatNetMocap:
         self.model = MocapModel(config, bodies, seed)
         self._version = config.natnet_version
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         try:
             self._sock.bind((config.address, config.port))
         except OSError as exc:
@@ -257,4 +256,4 @@ class NatNetMocap:
 
 def _ticks(t: float) -> int:
     """Seconds -> ticks of the 1 MHz high-resolution clock (never negative)."""
-    return max(0, int(round(float(np.float64(t)) * proto.CLOCK_FREQUENCY)))
+    return max(0, round(float(t) * proto.CLOCK_FREQUENCY))
