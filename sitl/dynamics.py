@@ -20,12 +20,17 @@ State layouts
 - vehicle + pole on it (18): ``x_v, a, b, a_dot, b_dot`` ((50) with a quaternion).
 - free pole (12): ``s_p = (p, v, n, Omega)`` (24).
 - input ``u`` (4): ``a_cmd`` (target a_q, m/s^2), ``Omega_cmd`` (FLU, rad/s).
-- ``ground`` (1): 1 freezes the vehicle (resting on the ground or held); the
-  thrust lag still runs, so lift-off can be detected.
+- ``mode`` (2): ``frozen`` = 1 freezes the vehicle (resting on the ground or
+  held; the thrust lag still runs) and ``watch_lift`` = 1 (on the ground, not
+  held) flags a lift-off.
 
-Per-substep outputs ``y`` (evaluated at the end of the substep):
-vehicle ``(z, a_q R_zz - g)``; vehicle + pole ``(z, a_q R_zz - g, F_N, sin^2 tilt)``;
-free pole ``(z of the lower tip,)``.
+Per-substep outputs ``y`` (at the end of the substep, rows ``Y_*``): an event
+flag (1 if a mode change is due: touchdown, lift-off, F_N < 0, tilt beyond the
+cup, the free pole's lower tip below the ground), then the vehicle's ``z``, lift
+margin ``a_q R_zz - g`` and ``p_q''``; with the pole on it also ``F_N`` (63),
+``sin^2`` of the tilt from the vertical and ``s_p``, the pole's free-flight state
+(24) by ``attached_to_free`` (the truth, and the state handed over at a
+release); for the free pole the lower tip's ``z``.
 """
 
 from __future__ import annotations
@@ -41,12 +46,20 @@ from planner import models
 log = logging.getLogger(__name__)
 
 # Parameter vector P, an input of every step function.
-P_H, P_RATE_TAU, P_THRUST_TAU, P_ANG_ACC, P_L, P_MASS, P_CZ, P_CXY, P_CROT = range(9)
-NP = 9
+(P_H, P_RATE_TAU, P_THRUST_TAU, P_ANG_ACC, P_L, P_MASS, P_CZ, P_CXY, P_CROT,
+ P_GROUND_Z, P_SIN2_LIMIT) = range(11)  # fmt: skip
+NP = 11
 NV = 14  #: vehicle state size
 NA = NV + 4  #: vehicle + attached pole state size
 NF = 12  #: free pole state size
 NU = 4  #: input size
+
+# Rows of the per-substep outputs y.
+Y_EV, Y_Z, Y_LIFT = 0, 1, 2
+Y_ACC = slice(3, 6)
+Y_FN, Y_TILT = 6, 7
+Y_SP = slice(8, 20)
+Y_TIP = 1  #: free pole: z of the lower tip
 
 #: Substeps per compiled call at most (bounds the cache of mapaccum functions).
 MAX_CHUNK = 100
@@ -55,7 +68,7 @@ _JIT_OPTS = {
     "jit": True,
     "compiler": "shell",
     "jit_cleanup": True,
-    "jit_options": {"flags": ["-O1"], "verbose": False},
+    "jit_options": {"flags": ["-O2"], "verbose": False},
 }
 
 
@@ -69,9 +82,14 @@ def params_vector(
     c_z: float,
     c_xy: float,
     c_rot: float,
+    ground_z: float,
+    cup_tilt_limit: float,
 ) -> np.ndarray:
     """The parameter input P in its layout (``P_*`` indices)."""
-    return np.array([h, rate_tau, thrust_tau, ang_accel_max, L, mass, c_z, c_xy, c_rot])
+    sin2 = np.sin(cup_tilt_limit) ** 2
+    return np.array(
+        [h, rate_tau, thrust_tau, ang_accel_max, L, mass, c_z, c_xy, c_rot, ground_z, sin2]
+    )
 
 
 def quat_to_rotmat_sym(q):
@@ -138,33 +156,42 @@ def _renormalise_vehicle(xn):
     return ca.vertcat(xn[0:6], q / ca.norm_2(q), xn[10:])
 
 
-def _lift_margin(xn):
+def _vehicle_outputs(xn, mode, P):
+    """(event flag, z, lift margin a_q R_zz - g, acceleration) at the end of a substep."""
+    g, watch_lift = mode[0], mode[1]
     R = quat_to_rotmat_sym(xn[6:10])
-    return xn[13] * R[2, 2] - models.G
+    acc = models.vehicle_acceleration(R, xn[13]) * (1 - g)
+    lift = xn[13] * R[2, 2] - models.G
+    event = ca.fmax((1 - g) * (xn[2] < P[P_GROUND_Z]), watch_lift * (lift > 0))
+    return event, ca.vertcat(xn[2], lift, acc), R
 
 
 def _build(kind: str) -> tuple[str, list, list]:
     P = ca.SX.sym("P", NP)
     u = ca.SX.sym("u", NU)
-    g = ca.SX.sym("ground")
+    mode = ca.SX.sym("mode", 2)
+    g = mode[0]
     h = P[P_H]
     if kind == "vehicle":
         x = ca.SX.sym("x", NV)
         xn = _renormalise_vehicle(_rk4(lambda s: vehicle_rhs(s, u, g, P)[0], x, h))
-        y = ca.vertcat(xn[2], _lift_margin(xn))
-        return "sitl_vehicle_step", [x, u, g, P], [xn, y]
+        event, yv, _ = _vehicle_outputs(xn, mode, P)
+        return "sitl_vehicle_step", [x, u, mode, P], [xn, ca.vertcat(event, yv)]
     if kind == "attached":
         x = ca.SX.sym("x", NA)
         xn = _renormalise_vehicle(_rk4(lambda s: attached_rhs(s, u, g, P), x, h))
-        R = quat_to_rotmat_sym(xn[6:10])
+        event, yv, R = _vehicle_outputs(xn, mode, P)
         s_qp = ca.vertcat(xn[0:6], ca.reshape(R.T, 9, 1), xn[NV : NV + 4])
         # On the ground (or held) the vehicle does not accelerate: a_q = g with R level.
         a_eff = g * models.G + (1 - g) * xn[13]
         F_N = models.normal_force_3d(s_qp, ca.vertcat(a_eff, xn[10:13]), P[P_L], P[P_MASS])
         L = P[P_L]
-        sin2_tilt = (xn[NV] ** 2 + xn[NV + 1] ** 2) / L**2
-        y = ca.vertcat(xn[2], _lift_margin(xn), F_N, sin2_tilt)
-        return "sitl_attached_step", [x, u, g, P], [xn, y]
+        a, b, a_dot, b_dot = xn[NV], xn[NV + 1], xn[NV + 2], xn[NV + 3]
+        sin2_tilt = (a**2 + b**2) / L**2
+        s_p = models.attached_to_free(xn[0:3], xn[3:6], a, b, a_dot, b_dot, L)
+        event = ca.fmax(event, ca.fmax(F_N < 0, sin2_tilt > P[P_SIN2_LIMIT]))
+        y = ca.vertcat(event, yv, F_N, sin2_tilt, s_p)
+        return "sitl_attached_step", [x, u, mode, P], [xn, y]
     if kind == "free":
         x = ca.SX.sym("x", NF)
 
@@ -174,7 +201,8 @@ def _build(kind: str) -> tuple[str, list, list]:
         xn = _rk4(f, x, h)
         n = xn[6:9] / ca.norm_2(xn[6:9])
         xn = ca.vertcat(xn[0:6], n, xn[9:12])
-        y = xn[2] - P[P_L] * ca.fabs(n[2])
+        tip = xn[2] - P[P_L] * ca.fabs(n[2])
+        y = ca.vertcat(tip < P[P_GROUND_Z], tip)
         return "sitl_free_step", [x, P], [xn, y]
     raise ValueError(f"unknown step function kind {kind!r}")
 

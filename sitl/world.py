@@ -150,6 +150,7 @@ class _Vehicle:
     on_ground: bool = False
     thrust_scale: float = 1.0
     u: np.ndarray = field(default_factory=lambda: np.zeros(dyn.NU))
+    acc: np.ndarray = field(default_factory=lambda: np.zeros(3))  # p'' at the last substep
 
 
 _ATTACHED, _FREE, _RESTING = "attached", "free", "resting"
@@ -189,6 +190,7 @@ class World:
         self._params = dyn.params_vector(
             self.h, vehicle.rate_tau, vehicle.thrust_tau, vehicle.ang_accel_max,
             pole.L, pole.mass, pole.c_z * dm, pole.c_xy * dm, pole.c_rot * dm,
+            physics.ground_z, pole.cup_tilt_limit,
         )  # fmt: skip
         self._steppers: dict[tuple[str, int, int], dyn.Stepper] = {}
         self._sin2_limit = math.sin(pole.cup_tilt_limit) ** 2
@@ -206,11 +208,12 @@ class World:
             self._vehicles.append(veh)
             self._update_input(i)
         self._xa = np.zeros(4)  # a, b, a_dot, b_dot while attached
+        self._sp = np.zeros(dyn.NF)  # while attached: its free-flight form (24), the truth
         self._xf = np.zeros(dyn.NF)  # s_p while free or resting
         self._F_N = 0.0
         if hover:
             self._mode, self._carrier = _ATTACHED, 0
-            self._F_N = pole.mass * models.G
+            self._refresh_pole()
         else:
             self._mode, self._carrier = _RESTING, None
             dx, dy = physics.pole_ground_offset
@@ -272,7 +275,8 @@ class World:
             veh.x[10:13] = 0.0
             if self._mode == _ATTACHED and self._carrier == i:
                 self._xa[:] = 0.0
-                self._F_N = self.pole_config.mass * models.G
+        self._refresh_vehicle(i)
+        self._refresh_pole()
 
     def push_pole(self, d_omega_y: float) -> None:
         """Fault injection: add d_omega_y (rad/s) to the pole's tilt rate about the world y axis.
@@ -287,6 +291,7 @@ class World:
             L = self.pole_config.L
             zeta = models.zeta(self._xa[0], self._xa[1], L)
             self._xa[2] += d_omega_y * zeta
+            self._refresh_pole()
         elif self._mode == _FREE:
             n = self._xf[6:9]
             e_y = np.array([0.0, 1.0, 0.0])
@@ -307,6 +312,8 @@ class World:
         a = models.G if a_q is None else a_q
         veh.x[:] = np.concatenate([p, v, q / np.linalg.norm(q), omega, [a]])
         veh.on_ground = False
+        self._refresh_vehicle(i)
+        self._refresh_pole()
 
     def set_pole_attached(self, i: int, a=0.0, b=0.0, a_dot=0.0, b_dot=0.0) -> None:
         """Scenario setup: put the pole on vehicle i with deflection (27) (a, b) and rates."""
@@ -315,6 +322,7 @@ class World:
             raise ValueError(f"deflection ({a}, {b}) is beyond the cup's tilt limit")
         self._mode, self._carrier = _ATTACHED, i
         self._xa[:] = (a, b, a_dot, b_dot)
+        self._refresh_pole()
 
     def set_pole_free(self, s_p) -> None:
         """Scenario setup: the pole in free flight at s_p = (p, v, n, Omega) (24)."""
@@ -322,6 +330,31 @@ class World:
         s[6:9] /= np.linalg.norm(s[6:9])
         self._mode, self._carrier = _FREE, None
         self._xf[:] = s
+
+    def _refresh_vehicle(self, i: int) -> None:
+        """Recompute the cached acceleration after a state change outside the step functions."""
+        veh = self._vehicles[i]
+        if veh.on_ground or veh.held:
+            veh.acc[:] = 0.0
+        else:
+            R = frames.quat_to_rotmat(veh.x[6:10])
+            veh.acc[:] = models.vehicle_acceleration(R, veh.x[13])
+
+    def _refresh_pole(self) -> None:
+        """Recompute the attached pole's truth and F_N (63) after a change outside a step."""
+        if self._mode != _ATTACHED:
+            return
+        veh = self._vehicles[self._carrier]
+        x, L = veh.x, self.pole_config.L
+        a, b, a_dot, b_dot = self._xa
+        self._sp[:] = models.attached_to_free(x[0:3], x[3:6], a, b, a_dot, b_dot, L)
+        frozen = veh.on_ground or veh.held
+        # as in the step function: a vehicle that does not move is a_q = g with R level
+        a_eff = models.G if frozen else x[13]
+        R_eff = np.eye(3) if frozen else frames.quat_to_rotmat(x[6:10])
+        s_qp = np.concatenate([x[0:6], R_eff.ravel(), self._xa])
+        u_q = np.concatenate([[a_eff], x[10:13]])
+        self._F_N = float(models.normal_force_3d(s_qp, u_q, L, self.pole_config.mass))
 
     # ------------------------------------------------------------------ stepping
 
@@ -347,68 +380,64 @@ class World:
 
     def _advance(self, n: int, events: list[WorldEvent]) -> int:
         """Run up to n substeps, stopping after the first with an event; returns the count."""
-        ground_z = self.physics.ground_z
-        runs = []  # (vehicle index or None, stepper)
+        runs = []  # (vehicle index or None for the free pole, stepper)
         k_event = n
         for i, veh in enumerate(self._vehicles):
             carrying = self._mode == _ATTACHED and self._carrier == i
             st = self._stepper("attached" if carrying else "vehicle", n, i)
-            frozen = 1.0 if (veh.on_ground or veh.held) else 0.0
             if carrying:
                 st.x0[: dyn.NV] = veh.x
                 st.x0[dyn.NV :] = self._xa
             else:
                 st.x0[:] = veh.x
             st.inputs[0][:] = veh.u[:, None]
-            st.inputs[1][:] = frozen
+            mode = st.inputs[1]
+            mode[0] = 1.0 if (veh.on_ground or veh.held) else 0.0
+            mode[1] = 1.0 if (veh.on_ground and not veh.held) else 0.0
             st.run()
             runs.append((i, st))
-            if veh.held:
-                continue
-            Y = st.Y
-            k = _first(Y[1] > 0.0) if veh.on_ground else _first(Y[0] < ground_z)
-            if k is not None:
-                k_event = min(k_event, k + 1)
-            if carrying:
-                for mask in (Y[2] < 0.0, Y[3] > self._sin2_limit):
-                    k = _first(mask)
-                    if k is not None:
-                        k_event = min(k_event, k + 1)
+            k = _first(st.Y[dyn.Y_EV] > 0.5)
+            if k is not None and k < k_event:
+                k_event = k + 1
         if self._mode == _FREE:
             st = self._stepper("free", n, -1)
             st.x0[:] = self._xf
             st.run()
             runs.append((None, st))
-            k = _first(st.Y[0] < ground_z)
-            if k is not None:
-                k_event = min(k_event, k + 1)
+            k = _first(st.Y[dyn.Y_EV] > 0.5)
+            if k is not None and k < k_event:
+                k_event = k + 1
         j = k_event - 1  # column of the last substep taken
         self._k += k_event
         t = self.t
         for i, st in runs:
+            y = st.Y[:, j]
+            event = y[dyn.Y_EV] > 0.5
             if i is None:
                 self._xf[:] = st.X[:, j]
-                if st.Y[0, j] < ground_z:
+                if event:
                     self._pole_to_rest(t, events)
                 continue
             veh = self._vehicles[i]
             carrying = self._mode == _ATTACHED and self._carrier == i
             veh.x[:] = st.X[: dyn.NV, j]
+            veh.acc[:] = y[dyn.Y_ACC]
             if carrying:
                 self._xa[:] = st.X[dyn.NV :, j]
-                self._F_N = float(st.Y[2, j])
-            if veh.held:
+                self._sp[:] = y[dyn.Y_SP]
+                self._F_N = float(y[dyn.Y_FN])
+            if not event:
                 continue
-            if veh.on_ground and st.Y[1, j] > 0.0:
+            if veh.on_ground and y[dyn.Y_LIFT] > 0.0:
                 veh.on_ground = False
                 events.append(WorldEvent(t, "vehicle_liftoff", i, "thrust exceeds weight"))
-            elif not veh.on_ground and st.Y[0, j] < ground_z:
+            elif not veh.on_ground and y[dyn.Y_Z] < self.physics.ground_z:
                 self._touchdown(i, t, events)
             if carrying:
                 if self._F_N < 0.0:
                     self._leave(i, t, "release", f"F_N = {self._F_N:.4f} N", events)
-                elif st.Y[3, j] > self._sin2_limit:
-                    tilt = math.degrees(math.asin(math.sqrt(min(st.Y[3, j], 1.0))))
+                elif y[dyn.Y_TILT] > self._sin2_limit:
+                    tilt = math.degrees(math.asin(math.sqrt(min(y[dyn.Y_TILT], 1.0))))
                     self._leave(i, t, "fell_off", f"tilt {tilt:.1f} deg from vertical", events)
         return k_event
 
@@ -422,17 +451,15 @@ class World:
         veh.x[3:6] = 0.0
         veh.x[6:10] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))  # settles level on its legs
         veh.x[10:13] = 0.0
+        veh.acc[:] = 0.0
         veh.on_ground = True
         text = f"touchdown at {speed:.2f} m/s" + (" (hard)" if hard else "")
         events.append(WorldEvent(t, "vehicle_ground", i, text))
 
     def _leave(self, i: int, t: float, kind: str, text: str, events: list[WorldEvent]) -> None:
-        """The pole leaves vehicle i: the free state from (26), (27), (29), (43), continuous."""
-        x = self._vehicles[i].x
-        a, b, a_dot, b_dot = self._xa
-        self._xf[:] = models.attached_to_free(
-            x[0:3], x[3:6], a, b, a_dot, b_dot, self.pole_config.L
-        )
+        """The pole leaves vehicle i with the state ``attached_to_free`` gave at this substep
+        ((26), (27), (29), (43)): continuous across the release."""
+        self._xf[:] = self._sp
         self._mode, self._carrier = _FREE, None
         self._F_N = 0.0
         events.append(WorldEvent(t, kind, i, text))
@@ -459,30 +486,27 @@ class World:
         """Truth of vehicle i (copies)."""
         veh = self._check_index(i)
         x = veh.x
-        frozen = veh.on_ground or veh.held
-        R = frames.quat_to_rotmat(x[6:10])
-        acc = np.zeros(3) if frozen else models.vehicle_acceleration(R, x[13])
         return VehicleTruth(
-            self.t, x[0:3].copy(), x[3:6].copy(), x[6:10].copy(), x[10:13].copy(), acc,
-            veh.on_ground, float(x[13]),
+            self.t, x[0:3].copy(), x[3:6].copy(), x[6:10].copy(), x[10:13].copy(),
+            veh.acc.copy(), veh.on_ground, float(x[13]),
         )  # fmt: skip
 
     def pole(self) -> PoleTruth:
-        """Truth of the pole."""
-        L = self.pole_config.L
+        """Truth of the pole (copies)."""
         if self._mode == _ATTACHED:
-            x = self._vehicles[self._carrier].x
-            a, b, a_dot, b_dot = (float(v) for v in self._xa)
-            s = models.attached_to_free(x[0:3], x[3:6], a, b, a_dot, b_dot, L)
+            s = self._sp.copy()
+            a, b, a_dot, b_dot = self._xa.tolist()
             return PoleTruth(
                 self.t, s[0:3], s[3:6], s[6:9], s[9:12], True, self._carrier, self._F_N,
                 a, b, a_dot, b_dot, False,
             )  # fmt: skip
         s = self._xf.copy()
-        n_dot = np.cross(s[9:12], s[6:9])
+        L = self.pole_config.L
+        nx, ny, nz, wx, wy, wz = s[6:12].tolist()
+        # n' = Omega x n (25), x and y components
         return PoleTruth(
             self.t, s[0:3], s[3:6], s[6:9], s[9:12], False, None, 0.0,
-            float(L * s[6]), float(L * s[7]), float(L * n_dot[0]), float(L * n_dot[1]),
+            L * nx, L * ny, L * (wy * nz - wz * ny), L * (wz * nx - wx * nz),
             self._mode == _RESTING,
         )  # fmt: skip
 
