@@ -1,0 +1,331 @@
+"""A PX4-like commander for one vehicle: arming, modes, offboard, failsafe, inner position hold.
+
+What a MAVLink client sees (PX4 conventions, ../shared/DESIGN.md "Protocol facts"):
+
+- modes by PX4 ``custom_mode = main << 16 | sub << 24``: MANUAL and STABILIZED (idle:
+  level attitude at hover thrust), ALTCTL and POSCTL (both hold position), AUTO.LOITER
+  (hold), AUTO.LAND, OFFBOARD;
+- OFFBOARD is accepted only while SET_ATTITUDE_TARGET streams (> 2 Hz for about
+  ``offboard_min_stream_s``); in OFFBOARD the last setpoint (FRD rates, normalised
+  thrust) is the command;
+- ``COM_OF_LOSS_T`` seconds without a setpoint in OFFBOARD is a failsafe: the vehicle
+  switches to AUTO.LOITER or AUTO.LAND (``COM_OBL_ACT``) and flies it with the internal
+  position controller;
+- a hover start holds the vehicle (and pole) still until it is armed, in OFFBOARD and
+  setpoints arrive; then :attr:`held` drops and the world lets go.
+
+All times are sim seconds. The module is pure logic: the server feeds it truth and
+messages and applies what :meth:`Autopilot.update` returns to the world.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mav
+
+from planner import frames
+from planner.config import VehicleConfig
+from planner.models import G
+from sitl.config import AutopilotConfig
+from sitl.params import ParamTable
+
+MAIN_MANUAL, MAIN_ALTCTL, MAIN_POSCTL, MAIN_AUTO, MAIN_ACRO, MAIN_OFFBOARD, MAIN_STABILIZED = (
+    1, 2, 3, 4, 5, 6, 7,
+)  # fmt: skip
+SUB_AUTO_LOITER, SUB_AUTO_LAND = 3, 6
+
+#: (main, sub) -> name; sub 0 for the non-AUTO modes.
+MODE_NAMES = {
+    (MAIN_MANUAL, 0): "MANUAL",
+    (MAIN_ALTCTL, 0): "ALTCTL",
+    (MAIN_POSCTL, 0): "POSCTL",
+    (MAIN_AUTO, SUB_AUTO_LOITER): "AUTO.LOITER",
+    (MAIN_AUTO, SUB_AUTO_LAND): "AUTO.LAND",
+    (MAIN_OFFBOARD, 0): "OFFBOARD",
+    (MAIN_STABILIZED, 0): "STABILIZED",
+}
+_HOLD_LIKE = {(MAIN_ALTCTL, 0), (MAIN_POSCTL, 0), (MAIN_AUTO, SUB_AUTO_LOITER)}
+_IDLE_LIKE = {(MAIN_MANUAL, 0), (MAIN_STABILIZED, 0)}
+FORCE_DISARM_MAGIC = 21196  # PX4: param2 of ARM_DISARM that forces a disarm in the air
+
+
+def custom_mode(main: int, sub: int) -> int:
+    """PX4's ``custom_mode`` encoding of HEARTBEAT."""
+    return (main << 16) | (sub << 24)
+
+
+def decode_custom_mode(cm: int) -> tuple[int, int]:
+    return (cm >> 16) & 0xFF, (cm >> 24) & 0xFF
+
+
+@dataclass
+class AutopilotEvent:
+    """Something worth an ``/events`` entry and a STATUSTEXT."""
+
+    t: float
+    kind: str  # "mode", "armed", "disarmed", "failsafe", "vision", "released", "rejected"
+    text: str
+    level: str = "INFO"
+
+
+@dataclass
+class Command:
+    """What the autopilot tells the world's inner loop: FLU body rates, normalised thrust."""
+
+    rates_flu: np.ndarray
+    thrust: float
+
+
+class Autopilot:
+    """One vehicle's commander and internal position controller."""
+
+    def __init__(
+        self,
+        sysid: int,
+        config: AutopilotConfig,
+        vehicle: VehicleConfig,
+        params: ParamTable,
+        *,
+        held: bool,
+    ) -> None:
+        self.sysid = sysid
+        self.config = config
+        self.vehicle = vehicle
+        self.params = params
+        self.armed = False
+        self.mode: tuple[int, int] = (MAIN_MANUAL, 0)
+        self.held = held
+        self.in_failsafe = False
+        self.events: list[AutopilotEvent] = []
+        # setpoint stream
+        self.setpoint: Command | None = None
+        self.last_setpoint_t: float | None = None
+        self.stream_start_t: float | None = None
+        self.setpoints_received = 0
+        self.setpoints_refused = 0
+        self.ever_offboard_t: float | None = None
+        # vision (ODOMETRY / VISION_POSITION_ESTIMATE)
+        self.last_vision_t: float | None = None
+        self.vision_kind = ""
+        self.vision_count = 0
+        self._vision_ok = False
+        # internal controller
+        self._target_p: np.ndarray | None = None
+        self._target_yaw = 0.0
+        self._z_integral = 0.0
+        self._ground_since: float | None = None
+        self._last_t: float | None = None
+
+    # ------------------------------------------------------------------ state, as MAVLink shows it
+
+    @property
+    def mode_name(self) -> str:
+        return MODE_NAMES[self.mode]
+
+    @property
+    def custom_mode(self) -> int:
+        return custom_mode(*self.mode)
+
+    @property
+    def base_mode(self) -> int:
+        bm = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.armed:
+            bm |= mav.MAV_MODE_FLAG_SAFETY_ARMED
+        return bm
+
+    @property
+    def system_status(self) -> int:
+        if self.in_failsafe:
+            return mav.MAV_STATE_CRITICAL
+        return mav.MAV_STATE_ACTIVE if self.armed else mav.MAV_STATE_STANDBY
+
+    def vision_ok(self, t: float) -> bool:
+        return self.last_vision_t is not None and t - self.last_vision_t <= (
+            self.config.vision_timeout_s
+        )
+
+    def stream_ok(self, t: float) -> bool:
+        """Setpoints are arriving (faster than 2 Hz) right now."""
+        return self.last_setpoint_t is not None and t - self.last_setpoint_t <= (
+            self.config.stream_max_gap_s
+        )
+
+    # ------------------------------------------------------------------ inputs
+
+    def on_setpoint(self, t: float, rates_frd, thrust: float) -> None:
+        """A valid SET_ATTITUDE_TARGET (type_mask 128), already checked for sanity."""
+        if not self.stream_ok(t):
+            self.stream_start_t = t
+        self.last_setpoint_t = t
+        self.setpoints_received += 1
+        self.setpoint = Command(frames.rates_frd_to_flu(rates_frd), float(thrust))
+
+    def on_vision(self, t: float, kind: str) -> None:
+        self.last_vision_t = t
+        self.vision_kind = kind
+        self.vision_count += 1
+
+    def request_arm(self, t: float, arm: bool, force: bool, on_ground: bool) -> int:
+        """MAV_CMD_COMPONENT_ARM_DISARM; returns a MAV_RESULT."""
+        if arm:
+            if not self.armed:
+                self.armed = True
+                self._ground_since = None
+                self._emit(t, "armed", "armed")
+            return mav.MAV_RESULT_ACCEPTED
+        if not self.armed:
+            return mav.MAV_RESULT_ACCEPTED
+        if not (on_ground or self.held or force):
+            self._emit(t, "rejected", "disarm refused: vehicle in the air", "WARNING")
+            return mav.MAV_RESULT_DENIED
+        self._disarm(t, "disarmed" + (" (forced)" if force and not on_ground else ""))
+        return mav.MAV_RESULT_ACCEPTED
+
+    def request_mode(self, t: float, main: int, sub: int, truth: Any = None) -> int:
+        """DO_SET_MODE / SET_MODE with PX4 main and sub mode; returns a MAV_RESULT."""
+        if main != MAIN_AUTO:
+            sub = 0
+        key = (main, sub)
+        if key not in MODE_NAMES:
+            self._emit(t, "rejected", f"mode {main}/{sub} not supported", "WARNING")
+            return mav.MAV_RESULT_UNSUPPORTED
+        if key == self.mode:
+            return mav.MAV_RESULT_ACCEPTED
+        if main == MAIN_OFFBOARD and not self._stream_long_enough(t):
+            self._emit(t, "rejected", "OFFBOARD refused: no setpoint stream", "WARNING")
+            return mav.MAV_RESULT_DENIED
+        self._set_mode(t, key, truth, "requested")
+        return mav.MAV_RESULT_ACCEPTED
+
+    def _stream_long_enough(self, t: float) -> bool:
+        if not self.stream_ok(t) or self.stream_start_t is None:
+            return False
+        # 50 ms grace: a client that streams "for 1 s" by count is one tick short of it
+        return t - self.stream_start_t >= self.config.offboard_min_stream_s - 0.05
+
+    # ------------------------------------------------------------------ the periodic step
+
+    def update(self, t: float, truth: Any) -> Command:
+        """Run the commander at time ``t`` with the vehicle's truth; returns the command."""
+        dt = 0.0 if self._last_t is None else max(0.0, t - self._last_t)
+        self._last_t = t
+        self._check_vision(t)
+        if self.mode == (MAIN_OFFBOARD, 0):
+            loss_t = float(self.params["COM_OF_LOSS_T"])
+            if self.last_setpoint_t is None or t - self.last_setpoint_t > loss_t:
+                action = (MAIN_AUTO, SUB_AUTO_LOITER)
+                if int(self.params["COM_OBL_ACT"]) == 0:
+                    action = (MAIN_AUTO, SUB_AUTO_LAND)
+                self.in_failsafe = True
+                self._emit(
+                    t, "failsafe",
+                    f"failsafe: no offboard setpoint for {loss_t:g} s, {MODE_NAMES[action]}",
+                    "WARNING",
+                )  # fmt: skip
+                self._set_mode(t, action, truth, "failsafe")
+        if self.held and self.armed and self.mode == (MAIN_OFFBOARD, 0) and self.stream_ok(t):
+            self.held = False
+            self._emit(t, "released", "hover start: vehicle released")
+        if not self.armed:
+            return Command(np.zeros(3), 0.0)
+        if self.mode == (MAIN_OFFBOARD, 0) and self.setpoint is not None:
+            return self.setpoint
+        return self._internal(t, dt, truth)
+
+    # ------------------------------------------------------------------ internal controller
+
+    def _internal(self, t: float, dt: float, truth: Any) -> Command:
+        p = np.asarray(truth.p, dtype=float)
+        if self._target_p is None:
+            self._capture_target(truth)
+        if self.mode == (MAIN_AUTO, SUB_AUTO_LAND):
+            if truth.on_ground:
+                if self._ground_since is None:
+                    self._ground_since = t
+                if t - self._ground_since >= self.config.auto_disarm_s:
+                    self._disarm(t, "landed: auto-disarm")
+                return Command(np.zeros(3), 0.0)
+            self._ground_since = None
+            target = np.array([self._target_p[0], self._target_p[1], p[2]])
+            return self._track(truth, target, np.array([0.0, 0.0, -self.config.land_speed]), 0.0)
+        if self.mode in _IDLE_LIKE:
+            if truth.on_ground:
+                return Command(np.zeros(3), 0.0)
+            # centred sticks: level, hover thrust (no position loop)
+            a = np.array([0.0, 0.0, G])
+            return self._attitude(truth, a)
+        if truth.on_ground and p[2] >= self._target_p[2] - 0.05:
+            self._z_integral = 0.0
+        self._z_integral = float(
+            np.clip(self._z_integral + (self._target_p[2] - p[2]) * dt, -2.0, 2.0)
+        )
+        return self._track(truth, self._target_p, np.zeros(3), self._z_integral)
+
+    def _track(self, truth: Any, p_ref: np.ndarray, v_ref: np.ndarray, z_int: float) -> Command:
+        c = self.config
+        a = c.pos_kp * (p_ref - np.asarray(truth.p)) + c.pos_kd * (v_ref - np.asarray(truth.v))
+        a[2] += G + c.pos_ki * z_int
+        a[2] = max(a[2], 0.3 * G)
+        lim = math.tan(c.max_tilt) * a[2]
+        horiz = math.hypot(a[0], a[1])
+        if horiz > lim:
+            a[:2] *= lim / horiz
+        return self._attitude(truth, a)
+
+    def _attitude(self, truth: Any, a_des: np.ndarray) -> Command:
+        """Tilt the thrust axis toward ``a_des`` and hold the yaw; thrust = projection."""
+        R = frames.quat_to_rotmat(truth.q)
+        z_b = R[:, 2]
+        z_des = a_des / np.linalg.norm(a_des)
+        w = self.config.att_gain * (R.T @ np.cross(z_b, z_des))
+        _, _, yaw = frames.euler_zyx_from_rotmat(R)
+        yaw_err = (self._target_yaw - yaw + math.pi) % (2 * math.pi) - math.pi
+        w[2] += 0.5 * self.config.att_gain * yaw_err
+        w = np.clip(w, -self.vehicle.omega_max, self.vehicle.omega_max)
+        a_q = float(np.clip(a_des @ z_b, self.vehicle.a_q_min, self.vehicle.a_q_max))
+        return Command(w, float(self.vehicle.accel_to_thrust(a_q)))
+
+    def _capture_target(self, truth: Any) -> None:
+        self._target_p = np.array(truth.p, dtype=float)
+        _, _, self._target_yaw = frames.euler_zyx_from_rotmat(frames.quat_to_rotmat(truth.q))
+        self._z_integral = 0.0
+
+    # ------------------------------------------------------------------ helpers
+
+    def _set_mode(self, t: float, key: tuple[int, int], truth: Any, why: str) -> None:
+        old = self.mode_name
+        self.mode = key
+        if key == (MAIN_OFFBOARD, 0):
+            self.in_failsafe = False
+            if self.ever_offboard_t is None:
+                self.ever_offboard_t = t
+        self._target_p = None
+        self._ground_since = None
+        if truth is not None:
+            self._capture_target(truth)
+        self._emit(t, "mode", f"mode {old} -> {self.mode_name} ({why})")
+
+    def _disarm(self, t: float, text: str) -> None:
+        self.armed = False
+        self.in_failsafe = False
+        self._emit(t, "disarmed", text)
+
+    def _check_vision(self, t: float) -> None:
+        ok = self.vision_ok(t)
+        if ok != self._vision_ok:
+            self._vision_ok = ok
+            if ok:
+                self._emit(t, "vision", f"external vision: receiving {self.vision_kind}")
+            else:
+                self._emit(t, "vision", "external vision: lost", "WARNING")
+
+    def _emit(self, t: float, kind: str, text: str, level: str = "INFO") -> None:
+        self.events.append(AutopilotEvent(t, kind, text, level))
+
+    def drain_events(self) -> list[AutopilotEvent]:
+        out, self.events = self.events, []
+        return out

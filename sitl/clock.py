@@ -1,0 +1,114 @@
+"""The SITL's two clocks: real-time pacing and the lockstep wait.
+
+Real time (``--realtime``): :class:`RealtimePacer` releases each physics step at
+``t0 + t_sim`` on the monotonic wall clock, drift-free (deadlines are absolute,
+never ``sleep(dt)`` in a row). It sleeps until shortly before the deadline and spins
+the last fraction of a millisecond, which is what keeps the step jitter well under
+a millisecond on a loaded machine; lateness of every step is recorded.
+
+Lockstep (``--lockstep``, HELPERS.md "Lockstep protocol"): the SITL owns sim time.
+After each tick's SYSTEM_TIME marker :meth:`LockstepWaiter.wait` blocks on the
+vehicles' sockets until every participating vehicle has answered with a setpoint
+for that tick, or until ``lockstep_timeout_s`` of wall time, after which the sim
+runs on (and the autopilot's failsafes see the missing setpoints). While it
+waits it keeps the NatNet server answering and sends HEARTBEAT once per wall second.
+"""
+
+from __future__ import annotations
+
+import select
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+
+class RealtimePacer:
+    """Absolute-deadline pacing of sim time on the monotonic clock."""
+
+    def __init__(self, spin_s: float = 0.0004, keep: int = 200_000) -> None:
+        self.spin_s = spin_s
+        self._t0: float | None = None
+        self._late = np.zeros(keep)
+        self._n = 0
+
+    def start(self, sim_t: float) -> None:
+        """Sim time ``sim_t`` is now."""
+        self._t0 = time.monotonic() - sim_t
+
+    def wall_deadline(self, sim_t: float) -> float:
+        assert self._t0 is not None, "start() first"
+        return self._t0 + sim_t
+
+    def remaining(self, sim_t: float) -> float:
+        return self.wall_deadline(sim_t) - time.monotonic()
+
+    def wait_until(self, sim_t: float) -> float:
+        """Block until wall time reaches sim time ``sim_t``; returns the lateness (s)."""
+        deadline = self.wall_deadline(sim_t)
+        now = time.monotonic()
+        if deadline - now > self.spin_s:
+            time.sleep(deadline - now - self.spin_s)
+        while (now := time.monotonic()) < deadline:
+            pass
+        late = now - deadline
+        if self._n < len(self._late):
+            self._late[self._n] = late
+        self._n += 1
+        return late
+
+    def lateness(self) -> np.ndarray:
+        """Lateness of the recorded steps (s)."""
+        return self._late[: min(self._n, len(self._late))].copy()
+
+
+class LockstepWaiter:
+    """Wait, on the wall clock, for the setpoints that answer a tick marker."""
+
+    def __init__(self, timeout_s: float, heartbeat_period_s: float = 1.0) -> None:
+        self.timeout_s = timeout_s
+        self.heartbeat_period_s = heartbeat_period_s
+        self.timeouts = 0
+        self.waits = 0
+        self.wait_wall_s = 0.0
+        self._last_heartbeat = time.monotonic()
+
+    def wait(
+        self,
+        sockets: Sequence,
+        poll: Callable[[], None],
+        done: Callable[[], bool],
+        idle: Callable[[], None],
+        heartbeat: Callable[[], None],
+        timeout_s: float | None = None,
+    ) -> bool:
+        """Until ``done()``; False on timeout. ``poll`` drains the sockets, ``idle`` runs
+        every pass (NatNet requests), ``heartbeat`` once per wall second.
+
+        ``timeout_s=None`` uses the configured timeout; ``math.inf`` waits for ever (the
+        start, before any client has spoken).
+        """
+        t_start = time.monotonic()
+        limit = self.timeout_s if timeout_s is None else timeout_s
+        self.waits += 1
+        try:
+            while True:
+                poll()
+                if done():
+                    return True
+                now = time.monotonic()
+                if now - self._last_heartbeat >= self.heartbeat_period_s:
+                    self._last_heartbeat = now
+                    heartbeat()
+                idle()
+                remaining = t_start + limit - now
+                if remaining <= 0:
+                    self.timeouts += 1
+                    return False
+                select.select(sockets, [], [], min(remaining, 0.01))
+        finally:
+            self.wait_wall_s += time.monotonic() - t_start
+
+    def note_heartbeat(self) -> None:
+        """A heartbeat went out in the normal course: reset the wall-second timer."""
+        self._last_heartbeat = time.monotonic()

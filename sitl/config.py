@@ -1,0 +1,324 @@
+"""``sitl.toml``: the SITL's own configuration (clock, autopilot, MAVLink, links, injections).
+
+Declared with :func:`planner.config.param` like every other config file, so an
+unknown key, a wrong type or an out-of-range value is a one-line
+:class:`ConfigError` naming the file, the field and the allowed range. The
+physics (``[physics]``, :class:`sitl.world.PhysicsConfig`) and the motion capture
+(``[mocap]``, :class:`sitl.mocap.MocapConfig`) tables belong to their modules and
+are nested here so that one file configures the whole emulator.
+
+``[[inject]]`` entries are a list of tables, which the spec loader does not
+handle; :func:`load_sitl_config` validates each one with :class:`InjectConfig`.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from planner.config import _build, _merge, param, resolve_file, section
+from planner.errors import ConfigError
+from sitl.mocap import MocapConfig
+from sitl.world import PhysicsConfig
+
+INJECT_KINDS = ("link_loss", "mocap_silence", "pole_push", "mocap_offset", "thrust_loss")
+
+
+@dataclass(frozen=True)
+class ClockConfig:
+    """``[clock]``: who owns time and how fast things run."""
+
+    mode: str = param(
+        "lockstep",
+        unit="-",
+        choices=("lockstep", "realtime"),
+        doc="lockstep: the SITL owns the clock and waits for setpoints; realtime: wall clock",
+    )
+    tick_hz: float = param(
+        100.0,
+        unit="Hz",
+        lo=10.0,
+        hi=1000.0,
+        doc="control tick (SYSTEM_TIME marker) rate; the flightstack's setpoint rate equals it",
+    )
+    lockstep_timeout_s: float = param(
+        0.25,
+        unit="s",
+        lo=0.001,
+        hi=10.0,
+        doc="wall time the lockstep clock waits for a tick's setpoint before it runs on",
+    )
+    truth_hz: float = param(
+        200.0,
+        unit="Hz",
+        lo=200.0,
+        hi=2000.0,
+        doc="truth log rate (physics rate or decimated, at least 200 Hz); divides physics rate",
+    )
+
+
+@dataclass(frozen=True)
+class AutopilotConfig:
+    """``[autopilot]``: the PX4-like commander and its internal position controller."""
+
+    com_of_loss_t: float = param(
+        1.0,
+        unit="s",
+        lo=0.1,
+        hi=60.0,
+        doc="COM_OF_LOSS_T: setpoint silence that ends OFFBOARD",
+        source="PX4 default 1.0 s",
+    )
+    offboard_loss_action: str = param(
+        "hold",
+        unit="-",
+        choices=("hold", "land"),
+        doc="COM_OBL_ACT: what the vehicle does when the offboard stream is lost",
+        source="DESIGN.md: position hold by default",
+    )
+    offboard_min_stream_s: float = param(
+        1.0,
+        unit="s",
+        lo=0.0,
+        hi=10.0,
+        doc="how long setpoints must have streamed (> 2 Hz) before OFFBOARD is accepted",
+        source="DESIGN.md: PX4 wants about 1 s of stream",
+    )
+    stream_max_gap_s: float = param(
+        0.5,
+        unit="s",
+        lo=0.01,
+        hi=5.0,
+        doc="a gap longer than this breaks the setpoint stream (2 Hz minimum rate)",
+        source="PX4 offboard: setpoints faster than 2 Hz",
+    )
+    pos_kp: float = param(
+        4.0, unit="1/s^2", lo=0.1, hi=50.0, doc="hold/land controller position gain"
+    )
+    pos_kd: float = param(
+        3.0, unit="1/s", lo=0.1, hi=50.0, doc="hold/land controller velocity gain"
+    )
+    pos_ki: float = param(
+        1.0, unit="1/s^3", lo=0.0, hi=20.0, doc="integral gain on height (thrust mismatch)"
+    )
+    att_gain: float = param(
+        8.0, unit="1/s", lo=0.5, hi=50.0, doc="tilt error to body-rate command gain"
+    )
+    max_tilt: float = param(
+        0.5, unit="rad", lo=0.05, hi=1.2, doc="largest tilt the internal controller commands"
+    )
+    land_speed: float = param(
+        0.6, unit="m/s", lo=0.1, hi=3.0, doc="AUTO.LAND descent rate", source="PX4 MPC_LAND_SPEED"
+    )
+    auto_disarm_s: float = param(
+        1.0,
+        unit="s",
+        lo=0.1,
+        hi=30.0,
+        doc="time on the ground after which a landed vehicle disarms",
+        source="PX4 COM_DISARM_LAND",
+    )
+    vision_timeout_s: float = param(
+        0.5,
+        unit="s",
+        lo=0.05,
+        hi=10.0,
+        doc="ODOMETRY / VISION_POSITION_ESTIMATE silence after which vision is reported lost",
+    )
+
+
+@dataclass(frozen=True)
+class MavlinkConfig:
+    """``[mavlink]``: links, identity, streams and signing."""
+
+    url: str = param(
+        "udpout:127.0.0.1:14540",
+        unit="-",
+        doc="offboard link of vehicle 1 (udpout:HOST:PORT or udpin:HOST:PORT); vehicle i adds i-1",
+        source="PX4 SITL offboard API port 14540",
+    )
+    gcs_url: str = param(
+        "", unit="-", doc="optional ground-station link of vehicle 1 (empty: none)"
+    )
+    signing_key: str = param(
+        "",
+        unit="-",
+        doc="MAVLink 2 signing secret as 64 hex digits (empty: signing off)",
+    )
+    heartbeat_hz: float = param(1.0, unit="Hz", lo=1.0, hi=10.0, doc="HEARTBEAT rate (sim time)")
+    attitude_hz: float = param(
+        50.0, unit="Hz", lo=0.0, hi=250.0, doc="ATTITUDE and ATTITUDE_QUATERNION rate"
+    )
+    position_hz: float = param(
+        50.0, unit="Hz", lo=0.0, hi=250.0, doc="LOCAL_POSITION_NED and ODOMETRY rate"
+    )
+    global_position_hz: float = param(
+        10.0, unit="Hz", lo=0.0, hi=100.0, doc="GLOBAL_POSITION_INT rate"
+    )
+    status_hz: float = param(
+        2.0, unit="Hz", lo=0.0, hi=50.0, doc="SYS_STATUS and EXTENDED_SYS_STATE rate"
+    )
+    home_hz: float = param(0.5, unit="Hz", lo=0.0, hi=10.0, doc="HOME_POSITION rate")
+    home_lat_deg: float = param(
+        47.397742,
+        unit="deg",
+        lo=-90.0,
+        hi=90.0,
+        doc="latitude of the local origin",
+        source="PX4 SITL default home",
+    )
+    home_lon_deg: float = param(
+        8.545594,
+        unit="deg",
+        lo=-180.0,
+        hi=180.0,
+        doc="longitude of the local origin",
+        source="PX4 SITL default home",
+    )
+    home_alt_m: float = param(
+        488.0, unit="m", lo=-500.0, hi=9000.0, doc="AMSL altitude of the local origin"
+    )
+
+    def validate(self) -> None:
+        key = self.signing_key
+        if key and (len(key) != 64 or any(c not in "0123456789abcdefABCDEF" for c in key)):
+            raise ConfigError(f"signing_key must be 64 hex digits (32 bytes), got {len(key)} chars")
+
+
+@dataclass(frozen=True)
+class LinkDirectionConfig:
+    """One direction of one emulated link; times in sim seconds under lockstep."""
+
+    loss: float = param(0.0, unit="-", lo=0.0, hi=1.0, doc="probability a datagram is lost")
+    delay_s: float = param(0.0, unit="s", lo=0.0, hi=2.0, doc="mean one-way delay")
+    jitter_s: float = param(
+        0.0, unit="s", lo=0.0, hi=1.0, doc="delay standard deviation (truncated at 0)"
+    )
+    duplicate: float = param(
+        0.0, unit="-", lo=0.0, hi=1.0, doc="probability a datagram is delivered twice"
+    )
+    corrupt: float = param(
+        0.0, unit="-", lo=0.0, hi=1.0, doc="probability one byte of a datagram is flipped"
+    )
+
+
+@dataclass(frozen=True)
+class LinkFaultsConfig:
+    """``[links.<name>]``: ``up`` = client to vehicle, ``down`` = vehicle to client."""
+
+    up: LinkDirectionConfig = section(LinkDirectionConfig)
+    down: LinkDirectionConfig = section(LinkDirectionConfig)
+
+
+@dataclass(frozen=True)
+class LinksConfig:
+    """``[links]``: faults of the offboard link and of the ground-station link."""
+
+    offboard: LinkFaultsConfig = section(LinkFaultsConfig)
+    gcs: LinkFaultsConfig = section(LinkFaultsConfig)
+
+
+@dataclass(frozen=True)
+class InjectConfig:
+    """One ``[[inject]]`` entry; ``t`` is sim seconds after the first OFFBOARD entry."""
+
+    kind: str = param("link_loss", unit="-", choices=INJECT_KINDS, doc="what to inject")
+    t: float = param(0.0, unit="s", lo=0.0, hi=1e6, doc="start, after first OFFBOARD entry")
+    dur: float = param(1.0, unit="s", lo=0.0, hi=1e6, doc="duration (ignored by pole_push)")
+    value: float = param(
+        math.nan,
+        unit="kind's",
+        doc="pole_push: rad/s; mocap_offset: m in x; thrust_loss: thrust scale (NaN: default)",
+    )
+    vehicle: int = param(1, unit="-", lo=1, hi=32, doc="system id the injection acts on")
+
+    def validate(self) -> None:
+        if (
+            self.kind == "thrust_loss"
+            and not math.isnan(self.value)
+            and not (0.0 <= self.value <= 2.0)
+        ):
+            raise ConfigError(f"thrust_loss value = {self.value} must be a scale in [0, 2]")
+
+
+#: Values used when an injection gives none.
+INJECT_DEFAULT_VALUE = {
+    "link_loss": 0.0,
+    "mocap_silence": 0.0,
+    "pole_push": 0.5,
+    "mocap_offset": 0.1,
+    "thrust_loss": 0.5,
+}
+
+
+@dataclass(frozen=True)
+class SitlConfig:
+    """``sitl.toml`` as a whole."""
+
+    vehicles: int = param(1, unit="-", lo=1, hi=16, doc="vehicles in the world (sysid 1..N)")
+    seed: int = param(0, unit="-", lo=0, hi=2**31 - 1, doc="seed of every random process")
+    clock: ClockConfig = section(ClockConfig)
+    autopilot: AutopilotConfig = section(AutopilotConfig)
+    mavlink: MavlinkConfig = section(MavlinkConfig)
+    links: LinksConfig = section(LinksConfig)
+    physics: PhysicsConfig = section(PhysicsConfig)
+    mocap: MocapConfig = section(MocapConfig)
+    inject: tuple[InjectConfig, ...] = field(default_factory=tuple)
+
+    def validate(self) -> None:
+        rate = self.physics.rate_hz
+        for name, r in (
+            ("clock.tick_hz", self.clock.tick_hz),
+            ("clock.truth_hz", self.clock.truth_hz),
+        ):
+            ratio = rate / r
+            if r > rate or abs(ratio - round(ratio)) > 1e-9:
+                raise ConfigError(
+                    f"physics.rate_hz = {rate:g} must be a whole multiple of {name} = {r:g}"
+                )
+
+
+def load_sitl_config(
+    path: Path | str | None, overrides: dict | None = None, inject: list[dict] | None = None
+) -> SitlConfig:
+    """Load ``sitl.toml`` (``None``: defaults), apply ``overrides``, append ``inject`` entries."""
+    data: dict[str, Any] = {}
+    where = "<defaults>"
+    if path is not None:
+        path = Path(path)
+        where = str(path)
+        try:
+            with path.open("rb") as fh:
+                data = tomllib.load(fh)
+        except FileNotFoundError:
+            raise ConfigError(f"{path}: no such config file") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    entries = data.pop("inject", [])
+    if not isinstance(entries, list) or not all(isinstance(e, dict) for e in entries):
+        raise ConfigError(f"{where}: 'inject' must be a list of [[inject]] tables")
+    if overrides:
+        data = _merge(data, overrides)
+    cfg = _build(SitlConfig, data, where)
+    injections = [
+        _build(InjectConfig, e, f"{where} [[inject]] #{i + 1}") for i, e in enumerate(entries)
+    ]
+    injections += [
+        _build(InjectConfig, e, f"--inject #{i + 1}") for i, e in enumerate(inject or [])
+    ]
+    for inj in injections:
+        if inj.vehicle > cfg.vehicles:
+            raise ConfigError(
+                f"{where}: inject {inj.kind} targets vehicle {inj.vehicle}, "
+                f"but there are {cfg.vehicles}"
+            )
+    object.__setattr__(cfg, "inject", tuple(injections))
+    return cfg
+
+
+def find_sitl_config(config: Path | str | None) -> Path | None:
+    """``sitl.toml`` from a ``--config DIR|FILE`` argument (see :func:`resolve_file`)."""
+    return resolve_file(config, "sitl.toml")

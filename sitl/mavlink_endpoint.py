@@ -1,0 +1,270 @@
+"""One MAVLink 2 link of the vehicle: a UDP socket, the codec, input hygiene, link faults.
+
+URLs as PX4 and pymavlink spell them: ``udpout:HOST:PORT`` sends to HOST:PORT from an
+ephemeral local port (PX4 SITL's offboard link to 14540, the client listens with
+``udpin``); ``udpin:HOST:PORT`` binds HOST:PORT and answers whoever spoke last.
+
+Every datagram is split into frames by their own length fields, so a truncated or
+corrupted frame costs only itself; each bad thing is counted in :attr:`stats` and
+dropped, never raised: random bytes, truncated frames, CRC errors, MAVLink 1 frames,
+unknown message ids, and (with signing on) unsigned or badly signed frames.
+Messages for another system or component are dropped by :meth:`target_ok`.
+
+Incoming datagrams go through the ``up`` direction of the link's faults and
+outgoing ones through ``down``, both in the caller's clock (sim time in lockstep);
+:meth:`send_now` bypasses the faults (the lockstep tick marker).
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import time
+from collections import Counter
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from sitl.errors import SitlError
+from sitl.link_faults import FaultyLink
+
+log = logging.getLogger(__name__)
+
+MAGIC_V2 = 0xFD
+MAGIC_V1 = 0xFE
+_SIGNING_EPOCH = 1420070400  # 2015-01-01, MAVLink signing timestamps count 10 us from here
+MSG_ID_SET_ATTITUDE_TARGET = mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET
+
+
+def parse_url(url: str) -> tuple[str, str, int]:
+    """``udpout:HOST:PORT`` / ``udpin:HOST:PORT`` -> (kind, host, port); SitlError if malformed."""
+    parts = url.split(":")
+    if len(parts) != 3 or parts[0] not in ("udpout", "udpin"):
+        raise SitlError(f"MAVLink URL {url!r} must be udpout:HOST:PORT or udpin:HOST:PORT")
+    try:
+        port = int(parts[2])
+    except ValueError:
+        raise SitlError(f"MAVLink URL {url!r}: port {parts[2]!r} is not a number") from None
+    if not (0 <= port <= 65535) or (parts[0] == "udpout" and port == 0):
+        raise SitlError(f"MAVLink URL {url!r}: port {port} is out of range")
+    return parts[0], parts[1] or "127.0.0.1", port
+
+
+def offset_url(url: str, i: int) -> str:
+    """The URL of vehicle ``i`` (0-based): the port plus ``i`` (PX4: 14540, 14541, ...)."""
+    kind, host, port = parse_url(url)
+    return f"{kind}:{host}:{port + i if port else 0}"
+
+
+def peek_setpoint_ms(data: bytes) -> list[int]:
+    """``time_boot_ms`` of every SET_ATTITUDE_TARGET frame in a raw datagram (no CRC check).
+
+    The lockstep clock counts setpoints as they arrive, before the emulated link may
+    drop or delay them (a dropped setpoint counts as received).
+    """
+    out = []
+    i, n = 0, len(data)
+    while i + 12 <= n and data[i] == MAGIC_V2:
+        plen = data[i + 1]
+        size = 12 + plen + (13 if data[i + 2] & 1 else 0)
+        msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+        if msgid == MSG_ID_SET_ATTITUDE_TARGET and plen >= 4:
+            out.append(int.from_bytes(data[i + 10 : i + 14], "little"))
+        i += size
+    return out
+
+
+class _NullFile:
+    def write(self, _data: bytes) -> None:
+        pass
+
+
+class MavlinkEndpoint:
+    """A vehicle's UDP MAVLink 2 link (see the module docstring)."""
+
+    def __init__(
+        self,
+        url: str,
+        sysid: int,
+        *,
+        compid: int = 1,
+        link: FaultyLink,
+        signing_key: bytes | None = None,
+        name: str = "offboard",
+    ) -> None:
+        self.url = url
+        self.name = name
+        self.sysid = sysid
+        self.compid = compid
+        self.link = link
+        kind, host, port = parse_url(url)
+        self._fixed_peer = kind == "udpout"
+        self.peer: tuple[str, int] | None = (host, port) if self._fixed_peer else None
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.bind((host, 0) if self._fixed_peer else (host, port))
+        except OSError as exc:
+            self.sock.close()
+            raise SitlError(f"MAVLink {url}: cannot bind: {exc.strerror or exc}") from None
+        self.sock.setblocking(False)
+        self.mav = mavlink2.MAVLink(_NullFile(), srcSystem=sysid, srcComponent=compid)
+        self.signing = signing_key is not None
+        if signing_key is not None:
+            self.mav.signing.secret_key = signing_key
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.link_id = 0
+            self.mav.signing.timestamp = int((time.time() - _SIGNING_EPOCH) * 1e5)
+            # unsigned HEARTBEATs are harmless and let a client be discovered
+            self.mav.signing.allow_unsigned_callback = lambda _mav, msgid: (
+                msgid == mavlink2.MAVLINK_MSG_ID_HEARTBEAT
+            )
+        self.stats: Counter[str] = Counter()
+        self.heard_client = False  # a valid message has arrived
+        self.setpoint_stamps: list[int] = []  # time_boot_ms of raw setpoints since last take
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        return self.sock.getsockname()[:2]
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    # ------------------------------------------------------------------ receive
+
+    def poll(self, t: float) -> None:
+        """Drain the socket into the up-link queue (stamped ``t``); counts raw setpoints."""
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # e.g. ICMP port unreachable surfacing on Linux
+                self.stats["socket_errors"] += 1
+                log.debug("%s recv error: %s", self.name, exc)
+                continue
+            self.stats["datagrams_in"] += 1
+            self.setpoint_stamps.extend(peek_setpoint_ms(data))
+            if not self._fixed_peer:
+                self._last_source = addr
+            self.link.up.push(data, t)
+
+    def take_setpoint_stamps(self) -> list[int]:
+        out, self.setpoint_stamps = self.setpoint_stamps, []
+        return out
+
+    def receive(self, t: float) -> list[mavlink2.MAVLink_message]:
+        """Messages whose (emulated) arrival is due at ``t``, decoded and checked."""
+        out: list[mavlink2.MAVLink_message] = []
+        for data in self.link.up.pop_due(t):
+            out.extend(self.decode_datagram(data))
+        if out:
+            self.heard_client = True
+            if not self._fixed_peer and getattr(self, "_last_source", None):
+                self.peer = self._last_source
+        return out
+
+    def decode_datagram(self, data: bytes) -> list[mavlink2.MAVLink_message]:
+        """Split one datagram into frames; keep the good ones, count the rest."""
+        msgs = []
+        i, n = 0, len(data)
+        bad = False
+        while i < n:
+            magic = data[i]
+            if magic == MAGIC_V2:
+                if n - i < 12:
+                    self.stats["truncated"] += 1
+                    bad = True
+                    break
+                size = 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+                if i + size > n:
+                    self.stats["truncated"] += 1
+                    bad = True
+                    break
+                frame = bytearray(data[i : i + size])
+                i += size
+                msg = self._decode_frame(frame)
+                if msg is None:
+                    bad = True
+                else:
+                    msgs.append(msg)
+            elif magic == MAGIC_V1:
+                size = 8 + data[i + 1] if i + 1 < n else n - i
+                self.stats["mavlink1"] += 1
+                bad = True
+                i += size
+            else:
+                self.stats["garbage"] += 1
+                bad = True
+                j = i + 1
+                while j < n and data[j] not in (MAGIC_V1, MAGIC_V2):
+                    j += 1
+                i = j
+        if bad:
+            self.stats["datagrams_bad"] += 1
+        return msgs
+
+    def _decode_frame(self, frame: bytearray) -> mavlink2.MAVLink_message | None:
+        signed = bool(frame[2] & 1)
+        try:
+            msg = self.mav.decode(frame)
+        except mavlink2.MAVError as exc:
+            text = str(exc)
+            if "CRC" in text:
+                self.stats["bad_crc"] += 1
+            elif "signature" in text:
+                self.stats["bad_signature" if signed else "unsigned_rejected"] += 1
+            else:
+                self.stats["malformed"] += 1
+            return None
+        except Exception:  # a payload pymavlink cannot unpack: count, never crash the loop
+            self.stats["malformed"] += 1
+            return None
+        if isinstance(msg, mavlink2.MAVLink_unknown):
+            self.stats["unknown_msgid"] += 1
+            return None
+        self.stats["messages_in"] += 1
+        return msg
+
+    def target_ok(self, msg: mavlink2.MAVLink_message) -> bool:
+        """Addressed to us (or broadcast)? Counts and refuses the others."""
+        ts = getattr(msg, "target_system", None)
+        tc = getattr(msg, "target_component", None)
+        if (ts is not None and ts not in (0, self.sysid)) or (
+            tc is not None and tc not in (0, self.compid)
+        ):
+            self.stats["wrong_target"] += 1
+            return False
+        return True
+
+    # ------------------------------------------------------------------ send
+
+    def pack(self, msg: mavlink2.MAVLink_message) -> bytes:
+        buf = bytes(msg.pack(self.mav))
+        self.mav.seq = (self.mav.seq + 1) % 256
+        return buf
+
+    def send(self, msg: mavlink2.MAVLink_message, t: float) -> None:
+        """Queue a message on the down link (faults apply); :meth:`flush` puts it out."""
+        if self.peer is None:
+            return
+        self.link.down.push(self.pack(msg), t)
+        if self.link.down.transparent and not len(self.link.down):
+            self.flush(t)
+
+    def send_now(self, msg: mavlink2.MAVLink_message) -> None:
+        """Send at once, past the link faults (the lockstep tick marker)."""
+        if self.peer is not None:
+            self._sendto(self.pack(msg))
+
+    def flush(self, t: float) -> None:
+        for data in self.link.down.pop_due(t):
+            self._sendto(data)
+
+    def _sendto(self, data: bytes) -> None:
+        try:
+            self.sock.sendto(data, self.peer)
+            self.stats["datagrams_out"] += 1
+        except OSError:  # nobody listening yet (ICMP refused) or buffer full
+            self.stats["send_errors"] += 1
+
+    def close(self) -> None:
+        self.sock.close()

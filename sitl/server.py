@@ -1,0 +1,449 @@
+"""The SITL main loop: world + autopilots + MAVLink endpoints + NatNet server + truth log.
+
+One control tick (``1 / clock.tick_hz`` of sim time, HELPERS.md "Lockstep protocol"):
+
+1. messages due now are handled (commands, parameters, setpoints), each autopilot
+   runs and its command goes to the world (a hover start is released here);
+2. physics substeps to the tick's end, split at motion-capture instants and truth
+   log instants; link-delayed messages and injections are applied at those splits;
+3. at the tick's end ``t_k``: the NatNet frames due, then the MAVLink telemetry due,
+   then (lockstep) the SYSTEM_TIME tick marker on every link, past the link faults;
+4. lockstep: wait until every vehicle whose client has spoken answers the marker with
+   a SET_ATTITUDE_TARGET whose ``time_boot_ms >= round(t_k * 1000)`` (raw arrival,
+   so a setpoint the emulated link drops still counts), or ``lockstep_timeout_s``.
+   Real time: the substeps are paced on the wall clock and sockets are polled every
+   substep.
+
+Before any client has sent anything the lockstep sim does not advance; it sends a
+HEARTBEAT every wall second meanwhile. Everything random is seeded from
+``SitlConfig.seed``, so the same seed and the same client traffic give the same
+truth log.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from planner import frames
+from planner.config import PoleConfig, VehicleConfig, to_dict
+from runlog import RunLogger, sanitize, to_ns, unix_ns
+from sitl.autopilot import Autopilot
+from sitl.clock import LockstepWaiter, RealtimePacer
+from sitl.config import SitlConfig
+from sitl.injection import Action, InjectionSchedule
+from sitl.link_faults import FaultyLink
+from sitl.mavlink_endpoint import MavlinkEndpoint, offset_url
+from sitl.natnet_server import NatNetMocap
+from sitl.params import default_params
+from sitl.vehicle import MavlinkVehicle
+from sitl.world import World
+
+log = logging.getLogger(__name__)
+
+_EZ = np.array([0.0, 0.0, 1.0])
+
+
+def pole_quaternion(n) -> np.ndarray:
+    """Attitude of the pole's rigid body: body z along the axis n, no twist."""
+    n = np.asarray(n, dtype=float)
+    axis = np.cross(_EZ, n)
+    s = float(np.linalg.norm(axis))
+    if s < 1e-12:
+        return np.array([1.0, 0.0, 0.0, 0.0]) if n[2] > 0 else np.array([0.0, 1.0, 0.0, 0.0])
+    return frames.quat_from_axis_angle(axis, math.atan2(s, float(n[2])))
+
+
+def mocap_bodies(n_vehicles: int) -> list[tuple[str, int]]:
+    """NatNet rigid bodies: ``vehicle`` 1, ``pole`` 2, then ``vehicle2`` 3, ``vehicle3`` 4..."""
+    return [("vehicle", 1), ("pole", 2)] + [
+        (f"vehicle{i + 1}", i + 2) for i in range(1, n_vehicles)
+    ]
+
+
+class SitlServer:
+    """The emulator; :meth:`run` until :meth:`stop`, ``duration`` or Ctrl-C."""
+
+    def __init__(
+        self,
+        config: SitlConfig,
+        vehicle: VehicleConfig,
+        pole: PoleConfig,
+        *,
+        mavlink_urls: list[str] | None = None,
+        gcs_url: str | None = None,
+        log_path: str | Path | None = None,
+        duration: float | None = None,
+        run_meta: dict | None = None,
+    ) -> None:
+        self.config = config
+        self.vehicle_config = vehicle
+        self.lockstep = config.clock.mode == "lockstep"
+        self.duration = duration
+        self.tick_hz = config.clock.tick_hz
+        self.rate_hz = config.physics.rate_hz
+        self.substeps_per_tick = round(self.rate_hz / self.tick_hz)
+        self.truth_every = round(self.rate_hz / config.clock.truth_hz)
+        self._stop = threading.Event()
+        self.ticks = 0
+        self.stats: Counter[str] = Counter()
+        self.world = World(vehicle, pole, config.physics, config.vehicles, config.seed)
+        self.mocap: NatNetMocap | None = None
+        self.vehicles: list[MavlinkVehicle] = []
+        self.logger: RunLogger | None = None
+        try:
+            self._open(mavlink_urls, gcs_url, log_path, run_meta or {})
+        except BaseException:
+            self.close()
+            raise
+        self.injections = InjectionSchedule(config.inject)
+        self.waiter = LockstepWaiter(config.clock.lockstep_timeout_s)
+        self.pacer = RealtimePacer()
+        self._k = 0  # substeps done (mirrors world.t = k / rate)
+
+    def _open(self, urls, gcs_url, log_path, run_meta) -> None:
+        cfg = self.config
+        self.mocap = NatNetMocap(cfg.mocap, mocap_bodies(cfg.vehicles), seed=cfg.seed)
+        urls = list(urls) if urls else [cfg.mavlink.url]
+        gcs_url = cfg.mavlink.gcs_url if gcs_url is None else gcs_url
+        key = bytes.fromhex(cfg.mavlink.signing_key) if cfg.mavlink.signing_key else None
+        hover = cfg.physics.start == "hover"
+        unix_offset = None if self.lockstep else time.time() - self.world.t
+        for i in range(cfg.vehicles):
+            sysid = i + 1
+            url = urls[i] if i < len(urls) else offset_url(urls[0], i)
+            links = cfg.links
+            eps = [
+                MavlinkEndpoint(
+                    url, sysid, signing_key=key, name=f"offboard{sysid}",
+                    link=FaultyLink(links.offboard.up, links.offboard.down, cfg.seed, (sysid, 0)),
+                )
+            ]  # fmt: skip
+            if gcs_url:
+                eps.append(
+                    MavlinkEndpoint(
+                        gcs_url, sysid, signing_key=key, name=f"gcs{sysid}",
+                        link=FaultyLink(links.gcs.up, links.gcs.down, cfg.seed, (sysid, 1)),
+                    )
+                )  # fmt: skip
+            params = default_params(
+                sysid=sysid,
+                com_of_loss_t=cfg.autopilot.com_of_loss_t,
+                loss_action=cfg.autopilot.offboard_loss_action,
+                hover_thrust=self.vehicle_config.hover_thrust,
+            )
+            ap = Autopilot(sysid, cfg.autopilot, self.vehicle_config, params, held=hover)
+            truth = self.world.vehicle(i)
+            mv = MavlinkVehicle(i, ap, params, eps, cfg.mavlink, truth.p, unix_offset=unix_offset)
+            if not self.lockstep:
+                mv.set_system_time_rate(1.0)
+            self.vehicles.append(mv)
+            self.world.set_armed(i, False)
+        self._world_armed = [False] * cfg.vehicles
+        self._world_held = [hover] * cfg.vehicles
+        if log_path is not None:
+            run = {
+                "config": sanitize(to_dict(cfg)),
+                "vehicle": to_dict(self.vehicle_config),
+                "pole": to_dict(self.world.pole_config),
+                "seed": cfg.seed,
+                "clock_mode": cfg.clock.mode,
+                **run_meta,
+            }
+            self.logger = RunLogger(log_path, clock="sim" if self.lockstep else "unix", run=run)
+
+    # ------------------------------------------------------------------ public API
+
+    @property
+    def mavlink_addresses(self) -> list[tuple[str, int]]:
+        """Local (host, port) of each vehicle's offboard endpoint."""
+        return [v.endpoints[0].local_address for v in self.vehicles]
+
+    @property
+    def natnet_address(self) -> tuple[str, int]:
+        return self.mocap.address
+
+    def stop(self) -> None:
+        """Ask :meth:`run` to finish (thread-safe; the signal handler calls it)."""
+        self._stop.set()
+
+    def run(self) -> None:
+        """Run until stopped or ``duration`` sim seconds; always closes the log."""
+        try:
+            self._event(0.0, f"sitl started ({self.config.clock.mode}, seed {self.config.seed})")
+            if self.lockstep:
+                self._wait_first_client()
+            else:
+                self.pacer.start(self.world.t)
+            while not self._stop.is_set():
+                if self.duration is not None and self.world.t >= self.duration - 1e-9:
+                    break
+                self._tick()
+                if self.lockstep and not self._stop.is_set():
+                    self._wait_setpoints()
+            self._event(self.world.t, "sitl stopped")
+        finally:
+            self.close()
+
+    def summary(self) -> dict[str, Any]:
+        """Counters of everything (for tests, benchmarks and the CLI's exit line)."""
+        out: dict[str, Any] = {
+            "t": self.world.t,
+            "ticks": self.ticks,
+            "lockstep_timeouts": self.waiter.timeouts,
+            **self.stats,
+            "vehicles": [],
+            "natnet": self.mocap.stats if self.mocap else {},
+        }
+        for v in self.vehicles:
+            out["vehicles"].append(
+                {
+                    "sysid": v.sysid,
+                    "mode": v.ap.mode_name,
+                    "armed": v.ap.armed,
+                    "setpoints": v.ap.setpoints_received,
+                    "setpoints_refused": v.ap.setpoints_refused,
+                    "vision_count": v.ap.vision_count,
+                    "handler": dict(v.stats),
+                    "links": {
+                        ep.name: {
+                            "endpoint": dict(ep.stats),
+                            "up": vars(ep.link.up.stats).copy(),
+                            "down": vars(ep.link.down.stats).copy(),
+                        }
+                        for ep in v.endpoints
+                    },
+                }
+            )
+        return out
+
+    def close(self) -> None:
+        for v in self.vehicles:
+            for ep in v.endpoints:
+                ep.close()
+        if self.mocap is not None:
+            self.mocap.close()
+        if self.logger is not None:
+            self.logger.close()
+            self.logger = None
+
+    # ------------------------------------------------------------------ the tick
+
+    def _tick(self) -> None:
+        k_end = (self.ticks + 1) * self.substeps_per_tick
+        t0 = self._k / self.rate_hz
+        self._incoming(t0)
+        self._autopilots(t0)
+        if self._k == 0:
+            self._captures(t0)
+            self._log_truth(t0)
+        while self._k < k_end:
+            k_next = k_end
+            if self.lockstep:
+                tc = self.mocap.next_capture_time(self._k / self.rate_hz)
+                k_next = min(k_next, max(self._k + 1, math.ceil(tc * self.rate_hz - 1e-6)))
+                k_next = min(k_next, (self._k // self.truth_every + 1) * self.truth_every)
+            else:
+                k_next = self._k + 1
+                self.pacer.wait_until(self._k / self.rate_hz)
+            self._step_to(k_next)
+            t = self._k / self.rate_hz
+            if not self.lockstep:
+                for v in self.vehicles:
+                    for ep in v.endpoints:
+                        ep.poll(t)
+                self.mocap.service(t)
+            self._incoming(t)
+            self._injections(t)
+        self.ticks += 1
+        t_end = self._k / self.rate_hz
+        self.mocap.service(t_end)
+        for i, v in enumerate(self.vehicles):
+            v.send_telemetry(t_end, self.world.vehicle(i))
+            self._drain_events(v, t_end)
+            v.flush(t_end)
+        if self.lockstep:
+            for v in self.vehicles:
+                marker = v.tick_marker(t_end)
+                for ep in v.endpoints:
+                    ep.send_now(marker)
+        self._stamp_before_wait = round(t_end * 1000)
+
+    def _step_to(self, k_next: int) -> None:
+        n = k_next - self._k
+        events = self.world.step(n / self.rate_hz)
+        self._k = k_next
+        t = self._k / self.rate_hz
+        for ev in events:
+            who = "" if ev.vehicle is None else f"vehicle {ev.vehicle + 1}: "
+            self._event(ev.t, f"{who}{ev.kind}: {ev.text}")
+        self._captures(t)
+        if self._k % self.truth_every == 0:
+            self._log_truth(t)
+
+    def _captures(self, t: float) -> None:
+        """Every motion-capture instant up to ``t`` (the substeps end on them)."""
+        while (tc := self.mocap.next_capture_time(0.0)) <= t + 1e-9:
+            self.mocap.capture(tc, self._poses())
+
+    def _poses(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        poses = {}
+        for i in range(len(self.vehicles)):
+            tr = self.world.vehicle(i)
+            poses["vehicle" if i == 0 else f"vehicle{i + 1}"] = (tr.p, tr.q)
+        pole = self.world.pole()
+        poses["pole"] = (pole.p, pole_quaternion(pole.n))
+        return poses
+
+    def _log_truth(self, t: float) -> None:
+        if self.logger is None:
+            return
+        ns = self._log_ns(t)
+        for topic, msg in self.world.truth_messages():
+            self.logger.write(topic, msg, log_time_ns=ns)
+
+    def _incoming(self, t: float) -> None:
+        """Handle every message due at ``t`` and put new offboard setpoints into effect."""
+        for i, v in enumerate(self.vehicles):
+            truth = None
+            for ep in v.endpoints:
+                msgs = ep.receive(t)
+                if not msgs:
+                    continue
+                if truth is None:
+                    truth = self.world.vehicle(i)
+                for msg in msgs:
+                    v.handle(ep, msg, t, truth)
+            if truth is not None:
+                self._sync(i)
+                if v.new_setpoint and v.ap.mode_name == "OFFBOARD" and v.ap.armed:
+                    sp = v.ap.setpoint
+                    self.world.command(i, sp.rates_flu, sp.thrust)
+                v.new_setpoint = False
+                self._drain_events(v, t)
+
+    def _autopilots(self, t: float) -> None:
+        for i, v in enumerate(self.vehicles):
+            cmd = v.ap.update(t, self.world.vehicle(i))
+            self._sync(i)
+            self.world.command(i, cmd.rates_flu, cmd.thrust)
+            v.new_setpoint = False
+            self._drain_events(v, t)
+
+    def _sync(self, i: int) -> None:
+        ap = self.vehicles[i].ap
+        if ap.armed != self._world_armed[i]:
+            self._world_armed[i] = ap.armed
+            self.world.set_armed(i, ap.armed)
+        if self._world_held[i] and not ap.held:
+            self._world_held[i] = False
+            self.world.set_held(i, False)
+
+    def _drain_events(self, v: MavlinkVehicle, t: float) -> None:
+        state_changed = False
+        for ev in v.ap.drain_events():
+            self._event(ev.t, f"vehicle {v.sysid}: {ev.text}", ev.level)
+            v.send_statustext(ev.text, ev.level, t)
+            state_changed |= ev.kind in ("mode", "armed", "disarmed")
+        if state_changed:  # clients see a mode or arming change at once, not up to 1 s later
+            v.send_heartbeat(t)
+
+    def _injections(self, t: float) -> None:
+        starts = [v.ap.ever_offboard_t for v in self.vehicles if v.ap.ever_offboard_t is not None]
+        for action in self.injections.due(t, min(starts) if starts else None):
+            self._apply(action)
+            self._event(t, action.text, "WARNING")
+
+    def _apply(self, a: Action) -> None:
+        i = a.inject.vehicle - 1
+        on = a.phase == "start"
+        kind = a.inject.kind
+        if kind == "link_loss":
+            self.vehicles[i].endpoints[0].link.set_outage(on)
+        elif kind == "mocap_silence":
+            self.mocap.set_silenced(on)
+        elif kind == "pole_push":
+            self.world.push_pole(a.value)
+        elif kind == "mocap_offset":
+            self.mocap.set_offset("pole", [a.value if on else 0.0, 0.0, 0.0])
+        elif kind == "thrust_loss":
+            self.world.set_thrust_scale(i, a.value if on else 1.0)
+
+    # ------------------------------------------------------------------ lockstep waits
+
+    def _sockets(self) -> list:
+        return [ep.sock for v in self.vehicles for ep in v.endpoints]
+
+    def _poll_all(self, t: float) -> None:
+        for v in self.vehicles:
+            for ep in v.endpoints:
+                ep.poll(t)
+
+    def _heartbeats(self, t: float) -> None:
+        for v in self.vehicles:
+            v.send_heartbeat(t)
+            v.flush(t)
+
+    def _wait_first_client(self) -> None:
+        t = self.world.t
+        self._heartbeats(t)
+        self.waiter.note_heartbeat()
+
+        def heard() -> bool:
+            return self._stop.is_set() or any(
+                ep.stats["datagrams_in"] > 0 for v in self.vehicles for ep in v.endpoints
+            )
+
+        self.waiter.wait(
+            self._sockets(),
+            poll=lambda: self._poll_all(t),
+            done=heard,
+            idle=lambda: self.mocap.service(t),
+            heartbeat=lambda: self._heartbeats(t),
+            timeout_s=math.inf,
+        )
+        self._event(t, "first client message: sim clock starts")
+
+    def _wait_setpoints(self) -> None:
+        t = self._k / self.rate_hz
+        marker_ms = self._stamp_before_wait
+        waiting = [v for v in self.vehicles if v.endpoints[0].heard_client]
+        answered = set()
+
+        def done() -> bool:
+            if self._stop.is_set():
+                return True
+            for v in self.vehicles:
+                for ep in v.endpoints:
+                    stamps = ep.take_setpoint_stamps()
+                    if ep is v.endpoints[0] and any(s >= marker_ms for s in stamps):
+                        answered.add(v.sysid)
+            answered.intersection_update(v.sysid for v in waiting)
+            return len(answered) == len(waiting)
+
+        ok = self.waiter.wait(
+            self._sockets(),
+            poll=lambda: self._poll_all(t),
+            done=done,
+            idle=lambda: self.mocap.service(t),
+            heartbeat=lambda: self._heartbeats(t),
+        )
+        if not ok:
+            self.stats["lockstep_timeouts"] += 1
+
+    # ------------------------------------------------------------------ logging
+
+    def _log_ns(self, t: float) -> int:
+        return to_ns(t) if self.lockstep else unix_ns()
+
+    def _event(self, t: float, text: str, level: str = "INFO") -> None:
+        log.info("t=%.3f %s", t, text)
+        if self.logger is not None:
+            self.logger.event(text, self._log_ns(t), level=level, name="sitl")
