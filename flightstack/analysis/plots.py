@@ -1,0 +1,343 @@
+"""The PNG plots of a run (matplotlib, Agg backend, no display needed).
+
+Each plot function draws what the logs hold and returns a status: "ok", or
+"not in log: ..." — then the PNG still exists and says so, so a report never
+has a broken image. Time axes are seconds since the throw began (else since
+the first message), on the run log's clock.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from flightstack.analysis.summary import (  # noqa: E402
+    Analysis,
+    estimate_vs_truth,
+    nis_data,
+)
+from flightstack.analysis.throw import (  # noqa: E402
+    STATE_NAMES,
+    alpha_dot_of,
+    alpha_of_axis,
+    theta_of_quaternions,
+)
+
+DPI = 110
+LABELS = {
+    "x_q": "x_q [m]",
+    "z_q": "z_q [m]",
+    "vx_q": "vx_q [m/s]",
+    "vz_q": "vz_q [m/s]",
+    "theta": "θ [rad]",
+    "alpha": "α [rad]",
+    "alpha_dot": "α̇ [rad/s]",
+}
+
+
+def _placeholder(path: Path, title: str, note: str) -> str:
+    fig, ax = plt.subplots(figsize=(6, 2.5))
+    ax.axis("off")
+    ax.set_title(title)
+    ax.text(0.5, 0.5, note, ha="center", va="center", fontsize=12, transform=ax.transAxes)
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return note
+
+
+def _save(fig: plt.Figure, path: Path) -> str:
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return "ok"
+
+
+def _mark_release(ax: plt.Axes, a: Analysis) -> None:
+    r = a.throw
+    if r.t_release is not None:
+        ax.axvline(a.truth_t_to_run(r.t_release) - a.t0, color="k", ls=":", lw=1, label="release")
+
+
+def plot_plan_vs_flown(a: Analysis, path: Path) -> str:
+    """Plan against flown: x, z, θ, α, α̇ over the throw (truth, and estimate)."""
+    title = "Throw: plan vs flown"
+    veh, pole = a.truth_topic("/truth/vehicle"), a.truth_topic("/truth/pole")
+    if a.plan is None and veh is None:
+        return _placeholder(path, title, "not in log: plan.json, /truth/vehicle")
+    names = ("x_q", "z_q", "theta", "alpha", "alpha_dot")
+    fig, axes = plt.subplots(len(names), 1, figsize=(8, 10), sharex=True)
+    T = a.plan.T if a.plan is not None else 2.5
+    span = (-0.5, T + 1.0)
+    if a.plan is not None:
+        tp = np.linspace(0.0, T, 300)
+        sp = np.array([a.plan.state_at(t) for t in tp])
+        for ax, n in zip(axes, names, strict=True):
+            ax.plot(tp, sp[:, STATE_NAMES.index(n)], "--", color="tab:blue", label="plan")
+    if veh is not None and pole is not None and a.throw.t_throw_start is not None:
+        t_start = a.throw.t_throw_start
+        m = (veh.t >= t_start + span[0]) & (veh.t <= t_start + span[1])
+        origin = veh.interp("p", t_start)
+        flown = {
+            "x_q": veh["p"][m, 0] - origin[0],
+            "z_q": veh["p"][m, 2] - origin[2],
+            "theta": theta_of_quaternions(veh["q"][m]),
+        }
+        mp = (pole.t >= t_start + span[0]) & (pole.t <= t_start + span[1])
+        flown_pole = {
+            "alpha": alpha_of_axis(pole["n"][mp]),
+            "alpha_dot": alpha_dot_of(pole["n"][mp], pole["omega"][mp]),
+        }
+        for ax, n in zip(axes, names, strict=True):
+            if n in flown:
+                ax.plot(veh.t[m] - t_start, flown[n], color="tab:orange", label="flown (truth)")
+            else:
+                ax.plot(
+                    pole.t[mp] - t_start, flown_pole[n], color="tab:orange", label="flown (truth)"
+                )
+    else:
+        axes[0].text(0.5, 0.5, "truth not in log", transform=axes[0].transAxes, ha="center")
+    for ax, n in zip(axes, names, strict=True):
+        ax.set_ylabel(LABELS[n])
+        ax.grid(alpha=0.3)
+        _mark_release(ax, a)
+    axes[0].legend(loc="best", fontsize=8)
+    axes[0].set_title(title + ("" if a.throw.success else "  (criterion not met)"))
+    axes[-1].set_xlabel("time since throw start [s]")
+    axes[-1].set_xlim(*span)
+    return _save(fig, path)
+
+
+def plot_setpoints(a: Analysis, path: Path) -> str:
+    """Setpoint body rates and thrust against the vehicle's (truth)."""
+    title = "Setpoints vs vehicle"
+    sp = a.run.get("/setpoint")
+    if sp is None:
+        return _placeholder(path, title, "not in log: /setpoint")
+    veh = a.truth_topic("/truth/vehicle")
+    fig, axes = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
+    t = sp.t - a.t0
+    omega = sp["omega_sent"] if "omega_sent" in sp else sp["omega"] if "omega" in sp else None
+    for i, axis in enumerate("xyz"):
+        ax = axes[i]
+        if omega is not None:
+            ax.plot(t, omega[:, i], lw=1, label=f"setpoint Ω_{axis}")
+        if veh is not None:
+            ax.plot(
+                a.truth_t_to_run(veh.t) - a.t0,
+                veh["omega"][:, i],
+                lw=1,
+                alpha=0.8,
+                label=f"vehicle Ω_{axis} (truth)",
+            )
+        ax.set_ylabel(f"Ω_{axis} [rad/s]")
+        ax.legend(loc="upper left", fontsize=7)
+        ax.grid(alpha=0.3)
+    ax = axes[3]
+    a_q = sp["a_q_sent"] if "a_q_sent" in sp else sp["a_q"] if "a_q" in sp else None
+    if a_q is not None:
+        ax.plot(t, a_q, lw=1, label="setpoint a_q")
+    if veh is not None and veh.n > 2:
+        # The vehicle's mass-normalised thrust: |dv/dt + g e_z| from truth.
+        acc = np.gradient(veh["v"], veh.t, axis=0)
+        acc[:, 2] += 9.81
+        ax.plot(
+            a.truth_t_to_run(veh.t) - a.t0,
+            np.linalg.norm(acc, axis=1),
+            lw=1,
+            alpha=0.8,
+            label="vehicle |a + g| (truth)",
+        )
+    ax.set_ylabel("a_q [m/s²]")
+    ax.set_xlabel("time since throw start [s]" if a.t_throw is not None else "time [s]")
+    ax.legend(loc="upper left", fontsize=7)
+    ax.grid(alpha=0.3)
+    for ax in axes:
+        _mark_release(ax, a)
+    axes[0].set_title(title)
+    return _save(fig, path)
+
+
+def plot_normal_force(a: Analysis, path: Path) -> str:
+    """F_N from truth (and the plan's F_N = m_p F_N_per_mass)."""
+    title = "Normal force F_N (63)"
+    contact = a.truth_topic("/truth/contact")
+    if contact is None or "F_N" not in contact:
+        return _placeholder(path, title, "not in log: /truth/contact (F_N)")
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    t = a.truth_t_to_run(contact.t) - a.t0
+    ax.plot(t, contact["F_N"], lw=1, label="F_N (truth)")
+    if "attached" in contact:
+        attached = contact["attached"].astype(bool)
+        ax.fill_between(
+            t,
+            0,
+            1,
+            where=attached,
+            transform=ax.get_xaxis_transform(),
+            color="tab:green",
+            alpha=0.08,
+            label="attached",
+        )
+    if a.plan is not None and "m_p" in a.plan.params:
+        ax.plot(a.plan.t, a.plan.F_N_per_mass * float(a.plan.params["m_p"]), "--", label="plan")
+    ax.axhline(0, color="k", lw=0.5)
+    _mark_release(ax, a)
+    ax.set_xlabel("time since throw start [s]" if a.t_throw is not None else "time [s]")
+    ax.set_ylabel("F_N [N]")
+    ax.set_title(title)
+    ax.legend(loc="best", fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def plot_estimate(a: Analysis, path: Path) -> str:
+    """Pole estimate against truth with ±2σ (position, and tilt α)."""
+    title = "Pole estimate vs truth"
+    if a.run.get("/estimate/pole") is None:
+        return _placeholder(path, title, "not in log: /estimate/pole")
+    ev = estimate_vs_truth(a)
+    if ev is None or "p" not in ev:
+        return _placeholder(path, title, "not in log: /truth/pole or estimate p")
+    t = ev["t"] - a.t0
+    est, tru = ev["p"]
+    fig, axes = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
+    for i, axis in enumerate("xyz"):
+        ax = axes[i]
+        ax.plot(t, tru[:, i], color="k", lw=1, label="truth")
+        ax.plot(t, est[:, i], color="tab:red", lw=1, label="estimate")
+        if "sigma_p" in ev:
+            s = 2 * ev["sigma_p"][:, i]
+            ax.fill_between(
+                t, est[:, i] - s, est[:, i] + s, color="tab:red", alpha=0.2, label="±2σ"
+            )
+        ax.set_ylabel(f"pole p_{axis} [m]")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper left", fontsize=7)
+    ax = axes[3]
+    if "n" in ev:
+        ax.plot(t, alpha_of_axis(ev["n"][1]), color="k", lw=1, label="α truth")
+        ax.plot(t, alpha_of_axis(ev["n"][0]), color="tab:red", lw=1, label="α estimate")
+        ax.legend(loc="upper left", fontsize=7)
+    else:
+        ax.text(0.5, 0.5, "n not in log", transform=ax.transAxes, ha="center")
+    ax.set_ylabel("α [rad]")
+    ax.grid(alpha=0.3)
+    for ax in axes:
+        _mark_release(ax, a)
+    axes[0].set_title(title)
+    axes[-1].set_xlabel("time since throw start [s]" if a.t_throw is not None else "time [s]")
+    return _save(fig, path)
+
+
+def plot_nis(a: Analysis, path: Path) -> str:
+    """NIS of the pole estimator with its chi-square gate."""
+    title = "Pole estimator NIS"
+    data = nis_data(a)
+    if data is None:
+        return _placeholder(path, title, "not in log: /estimate/pole (nis)")
+    t, nis, gate, dof = data
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    ax.semilogy(t - a.t0, np.clip(nis, 1e-3, None), ".", ms=2, label="NIS")
+    ax.axhline(gate, color="tab:red", label=f"gate {gate:.1f}")
+    ax.axhline(dof, color="tab:green", ls="--", label=f"expected {dof}")
+    _mark_release(ax, a)
+    ax.set_xlabel("time since throw start [s]" if a.t_throw is not None else "time [s]")
+    ax.set_ylabel("NIS")
+    ax.set_title(title)
+    ax.legend(loc="best", fontsize=8)
+    ax.grid(alpha=0.3, which="both")
+    return _save(fig, path)
+
+
+def plot_timing(a: Analysis, path: Path) -> str:
+    """Setpoint period histogram (and mocap inter-arrival times)."""
+    title = "Timing"
+    sp = a.run.get("/setpoint")
+    mocap = {k: v for k, v in a.run.matching("/mocap/").items() if v.n > 1}
+    if (sp is None or sp.n < 2) and not mocap:
+        return _placeholder(path, title, "not in log: /setpoint, /mocap/*")
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    if sp is not None and sp.n > 1:
+        period = np.diff(sp.t) * 1e3
+        axes[0].hist(period, bins=60, color="tab:blue")
+        axes[0].set_yscale("log")
+        axes[0].set_title(f"setpoint period ({a.run.clock} clock)")
+        axes[0].set_xlabel("period [ms]")
+    else:
+        axes[0].text(0.5, 0.5, "not in log: /setpoint", transform=axes[0].transAxes, ha="center")
+    for topic, d in sorted(mocap.items()):
+        axes[1].hist(np.diff(d.t) * 1e3, bins=60, alpha=0.5, label=topic)
+    if mocap:
+        axes[1].set_yscale("log")
+        axes[1].legend(fontsize=7)
+    else:
+        axes[1].text(0.5, 0.5, "not in log: /mocap/*", transform=axes[1].transAxes, ha="center")
+    axes[1].set_title("mocap inter-arrival")
+    axes[1].set_xlabel("interval [ms]")
+    return _save(fig, path)
+
+
+def plot_xz_path(a: Analysis, path: Path) -> str:
+    """The xz path of vehicle and pole (truth), the plan, the release."""
+    title = "xz path"
+    veh, pole = a.truth_topic("/truth/vehicle"), a.truth_topic("/truth/pole")
+    est = a.run.get("/estimate/pole")
+    if veh is None and est is None:
+        return _placeholder(path, title, "not in log: /truth/vehicle, /estimate/pole")
+    fig, ax = plt.subplots(figsize=(7, 6))
+    if veh is not None:
+        ax.plot(veh["p"][:, 0], veh["p"][:, 2], color="tab:blue", lw=1, label="vehicle (truth)")
+    if pole is not None:
+        ax.plot(pole["p"][:, 0], pole["p"][:, 2], color="tab:orange", lw=1, label="pole (truth)")
+    if est is not None and "p" in est and np.ndim(est["p"]) == 2:
+        ax.plot(est["p"][:, 0], est["p"][:, 2], ":", color="tab:red", lw=1, label="pole estimate")
+    if a.plan is not None and a.throw.origin_xz is not None:
+        ox, oz = a.throw.origin_xz
+        ax.plot(
+            a.plan.state[:, 0] + ox,
+            a.plan.state[:, 1] + oz,
+            "--",
+            color="k",
+            lw=1,
+            label="plan (vehicle)",
+        )
+    r = a.throw
+    if r.t_release is not None and veh is not None:
+        pv = veh.interp("p", r.t_release)
+        ax.plot(pv[0], pv[2], "k*", ms=12, label="release")
+        if pole is not None:
+            pp = pole.interp("p", r.t_release)
+            ax.plot(pp[0], pp[2], "r*", ms=12)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("z [m]")
+    ax.set_title(title)
+    ax.legend(loc="best", fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+PLOTS: dict[str, tuple[str, Callable[[Analysis, Path], str]]] = {
+    "plan_vs_flown.png": ("Plan against flown (x, z, θ, α, α̇)", plot_plan_vs_flown),
+    "setpoints.png": ("Setpoint rates and thrust against the vehicle's", plot_setpoints),
+    "normal_force.png": ("F_N from truth", plot_normal_force),
+    "estimate.png": ("Pole estimate against truth (±2σ)", plot_estimate),
+    "nis.png": ("NIS with its gate", plot_nis),
+    "timing.png": ("Timing: setpoint period, mocap inter-arrival", plot_timing),
+    "xz_path.png": ("xz path of vehicle and pole", plot_xz_path),
+}
+
+
+def make_plots(a: Analysis, out: Path) -> dict[str, dict[str, str]]:
+    """Draw every plot into ``out``; returns {file: {"title", "status"}}."""
+    out.mkdir(parents=True, exist_ok=True)
+    result = {}
+    for name, (title, fn) in PLOTS.items():
+        result[name] = {"title": title, "status": fn(a, out / name)}
+    return result

@@ -1,0 +1,285 @@
+"""Analyze a run (or a directory of runs): summary.json, plots, report.md.
+
+A run directory is DESIGN.md's ``DIR/plan.json DIR/run.mcap DIR/sitl.mcap``; the
+report goes to ``DIR/report/`` by default. A directory without ``run.mcap`` whose
+sub-directories are runs gets one report per run and a table of all of them
+(``runs.md``, ``runs.json``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+from flightstack.analysis.load import load_run
+from flightstack.analysis.plots import make_plots
+from flightstack.analysis.summary import build_analysis, build_summary
+from flightstack.analysis.throw import STATE_NAMES, ThrowCriteria
+from flightstack.errors import FlightstackError
+
+_log = logging.getLogger(__name__)
+
+RUN_LOG = "run.mcap"
+TRUTH_LOG = "sitl.mcap"
+PLAN_FILE = "plan.json"
+
+
+def load_plan_file(path: Path) -> Any:
+    """The plan via the planner's validating loader (errors name file and field)."""
+    from planner.errors import PlannerError
+    from planner.plan import load_plan
+
+    try:
+        return load_plan(path)
+    except PlannerError as exc:
+        raise FlightstackError(str(exc)) from exc
+
+
+def _json_safe(obj: Any) -> Any:
+    """summary.json is strict JSON: NaN/inf become null, numpy becomes plain."""
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_safe(v) for v in obj]
+    if hasattr(obj, "tolist"):
+        return _json_safe(obj.tolist())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def resolve_inputs(
+    target: Path, truth: Path | None = None, plan: Path | None = None
+) -> tuple[Path, Path | None, Path | None, Path]:
+    """(run.mcap, sitl.mcap or None, plan.json or None, run directory)."""
+    if target.is_dir():
+        run_dir, run_path = target, target / RUN_LOG
+    else:
+        run_dir, run_path = target.parent, target
+    if not run_path.is_file():
+        raise FlightstackError(f"{run_path}: no such run log")
+    if truth is None and (run_dir / TRUTH_LOG).is_file():
+        truth = run_dir / TRUTH_LOG
+    if truth is not None and not truth.is_file():
+        raise FlightstackError(f"{truth}: no such truth log")
+    if plan is None and (run_dir / PLAN_FILE).is_file():
+        plan = run_dir / PLAN_FILE
+    if plan is not None and not plan.is_file():
+        raise FlightstackError(f"{plan}: no such plan file")
+    return run_path, truth, plan, run_dir
+
+
+def analyze_run(
+    target: str | os.PathLike[str],
+    truth: str | os.PathLike[str] | None = None,
+    plan: str | os.PathLike[str] | None = None,
+    out: str | os.PathLike[str] | None = None,
+    criteria: ThrowCriteria | None = None,
+    plots: bool = True,
+) -> dict[str, Any]:
+    """Analyze one run; writes summary.json, the plots and report.md into ``out``.
+
+    ``plots=False`` skips the PNGs (the summary alone, e.g. for campaigns).
+    """
+    run_path, truth_path, plan_path, run_dir = resolve_inputs(
+        Path(target),
+        Path(truth) if truth is not None else None,
+        Path(plan) if plan is not None else None,
+    )
+    out_dir = Path(out) if out is not None else run_dir / "report"
+    run = load_run(run_path)
+    truth_data = load_run(truth_path) if truth_path is not None else None
+    plan_obj = load_plan_file(plan_path) if plan_path is not None else None
+    analysis = build_analysis(run, truth_data, plan_obj, plan_path, criteria)
+    summary = build_summary(analysis)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary["plots"] = make_plots(analysis, out_dir) if plots else {}
+    summary = _json_safe(summary)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
+    (out_dir / "report.md").write_text(render_report(summary))
+    return summary
+
+
+def _fmt(x: Any, digits: int = 3) -> str:
+    if x is None:
+        return "–"
+    if isinstance(x, bool):
+        return "yes" if x else "**no**"
+    if isinstance(x, float):
+        return f"{x:.{digits}g}"
+    return str(x)
+
+
+def _section(title: str, data: Any) -> list[str]:
+    lines = [f"## {title}", ""]
+    if isinstance(data, dict) and data.get("available") is False:
+        return [*lines, f"_{data.get('note', 'not in log')}_", ""]
+    lines += ["```json", json.dumps(data, indent=1)[:4000], "```", ""]
+    return lines
+
+
+def render_report(s: dict[str, Any]) -> str:
+    """The Markdown report page: verdict, release table, plots, sections, events."""
+    logs = s["logs"]
+    lines = [
+        f"# Run report: {Path(logs['run']['path']).parent.name or logs['run']['path']}",
+        "",
+        f"**Throw {'succeeded' if s['success'] else 'FAILED'}** "
+        f"(criterion of issue 4). Summary: [summary.json](summary.json).",
+        "",
+    ]
+    if s["success_reasons"]:
+        lines += ["Reasons: " + "; ".join(s["success_reasons"]), ""]
+    run = logs["run"]
+    lines += [
+        f"- run log: `{run['path']}` ({'complete' if run['complete'] else 'UNFINISHED'}, "
+        f"clock {run['clock']}, seed {run['seed']}, version {run['version']}, "
+        f"commit {run['git_commit']})",
+    ]
+    truth = logs["truth"]
+    if truth.get("available") is False:
+        lines.append(f"- truth log: {truth['note']}")
+    else:
+        lines.append(
+            f"- truth log: `{truth['path']}` ({'complete' if truth['complete'] else 'UNFINISHED'}"
+            f", clock alignment: {logs['truth_clock_alignment']})"
+        )
+    lines += [f"- plan: `{logs['plan']}`" if logs["plan"] else "- plan: not found", ""]
+    rel = s["release"]
+    lines += ["## Release against the plan", ""]
+    if rel.get("available") is False:
+        lines += [f"_{rel['note']}_", ""]
+    else:
+        lines += [
+            f"Released {_fmt(rel['after_throw_start_s'])} s after the throw began "
+            f"(plan T = {_fmt(rel['plan_T'])} s).",
+            "",
+            "| quantity | flown | plan | Δ | tolerance | ok |",
+            "|---|---|---|---|---|---|",
+            f"| t_release [s] | {_fmt(rel['after_throw_start_s'])} | {_fmt(rel['plan_T'])} | "
+            f"{_fmt(rel['delta']['t_release'])} | {_fmt(rel['tolerance']['t_release'])} | "
+            f"{_fmt(rel['within']['t_release'])} |",
+        ]
+        for n in STATE_NAMES:
+            check = "v" if n in ("vx_q", "vz_q") else n
+            lines.append(
+                f"| {n} | {_fmt(rel['flown'][n])} | {_fmt(rel['plan'][n])} | "
+                f"{_fmt(rel['delta'][n])} | {_fmt(rel['tolerance'][check])} | "
+                f"{_fmt(rel['within'][check])} |"
+            )
+        lines += [
+            f"| \\|Δv\\| [m/s] | | | {_fmt(rel['delta']['v'])} | "
+            f"{_fmt(rel['tolerance']['v'])} | {_fmt(rel['within']['v'])} |",
+            "",
+        ]
+    lines += ["## Plots", ""]
+    for name, info in s.get("plots", {}).items():
+        note = "" if info["status"] == "ok" else f" — _{info['status']}_"
+        lines += [f"### {info['title']}{note}", "", f"![{info['title']}]({name})", ""]
+    for key, title in (
+        ("tracking", "Tracking per phase"),
+        ("estimator", "Estimator against truth"),
+        ("nis", "NIS"),
+        ("setpoints", "Setpoint rate and jitter"),
+        ("mavlink", "MAVLink link"),
+        ("mocap", "Motion capture"),
+        ("runlog", "Logger"),
+    ):
+        lines += _section(title, s[key])
+    lines += ["## Aborts and failsafes", ""]
+    lines += [
+        f"- {_fmt(e['t'], 6)} s [{e['source']}/{e['name']}] {e['message']}" for e in s["aborts"]
+    ] or ["none"]
+    lines += ["", "## Events", "", "| t [s] | since throw [s] | source | level | message |"]
+    lines += ["|---|---|---|---|---|"]
+    for e in s["events"]:
+        lines.append(
+            f"| {_fmt(e['t'], 6)} | {_fmt(e['t_since_throw'], 4)} | {e['source']}/{e['name']} | "
+            f"{e['level']} | {e['message']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def find_runs(directory: Path) -> list[Path]:
+    """Run directories (holding run.mcap) directly below ``directory``, sorted."""
+    return sorted(p for p in directory.iterdir() if p.is_dir() and (p / RUN_LOG).is_file())
+
+
+def run_row(name: str, summary: dict[str, Any]) -> dict[str, Any]:
+    rel = summary["release"]
+    delta = rel.get("delta", {}) if rel.get("available", True) else {}
+    return {
+        "run": name,
+        "success": summary["success"],
+        "release_dt_s": delta.get("t_release"),
+        "dx_m": delta.get("x_q"),
+        "dz_m": delta.get("z_q"),
+        "dv_mps": delta.get("v"),
+        "dtheta_rad": delta.get("theta"),
+        "dalpha_rad": delta.get("alpha"),
+        "dalpha_dot_radps": delta.get("alpha_dot"),
+        "aborts": len(summary["aborts"]),
+        "seed": summary["logs"]["run"]["seed"],
+        "complete": summary["logs"]["run"]["complete"],
+        "reasons": "; ".join(summary["success_reasons"]),
+    }
+
+
+def analyze_directory(
+    directory: str | os.PathLike[str],
+    out: str | os.PathLike[str] | None = None,
+    criteria: ThrowCriteria | None = None,
+) -> list[dict[str, Any]]:
+    """Analyze every run below ``directory``; writes runs.md and runs.json."""
+    directory = Path(directory)
+    runs = find_runs(directory)
+    if not runs:
+        raise FlightstackError(f"{directory}: no run.mcap in it or in its sub-directories")
+    out_dir = Path(out) if out is not None else directory / "report"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for run_dir in runs:
+        report_dir = out_dir / run_dir.name if out is not None else run_dir / "report"
+        try:
+            summary = analyze_run(run_dir, out=report_dir, criteria=criteria)
+            row = run_row(run_dir.name, summary)
+            row["report"] = os.path.relpath(report_dir / "report.md", out_dir)
+        except FlightstackError as exc:
+            row = {"run": run_dir.name, "success": False, "reasons": f"analysis failed: {exc}"}
+        rows.append(row)
+    (out_dir / "runs.json").write_text(json.dumps(_json_safe(rows), indent=2) + "\n")
+    (out_dir / "runs.md").write_text(render_table(rows))
+    return rows
+
+
+def render_table(rows: list[dict[str, Any]]) -> str:
+    ok = sum(1 for r in rows if r["success"])
+    cols = [
+        "run",
+        "success",
+        "release_dt_s",
+        "dx_m",
+        "dz_m",
+        "dv_mps",
+        "dtheta_rad",
+        "dalpha_rad",
+        "dalpha_dot_radps",
+        "aborts",
+        "reasons",
+    ]
+    lines = [f"# Runs: {ok} of {len(rows)} succeeded", "", "| " + " | ".join(cols) + " |"]
+    lines.append("|" + "---|" * len(cols))
+    for r in rows:
+        cells = []
+        for c in cols:
+            v = r.get(c)
+            if c == "run" and r.get("report"):
+                cells.append(f"[{v}]({r['report']})")
+            else:
+                cells.append(_fmt(v))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,492 @@
+"""The numbers of one run: everything ``summary.json`` holds.
+
+Each section works on whatever the logs contain; a section whose topics are
+missing says ``{"available": false, "note": "not in log: <topic>"}`` instead of
+failing. Times are seconds on the run log's clock unless named otherwise.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.stats import chi2
+
+from flightstack.analysis.load import RunData, TopicData
+from flightstack.analysis.throw import (
+    STATE_NAMES,
+    ThrowCriteria,
+    ThrowResult,
+    alpha_of_axis,
+    evaluate_throw,
+    flown_states,
+    throw_start,
+)
+from runlog import decode_metadata
+
+ERROR_LEVEL = 4  # foxglove.LogLevel.ERROR
+NIS_GATE_PROBABILITY = 0.99
+
+
+def not_in_log(*topics: str) -> dict[str, Any]:
+    return {"available": False, "note": "not in log: " + ", ".join(topics)}
+
+
+def _stats(x: np.ndarray, scale: float = 1.0) -> dict[str, float]:
+    x = np.asarray(x, dtype=float)
+    x = x[np.isfinite(x)] * scale
+    if x.size == 0:
+        return {"n": 0}
+    return {
+        "n": int(x.size),
+        "mean": float(np.mean(x)),
+        "std": float(np.std(x)),
+        "min": float(np.min(x)),
+        "max": float(np.max(x)),
+        "p50": float(np.percentile(x, 50)),
+        "p99": float(np.percentile(x, 99)),
+    }
+
+
+def _rms(x: np.ndarray) -> float:
+    x = np.asarray(x, dtype=float)
+    x = x[np.isfinite(x)]
+    return float(np.sqrt(np.mean(x**2))) if x.size else math.nan
+
+
+@dataclass
+class Analysis:
+    """The inputs of one analysis and the throw result they give."""
+
+    run: RunData
+    truth: RunData | None
+    plan: Any | None
+    plan_path: Path | None
+    truth_offset_s: float
+    offset_method: str
+    throw: ThrowResult
+    t_throw: float | None  # run clock
+    criteria: ThrowCriteria
+
+    @property
+    def t0(self) -> float:
+        """Plot time origin: throw start if known, else the first log time."""
+        if self.t_throw is not None:
+            return self.t_throw
+        starts = [d.t[0] for d in self.run.topics.values() if d.n]
+        return float(min(starts)) if starts else 0.0
+
+    def truth_topic(self, topic: str) -> TopicData | None:
+        return self.truth.get(topic) if self.truth is not None else None
+
+    def truth_t_to_run(self, t: np.ndarray) -> np.ndarray:
+        return np.asarray(t) + self.truth_offset_s
+
+
+def clock_offset(run: RunData, truth: RunData | None) -> tuple[float, str]:
+    """Offset with t_truth = t_run - offset: 0 when both logs use sim time.
+
+    Otherwise the vehicle's ``time_boot_ms`` stamps in received telemetry map the
+    run clock to the SITL's clock (exact in lockstep, off by the link latency in
+    real time).
+    """
+    if truth is None:
+        return 0.0, "no truth"
+    if run.clock == truth.clock == "sim":
+        return 0.0, "both logs on sim time"
+    diffs = []
+    for data in run.matching("/telemetry/").values():
+        if "time_boot_ms" in data and data.n:
+            diffs.append(data.t - np.asarray(data["time_boot_ms"], dtype=float) / 1000.0)
+    if truth.clock == "sim" and diffs:
+        return float(np.median(np.concatenate(diffs))), "telemetry time_boot_ms"
+    return 0.0, f"assumed equal ({run.clock} vs {truth.clock})"
+
+
+def build_analysis(
+    run: RunData,
+    truth: RunData | None,
+    plan: Any | None,
+    plan_path: Path | None = None,
+    criteria: ThrowCriteria | None = None,
+) -> Analysis:
+    crit = criteria or ThrowCriteria()
+    offset, method = clock_offset(run, truth)
+    result = evaluate_throw(run, truth, plan, crit, truth_offset_s=offset)
+    return Analysis(run, truth, plan, plan_path, offset, method, result, throw_start(run), crit)
+
+
+# ------------------------------------------------------------------ sections
+
+
+def section_logs(a: Analysis) -> dict[str, Any]:
+    def describe(d: RunData) -> dict[str, Any]:
+        times = [x.t for x in d.topics.values() if x.n]
+        span = (
+            [float(min(t[0] for t in times)), float(max(t[-1] for t in times))] if times else None
+        )
+        return {
+            "path": str(d.path),
+            "complete": d.complete,
+            "clock": d.clock,
+            "seed": d.run.get("seed"),
+            "version": d.run.get("version"),
+            "git_commit": d.run.get("git_commit"),
+            "time_span_s": span,
+            "topics": {k: v.n for k, v in sorted(d.topics.items())},
+            "malformed_messages": d.malformed,
+        }
+
+    out = {"run": describe(a.run)}
+    out["truth"] = describe(a.truth) if a.truth is not None else not_in_log("sitl.mcap")
+    out["truth_clock_offset_s"] = a.truth_offset_s
+    out["truth_clock_alignment"] = a.offset_method
+    out["plan"] = str(a.plan_path) if a.plan_path else None
+    return out
+
+
+def section_release(a: Analysis) -> dict[str, Any]:
+    r = a.throw
+    if r.t_release is None:
+        return {"available": False, "note": "; ".join(r.reasons)}
+    return {
+        "available": True,
+        "t_release": r.t_release,
+        "t_throw_start": r.t_throw_start,
+        "after_throw_start_s": r.release_after_start_s,
+        "plan_T": r.plan_T,
+        "flown": r.flown,
+        "plan": r.plan,
+        "delta": r.delta,
+        "tolerance": r.tolerance,
+        "within": r.within,
+    }
+
+
+def phase_segments(sp: TopicData) -> list[tuple[str, float, float, np.ndarray]]:
+    """Contiguous runs of one phase in /setpoint: (phase, t_start, t_end, mask)."""
+    phases = sp["phase"].astype(str)
+    out = []
+    start = 0
+    for i in range(1, len(phases) + 1):
+        if i == len(phases) or phases[i] != phases[start]:
+            mask = np.zeros(len(phases), dtype=bool)
+            mask[start:i] = True
+            end = float(sp.t[i]) if i < len(phases) else float(sp.t[i - 1])
+            out.append((phases[start], float(sp.t[start]), end, mask))
+            start = i
+    return out
+
+
+def section_tracking(a: Analysis) -> dict[str, Any]:
+    sp = a.run.get("/setpoint")
+    if sp is None or "phase" not in sp:
+        return not_in_log("/setpoint (phase)")
+    veh = a.truth_topic("/truth/vehicle")
+    pole = a.truth_topic("/truth/pole")
+    phases: dict[str, Any] = {}
+    for name, t0, t1, mask in phase_segments(sp):
+        entry = phases.setdefault(
+            name, {"segments": 0, "duration_s": 0.0, "setpoints": 0, "t_first": t0}
+        )
+        entry["segments"] += 1
+        entry["duration_s"] += t1 - t0
+        entry["setpoints"] += int(mask.sum())
+        if "saturated" in sp:
+            entry["saturated_fraction"] = float(np.mean(sp["saturated"][mask].astype(float)))
+        if "a_q" in sp:
+            entry["a_q_mean"] = float(np.nanmean(sp["a_q"][mask]))
+        if "omega" in sp:
+            entry["omega_max"] = float(np.nanmax(np.abs(sp["omega"][mask]))) if mask.any() else 0.0
+        if veh is not None and pole is not None:
+            tt = sp.t[mask] - a.truth_offset_s
+            p = veh.interp("p", tt)
+            alpha = np.interp(tt, pole.t, alpha_of_axis(pole["n"]))
+            entry["truth_position_std_m"] = [float(x) for x in np.std(p, axis=0)]
+            entry["truth_alpha_rms_rad"] = _rms(alpha)
+            entry["truth_alpha_max_rad"] = float(np.max(np.abs(alpha))) if alpha.size else None
+    out: dict[str, Any] = {"available": True, "phases": phases}
+    throw = a.throw
+    if a.plan is not None and veh is not None and pole is not None and throw.t_throw_start:
+        t_end = throw.t_release if throw.t_release is not None else throw.t_throw_start + a.plan.T
+        tt = veh.t[(veh.t >= throw.t_throw_start) & (veh.t <= t_end)]
+        if tt.size:
+            origin = veh.interp("p", throw.t_throw_start)[[0, 2]]
+            flown = flown_states(a.truth, tt, origin)
+            planned = np.array([a.plan.state_at(t - throw.t_throw_start) for t in tt])
+            err = flown - planned
+            out["throw_vs_plan"] = {
+                n: {"rms": _rms(err[:, i]), "max_abs": float(np.max(np.abs(err[:, i])))}
+                for i, n in enumerate(STATE_NAMES)
+            }
+    elif a.plan is None:
+        out["throw_vs_plan"] = {"available": False, "note": "no plan"}
+    else:
+        out["throw_vs_plan"] = not_in_log("/truth/vehicle", "/truth/pole")
+    return out
+
+
+def _find(data: TopicData, *names: str) -> str | None:
+    return next((n for n in names if n in data), None)
+
+
+def estimate_vs_truth(a: Analysis) -> dict[str, Any] | None:
+    """Estimate and truth at the estimate's times (None if either is missing)."""
+    est = a.run.get("/estimate/pole")
+    pole = a.truth_topic("/truth/pole")
+    if est is None or pole is None or not est.n:
+        return None
+    tt = est.t - a.truth_offset_s
+    out: dict[str, Any] = {"t": est.t}
+    for key in ("p", "v", "n", "omega"):
+        if key in est and key in pole and np.ndim(est[key]) == 2:
+            out[key] = (np.asarray(est[key], dtype=float), pole.interp(key, tt))
+    sigma = _sigma(est)
+    if sigma is not None:
+        out["sigma_p"] = sigma
+    if "mode" in est:
+        out["mode"] = est["mode"].astype(str)
+    return out
+
+
+def _sigma(est: TopicData) -> np.ndarray | None:
+    """Position std (N, 3) from the estimate's covariance diagonal, if logged."""
+    for key in ("sigma_p", "std_p"):
+        if key in est and np.ndim(est[key]) == 2:
+            return np.asarray(est[key], dtype=float)[:, :3]
+    key = _find(est, "P_diag", "cov_diag", "covariance_diag", "var_diag")
+    if key is not None and np.ndim(est[key]) == 2 and est[key].shape[1] >= 3:
+        return np.sqrt(np.clip(np.asarray(est[key], dtype=float)[:, :3], 0, None))
+    return None
+
+
+def section_estimator(a: Analysis) -> dict[str, Any]:
+    if a.run.get("/estimate/pole") is None:
+        return not_in_log("/estimate/pole")
+    ev = estimate_vs_truth(a)
+    if ev is None:
+        return not_in_log("/truth/pole (sitl.mcap)")
+    out: dict[str, Any] = {"available": True, "samples": len(ev["t"])}
+    modes = ev.get("mode")
+    groups = {"all": np.ones(len(ev["t"]), dtype=bool)}
+    if modes is not None:
+        groups.update({m: modes == m for m in sorted(set(modes))})
+    for gname, mask in groups.items():
+        g: dict[str, Any] = {"samples": int(mask.sum())}
+        for key in ("p", "v", "omega"):
+            if key in ev:
+                e = np.linalg.norm(ev[key][0][mask] - ev[key][1][mask], axis=1)
+                g[f"{key}_error"] = {"rms": _rms(e), "max": float(np.nanmax(e)) if e.size else None}
+        if "n" in ev:
+            dots = np.sum(ev["n"][0][mask] * ev["n"][1][mask], axis=1)
+            ang = np.degrees(np.arccos(np.clip(dots, -1, 1)))
+            g["n_error_deg"] = {
+                "rms": _rms(ang),
+                "max": float(np.nanmax(ang)) if ang.size else None,
+            }
+        if "sigma_p" in ev and "p" in ev:
+            err = np.abs(ev["p"][0][mask] - ev["p"][1][mask])
+            inside = err <= 2 * ev["sigma_p"][mask]
+            g["p_within_2sigma_fraction"] = float(np.mean(inside)) if inside.size else None
+        out[gname] = g
+    return out
+
+
+def nis_data(a: Analysis) -> tuple[np.ndarray, np.ndarray, float, int] | None:
+    """(t, NIS, gate, dof) of the pole estimator, if logged."""
+    est = a.run.get("/estimate/pole")
+    if est is None:
+        return None
+    key = _find(est, "nis", "NIS")
+    if key is None:
+        return None
+    nis = np.asarray(est[key], dtype=float)
+    dof_key = _find(est, "nis_dof", "dof")
+    dof = int(np.nanmax(est[dof_key])) if dof_key else 3
+    gate_key = _find(est, "nis_gate", "gate")
+    if gate_key is not None and np.isfinite(est[gate_key]).any():
+        gate = float(np.nanmax(est[gate_key]))
+    else:
+        gate = float(chi2.ppf(NIS_GATE_PROBABILITY, dof))
+    return est.t, nis, gate, dof
+
+
+def section_nis(a: Analysis) -> dict[str, Any]:
+    data = nis_data(a)
+    if data is None:
+        return not_in_log("/estimate/pole (nis)")
+    _, nis, gate, dof = data
+    finite = nis[np.isfinite(nis)]
+    return {
+        "available": True,
+        "dof": dof,
+        "gate": gate,
+        "expected_mean": float(dof),
+        **_stats(finite),
+        "above_gate_fraction": float(np.mean(finite > gate)) if finite.size else None,
+    }
+
+
+def section_setpoints(a: Analysis) -> dict[str, Any]:
+    sp = a.run.get("/setpoint")
+    if sp is None or sp.n < 2:
+        return not_in_log("/setpoint")
+    period = np.diff(sp.t)
+    nominal = float(np.median(period))
+    out: dict[str, Any] = {
+        "available": True,
+        "count": sp.n,
+        "rate_hz": 1.0 / nominal if nominal > 0 else None,
+        "period_ms": _stats(period, 1e3),
+        "jitter_ms": _stats(np.abs(period - nominal), 1e3),
+        "clock": a.run.clock,
+    }
+    if "saturated" in sp:
+        out["saturated_fraction"] = float(np.mean(sp["saturated"].astype(float)))
+    if "sent" in sp:
+        out["not_sent"] = int(np.sum(~sp["sent"].astype(bool)))
+    if "thrust" in sp:
+        out["thrust"] = _stats(sp["thrust"])
+    return out
+
+
+def section_mavlink(a: Analysis) -> dict[str, Any]:
+    tele = {k: v for k, v in a.run.matching("/telemetry/").items() if "seq" in v and v.n}
+    stats_topic = next(
+        (d for d in a.run.topics.values() if d.schema_name.endswith("LinkStats") and d.n), None
+    )
+    if not tele and stats_topic is None:
+        return not_in_log("/telemetry/* (seq)")
+    out: dict[str, Any] = {"available": True}
+    if tele:
+        # MAVLink seq counts every message of one (sysid, compid), so merge topics.
+        t = np.concatenate([d.log_time_ns for d in tele.values()])
+        seq = np.concatenate([np.asarray(d["seq"], dtype=int) for d in tele.values()])
+        sysid = np.concatenate(
+            [
+                np.asarray(d["sysid"], dtype=int) if "sysid" in d else np.ones(d.n, int)
+                for d in tele.values()
+            ]
+        )
+        compid = np.concatenate(
+            [
+                np.asarray(d["compid"], dtype=int) if "compid" in d else np.ones(d.n, int)
+                for d in tele.values()
+            ]
+        )
+        senders = {}
+        for s, c in sorted(set(zip(sysid.tolist(), compid.tolist(), strict=True))):
+            mask = (sysid == s) & (compid == c)
+            order = np.argsort(t[mask], kind="stable")
+            d = np.diff(seq[mask][order]) % 256
+            lost = int(np.sum(np.where((d >= 1) & (d < 128), d - 1, 0)))
+            received = int(mask.sum())
+            senders[f"{s}/{c}"] = {
+                "received": received,
+                "lost_from_seq_gaps": lost,
+                "duplicates": int(np.sum(d == 0)),
+                "reordered": int(np.sum(d >= 128)),
+                "loss_fraction": lost / (lost + received) if lost + received else None,
+            }
+        out["senders"] = senders
+        out["note"] = (
+            "loss from gaps in logged telemetry; an upper bound if not every MAVLink "
+            "message the vehicle sends is logged"
+        )
+        out["received_by_topic"] = {k: v.n for k, v in sorted(tele.items())}
+    if stats_topic is not None:
+        last = {
+            k: stats_topic[k][-1].item()
+            if hasattr(stats_topic[k][-1], "item")
+            else stats_topic[k][-1]
+            for k in stats_topic
+            if k not in ("t", "log_time") and np.ndim(stats_topic[k]) == 1
+        }
+        out["link_stats"] = {k: v for k, v in last.items() if isinstance(v, int | float | str)}
+    return out
+
+
+def section_mocap(a: Analysis) -> dict[str, Any]:
+    bodies = {k: v for k, v in a.run.matching("/mocap/").items() if v.n}
+    if not bodies:
+        return not_in_log("/mocap/*")
+    out: dict[str, Any] = {"available": True, "bodies": {}}
+    for topic, d in sorted(bodies.items()):
+        entry: dict[str, Any] = {"received": d.n}
+        if "frame_number" in d and d.n > 1:
+            diff = np.diff(np.asarray(d["frame_number"], dtype=np.int64))
+            entry["dropped_frames"] = int(np.sum(np.where(diff > 1, diff - 1, 0)))
+            entry["duplicates"] = int(np.sum(diff == 0))
+            entry["out_of_order"] = int(np.sum(diff < 0))
+            span = float(d["frame_number"][-1] - d["frame_number"][0]) + 1
+            entry["drop_fraction"] = entry["dropped_frames"] / span if span > 0 else None
+        if d.n > 1:
+            entry["rate_hz"] = (d.n - 1) / float(d.t[-1] - d.t[0]) if d.t[-1] > d.t[0] else None
+        if "tracking_valid" in d:
+            entry["tracking_invalid"] = int(np.sum(~d["tracking_valid"].astype(bool)))
+        if "t_receive" in d and "t_capture" in d:
+            entry["latency_ms"] = _stats(
+                np.asarray(d["t_receive"], float) - np.asarray(d["t_capture"], float), 1e3
+            )
+        out["bodies"][topic.removeprefix("/mocap/")] = entry
+    return out
+
+
+def events_timeline(a: Analysis) -> list[dict[str, Any]]:
+    items = [dict(ev, source="run") for ev in a.run.events]
+    if a.truth is not None:
+        items += [dict(ev, source="sitl", t=ev["t"] + a.truth_offset_s) for ev in a.truth.events]
+    items.sort(key=lambda e: e["t"])
+    t_throw = a.t_throw
+    for ev in items:
+        ev["t_since_throw"] = ev["t"] - t_throw if t_throw is not None else None
+    return items
+
+
+def aborts(events: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Abort, failsafe and error entries of the timeline."""
+    keys = ("abort", "failsafe")
+    return [
+        e
+        for e in events
+        if e["level"] >= ERROR_LEVEL or any(k in e["message"].lower() for k in keys)
+    ]
+
+
+def section_runlog(a: Analysis) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for name, d in (("run", a.run), ("truth", a.truth)):
+        if d is None:
+            continue
+        stats = d.metadata.get("runlog_stats")
+        warnings = [e["message"] for e in d.events if e["name"] == "runlog"]
+        out[name] = {
+            "complete": d.complete,
+            "stats": decode_metadata(stats) if stats else "not in log (file unfinished)",
+            "drop_warnings": warnings,
+        }
+    return out
+
+
+def build_summary(a: Analysis) -> dict[str, Any]:
+    events = events_timeline(a)
+    return {
+        "format": "pole-throw-analysis/1",
+        "success": a.throw.success,
+        "success_reasons": a.throw.reasons,
+        "criteria": asdict(a.criteria),
+        "logs": section_logs(a),
+        "release": section_release(a),
+        "tracking": section_tracking(a),
+        "estimator": section_estimator(a),
+        "nis": section_nis(a),
+        "setpoints": section_setpoints(a),
+        "mavlink": section_mavlink(a),
+        "mocap": section_mocap(a),
+        "events": events,
+        "aborts": aborts(events),
+        "runlog": section_runlog(a),
+    }

@@ -1,0 +1,199 @@
+"""The throw's success criterion (issue 4, "Success of a throw"), from SITL truth.
+
+The THROW phase starts at the run log's `/events` entry ``phase throw`` (else
+the first `/setpoint` whose phase is ``throw``). The release is the first truth
+sample after that with the pole no longer attached (`/truth/contact` ``attached``,
+else `/truth/pole` ``attached``). At the release the flown 2D state of the seed's
+xz-plane model (51)-(60), ``s = (x_q, z_q, vx_q, vz_q, theta, alpha, alpha_dot)``,
+is compared with the plan's ``s_T``, positions relative to where the throw began:
+
+    |t_release - t_start - T| <= 0.1 s, |dx|, |dz| <= 5 cm, |dv| <= 0.15 m/s,
+    |dtheta|, |dalpha| <= 0.05 rad, |dalpha_dot| <= 0.25 rad/s.
+
+From truth: theta = atan2(R_13, R_33) (thrust axis (sin theta, cos theta) in xz,
+(59)-(60)), alpha = atan2(n_x, n_z) ((52)-(53)), alpha_dot from n' = Omega x n (25).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from flightstack.analysis.load import RunData, TopicData
+from planner.frames import quat_to_rotmat
+
+STATE_NAMES = ("x_q", "z_q", "vx_q", "vz_q", "theta", "alpha", "alpha_dot")
+THROW_PHASE = "throw"
+
+
+@dataclass(frozen=True)
+class ThrowCriteria:
+    """Tolerances of a successful throw (issue 4)."""
+
+    release_time_s: float = 0.1
+    position_m: float = 0.05
+    velocity_mps: float = 0.15
+    angle_rad: float = 0.05
+    rate_radps: float = 0.25
+
+    def tolerance(self, name: str) -> float:
+        return {
+            "t_release": self.release_time_s,
+            "x_q": self.position_m,
+            "z_q": self.position_m,
+            "v": self.velocity_mps,
+            "theta": self.angle_rad,
+            "alpha": self.angle_rad,
+            "alpha_dot": self.rate_radps,
+        }[name]
+
+
+@dataclass
+class ThrowResult:
+    """Outcome of one throw; ``success`` is the issue-4 criterion."""
+
+    success: bool
+    reasons: list[str]
+    t_throw_start: float | None = None
+    t_release: float | None = None
+    release_after_start_s: float | None = None
+    plan_T: float | None = None
+    origin_xz: list[float] | None = None
+    flown: dict[str, float] = field(default_factory=dict)
+    plan: dict[str, float] = field(default_factory=dict)
+    delta: dict[str, float] = field(default_factory=dict)
+    tolerance: dict[str, float] = field(default_factory=dict)
+    within: dict[str, bool] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def theta_of_quaternions(q: np.ndarray) -> np.ndarray:
+    """Pitch angle of the 2D model: the thrust axis R e_z is (sin theta, ., cos theta)."""
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    out = np.full(len(q), np.nan)
+    for i, qi in enumerate(q):
+        if np.all(np.isfinite(qi)) and np.linalg.norm(qi) > 0:
+            R = quat_to_rotmat(qi)
+            out[i] = math.atan2(R[0, 2], R[2, 2])
+    return out
+
+
+def alpha_of_axis(n: np.ndarray) -> np.ndarray:
+    """Pole tilt alpha of (52)-(53): n = (sin alpha, ., cos alpha)."""
+    n = np.atleast_2d(np.asarray(n, dtype=float))
+    return np.arctan2(n[:, 0], n[:, 2])
+
+
+def alpha_dot_of(n: np.ndarray, omega: np.ndarray) -> np.ndarray:
+    """d/dt atan2(n_x, n_z) with n' = Omega x n (25)."""
+    n = np.atleast_2d(np.asarray(n, dtype=float))
+    n_dot = np.cross(np.atleast_2d(np.asarray(omega, dtype=float)), n)
+    denom = n[:, 0] ** 2 + n[:, 2] ** 2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (n[:, 2] * n_dot[:, 0] - n[:, 0] * n_dot[:, 2]) / denom
+
+
+def throw_start(run: RunData) -> float | None:
+    """Log time (s) at which the THROW phase began, or None."""
+    for ev in run.events:
+        words = ev["message"].split()
+        if len(words) >= 2 and words[0] == "phase" and words[1] == THROW_PHASE:
+            return ev["t"]
+    sp = run.get("/setpoint")
+    if sp is not None and "phase" in sp:
+        hits = np.flatnonzero(sp["phase"].astype(str) == THROW_PHASE)
+        if hits.size:
+            return float(sp.t[hits[0]])
+    return None
+
+
+def truth_attached(truth: RunData) -> TopicData | None:
+    """The truth topic carrying ``attached`` (contact preferred)."""
+    for topic in ("/truth/contact", "/truth/pole"):
+        data = truth.get(topic)
+        if data is not None and "attached" in data and data.n:
+            return data
+    return None
+
+
+def release_time(truth: RunData, t_start: float) -> float | None:
+    """First truth sample at or after ``t_start`` whose pole is not attached."""
+    contact = truth_attached(truth)
+    if contact is None:
+        return None
+    attached = contact["attached"].astype(bool)
+    idx = np.flatnonzero((contact.t >= t_start) & ~attached)
+    return float(contact.t[idx[0]]) if idx.size else None
+
+
+def flown_states(truth: RunData, t: np.ndarray, origin_xz: np.ndarray) -> np.ndarray:
+    """The 2D state (K, 7) from truth at times t, positions relative to origin_xz."""
+    veh, pole = truth.topics["/truth/vehicle"], truth.topics["/truth/pole"]
+    t = np.atleast_1d(np.asarray(t, dtype=float))
+    p = veh.interp("p", t)
+    v = veh.interp("v", t)
+    theta = np.interp(t, veh.t, np.unwrap(theta_of_quaternions(veh["q"])))
+    alpha = np.interp(t, pole.t, np.unwrap(alpha_of_axis(pole["n"])))
+    alpha_dot = np.interp(t, pole.t, alpha_dot_of(pole["n"], pole["omega"]))
+    return np.column_stack(
+        [p[:, 0] - origin_xz[0], p[:, 2] - origin_xz[1], v[:, 0], v[:, 2], theta, alpha, alpha_dot]
+    )
+
+
+def evaluate_throw(
+    run: RunData,
+    truth: RunData | None,
+    plan: Any | None,
+    criteria: ThrowCriteria | None = None,
+    truth_offset_s: float = 0.0,
+) -> ThrowResult:
+    """Apply the issue-4 criterion. ``plan`` is a ``planner.plan.Plan``.
+
+    ``truth_offset_s`` maps run-log time to truth time: t_truth = t_run - offset.
+    """
+    crit = criteria or ThrowCriteria()
+    reasons: list[str] = []
+    if plan is None:
+        reasons.append("no plan")
+    if truth is None:
+        reasons.append("no truth log (sitl.mcap)")
+    elif "/truth/vehicle" not in truth or "/truth/pole" not in truth:
+        reasons.append("truth log lacks /truth/vehicle or /truth/pole: not in log")
+    t_start_run = throw_start(run)
+    if t_start_run is None:
+        reasons.append("no THROW phase in the run log (no 'phase throw' event)")
+    if reasons:
+        return ThrowResult(False, reasons, t_throw_start=t_start_run)
+    assert truth is not None and t_start_run is not None
+    t_start = t_start_run - truth_offset_s
+    t_rel = release_time(truth, t_start)
+    result = ThrowResult(False, reasons, t_throw_start=t_start, plan_T=float(plan.T))
+    if t_rel is None:
+        reasons.append("the pole was never released after the throw began")
+        return result
+    veh = truth.topics["/truth/vehicle"]
+    origin = veh.interp("p", t_start)[[0, 2]]
+    flown = flown_states(truth, np.array([t_rel]), origin)[0]
+    planned = np.asarray(plan.state[-1], dtype=float) - np.r_[plan.state[0][:2], np.zeros(5)]
+    result.t_release = t_rel
+    result.release_after_start_s = t_rel - t_start
+    result.origin_xz = [float(x) for x in origin]
+    result.flown = {n: float(x) for n, x in zip(STATE_NAMES, flown, strict=True)}
+    result.plan = {n: float(x) for n, x in zip(STATE_NAMES, planned, strict=True)}
+    delta = {n: float(flown[i] - planned[i]) for i, n in enumerate(STATE_NAMES)}
+    delta["t_release"] = result.release_after_start_s - plan.T
+    delta["v"] = math.hypot(delta["vx_q"], delta["vz_q"])
+    checks = ("t_release", "x_q", "z_q", "v", "theta", "alpha", "alpha_dot")
+    result.delta = delta
+    result.tolerance = {k: crit.tolerance(k) for k in checks}
+    result.within = {k: bool(abs(delta[k]) <= crit.tolerance(k)) for k in checks}
+    for k in checks:
+        if not result.within[k]:
+            reasons.append(f"|d{k}| = {abs(delta[k]):.3g} > {crit.tolerance(k):.3g}")
+    result.success = all(result.within.values())
+    return result

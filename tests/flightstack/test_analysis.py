@@ -1,0 +1,344 @@
+"""flightstack.analysis and `flightstack analyze` on synthetic runs written with RunLogger.
+
+The synthetic run flies a plan exactly (truth built from the plan's own 2D states)
+except for injected errors: a release-time shift and an x offset. The criterion of
+issue 4 must pass or fail exactly as those errors sit inside or outside its tolerances.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+import pytest
+
+from flightstack.analysis import ThrowCriteria, analyze_directory, analyze_run, load_run
+from flightstack.cli import main as cli_main
+from flightstack.mocap import MocapBody
+from flightstack.telemetry import Setpoint, TelemetryAttitude
+from planner.models import G, throw_dynamics_2d
+from planner.plan import FORMAT, INPUT_NAMES, STATE_NAMES
+from runlog import Message, RunLogger, to_ns
+from sitl.truth import TruthContact, TruthPole, TruthVehicle
+
+L = 0.62
+M_P = 0.02
+T = 1.0
+T_BALANCE = 1.0  # throw starts at this sim time
+RATE = 100.0
+
+
+@dataclass
+class PoleEstimate(Message):
+    """The DESIGN.md fields of /estimate/pole (as the estimator will log them)."""
+
+    SCHEMA_NAME: ClassVar[str] = "test.PoleEstimate"
+    t: float
+    mode: str
+    p: list[float]
+    v: list[float]
+    n: list[float]
+    omega: list[float]
+    P_diag: list[float]
+    nis: float
+
+
+def make_plan(path: Path, nodes: int = 51) -> dict:
+    """A dynamically consistent plan: RK4 of (51)-(60) under smooth inputs."""
+    t = np.linspace(0.0, T, nodes)
+    u = np.column_stack([G + 3.0 * t, 1.5 * np.sin(np.pi * t)])
+    s = np.zeros((nodes, 7))
+    for k in range(nodes - 1):
+        h = t[k + 1] - t[k]
+        um = 0.5 * (u[k] + u[k + 1])
+        k1 = throw_dynamics_2d(s[k], u[k], L)
+        k2 = throw_dynamics_2d(s[k] + h / 2 * k1, um, L)
+        k3 = throw_dynamics_2d(s[k] + h / 2 * k2, um, L)
+        k4 = throw_dynamics_2d(s[k] + h * k3, u[k + 1], L)
+        s[k + 1] = s[k] + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    a_q, theta, alpha, ad = u[:, 0], s[:, 4], s[:, 5], s[:, 6]
+    fn = a_q - 0.75 * a_q * np.sin(alpha - theta) ** 2 - L * ad**2 * np.cos(alpha - theta)
+    data = {
+        "format": FORMAT,
+        "t": t.tolist(),
+        "state": {n: s[:, i].tolist() for i, n in enumerate(STATE_NAMES)},
+        "input": {n: u[:, i].tolist() for i, n in enumerate(INPUT_NAMES)},
+        "F_N_per_mass": fn.tolist(),
+        "params": {"L": L, "m_p": M_P, "g": G, "T": T},
+        "solver": {"status": "synthetic", "iterations": 0, "solve_time_s": 0.0, "cost": 0.0},
+    }
+    path.write_text(json.dumps(data))
+    return data
+
+
+def _plan_state(plan: dict, t: float) -> np.ndarray:
+    tt = np.asarray(plan["t"])
+    return np.array([np.interp(t, tt, plan["state"][n]) for n in STATE_NAMES])
+
+
+def make_run(
+    run_dir: Path,
+    dx: float = 0.0,
+    dt_release: float = 0.0,
+    *,
+    with_truth: bool = True,
+    with_estimate: bool = True,
+) -> Path:
+    """plan.json, run.mcap and sitl.mcap of one synthetic throw."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    plan = make_plan(run_dir / "plan.json")
+    origin = np.array([0.3, -0.2, 1.0])
+    t_release = T_BALANCE + T + dt_release
+    t_end = t_release + 0.5
+    run = RunLogger(run_dir / "run.mcap", clock="sim", run={"seed": 5})
+    truth = RunLogger(run_dir / "sitl.mcap", clock="sim", run={"seed": 5}) if with_truth else None
+    frame = 0
+    seq = 0
+    prev_phase = ""
+    for k in range(int(round(t_end * 400)) + 1):
+        t = k / 400.0
+        tau = min(max(t - T_BALANCE, 0.0), T + max(dt_release, 0.0))
+        s = _plan_state(plan, tau)
+        if t > t_release:  # free flight: vehicle holds its last state, the pole keeps going
+            s = _plan_state(plan, T)
+        x, z, vx, vz, theta, alpha, alpha_dot = s
+        p_q = origin + [x + dx * min(tau / T, 1.0), 0.0, z]  # the error grows over the throw
+        q = [math.cos(theta / 2), 0.0, math.sin(theta / 2), 0.0]
+        n = [math.sin(alpha), 0.0, math.cos(alpha)]
+        attached = t < t_release
+        ns = to_ns(t)
+        if truth is not None and k % 2 == 0:  # 200 Hz truth
+            p_p = (p_q + L * np.array(n)).tolist()
+            truth.write(
+                "/truth/vehicle", TruthVehicle(t, list(p_q), [vx, 0, vz], q, [0, 0, 0], False), ns
+            )
+            truth.write(
+                "/truth/pole", TruthPole(t, p_p, [vx, 0, vz], n, [0, alpha_dot, 0], attached), ns
+            )
+            F_N = M_P * float(np.interp(tau, plan["t"], plan["F_N_per_mass"])) if attached else 0.0
+            truth.write(
+                "/truth/contact", TruthContact(t, attached, F_N, 0 if attached else -1, False), ns
+            )
+        if k % 2 == 0:  # 200 Hz mocap, frame 7 of every 100 lost
+            frame += 1
+            if frame % 100 != 7:
+                run.write(
+                    "/mocap/vehicle",
+                    MocapBody("vehicle", 1, frame, t - 0.003, t, list(p_q), q, True, 0.0),
+                    ns,
+                )
+        if k % 4 == 0:  # 100 Hz control tick
+            phase = "balance" if t < T_BALANCE else "throw" if attached else "recover"
+            if phase != prev_phase:
+                run.event(f"phase {phase}", ns, name="offboard")
+            prev_phase = phase
+            u = [float(np.interp(tau, plan["t"], plan["input"][i])) for i in INPUT_NAMES]
+            run.write(
+                "/setpoint",
+                Setpoint(
+                    t,
+                    round(t * 1000),
+                    [0, u[1], 0],
+                    u[0],
+                    [0, u[1], 0],
+                    u[0],
+                    0.5,
+                    [0, -u[1], 0],
+                    False,
+                    True,
+                    phase,
+                ),
+                ns,
+            )
+            seq += 2 if k % 400 == 200 else 1  # one telemetry packet lost per second
+            run.write(
+                "/telemetry/ATTITUDE",
+                TelemetryAttitude(
+                    t, 1, 1, seq % 256, round(t * 1000), 0, theta, 0, 0, alpha_dot, 0
+                ),
+                ns,
+            )
+            if with_estimate:
+                err = 0.004 * math.sin(7 * t)
+                est_p = (p_q + L * np.array(n) + [err, 0, -err]).tolist()
+                run.write(
+                    "/estimate/pole",
+                    PoleEstimate(
+                        t,
+                        "attached" if attached else "free",
+                        est_p,
+                        [vx, 0, vz],
+                        n,
+                        [0, alpha_dot, 0],
+                        [1e-5] * 10,
+                        2.0 + math.sin(t) + (20.0 if k == 200 else 0.0),
+                    ),
+                    ns,
+                )
+    run.event("abort: synthetic failsafe test", to_ns(t_end), level="ERROR", name="offboard")
+    run.close()
+    if truth is not None:
+        truth.event("mode OFFBOARD", to_ns(0.5), name="sitl")
+        truth.close()
+    return run_dir
+
+
+@pytest.fixture(scope="module")
+def good_run(tmp_path_factory) -> tuple[Path, dict]:
+    run_dir = make_run(tmp_path_factory.mktemp("good") / "run")
+    return run_dir, analyze_run(run_dir)
+
+
+def test_load_run_arrays(good_run) -> None:
+    run_dir, _ = good_run
+    run = load_run(run_dir / "sitl.mcap")
+    pole = run.topics["/truth/pole"]
+    assert pole["p"].shape == (pole.n, 3) and pole["attached"].dtype == bool
+    assert np.allclose(pole.t, pole["t"])  # log time = message time in lockstep
+    assert np.all(np.diff(pole.t) > 0)
+    sp = load_run(run_dir / "run.mcap").topics["/setpoint"]
+    assert set(sp["phase"]) == {"balance", "throw", "recover"}
+    assert run.complete and run.clock == "sim" and run.run["seed"] == 5
+
+
+def test_exact_throw_succeeds_and_release_matches_plan(good_run) -> None:
+    _, s = good_run
+    assert s["success"], s["success_reasons"]
+    rel = s["release"]
+    assert abs(rel["after_throw_start_s"] - T) <= 1.0 / 200 + 1e-9  # one truth sample
+    assert abs(rel["delta"]["x_q"]) < 0.01 and abs(rel["delta"]["alpha"]) < 0.02
+
+
+@pytest.mark.parametrize(
+    ("dx", "dt_release", "success", "failing"),
+    [
+        (0.03, 0.0, True, None),
+        (0.08, 0.0, False, "x_q"),
+        (-0.08, 0.0, False, "x_q"),
+        (0.0, 0.06, True, None),
+        (0.0, 0.15, False, "t_release"),
+    ],
+)
+def test_success_flips_at_the_thresholds(
+    tmp_path: Path, dx: float, dt_release: float, success: bool, failing: str | None
+) -> None:
+    run_dir = make_run(tmp_path / "r", dx=dx, dt_release=dt_release, with_estimate=False)
+    s = analyze_run(run_dir, plots=False)
+    assert s["success"] is success, s["success_reasons"]
+    rel = s["release"]
+    assert rel["delta"]["x_q"] == pytest.approx(dx, abs=0.01)
+    if failing:
+        assert rel["within"][failing] is False
+        assert any(failing in r for r in s["success_reasons"])
+
+
+def test_tighter_criteria_fail_the_same_run(tmp_path: Path) -> None:
+    run_dir = make_run(tmp_path / "r", dx=0.03, with_estimate=False)
+    assert analyze_run(run_dir, plots=False)["success"]
+    s = analyze_run(run_dir, criteria=ThrowCriteria(position_m=0.02), plots=False)
+    assert not s["success"] and s["release"]["within"]["x_q"] is False
+    assert s["criteria"]["position_m"] == 0.02
+
+
+def test_summary_sections(good_run) -> None:
+    _, s = good_run
+    assert s["setpoints"]["rate_hz"] == pytest.approx(RATE, rel=1e-6)
+    assert s["setpoints"]["jitter_ms"]["max"] < 1e-3  # lockstep: exact periods
+    body = s["mocap"]["bodies"]["vehicle"]
+    frames = int(round((T_BALANCE + T + 0.5) * 400)) // 2 + 1
+    assert body["dropped_frames"] == len([f for f in range(1, frames) if f % 100 == 7])
+    assert body["received"] + body["dropped_frames"] == frames and body["duplicates"] == 0
+    sender = s["mavlink"]["senders"]["1/1"]
+    assert sender["lost_from_seq_gaps"] == 3  # at t = 0.5, 1.5, 2.5 s
+    phases = s["tracking"]["phases"]
+    assert set(phases) == {"balance", "throw", "recover"}
+    assert phases["throw"]["duration_s"] == pytest.approx(T, abs=0.02)
+    assert s["tracking"]["throw_vs_plan"]["x_q"]["max_abs"] < 0.01
+    est = s["estimator"]
+    assert est["all"]["p_error"]["max"] == pytest.approx(0.004 * math.sqrt(2), rel=0.05)
+    assert set(est) >= {"attached", "free"}
+    nis = s["nis"]
+    assert nis["dof"] == 3 and nis["above_gate_fraction"] == pytest.approx(1 / nis["n"])
+    messages = [e["message"] for e in s["events"]]
+    assert (
+        messages.index("mode OFFBOARD")
+        < messages.index("phase throw")
+        < messages.index("phase recover")
+    )
+    assert [e["message"] for e in s["aborts"]] == ["abort: synthetic failsafe test"]
+    assert s["runlog"]["run"]["stats"]["dropped"] == 0
+
+
+def test_plots_are_nonempty_pngs_and_report_links_them(good_run) -> None:
+    run_dir, s = good_run
+    report = run_dir / "report"
+    assert len(s["plots"]) >= 6
+    for name, info in s["plots"].items():
+        data = (report / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000, name
+        assert info["status"] == "ok", (name, info)
+    md = (report / "report.md").read_text()
+    assert "succeeded" in md and "(summary.json)" in md
+    for name in s["plots"]:
+        assert f"]({name})" in md
+    assert json.loads((report / "summary.json").read_text())["success"] is True
+
+
+def test_missing_topics_degrade_to_not_in_log(tmp_path: Path) -> None:
+    run_dir = make_run(tmp_path / "bare", with_truth=False, with_estimate=False)
+    s = analyze_run(run_dir)
+    assert s["success"] is False
+    assert any("truth" in r for r in s["success_reasons"])
+    assert s["estimator"] == {"available": False, "note": "not in log: /estimate/pole"}
+    assert "not in log" in s["nis"]["note"]
+    assert s["plots"]["normal_force.png"]["status"].startswith("not in log")
+    assert (run_dir / "report" / "normal_force.png").stat().st_size > 0
+    assert "not in log" in (run_dir / "report" / "report.md").read_text()
+
+
+def test_unfinished_run_log_is_analyzed(tmp_path: Path) -> None:
+    run_dir = make_run(tmp_path / "cut")
+    data = (run_dir / "run.mcap").read_bytes()
+    (run_dir / "run.mcap").write_bytes(data[: len(data) * 2 // 3])
+    s = analyze_run(run_dir, plots=False)
+    assert s["logs"]["run"]["complete"] is False
+    assert s["setpoints"]["count"] > 0
+
+
+def test_directory_of_runs_gives_a_table(tmp_path: Path) -> None:
+    make_run(tmp_path / "campaign" / "a", dx=0.0, with_estimate=False)
+    make_run(tmp_path / "campaign" / "b", dx=0.1, with_estimate=False)
+    rows = analyze_directory(tmp_path / "campaign")
+    assert [(r["run"], r["success"]) for r in rows] == [("a", True), ("b", False)]
+    table = (tmp_path / "campaign" / "report" / "runs.md").read_text()
+    assert "1 of 2 succeeded" in table and "[a](" in table
+    assert json.loads((tmp_path / "campaign" / "report" / "runs.json").read_text())[1]["run"] == "b"
+
+
+def test_cli_analyze(tmp_path: Path, capsys) -> None:
+    run_dir = make_run(tmp_path / "cli", with_estimate=False)
+    out = tmp_path / "out"
+    assert (
+        cli_main(
+            [
+                "analyze",
+                str(run_dir / "run.mcap"),
+                "--truth",
+                str(run_dir / "sitl.mcap"),
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    text = capsys.readouterr().out
+    assert "throw SUCCESS" in text and (out / "summary.json").is_file()
+    assert cli_main(["analyze", str(tmp_path / "missing")]) == 2
+    assert "no such" in capsys.readouterr().err
+    (tmp_path / "bad.mcap").write_text("not mcap")
+    assert cli_main(["analyze", str(tmp_path / "bad.mcap")]) == 2
+    assert "not an MCAP" in capsys.readouterr().err
