@@ -409,3 +409,83 @@ def test_bad_inputs_are_refused():
         w.command(1, (0, 0, 0), 0.5)
     with pytest.raises(ConfigError, match="rate_hz"):
         load_spec(PhysicsConfig, None, {"rate_hz": 100.0})
+
+
+@given(chunk=st.sampled_from([1, 3, 5, 7]))
+@settings(max_examples=4, deadline=None)
+def test_step_size_does_not_change_the_trajectory_or_event_times(chunk):
+    """The SITL steps to mocap and truth instants: any split of a tick gives the same world."""
+    worlds = [hovering(), hovering()]
+    for w in worlds:
+        w.push_pole(3.2)
+        w.command(0, (0.2, -0.4, 0.1), 0.55)
+    releases = []
+    for w, n in zip(worlds, (10, chunk), strict=True):
+        t_rel = None
+        for _ in range(1050 // n):  # 1.05 s, a multiple of every chunk
+            for ev in w.step(n * w.h):
+                if ev.kind == "release":
+                    t_rel = ev.t
+        releases.append(t_rel)
+    assert releases[0] is not None and releases[0] == releases[1]
+    a, b = worlds
+    assert np.array_equal(a.vehicle(0).q, b.vehicle(0).q)
+    assert np.array_equal(_pole_vector(a), _pole_vector(b))
+
+
+@given(yaw=st.floats(-math.pi, math.pi), rate=st.floats(-1.0, 1.0), push=st.floats(-1.0, 1.0))
+@settings(max_examples=10, deadline=None)
+def test_attached_pole_dynamics_are_invariant_under_yaw(yaw, rate, push):
+    """(47)-(48) in 3D: a manoeuvre yawed by psi gives the pole state yawed by psi."""
+    worlds = [hovering(), hovering()]
+    q_yaw = frames.quat_from_axis_angle((0.0, 0.0, 1.0), yaw)
+    worlds[1].set_vehicle_state(0, (0.0, 0.0, 1.0), q=q_yaw)
+    for w in worlds:
+        w.set_pole_attached(0, a=0.05 * push)  # before the yaw: deflection along world x
+    c, s = math.cos(yaw), math.sin(yaw)
+    worlds[1].set_pole_attached(0, a=0.05 * push * c, b=0.05 * push * s)
+    for w in worlds:
+        w.command(0, (0.0, rate, 0.0), VEH.accel_to_thrust(11.0))
+        w.step(0.3)
+    Rz = frames.quat_to_rotmat(q_yaw)
+    p0, p1 = worlds[0].pole(), worlds[1].pole()
+    assert p0.attached and p1.attached
+    assert Rz @ (p0.p - worlds[0].vehicle(0).p) == pytest.approx(
+        p1.p - worlds[1].vehicle(0).p, abs=1e-9
+    )
+    assert Rz @ p0.v == pytest.approx(p1.v, abs=1e-9)
+    assert Rz @ p0.omega == pytest.approx(p1.omega, abs=1e-9)
+    assert p0.F_N == pytest.approx(p1.F_N, rel=1e-9)
+
+
+def test_hold_mid_flight_freezes_the_vehicle_and_rights_the_pole():
+    w = hovering()
+    w.command(0, (0.0, 0.5, 0.0), 0.6)
+    w.push_pole(1.0)
+    w.step(0.2)
+    w.set_held(0, True)
+    veh = w.vehicle(0)
+    assert np.allclose(w.pole().n, (0, 0, 1)) and np.allclose(veh.acc, 0)
+    w.step(0.5)
+    after = w.vehicle(0)
+    assert np.array_equal(after.p, veh.p) and np.array_equal(after.q, veh.q)
+    assert np.allclose(after.v, 0) and np.allclose(w.pole().n, (0, 0, 1))
+
+
+def test_truth_messages_round_trip_through_an_mcap_file(tmp_path):
+    from runlog import RunLogger, read, to_ns
+
+    w = hovering()
+    w.push_pole(3.2)
+    path = tmp_path / "sitl.mcap"
+    written = []
+    with RunLogger(path, clock="sim", run={"seed": 0}) as log:
+        for _ in range(60):
+            w.step(0.01)
+            for topic, msg in w.truth_messages():
+                log.write(topic, msg, log_time_ns=to_ns(w.t))
+                written.append((topic, msg.to_dict()))
+    got = [(topic, data) for topic, _, data in read(path)]
+    assert got == written
+    attached = [d["attached"] for topic, d in got if topic == "/truth/contact"]
+    assert attached[0] and not attached[-1]  # the pushed pole was released on the way
