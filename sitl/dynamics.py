@@ -37,6 +37,8 @@ from __future__ import annotations
 
 import functools
 import logging
+import os
+import tempfile
 
 import casadi as ca
 import numpy as np
@@ -64,11 +66,16 @@ Y_TIP = 1  #: free pole: z of the lower tip
 #: Substeps per compiled call at most (bounds the cache of mapaccum functions).
 MAX_CHUNK = 100
 
+# The C source goes to the temp directory, not the working directory (it may be read-only).
 _JIT_OPTS = {
     "jit": True,
     "compiler": "shell",
     "jit_cleanup": True,
-    "jit_options": {"flags": ["-O2"], "verbose": False},
+    "jit_options": {
+        "flags": ["-O2"],
+        "verbose": False,
+        "directory": tempfile.gettempdir() + os.sep,
+    },
 }
 
 

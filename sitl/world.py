@@ -9,9 +9,16 @@ either on a vehicle ((26)-(29), (47)-(48), normal force (63) in 3D), free
 at ``rate_hz``; the step functions live in :mod:`sitl.dynamics`.
 
 Mode changes are found at substep resolution: a compiled call advances all
-substeps of a :meth:`World.step`, and if a per-substep output shows an event
-(F_N < 0, tilt beyond the cup, a touchdown) the states after that substep are
-taken, the transition applied and the rest of the step run from there.
+substeps of a :meth:`World.step`, and if a per-substep event flag is set
+(F_N < 0, tilt beyond the cup, touchdown, lift-off, the pole's tip on the
+ground) the states after that substep are taken, the transition applied and the
+rest of the step run from there.
+
+Ground contact: a vehicle below ``ground_z`` stops (no penetration), settles
+level with its yaw kept and rests (no sliding) until its thrust exceeds its
+weight. Not modelled: the pole acting on the vehicle (the seed's assumption),
+contact between the free pole and a vehicle (catching), tipping over on a hard
+landing, and an impulse on the pole when its carrier touches down.
 """
 
 from __future__ import annotations
@@ -164,8 +171,20 @@ def _first(mask: np.ndarray) -> int | None:
 class World:
     """Vehicles and one pole, stepped in lockstep by the SITL's clock.
 
-    Indices are 0-based (vehicle i is MAVLink system i + 1). See the module
-    docstring for the physics and :class:`PhysicsConfig` for the start.
+    Indices are 0-based (vehicle i is MAVLink system i + 1). Contract for the
+    autopilot:
+
+    - ``command(i, rates_flu, thrust_norm)`` holds until the next command (zero-
+      order hold over the substeps); thrust is clipped to [0, 1] and mapped by
+      ``VehicleConfig.thrust_to_accel`` times ``thrust_mismatch`` and the fault
+      scale; non-finite values raise ValueError (drop them before).
+    - ``set_armed(i, False)``: motors off, the thrust decays with ``thrust_tau``.
+    - Start ``hover``: every vehicle at its start point with a_q = g, armed and
+      held (``set_held(i, False)`` lets go, with zero velocity and rates); the
+      pole upright on vehicle 0. Start ``ground``: disarmed, resting, pole lying.
+    - ``step(dt)``: dt a positive multiple of 1/rate_hz, any split gives
+      bit-identical states; returns the :class:`WorldEvent` list of the interval.
+    - Truth queries are cheap (a few us) and return copies.
     """
 
     def __init__(
