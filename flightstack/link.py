@@ -33,6 +33,7 @@ import os
 import select
 import socket
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -366,7 +367,7 @@ class MavlinkLink:
             _Sink(), srcSystem=self.cfg.sysid, srcComponent=self.cfg.compid
         )
         self._mav.robust_parsing = True
-        self._transport = open_transport(url)
+        self._transport = self._open(url)
         self._boot = time.monotonic()
         self._lockstep = False
         self._sim_time = 0.0
@@ -383,6 +384,9 @@ class MavlinkLink:
         self._last_setpoint: tuple[np.ndarray, float] | None = None
         self._last_setpoint_wall = -math.inf
         self._closed = False
+
+    def _open(self, url: str) -> _Transport:
+        return open_transport(url)
 
     # ------------------------------------------------------------------ time
 
@@ -539,7 +543,8 @@ class MavlinkLink:
         if sysid != self.target_system:
             self.stats.foreign_messages += 1
             return
-        self._transport.accept_peer(addr)
+        if addr is not None:
+            self._transport.accept_peer(addr)
         self.stats.count_received(mtype)
         seq = msg.get_seq()
         self._count_seq(sysid, compid, seq)
@@ -631,6 +636,8 @@ class MavlinkLink:
         self.state.time_boot_s = max(self.state.time_boot_s, time_boot_ms / 1000.0)
 
     def _count_seq(self, sysid: int, compid: int, seq: int) -> None:
+        if seq < 0:
+            return  # the backend does not see sequence numbers
         key = (sysid, compid)
         last = self._last_seq.get(key)
         self._last_seq[key] = seq
@@ -794,10 +801,18 @@ class MavlinkLink:
             return False
         q_frd = q_frd / norm
         v_body = frames.quat_to_rotmat(q_frd).T @ v_world_frd
-        nan21 = [math.nan] * 21
         base = 0.0 if self._lockstep else self._boot
+        self._last_odom_time = t
+        return self._send_odometry(
+            max(0, round((t - base) * 1e6)), p_frd, q_frd, v_body, int(quality)
+        )
+
+    def _send_odometry(
+        self, time_usec: int, p_frd: np.ndarray, q_frd: np.ndarray, v_body: np.ndarray, quality: int
+    ) -> bool:
+        nan21 = [math.nan] * 21
         msg = mavlink2.MAVLink_odometry_message(
-            max(0, round((t - base) * 1e6)),
+            time_usec,
             mavlink2.MAV_FRAME_LOCAL_FRD,
             mavlink2.MAV_FRAME_BODY_FRD,
             *map(float, p_frd),
@@ -810,9 +825,8 @@ class MavlinkLink:
             nan21,
             0,
             mavlink2.MAV_ESTIMATOR_TYPE_MOCAP,
-            int(quality),
+            quality,
         )
-        self._last_odom_time = t
         return self._send(msg)
 
     # ------------------------------------------------------------------ commands
@@ -872,21 +886,24 @@ class MavlinkLink:
         wall_limit = time.monotonic() + (self.cfg.command_retries + 1) * (
             self.cfg.command_timeout_s + self.cfg.tick_timeout_s
         )
-        while not pc.done:
+        self._block_until(lambda: pc.done, wall_limit)
+        if not pc.done:
+            self.stats.command_timeouts += 1
+            self._finish(pc, -1)
+        assert pc.result is not None
+        return pc.result
+
+    def _block_until(self, done: Callable[[], bool], wall_limit: float) -> None:
+        """Keep the link serviced (telemetry, keepalive setpoints) until ``done()``."""
+        while not done():
             # Lockstep without a setpoint to hold: markers queue up for the clock (the
             # loop answers them afterwards) and decoding goes on past them to the ACK.
             self._pump(stop_at_marker=self._lockstep and self._last_setpoint is not None)
             self._keepalive()
             self._service()
-            if pc.done:
-                break
-            if time.monotonic() > wall_limit:
-                self.stats.command_timeouts += 1
-                self._finish(pc, -1)
-                break
+            if done() or time.monotonic() > wall_limit:
+                return
             self._wait_readable(0.002 if not self._lockstep else 0.05)
-        assert pc.result is not None
-        return pc.result
 
     def command(self, name: str, command: int, *params: float) -> CommandResult:
         return self.wait(self.send_command(name, command, *params))

@@ -57,6 +57,7 @@ class ScriptedVehicle:
         self.drop_acks, self.deny = drop_acks, set(deny)
         self.hb_period, self.autopilot, self.silent_after = hb_period, autopilot, silent_after
         self.armed = False
+        self.hover_thrust = 0.5
         self.custom_mode = PX4_MANUAL
         self.setpoints: list[tuple[bytes, object]] = []  # (raw datagram, decoded)
         self.commands: list[object] = []
@@ -126,6 +127,14 @@ class ScriptedVehicle:
             self.client_heartbeats.append(msg)
         elif mtype == "ODOMETRY":
             self.odometry.append(msg)
+        elif mtype == "PARAM_REQUEST_READ":
+            name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
+            if name.rstrip("\x00") == "MPC_THR_HOVER":
+                self.send(
+                    mavlink2.MAVLink_param_value_message(
+                        b"MPC_THR_HOVER", self.hover_thrust, mavlink2.MAV_PARAM_TYPE_REAL32, 1, 0
+                    )
+                )
         elif mtype == "COMMAND_LONG":
             self.commands.append(msg)
             if self.drop_acks > 0:
