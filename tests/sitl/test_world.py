@@ -489,3 +489,15 @@ def test_truth_messages_round_trip_through_an_mcap_file(tmp_path):
     assert got == written
     attached = [d["attached"] for topic, d in got if topic == "/truth/contact"]
     assert attached[0] and not attached[-1]  # the pushed pole was released on the way
+
+
+def test_without_a_c_compiler_the_virtual_machine_is_used(monkeypatch, caplog):
+    opts = dict(dyn._JIT_OPTS, jit_options={"compiler": "/nonexistent/cc", "verbose": False})
+    monkeypatch.setattr(dyn, "_JIT_OPTS", opts)
+    fn = dyn.step_function.__wrapped__("vehicle", True)  # bypass the per-process cache
+    assert "VM" in caplog.text
+    x = np.zeros(dyn.NV)
+    x[6], x[13] = 1.0, G
+    P = dyn.params_vector(1e-3, 0.02, 0.02, 200.0, 0.62, 0.02, 0.0, 0.0, 0.0, 0.0, 0.873)
+    x_next, _ = fn(x, [G, 0.0, 0.0, 0.0], [0.0, 0.0], P)
+    assert np.allclose(np.array(x_next).ravel(), x)
