@@ -172,7 +172,8 @@ class ThrowTranscription:
         jsp, hsp = jac_c.sparsity(), hess.sparsity()
         local_h = ca.Function("local_h", [y, p, lam_f, lam_c], [ca.vertcat(*hess.nonzeros())])
         local_fg = ca.Function("local_fg", [y, p], [c, J])
-        local_gj = ca.Function("local_gj", [y, p], [c, J, grad_J, ca.vertcat(*jac_c.nonzeros())])
+        local_grad = ca.Function("local_grad", [y, p], [J, grad_J])
+        local_jac = ca.Function("local_jac", [y, p], [c, ca.vertcat(*jac_c.nonzeros())])
 
         # Global index of each local variable of interval k.
         k = np.arange(N)[:, None]
@@ -215,7 +216,8 @@ class ThrowTranscription:
         g = g_of(C)
         self._nlp = {"x": w, "p": pm, "f": f, "g": g}
 
-        C2, Js2, grads, jnz = local_gj.map(N)(Y, P)
+        Js2, grads = local_grad.map(N)(Y, P)
+        C2, jnz = local_jac.map(N)(Y, P)
         minus_one = -ca.DM.ones(N * NX)
         jac_nz = ca.mtimes(S_jac, ca.vertcat(ca.vec(jnz), minus_one))
         grad_f = ca.Function(
