@@ -63,14 +63,14 @@ class EstimatorConfig:
         doc="attached pole EKF: white noise density on (a'', b''), eqs. (47)-(48)",
     )
     free_accel_noise: float = param(
-        0.3,
+        0.05,
         unit="m/s^2/sqrt(Hz)",
         lo=1e-4,
         hi=100.0,
         doc="free pole EKF: white noise density on the centre's acceleration, eq. (16)",
     )
     free_ang_accel_noise: float = param(
-        1.0,
+        0.3,
         unit="rad/s^2/sqrt(Hz)",
         lo=1e-4,
         hi=100.0,

@@ -1,0 +1,349 @@
+"""Estimator tests on synthetic data from the planner's models (issue 5).
+
+Truth: ``test_estimation_sim.simulate`` (balance, then a swing that releases the
+pole); mocap at 200 Hz, 1 mm / 0.5 deg, 30 ms late, fed in delivery order to
+the estimator the way the offboard loop does it (100 Hz ticks: frames that
+arrived, then ``estimate(now)``, then ``set_inputs``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import jsonschema
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.stats import chi2
+from test_estimation_sim import Truth, mocap_frames, simulate
+
+from flightstack.estimation import (
+    FREE,
+    EstimatorConfig,
+    PoleEstimateMsg,
+    PoleVehicleEstimator,
+    VehicleEstimateMsg,
+)
+from flightstack.estimation.pole_ekf import project_unit_axis
+from flightstack.mocap import MocapFrame, RigidBodyPose
+from planner.config import PoleConfig, VehicleConfig, load_spec
+from planner.errors import ConfigError
+
+VEH, POLE = VehicleConfig(), PoleConfig()
+THROW_AT = 2.0
+
+
+@pytest.fixture(scope="module")
+def balance() -> Truth:
+    return simulate(VEH, POLE, 2.5, seed=3)
+
+
+@pytest.fixture(scope="module")
+def throw() -> Truth:
+    return simulate(VEH, POLE, 3.3, throw_at=THROW_AT, seed=4)
+
+
+@dataclass
+class Run:
+    est: PoleVehicleEstimator
+    now: np.ndarray
+    veh: list
+    pole: list
+    nis: list  # (t_capture, mode, nis, rejected) of every pole measurement
+    modes: list
+
+
+def run(truth: Truth, frames, cfg: EstimatorConfig | None = None, hook=None) -> Run:
+    est = PoleVehicleEstimator(VEH, POLE, cfg or EstimatorConfig())
+    fi = 0
+    out = Run(est, [], [], [], [], [])
+    for k, (_tc, a_q, omega) in enumerate(truth.commands):
+        now = k * 0.01
+        while fi < len(frames) and frames[fi][0] <= now + 1e-9:
+            est.update_mocap(frames[fi][1])
+            fi += 1
+            f = est.free if est.mode == FREE else est.attached
+            if f.nis is not None:
+                out.nis.append((est.t_frame, est.mode, f.nis, f.rejected))
+        if hook is not None:
+            hook(est, now)
+        v, p = est.estimate(now)
+        out.now.append(now)
+        out.veh.append(v)
+        out.pole.append(p)
+        out.modes.append(p.mode)
+        est.set_inputs(now, a_q, omega)
+    out.now = np.array(out.now)
+    return out
+
+
+def idx(truth: Truth, t: float) -> int:
+    return int(round(t * 1000))
+
+
+def angle_deg(a, b) -> float:
+    c = float(a @ b) / (np.linalg.norm(a) * np.linalg.norm(b))
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def nis_band(dof: int, count: int) -> tuple[float, float]:
+    """95 % band of the mean of ``count`` independent chi-square(dof) values."""
+    return chi2.ppf(0.025, dof * count) / count, chi2.ppf(0.975, dof * count) / count
+
+
+def attached_errors(truth: Truth, r: Run, t0: float = 0.3, t1: float | None = None):
+    tilt = []
+    for now, p in zip(r.now, r.pole, strict=True):
+        i = idx(truth, now)
+        if now < t0 or (t1 is not None and now >= t1) or not truth.attached[i]:
+            continue
+        tilt.append(angle_deg(p.n, truth.s_p[i, 6:9]))
+    return np.sqrt(np.mean(np.square(tilt)))
+
+
+def free_errors(truth: Truth, r: Run, settle: float = 0.05):
+    e = []
+    for now, p in zip(r.now, r.pole, strict=True):
+        i = idx(truth, now)
+        if truth.attached[i] or now < truth.release_time + settle or p.mode != FREE:
+            continue
+        s = truth.s_p[i]
+        e.append(
+            (np.linalg.norm(p.p - s[0:3]), np.linalg.norm(p.v - s[3:6]), angle_deg(p.n, s[6:9]))
+        )
+    return np.sqrt(np.mean(np.square(e), axis=0))
+
+
+# --------------------------------------------------------------------------- accuracy
+
+
+def test_attached_tilt_accuracy_and_nis(balance):
+    r = run(balance, mocap_frames(balance, seed=11))
+    assert attached_errors(balance, r) <= 0.5
+    nis = np.array([n for t, m, n, rej in r.nis if t > 0.3])
+    lo, hi = nis_band(5, len(nis))
+    assert lo <= nis.mean() <= hi, (nis.mean(), lo, hi)
+
+
+def test_vehicle_latency_compensated(throw):
+    frames = mocap_frames(throw, seed=12)
+    r = run(throw, frames)
+    err_now, err_stale = [], []
+    for now, v in zip(r.now, r.veh, strict=True):
+        if now < 0.3:
+            continue
+        i = idx(throw, now)
+        err_now.append(np.linalg.norm(v.p - throw.p_q[i]))
+        j = idx(throw, now - 0.03)
+        err_stale.append(np.linalg.norm(throw.p_q[j] - throw.p_q[i]))
+    # The vehicle moves ~6 cm per 30 ms in the swing: compensation must beat staleness.
+    assert np.sqrt(np.mean(np.square(err_now))) <= 0.003
+    assert np.sqrt(np.mean(np.square(err_now))) < 0.3 * np.sqrt(np.mean(np.square(err_stale)))
+
+
+def test_free_accuracy_release_and_nis(throw):
+    r = run(throw, mocap_frames(throw, seed=13))
+    pos, vel, axis = free_errors(throw, r)
+    assert pos <= 0.005 and vel <= 0.05 and axis <= 1.0, (pos, vel, axis)
+    assert attached_errors(throw, r) <= 0.5
+    # release detected within a few frames of the truth (capture time)
+    assert r.est.release_time is not None
+    assert 0.0 <= r.est.release_time - throw.release_time <= 0.02
+    nis = np.array([n for t, m, n, rej in r.nis if m == FREE and t > throw.release_time + 0.05])
+    lo, hi = nis_band(5, len(nis))
+    assert lo <= nis.mean() <= hi, (nis.mean(), lo, hi)
+
+
+def test_release_state_continuous(throw):
+    r = run(throw, mocap_frames(throw, seed=14))
+    k = next(i for i, m in enumerate(r.modes) if m == FREE)
+    a, b = r.pole[k - 1], r.pole[k]
+    ia, ib = idx(throw, r.now[k - 1]), idx(throw, r.now[k])
+    dp_true = throw.s_p[ib, 0:3] - throw.s_p[ia, 0:3]
+    dv_true = throw.s_p[ib, 3:6] - throw.s_p[ia, 3:6]
+    assert np.linalg.norm((b.p - a.p) - dp_true) < 0.005
+    assert np.linalg.norm((b.v - a.v) - dv_true) < 0.1
+    assert angle_deg(b.n, a.n) < 2.0 + angle_deg(throw.s_p[ib, 6:9], throw.s_p[ia, 6:9])
+
+
+def _tip_crossing(truth: Truth, height: float) -> tuple[float, np.ndarray]:
+    s = truth.s_p
+    z_tip = s[:, 2] - POLE.L * np.abs(s[:, 8])
+    after = np.flatnonzero(~truth.attached)
+    i0 = after[0]
+    below = np.flatnonzero((z_tip[i0:-1] > height) & (z_tip[i0 + 1 :] <= height))
+    j = i0 + int(below[0])
+    w = (z_tip[j] - height) / (z_tip[j] - z_tip[j + 1])
+    sj = s[j] + w * (s[j + 1] - s[j])
+    n = sj[6:9] / np.linalg.norm(sj[6:9])
+    tip = sj[0:3] - POLE.L * n if n[2] >= 0 else sj[0:3] + POLE.L * n
+    return truth.t[j] + w * 1e-3, tip
+
+
+@pytest.mark.parametrize("degraded", [False, True])
+def test_tip_crossing_predicted_early(throw, degraded):
+    height = float(throw.s_p[idx(throw, throw.release_time), 2]) - 0.5
+    t_cross, tip_true = _tip_crossing(throw, height)
+    assert t_cross - throw.release_time > 0.35  # the test needs 0.3 s of look-ahead
+    seen = {}
+
+    def hook(est, now):
+        est.tip_height = height
+        if est.prediction is not None and abs(now - (t_cross - 0.3)) < 0.006:
+            seen["pred"] = est.prediction
+
+    frames = mocap_frames(throw, seed=15, drop=0.05 if degraded else 0.0,
+                          outliers=0.01 if degraded else 0.0)  # fmt: skip
+    run(throw, frames, hook=hook)
+    pred = seen["pred"]
+    tol = 0.02 * (1.5 if degraded else 1.0)
+    assert np.linalg.norm(pred.tip_position - tip_true) <= tol
+    assert abs(pred.tip_time - t_cross) <= 0.01
+
+
+def test_degraded_frames_within_1_5x(throw, balance):
+    frames = mocap_frames(throw, seed=16, drop=0.05, outliers=0.01)
+    r = run(throw, frames)
+    pos, vel, axis = free_errors(throw, r)
+    assert pos <= 1.5 * 0.005 and vel <= 1.5 * 0.05 and axis <= 1.5 * 1.0, (pos, vel, axis)
+    assert attached_errors(throw, r) <= 1.5 * 0.5
+    rb = run(balance, mocap_frames(balance, seed=17, drop=0.05, outliers=0.01))
+    assert attached_errors(balance, rb) <= 1.5 * 0.5
+    assert any(rej for *_x, rej in rb.nis)  # outliers were seen and rejected
+    assert rb.est.pole_resets == 0
+
+
+# --------------------------------------------------------------------------- consistency
+
+
+def test_free_nees_consistent(throw):
+    """NEES in the 10-D tangent space (pinv of the rank-10 P): not overconfident.
+
+    The synthetic truth has no process noise while Q > 0 (it covers the SITL's
+    unmodelled effects), so the filter is pessimistic by design (mean NEES ~4
+    of 10 here); it must never be overconfident (> 1.5 x dof, successive errors
+    being correlated) nor uselessly pessimistic (< 0.2 x dof).
+    """
+    r = run(throw, mocap_frames(throw, seed=18))
+    nees = []
+    for now, p in zip(r.now, r.pole, strict=True):
+        i = idx(throw, now)
+        if throw.attached[i] or now < throw.release_time + 0.05:
+            continue
+        e = p.s_p - throw.s_p[i]
+        nees.append(float(e @ np.linalg.pinv(p.cov, rcond=1e-9, hermitian=True) @ e))
+        assert np.linalg.matrix_rank(p.cov, tol=1e-14) == 10
+    assert 2.0 <= np.mean(nees) <= 15.0, np.mean(nees)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_unit_norm_projection(seed):
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=12)
+    A = rng.normal(size=(12, 12))
+    P = A @ A.T
+    x1, P1 = project_unit_axis(x, P)
+    n, om = x1[6:9], x1[9:12]
+    assert abs(np.linalg.norm(n) - 1) < 1e-12 and abs(n @ om) < 1e-9
+    assert np.linalg.norm(P1[6:9, 6:9] @ n) < 1e-9 * np.linalg.norm(P1)  # no radial variance
+    assert np.min(np.linalg.eigvalsh(P1)) > -1e-9 * np.linalg.norm(P1)
+    x2, P2 = project_unit_axis(x1, P1)  # a projection: twice is once
+    np.testing.assert_allclose(x2, x1, atol=1e-12)
+    np.testing.assert_allclose(P2, P1, atol=1e-9 * np.linalg.norm(P1))
+
+
+def test_unit_norm_kept_in_flight(throw):
+    r = run(throw, mocap_frames(throw, seed=19))
+    free = [p for p in r.pole if p.mode == FREE]
+    assert len(free) > 50
+    for p in free:
+        assert abs(np.linalg.norm(p.n) - 1) < 1e-9 and abs(p.n @ p.omega) < 1e-9
+
+
+# --------------------------------------------------------------------------- gating, reset
+
+
+def _shifted(frames, t0: float, t1: float, offset: float):
+    out = []
+    for t_del, f in frames:
+        if t0 <= f.t_capture < t1:
+            pb = f.bodies["pole"]
+            bodies = dict(f.bodies)
+            bodies["pole"] = replace(pb, p=pb.p + np.array([offset, 0, 0]))
+            f = MocapFrame(f.frame_number, f.t_capture, f.t_receive, bodies)
+        out.append((t_del, f))
+    return out
+
+
+def test_single_outlier_rejected(balance):
+    frames = mocap_frames(balance, seed=20)
+    t_out = float(frames[200][1].t_capture)
+    r = run(balance, _shifted(frames, t_out, t_out + 1e-4, 0.2))
+    hit = [x for x in r.nis if abs(x[0] - t_out) < 1e-9]
+    assert hit and hit[0][3] and hit[0][2] > chi2.ppf(0.9999, 5)
+    assert attached_errors(balance, r) <= 0.5
+    assert not r.est.diverged and r.est.pole_resets == 0
+
+
+def test_reset_after_n_rejections_flags_divergence(balance):
+    frames = mocap_frames(balance, seed=21)
+    # release_gap out of reach: a 0.3 m shift would otherwise read as "pole left"
+    cfg = EstimatorConfig(reset_after=6, release_gap=1.0)
+    t0 = 1.0
+    flags = []
+
+    def hook(est, now):
+        flags.append((now, bool(est.diverged), est.diverged.reason))
+
+    r = run(balance, _shifted(frames, t0, 10.0, 0.3), cfg, hook=hook)
+    assert r.est.pole_resets >= 1
+    # rejected for exactly reset_after frames, then restarted from the measurement
+    rej = [x for x in r.nis if x[0] >= t0][: cfg.reset_after]
+    assert all(x[3] for x in rej)
+    diverged = [f for f in flags if f[1]]
+    assert diverged and "reset" in diverged[0][2]
+    assert diverged[0][0] - t0 < 0.03 + cfg.reset_after * 0.005 + 0.02
+    events = [e.message for e in r.est.pop_events()]
+    assert any("reset" in m for m in events)
+
+
+# --------------------------------------------------------------------------- messages, config
+
+
+def test_messages_match_schema(throw):
+    r = run(throw, mocap_frames(throw, seed=22))
+    for p in (r.pole[50], next(p for p in r.pole if p.mode == FREE)):
+        d = p.message().to_dict()
+        assert list(d) == ["t", "mode", "p", "v", "n", "omega", "a", "b", "a_dot", "b_dot",
+                           "cov_diag", "nis", "rejected"]  # fmt: skip
+        jsonschema.validate(d, PoleEstimateMsg.json_schema())
+        assert d["mode"] in ("attached", "free")
+    d = r.veh[50].message().to_dict()
+    jsonschema.validate(d, VehicleEstimateMsg.json_schema())
+    assert len(d["q"]) == 4 and abs(np.linalg.norm(d["q"]) - 1) < 1e-9
+
+
+def test_missing_bodies_and_out_of_order(balance):
+    frames = mocap_frames(balance, seed=23)
+    est = PoleVehicleEstimator(VEH, POLE, EstimatorConfig())
+    bad = RigidBodyPose(2, "pole", np.zeros(3), np.array([1.0, 0, 0, 0]), False, 0.0)
+    for k, (_t, f) in enumerate(frames[:100]):
+        if k % 3 == 0:
+            f = MocapFrame(f.frame_number, f.t_capture, f.t_receive, {**f.bodies, "pole": bad})
+        est.update_mocap(f)
+    est.update_mocap(frames[50][1])  # old frame
+    assert est.frames_out_of_order == 1 and est.frames_without_pole == 34
+    v, p = est.estimate(frames[99][1].t_capture + 0.03)
+    assert p.valid and v.valid and np.all(np.isfinite(p.s_p))
+
+
+def test_config_errors_name_the_field(tmp_path):
+    f = tmp_path / "est.toml"
+    f.write_text("gate_probability = 1.5\n")
+    with pytest.raises(ConfigError, match="gate_probability"):
+        load_spec(EstimatorConfig, f)
+    f.write_text('pole_body = "vehicle"\n')
+    with pytest.raises(ConfigError, match="pole_body"):
+        load_spec(EstimatorConfig, f)
