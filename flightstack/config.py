@@ -13,6 +13,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from flightstack.estimation.config import EstimatorConfig
+from flightstack.link import LinkConfig
 from planner.config import (
     PoleConfig,
     VehicleConfig,
@@ -23,24 +25,6 @@ from planner.config import (
     section,
 )
 from planner.errors import ConfigError
-
-try:  # the link and the estimator own their tables; keep a seam until they land
-    from flightstack.link import LinkConfig
-except ImportError:  # pragma: no cover - only while the link module is missing
-
-    @dataclass(frozen=True)
-    class LinkConfig:  # type: ignore[no-redef]
-        """Placeholder until ``flightstack.link.LinkConfig`` exists."""
-
-
-try:
-    from flightstack.estimation import EstimatorConfig
-except ImportError:  # pragma: no cover - only while the estimator is missing
-
-    @dataclass(frozen=True)
-    class EstimatorConfig:  # type: ignore[no-redef]
-        """Placeholder until ``flightstack.estimation.EstimatorConfig`` exists."""
-
 
 # --------------------------------------------------------------------------- control
 
@@ -55,10 +39,10 @@ class BalanceWeights:
     vel_z: float = param(4.0, unit="s^2/m^2", lo=0.0, hi=1e6, doc="vertical velocity error")
     tilt: float = param(1.0, unit="1/rad^2", lo=0.0, hi=1e6, doc="roll/pitch error")
     yaw: float = param(5.0, unit="1/rad^2", lo=0.0, hi=1e6, doc="yaw error")
-    pole: float = param(200.0, unit="1/m^2", lo=0.0, hi=1e6, doc="pole deflection a, b, eq. (27)")
-    pole_rate: float = param(5.0, unit="s^2/m^2", lo=0.0, hi=1e6, doc="pole deflection rates")
+    pole: float = param(100.0, unit="1/m^2", lo=0.0, hi=1e6, doc="pole deflection a, b, eq. (27)")
+    pole_rate: float = param(1.0, unit="s^2/m^2", lo=0.0, hi=1e6, doc="pole deflection rates")
     thrust: float = param(0.2, unit="s^4/m^2", lo=1e-6, hi=1e6, doc="thrust input a_q")
-    rate: float = param(1.0, unit="s^2/rad^2", lo=1e-6, hi=1e6, doc="body-rate inputs")
+    rate: float = param(5.0, unit="s^2/rad^2", lo=1e-6, hi=1e6, doc="body-rate inputs")
 
 
 @dataclass(frozen=True)
@@ -91,16 +75,8 @@ class RecoverGains:
 
 @dataclass(frozen=True)
 class ControlConfig:
-    """[control]: loop rate and controller design parameters."""
+    """[control]: controller design (the loop rate is [link] setpoint_rate_hz)."""
 
-    rate_hz: float = param(
-        100.0,
-        unit="Hz",
-        lo=20.0,
-        hi=500.0,
-        doc="setpoint rate; in lockstep it must equal the SITL's clock.tick_hz",
-        source="issue 4: default 100 Hz, up to 500 Hz",
-    )
     model_lag: bool = param(
         True,
         unit="-",
@@ -120,6 +96,21 @@ class BalanceConfig:
     """[balance]: hover with the pole until it has settled, then throw."""
 
     min_time_s: float = param(2.0, unit="s", lo=0.0, hi=60.0, doc="shortest balance phase")
+    ground_z: float = param(0.0, unit="m", lo=-10.0, hi=100.0, doc="ground height, mocap frame")
+    ground_clearance_m: float = param(
+        0.5,
+        unit="m",
+        lo=0.0,
+        hi=20.0,
+        doc="the throw starts high enough that the plan's lowest point keeps this above ground",
+    )
+    climb_speed: float = param(
+        0.3,
+        unit="m/s",
+        lo=0.01,
+        hi=2.0,
+        doc="speed of the hover reference moving to the throw start",
+    )
     timeout_s: float = param(
         20.0, unit="s", lo=1.0, hi=600.0, doc="abort if not settled within this time"
     )
@@ -127,11 +118,20 @@ class BalanceConfig:
         1.0, unit="s", lo=0.0, hi=30.0, doc="criteria must hold continuously this long"
     )
     pos_tol_m: float = param(
-        0.03, unit="m", lo=0.001, hi=1.0, doc="position error to the hover point"
+        0.05, unit="m", lo=0.001, hi=1.0, doc="position error to the hover point"
     )
-    vel_tol: float = param(0.05, unit="m/s", lo=0.001, hi=1.0, doc="vehicle speed")
-    pole_tilt_tol: float = param(0.02, unit="rad", lo=0.001, hi=0.5, doc="pole tilt from vertical")
-    pole_rate_tol: float = param(0.1, unit="rad/s", lo=0.001, hi=5.0, doc="pole tilt rate")
+    vel_tol: float = param(0.1, unit="m/s", lo=0.001, hi=1.0, doc="vehicle speed")
+    pole_tilt_tol: float = param(
+        0.03, unit="rad", lo=0.001, hi=0.5, doc="pole tilt from the vertical"
+    )
+    pole_rate_tol: float = param(0.2, unit="rad/s", lo=0.001, hi=5.0, doc="pole tilt rate")
+    filter_s: float = param(
+        0.2,
+        unit="s",
+        lo=0.0,
+        hi=5.0,
+        doc="time constant of the low-pass on the settle quantities (0 = raw)",
+    )
 
 
 @dataclass(frozen=True)
@@ -144,13 +144,6 @@ class ThrowPhaseConfig:
         lo=0.0,
         hi=2.0,
         doc="after the plan's T, keep u_T this long waiting for the release, then abort",
-    )
-    release_separation_m: float = param(
-        0.03,
-        unit="m",
-        lo=0.005,
-        hi=0.5,
-        doc="pole centre farther than L + this from the vehicle means released",
     )
     release_earliest_s: float = param(
         0.5, unit="s", lo=0.0, hi=20.0, doc="releases are not accepted before T minus this"
@@ -187,7 +180,10 @@ class RecoverConfig:
 
 @dataclass(frozen=True)
 class SafetyConfig:
-    """[safety]: limits of the monitors; a violation aborts (land through MAVLink)."""
+    """[safety]: limits of the monitors; a violation aborts (land through MAVLink).
+
+    Link loss uses [link] heartbeat_timeout_s (1 s, issue 4).
+    """
 
     fence_min: tuple[float, ...] = param(
         (-5.0, -5.0, -0.5), unit="m", doc="geofence box lower corner (x, y, z), mocap frame"
@@ -215,14 +211,6 @@ class SafetyConfig:
     mocap_silence_s: float = param(
         0.05, unit="s", lo=0.005, hi=5.0, doc="longest gap between mocap frames", source="issue 4"
     )
-    heartbeat_timeout_s: float = param(
-        1.0,
-        unit="s",
-        lo=0.1,
-        hi=10.0,
-        doc="vehicle heartbeat silence = link loss",
-        source="issue 4",
-    )
     saturation_max_s: float = param(
         0.5, unit="s", lo=0.01, hi=10.0, doc="longest run of saturated setpoints"
     )
@@ -243,23 +231,13 @@ class SafetyConfig:
 
 @dataclass(frozen=True)
 class MocapConfig:
-    """[mocap]: the NatNet server and the rigid bodies."""
+    """[mocap]: the NatNet server (the body names are the estimator's)."""
 
     server: str = param(
         "127.0.0.1:1510", unit="-", doc="NatNet server host:command port", source="Motive default"
     )
     up_axis: str = param(
         "z", unit="-", choices=("z", "y"), doc="Motive's up axis; 'y' is Motive's own default"
-    )
-    vehicle_body: str = param("vehicle", unit="-", doc="rigid body name of the vehicle")
-    pole_body: str = param("pole", unit="-", doc="rigid body name of the pole")
-    odometry_hz: float = param(
-        50.0,
-        unit="Hz",
-        lo=0.0,
-        hi=200.0,
-        doc="ODOMETRY forwarding rate to the vehicle (0 = off)",
-        source="PX4 external vision: 30-50 Hz",
     )
 
 

@@ -71,10 +71,15 @@ class BalanceController:
             self.models[with_pole] = (Ad, Bd)
         self.lagged = self.gains[True].shape[1] > 13
         self.p_ref = np.zeros(3)
+        self.v_ref = np.zeros(3)
         self.yaw_ref = 0.0
 
-    def set_reference(self, p_ref: np.ndarray, yaw_ref: float = 0.0) -> None:
+    def set_reference(
+        self, p_ref: np.ndarray, yaw_ref: float = 0.0, v_ref: np.ndarray | None = None
+    ) -> None:
+        """Hover at ``p_ref`` (or pass it at ``v_ref``, a slowly moving reference)."""
         self.p_ref = np.asarray(p_ref, dtype=float).copy()
+        self.v_ref = np.zeros(3) if v_ref is None else np.asarray(v_ref, dtype=float).copy()
         self.yaw_ref = float(yaw_ref)
 
     def deviation(
@@ -82,7 +87,7 @@ class BalanceController:
     ) -> np.ndarray:
         """The LQR state: deviation from hover at the reference (with pole if attached)."""
         phi = rotation_error(s.R, yaw_rotation(self.yaw_ref))
-        x = [s.p - self.p_ref, s.v, phi]
+        x = [s.p - self.p_ref, s.v - self.v_ref, phi]
         if s.pole_attached:
             x.append([s.a, s.b, s.a_dot, s.b_dot])
         if self.lagged:

@@ -1,0 +1,621 @@
+"""The offboard experiment: one loop, one state machine, from CONNECT to DISARM.
+
+Phases (each transition an ``/events`` entry ``phase <name>``)::
+
+    connect -> arm -> stream (setpoints >= stream_s) -> offboard -> balance
+            -> throw -> recover (after the release) -> land -> disarm -> done
+    any failure -> abort: land commanded through MAVLink, reason logged
+
+Every tick, on the clock the caller gives (lockstep: the SITL's tick markers;
+real time: a drift-free monotonic clock) and with the same code in both: drain
+telemetry and mocap, update the estimator, compute the phase's command, run the
+safety monitors of the phase, send exactly one rate + thrust setpoint, forward
+the vehicle's mocap pose as ODOMETRY (the link rate-limits it to ~50 Hz), log.
+
+The release is detected from the estimator (mode ``free``, from mocap and the
+known inputs), never from the SITL's truth. The links' blocking commands (arm,
+offboard, land, disarm) keep the setpoint stream alive while they wait.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from flightstack.config import FlightConfigs
+from flightstack.control import (
+    BalanceController,
+    Command,
+    ControlState,
+    InputLag,
+    RecoveryController,
+    ThrowController,
+    plan_recovery,
+    plan_to_2d,
+)
+from flightstack.control.recover import Quintic
+from flightstack.errors import FlightstackError
+from flightstack.messages import ExperimentResult, LoopTiming, RecoveryPlan, ThrowTracking
+from flightstack.safety import Monitors, Violation
+from planner import frames
+from planner.models import G
+from runlog import foxglove, to_ns
+
+log = logging.getLogger(__name__)
+
+#: phase names as logged (``phase <name>`` events, ``/setpoint`` ``phase``)
+CONNECT, ARM, STREAM, OFFBOARD, BALANCE = "connect", "arm", "stream", "offboard", "balance"
+THROW, RECOVER, LAND, DISARM, DONE, ABORT = "throw", "recover", "land", "disarm", "done", "abort"
+FLYING = (BALANCE, THROW, RECOVER)
+
+#: exit status of ``flightstack fly`` after an abort
+EXIT_ABORT = 3
+
+
+class AbortExperiment(FlightstackError):
+    """Raised inside the loop to end in ABORT with a one-line reason."""
+
+
+@dataclass
+class Outcome:
+    """How a run ended."""
+
+    success: bool
+    reason: str
+    last_phase: str
+    t_end: float
+    t_throw_start: float | None = None
+    t_release: float | None = None
+    ticks: int = 0
+    compute_ms: list[float] = field(default_factory=list)
+    landed: bool = False
+
+    @property
+    def exit_code(self) -> int:
+        return 0 if self.success else EXIT_ABORT
+
+    def compute_p99(self) -> float | None:
+        return float(np.percentile(self.compute_ms, 99)) if self.compute_ms else None
+
+
+class Experiment:
+    """Fly ``plan`` on the vehicle behind ``link`` with ``mocap`` and ``estimator``.
+
+    ``clock.next_tick()`` paces the loop; ``logger`` is a ``runlog.RunLogger`` (or
+    None); ``progress(phase, now, text)`` is called at every transition (the CLI
+    prints it). ``stream_s``: how long setpoints stream before OFFBOARD.
+    """
+
+    def __init__(
+        self,
+        cfgs: FlightConfigs,
+        plan: Any,
+        link: Any,
+        clock: Any,
+        mocap: Any,
+        estimator: Any,
+        logger: Any = None,
+        progress: Callable[[str, float, str], None] | None = None,
+        stream_s: float = 1.0,
+        unix_offset: float | None = None,
+    ) -> None:
+        exp = cfgs.experiment
+        self.cfgs = cfgs
+        self.cfg = exp
+        self.vehicle = cfgs.vehicle
+        self.pole = cfgs.pole
+        self.plan = plan
+        self.link = link
+        self.clock = clock
+        self.mocap = mocap
+        self.est = estimator
+        self.logger = logger
+        self.progress = progress
+        self.stream_s = stream_s
+        self.dt = 1.0 / exp.link.setpoint_rate_hz
+        # log time: sim time in lockstep, Unix time in real time
+        self.unix_offset = unix_offset
+        if abs(plan.L - self.pole.L) > 1e-6:
+            raise FlightstackError(
+                f"the plan was made for L = {plan.L:g} m but pole.toml has L = {self.pole.L:g} m"
+            )
+        c = exp.control
+        self.balance = BalanceController(self.vehicle, self.pole, c.balance, self.dt, c.model_lag)
+        self.throw = ThrowController(
+            plan, self.vehicle, self.pole.L, c.throw, self.dt, self.balance, c.model_lag
+        )
+        self.recovery = RecoveryController(self.vehicle, c.recover)
+        self.lag = InputLag(self.vehicle.rate_tau, self.vehicle.thrust_tau)
+        self.monitors = Monitors.from_config(exp.safety, self.pole, exp.link.heartbeat_timeout_s)
+        self.phase = CONNECT
+        self.t_phase = 0.0
+        self.now = 0.0
+        self.ticks = 0
+        self.t_throw: float | None = None
+        self.t_release: float | None = None
+        self.settled_since: float | None = None
+        self._settle: np.ndarray | None = None
+        self._t_arrived = 0.0
+        self.balance_target = np.zeros(3)
+        self.traj: Quintic | None = None
+        self.abort_reason: str | None = None
+        self.compute_ms: list[float] = []
+        self._last_frame_wall: float | None = None
+        self._veh = None
+        self._pole = None
+        self._state: ControlState | None = None
+
+    # ------------------------------------------------------------------ logging
+
+    def _ns(self, t: float) -> int:
+        return to_ns(t + self.unix_offset) if self.unix_offset is not None else to_ns(t)
+
+    def _write(self, topic: str, msg: Any, t: float) -> None:
+        if self.logger is not None:
+            self.logger.write(topic, msg, self._ns(t))
+
+    def _event(self, text: str, level: str = "INFO") -> None:
+        if self.logger is not None:
+            self.logger.event(text, self._ns(self.now), level=level, name="flightstack")
+        log.log(logging.getLevelName(level), "t=%.3f %s", self.now, text)
+
+    def _enter(self, phase: str, text: str = "") -> None:
+        self.phase = phase
+        self.t_phase = self.now
+        self._event(f"phase {phase}" + (f": {text}" if text else ""))
+        if self.progress is not None:
+            self.progress(phase, self.now, text)
+
+    # ------------------------------------------------------------------ run
+
+    def run(self) -> Outcome:
+        """Fly the whole experiment; never raises for a flight failure (see Outcome)."""
+        try:
+            self._connect()
+            while self.phase != DONE:
+                self._tick()
+            return self._finish(True, "throw flown, vehicle landed and disarmed")
+        except AbortExperiment as exc:
+            return self._abort(str(exc))
+        except Violation as exc:  # pragma: no cover - monitors return, never raise
+            return self._abort(str(exc))
+
+    def _connect(self) -> None:
+        self._enter(CONNECT, getattr(self.link, "url", ""))
+        try:
+            self.mocap.connect()
+            self.link.connect()
+        except FlightstackError as exc:
+            raise AbortExperiment(f"connect: {exc}") from None
+
+    def _tick(self) -> None:
+        try:
+            self.now = self.clock.next_tick()
+        except FlightstackError as exc:
+            raise AbortExperiment(f"clock: {exc}") from None
+        w0 = time.perf_counter()
+        self.ticks += 1
+        frames_n = self._receive()
+        s = self._state
+        cmd = self._step(s)
+        violation = self._check_safety(s, cmd)
+        if violation is not None:
+            # The setpoint of this tick still goes out (lockstep needs one per
+            # marker); the abort follows at once.
+            self._send(cmd)
+            raise AbortExperiment(str(violation))
+        self._send(cmd)
+        self._after_send(w0, frames_n)
+        self._blocking_actions()
+
+    # ------------------------------------------------------------------ receive
+
+    def _receive(self) -> int:
+        for rec in self.link.poll():
+            topic = getattr(rec, "TOPIC", None)
+            if topic:
+                self._write(topic, rec, self.now)
+        st = self.link.state
+        if np.all(np.isfinite(st.omega)):
+            self.est.set_angular_rate(st.attitude_time, st.omega)
+        frames_in = self.mocap.poll()
+        for f in frames_in:
+            self.est.update_mocap(f)
+            self.monitors.mocap.frame(f.t_receive)
+            for topic, msg in f.log_records():
+                self._write(topic, msg, f.t_receive)
+        if frames_in:
+            self._last_frame_wall = time.monotonic()
+        for ev in self.est.pop_events():
+            self._event(f"estimator: {ev.message}", ev.level)
+        veh, pole = self.est.estimate(self.now)
+        self._veh, self._pole = veh, pole
+        self._state = self._control_state(veh, pole)
+        if self._state is not None:
+            self._write("/estimate/vehicle", veh.message(), self.now)
+            if getattr(pole, "valid", False):
+                self._write("/estimate/pole", pole.message(), self.now)
+            if self.ticks % 4 == 0:
+                self._log_scene(veh, pole)
+        return len(frames_in)
+
+    def _control_state(self, veh, pole) -> ControlState | None:
+        if veh is None or not getattr(veh, "valid", False):
+            return None
+        R = frames.quat_to_rotmat(veh.q)
+        s = ControlState(self.now, np.asarray(veh.p, float), np.asarray(veh.v, float), R)
+        if getattr(pole, "valid", False) and pole.mode == "attached" and pole.ab is not None:
+            s.a, s.b, s.a_dot, s.b_dot = (float(x) for x in pole.ab)
+            s.pole_attached = True
+        else:
+            s.pole_attached = self.t_release is None and self.phase not in (RECOVER, LAND)
+        return s
+
+    def _log_scene(self, veh, pole) -> None:
+        ns = self._ns(self.now)
+        self._write("/tf", foxglove.frame_transform(ns, "vehicle", veh.p, veh.q), self.now)
+        if getattr(pole, "valid", False):
+            scene = foxglove.vehicle_pole_scene(
+                ns, veh.p, veh.q, pole.p, pole.n, 2 * self.pole.L, attached=pole.mode == "attached"
+            )
+        else:
+            scene = foxglove.vehicle_pole_scene(ns, veh.p, veh.q)
+        self._write("/scene", scene, self.now)
+
+    # ------------------------------------------------------------------ phases
+
+    def _hover_command(self, s: ControlState | None) -> Command:
+        if s is None:
+            return Command(G, np.zeros(3))
+        return self.balance.compute(s, self.lag.a_q, self.lag.omega)
+
+    def _step(self, s: ControlState | None) -> Command:
+        self.lag.advance(self.now)
+        if self.phase == CONNECT:
+            self._enter(ARM)
+            return self._hover_command(s)
+        if self.phase in (ARM, STREAM, OFFBOARD):
+            if s is not None and self.phase != ARM:
+                self.balance.set_reference(s.p, s.yaw)
+            return self._hover_command(s)
+        if self.phase == BALANCE:
+            return self._step_balance(s)
+        if self.phase == THROW:
+            return self._step_throw(s)
+        if self.phase == RECOVER:
+            return self._step_recover(s)
+        # land, disarm: the vehicle flies its own mode; keep the stream (lockstep)
+        return self._hover_command(s)
+
+    def _require_state(self, s: ControlState | None) -> ControlState:
+        if s is None:
+            raise AbortExperiment(f"{self.phase}: no valid vehicle estimate")
+        return s
+
+    def _begin_balance(self) -> None:
+        s = self._state
+        if s is None:
+            raise AbortExperiment("balance: no valid vehicle estimate at OFFBOARD")
+        b = self.cfg.balance
+        # The plan dips below its start (it swings the pole up); start high enough.
+        z_low = float(np.min(self.throw.s_ref[:, 1]))
+        target = s.p.copy()
+        target[2] = max(target[2], b.ground_z + b.ground_clearance_m - z_low)
+        self.balance_target = target
+        self.balance.set_reference(s.p, s.yaw)
+        self._enter(
+            BALANCE,
+            f"hover with the pole until settled at ({target[0]:.2f}, {target[1]:.2f}, "
+            f"{target[2]:.2f}) m",
+        )
+
+    def _move_reference(self) -> bool:
+        """Move the hover reference toward the balance target; True once there."""
+        d = self.balance_target - self.balance.p_ref
+        dist = float(np.linalg.norm(d))
+        step = self.cfg.balance.climb_speed * self.dt
+        if dist <= step:
+            self.balance.set_reference(self.balance_target, self.balance.yaw_ref)
+            return True
+        v = d / dist * self.cfg.balance.climb_speed
+        self.balance.set_reference(self.balance.p_ref + v * self.dt, self.balance.yaw_ref, v)
+        return False
+
+    def _step_balance(self, s: ControlState | None) -> Command:
+        s = self._require_state(s)
+        b = self.cfg.balance
+        if not self._move_reference():
+            self.settled_since = None
+            self._settle = None
+            self._t_arrived = self.now
+            return self.balance.compute(s, self.lag.a_q, self.lag.omega)
+        # The settle criteria judge low-passed values: single mocap frames carry
+        # ~0.5 deg of axis noise, about the pole tilt tolerance itself.
+        raw = np.array(
+            [
+                np.linalg.norm(s.p - self.balance.p_ref),
+                np.linalg.norm(s.v),
+                math.hypot(s.a, s.b) / self.pole.L,
+                math.hypot(s.a_dot, s.b_dot) / self.pole.L,
+            ]
+        )
+        k = min(1.0, self.dt / b.filter_s) if b.filter_s > 0 else 1.0
+        self._settle = raw if self._settle is None else self._settle + k * (raw - self._settle)
+        tol = np.array([b.pos_tol_m, b.vel_tol, b.pole_tilt_tol, b.pole_rate_tol])
+        settled = s.pole_attached and bool(np.all(self._settle <= tol))
+        if not settled:
+            self.settled_since = None
+        elif self.settled_since is None:
+            self.settled_since = self.now
+        elapsed = self.now - self._t_arrived
+        if (
+            self.settled_since is not None
+            and self.now - self.settled_since >= b.settle_time_s
+            and elapsed >= b.min_time_s
+        ):
+            self._start_throw(s)
+            return self._step_throw(s)
+        if elapsed > b.timeout_s:
+            f = self._settle
+            raise AbortExperiment(
+                f"balance: not settled within {b.timeout_s:g} s (position error {f[0]:.3f} m, "
+                f"speed {f[1]:.3f} m/s, pole tilt {f[2]:.3f} rad, tilt rate {f[3]:.3f} rad/s)"
+            )
+        return self.balance.compute(s, self.lag.a_q, self.lag.omega)
+
+    def _start_throw(self, s: ControlState) -> None:
+        self.throw.start(s)
+        self.t_throw = self.now
+        self.monitors.saturation.reset()
+        p = s.p
+        self._enter(THROW, f"from ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m, T = {self.plan.T:g} s")
+
+    def _step_throw(self, s: ControlState | None) -> Command:
+        s = self._require_state(s)
+        t_rel = self.now - self.t_throw
+        T = self.plan.T
+        tc = self.cfg.throw
+        if self._pole is not None and getattr(self._pole, "valid", False):
+            if self._pole.mode == "free" and t_rel >= T - tc.release_earliest_s:
+                return self._release(s, t_rel)
+        if t_rel > T + tc.release_window_s:
+            raise AbortExperiment(
+                f"throw: no release within {tc.release_window_s:g} s after T = {T:g} s"
+            )
+        cmd = self.throw.compute(t_rel, s, self.lag.a_q, self.lag.omega)
+        k = self.throw.index(t_rel)
+        ref = self.throw.s_ref[min(k, self.throw.N)]
+        flown = plan_to_2d(s, self.throw.origin, self.pole.L) if s.pole_attached else ref * np.nan
+        self._write(
+            ThrowTracking.TOPIC,
+            ThrowTracking(
+                t=self.now,
+                t_rel=t_rel,
+                plan=ref.tolist(),
+                flown=flown.tolist(),
+                u_ff=self.throw.u_cmd_ref[min(k, self.throw.N)].tolist(),
+                u=[cmd.a_q, float(cmd.omega[1])],
+            ),
+            self.now,
+        )
+        return cmd
+
+    def _release(self, s: ControlState, t_rel: float) -> Command:
+        self.t_release = self.now
+        self._event(f"release detected {t_rel:.3f} s into the throw (plan T = {self.plan.T:g} s)")
+        veh, pole = self._veh, self._pole
+        acc = np.asarray(getattr(veh, "acc", np.zeros(3)), dtype=float)
+        s_p = np.asarray(pole.s_p, dtype=float) if np.all(np.isfinite(pole.s_p)) else None
+        traj, clearance = plan_recovery(s.p, s.v, acc, s_p, self.cfg.recover, self.pole)
+        self.traj = traj
+        self.recovery.yaw_ref = self.throw.yaw_ref
+        self._write(
+            RecoveryPlan.TOPIC,
+            RecoveryPlan(
+                t=self.now,
+                start=s.p.tolist(),
+                target=traj.p1.tolist(),
+                duration=traj.T,
+                clearance=clearance if math.isfinite(clearance) else None,
+            ),
+            self.now,
+        )
+        if clearance < self.cfg.recover.clearance_m:
+            self._event(
+                f"recovery: best path keeps only {clearance:.2f} m from the predicted pole",
+                "WARNING",
+            )
+        self.monitors.saturation.reset()
+        self._enter(RECOVER, f"to ({traj.p1[0]:.2f}, {traj.p1[1]:.2f}, {traj.p1[2]:.2f}) m")
+        return self._step_recover(s)
+
+    def _step_recover(self, s: ControlState | None) -> Command:
+        s = self._require_state(s)
+        s.pole_attached = False
+        t = self.now - self.t_phase
+        p_ref, v_ref, a_ref = self.traj.at(t)
+        if t >= self.traj.T + self.cfg.recover.hover_s:
+            self._pending_land = True
+        return self.recovery.compute(s, p_ref, v_ref, a_ref)
+
+    # ------------------------------------------------------------------ safety
+
+    def _check_safety(self, s: ControlState | None, cmd: Command) -> Violation | None:
+        m = self.monitors
+        now = self.now
+        if self.phase not in (STREAM, OFFBOARD, *FLYING):
+            return None
+        v = m.link.check(now, self.link.heartbeat_age(now))
+        if v is None:
+            v = m.mocap.check(now)
+        if v is not None or self.phase not in FLYING or s is None:
+            return v
+        checks = [
+            lambda: m.geofence.check(now, s.p),
+            lambda: m.tilt.check(now, s.R),
+            lambda: m.saturation.check(now, cmd.saturated),
+        ]
+        if m.divergence_checks:
+            div = self.est.diverged
+            if self.phase == RECOVER and "pole" in getattr(div, "reason", ""):
+                div = None  # the free pole's estimate no longer steers the vehicle
+            checks.append(lambda: m.estimator.check(now, div))
+        pole_expected = self.phase == BALANCE or (
+            self.phase == THROW
+            and self.now - self.t_throw < self.plan.T - self.cfg.throw.release_earliest_s
+        )
+        if pole_expected and self._pole is not None and getattr(self._pole, "valid", False):
+            pole = self._pole
+            checks.append(lambda: m.pole.check(now, pole.mode, pole.n, pole.p, s.p))
+        for check in checks:
+            v = check()
+            if v is not None:
+                return v
+        return None
+
+    # ------------------------------------------------------------------ send
+
+    def _send(self, cmd: Command) -> None:
+        sp = self.link.send_rates_thrust(self.now, cmd.omega, cmd.a_q)
+        sp.phase = self.phase
+        sp.saturated = bool(sp.saturated or cmd.saturated)
+        self._write("/setpoint", sp, self.now)
+        a_sent = float(sp.a_q_sent)
+        w_sent = np.asarray(sp.omega_sent, dtype=float)
+        self.est.set_inputs(self.now, a_sent, w_sent)
+        self.lag.command(self.now, Command(a_sent, w_sent))
+        veh = self._veh
+        if veh is not None and getattr(veh, "valid", False):
+            self.link.send_odometry(self.now, veh.p, veh.q, veh.v)
+
+    def _after_send(self, w0: float, frames_n: int) -> None:
+        ms = (time.perf_counter() - w0) * 1000.0
+        self.compute_ms.append(ms)
+        latency = None
+        if not getattr(self.clock, "lockstep", True) and self._last_frame_wall is not None:
+            latency = (time.monotonic() - self._last_frame_wall) * 1000.0 if frames_n else None
+        self._write(
+            LoopTiming.TOPIC,
+            LoopTiming(
+                t=self.now,
+                tick=self.ticks,
+                compute_ms=ms,
+                frames=frames_n,
+                frame_to_setpoint_ms=latency,
+                phase=self.phase,
+            ),
+            self.now,
+        )
+
+    # ------------------------------------------------------------------ commands
+
+    _pending_land = False
+
+    def _blocking_actions(self) -> None:
+        """Transitions that need a command to the vehicle (after this tick's setpoint)."""
+        link = self.link
+        if self.phase == ARM:
+            res = link.arm()
+            if not res.ok:
+                raise AbortExperiment(f"arm: {res}")
+            self._enter(STREAM, f"setpoints for {self.stream_s:g} s before OFFBOARD")
+        elif self.phase == STREAM and self.now - self.t_phase >= self.stream_s:
+            self._enter(OFFBOARD)
+            res = link.set_offboard()
+            if not res.ok:
+                raise AbortExperiment(f"offboard: {res}")
+            self.lag.reset()
+            self._begin_balance()
+        elif self.phase == RECOVER and self._pending_land:
+            self._pending_land = False
+            self._enter(LAND)
+            res = link.land()
+            if not res.ok:
+                raise AbortExperiment(f"land: {res}")
+        elif self.phase == LAND:
+            if self._landed():
+                self._enter(DISARM)
+            elif self.now - self.t_phase > self.cfg.recover.land_timeout_s:
+                raise AbortExperiment(
+                    f"land: not on the ground within {self.cfg.recover.land_timeout_s:g} s"
+                )
+        elif self.phase == DISARM:
+            if link.state.armed:
+                res = link.disarm()
+                if not res.ok:
+                    raise AbortExperiment(f"disarm: {res}")
+            self._enter(DONE)
+
+    def _landed(self) -> bool:
+        st = self.link.state
+        return (not st.armed) or st.landed_state == "ON_GROUND"
+
+    # ------------------------------------------------------------------ end
+
+    def _abort(self, reason: str) -> Outcome:
+        self.abort_reason = reason
+        self._event(f"abort: {reason}", "ERROR")
+        was = self.phase
+        self._enter(ABORT, reason)
+        landed = False
+        if was not in (CONNECT,):
+            landed = self._land_after_abort()
+        out = self._finish(False, reason, was)
+        out.landed = landed
+        return out
+
+    def _land_after_abort(self) -> bool:
+        """Command AUTO.LAND, keep streaming until on the ground, then disarm."""
+        link = self.link
+        try:
+            if link.state.armed and link.state.flight_mode != "AUTO.LAND":
+                res = link.land()
+                self._event(f"abort: land command {res}", "INFO" if res.ok else "WARNING")
+            t0 = self.now
+            while not self._landed():
+                if self.now - t0 > self.cfg.recover.land_timeout_s:
+                    self._event("abort: vehicle not seen on the ground", "WARNING")
+                    return False
+                self.now = self.clock.next_tick()
+                self._receive()
+                self._send(self._hover_command(self._state))
+            if link.state.armed:
+                link.disarm()
+            return True
+        except FlightstackError as exc:
+            self._event(f"abort: landing not confirmed: {exc}", "WARNING")
+            return False
+
+    def _finish(self, success: bool, reason: str, last_phase: str | None = None) -> Outcome:
+        out = Outcome(
+            success=success,
+            reason=reason,
+            last_phase=last_phase or self.phase,
+            t_end=self.now,
+            t_throw_start=self.t_throw,
+            t_release=self.t_release,
+            ticks=self.ticks,
+            compute_ms=self.compute_ms,
+            landed=success,
+        )
+        self._write(
+            ExperimentResult.TOPIC,
+            ExperimentResult(
+                t=self.now,
+                outcome="success" if success else "abort",
+                reason=reason,
+                last_phase=out.last_phase,
+                throw_start=self.t_throw,
+                release=self.t_release,
+                ticks=self.ticks,
+                compute_ms_p99=out.compute_p99(),
+            ),
+            self.now,
+        )
+        return out

@@ -1,0 +1,226 @@
+"""Safety monitors of the offboard experiment: each a small class with ``check``.
+
+``check(now, ...) -> Violation | None``; the experiment runs the monitors that
+apply to the current phase and aborts (land through MAVLink) on the first
+violation, logging its reason. Monitors only compare what the loop already
+knows (estimates, mocap receive times, the link's heartbeat age, the sent
+setpoints); they never talk to the vehicle themselves.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from flightstack.config import SafetyConfig
+from planner.config import PoleConfig
+
+
+@dataclass(frozen=True)
+class Violation:
+    """A monitor's finding: which monitor, when (s, loop clock), and why (one line)."""
+
+    monitor: str
+    t: float
+    reason: str
+
+    def __str__(self) -> str:
+        return f"{self.monitor}: {self.reason}"
+
+
+class GeofenceMonitor:
+    """The vehicle must stay inside an axis-aligned box (mocap frame)."""
+
+    name = "geofence"
+
+    def __init__(self, lo, hi) -> None:
+        self.lo = np.asarray(lo, dtype=float)
+        self.hi = np.asarray(hi, dtype=float)
+
+    def check(self, now: float, p) -> Violation | None:
+        p = np.asarray(p, dtype=float)
+        if not np.all(np.isfinite(p)):
+            return None  # no position is the estimator's and mocap monitors' business
+        out = (p < self.lo) | (p > self.hi)
+        if not out.any():
+            return None
+        i = int(np.flatnonzero(out)[0])
+        axis = "xyz"[i]
+        bound = self.lo[i] if p[i] < self.lo[i] else self.hi[i]
+        return Violation(
+            self.name, now, f"vehicle {axis} = {p[i]:.2f} m beyond the fence at {bound:.2f} m"
+        )
+
+
+class TiltMonitor:
+    """The vehicle's thrust axis must stay within ``tilt_max`` of the vertical."""
+
+    name = "tilt"
+
+    def __init__(self, tilt_max: float) -> None:
+        self.tilt_max = tilt_max
+
+    def check(self, now: float, R) -> Violation | None:
+        r33 = float(np.asarray(R)[2, 2])
+        if not math.isfinite(r33):
+            return None
+        tilt = math.acos(max(-1.0, min(1.0, r33)))
+        if tilt <= self.tilt_max:
+            return None
+        return Violation(
+            self.name, now, f"vehicle tilt {math.degrees(tilt):.1f} deg > "
+            f"{math.degrees(self.tilt_max):.1f} deg"
+        )  # fmt: skip
+
+
+class PoleLostMonitor:
+    """While the pole should be on the vehicle: not free, not tilted past the cup, not low.
+
+    ``tilt_max`` is the cup's limit (``PoleConfig.cup_tilt_limit`` unless the safety
+    config narrows it). "Too low": the measured pole centre is more than ``low_m``
+    below where an attached pole of that tilt would be (L cos(tilt) above the vehicle).
+    """
+
+    name = "pole lost"
+
+    def __init__(self, pole: PoleConfig, tilt_max: float, low_m: float) -> None:
+        self.L = pole.L
+        self.tilt_max = tilt_max if tilt_max > 0 else pole.cup_tilt_limit
+        self.low_m = low_m
+
+    def check(
+        self,
+        now: float,
+        mode: str,
+        n,
+        p_pole=None,
+        p_vehicle=None,
+    ) -> Violation | None:
+        if mode == "free":
+            return Violation(self.name, now, "the estimator sees the pole in free flight")
+        n = np.asarray(n, dtype=float)
+        if not np.all(np.isfinite(n)):
+            return None
+        tilt = math.acos(max(-1.0, min(1.0, float(n[2]) / max(float(np.linalg.norm(n)), 1e-9))))
+        if tilt > self.tilt_max:
+            return Violation(
+                self.name, now, f"pole tilt {math.degrees(tilt):.1f} deg beyond the cup's "
+                f"{math.degrees(self.tilt_max):.1f} deg"
+            )  # fmt: skip
+        if p_pole is not None and p_vehicle is not None:
+            rel = float(np.asarray(p_pole)[2] - np.asarray(p_vehicle)[2])
+            expected = self.L * math.cos(tilt)
+            if math.isfinite(rel) and rel < expected - self.low_m:
+                return Violation(
+                    self.name, now, f"pole centre {rel:.2f} m above the vehicle, "
+                    f"expected {expected:.2f} m"
+                )  # fmt: skip
+        return None
+
+
+class EstimatorMonitor:
+    """The estimator's own divergence verdict (``PoleVehicleEstimator.diverged``)."""
+
+    name = "estimator divergence"
+
+    def check(self, now: float, divergence) -> Violation | None:
+        if not divergence:
+            return None
+        reason = getattr(divergence, "reason", "") or "estimate diverged"
+        return Violation(self.name, now, reason)
+
+
+class MocapSilenceMonitor:
+    """Frames must keep arriving: gap since the last received frame <= ``max_gap``."""
+
+    name = "mocap silence"
+
+    def __init__(self, max_gap: float) -> None:
+        self.max_gap = max_gap
+        self.last: float | None = None
+
+    def frame(self, t_receive: float) -> None:
+        self.last = t_receive if self.last is None else max(self.last, t_receive)
+
+    def check(self, now: float) -> Violation | None:
+        if self.last is None:
+            return Violation(self.name, now, "no mocap frame received yet")
+        gap = now - self.last
+        if gap <= self.max_gap:
+            return None
+        return Violation(
+            self.name,
+            now,
+            f"no mocap frame for {gap * 1000:.0f} ms (> {self.max_gap * 1000:.0f} ms)",
+        )
+
+
+class LinkLossMonitor:
+    """The vehicle's heartbeat must not be silent longer than ``timeout``."""
+
+    name = "link loss"
+
+    def __init__(self, timeout: float) -> None:
+        self.timeout = timeout
+
+    def check(self, now: float, heartbeat_age: float) -> Violation | None:
+        if heartbeat_age <= self.timeout:
+            return None
+        return Violation(
+            self.name, now, f"no vehicle heartbeat for {heartbeat_age:.2f} s (> {self.timeout:g} s)"
+        )
+
+
+class SaturationMonitor:
+    """Setpoints may saturate briefly, not for longer than ``max_duration``."""
+
+    name = "saturation"
+
+    def __init__(self, max_duration: float) -> None:
+        self.max_duration = max_duration
+        self.since: float | None = None
+
+    def reset(self) -> None:
+        self.since = None
+
+    def check(self, now: float, saturated: bool) -> Violation | None:
+        if not saturated:
+            self.since = None
+            return None
+        if self.since is None:
+            self.since = now
+        if now - self.since <= self.max_duration:
+            return None
+        return Violation(
+            self.name, now, f"setpoints saturated for {now - self.since:.2f} s "
+            f"(> {self.max_duration:g} s)"
+        )  # fmt: skip
+
+
+@dataclass
+class Monitors:
+    """All monitors of one experiment, built from the configs."""
+
+    geofence: GeofenceMonitor
+    tilt: TiltMonitor
+    pole: PoleLostMonitor
+    estimator: EstimatorMonitor
+    mocap: MocapSilenceMonitor
+    link: LinkLossMonitor
+    saturation: SaturationMonitor
+    divergence_checks: bool = True
+
+    @classmethod
+    def from_config(cls, cfg: SafetyConfig, pole: PoleConfig, heartbeat_timeout_s: float):
+        return cls(
+            geofence=GeofenceMonitor(cfg.fence_min, cfg.fence_max),
+            tilt=TiltMonitor(cfg.tilt_max),
+            pole=PoleLostMonitor(pole, cfg.pole_tilt_max, cfg.pole_low_m),
+            estimator=EstimatorMonitor(),
+            mocap=MocapSilenceMonitor(cfg.mocap_silence_s),
+            link=LinkLossMonitor(heartbeat_timeout_s),
+            saturation=SaturationMonitor(cfg.saturation_max_s),
+            divergence_checks=cfg.divergence_checks,
+        )
