@@ -120,6 +120,7 @@ def sustained_rate(path: Path, n_ticks: int) -> dict[str, float]:
         "rate": n / (end - start),
         "write_us": (produced - start) / n * 1e6,
         "bytes": path.stat().st_size,
+        "writer_us": log.writer_cpu_s / n * 1e6,
     }
 
 
@@ -165,7 +166,9 @@ def machine() -> str:
     except (OSError, StopIteration):
         model = platform.processor() or "unknown CPU"
     return (
-        f"{model}, nproc {os.cpu_count()}, Python {platform.python_version()}, {platform.system()}"
+        f"{model}, nproc {os.cpu_count()}, Python {platform.python_version()}, "
+        f"{platform.system()}; load average {os.getloadavg()[0]:.1f} at the start "
+        "(the 2 cores are shared with other helpers)"
     )
 
 
@@ -177,25 +180,32 @@ def main() -> int:
         "--append", type=Path, help="append a results section to this Markdown file"
     )
     args = parser.parse_args()
+    desc = machine()
     with tempfile.TemporaryDirectory() as tmp:
         rate = sustained_rate(Path(tmp) / "rate.mcap", args.ticks)
-        demo = demo_rate_cpu(Path(tmp) / "demo.mcap", args.seconds)
+        # The VM is shared: repeat and report the median and the range.
+        demos = [demo_rate_cpu(Path(tmp) / f"demo{i}.mcap", args.seconds) for i in range(3)]
+    shares = sorted(d["writer_cpu_share"] for d in demos)
+    demo = sorted(demos, key=lambda d: d["writer_cpu_share"])[1]
     lines = [
         f"- sustained: {rate['messages']} messages in "
         f"{rate['messages'] / rate['rate']:.2f} s = **{rate['rate']:,.0f} msg/s** "
         f"(target >= 20,000; {rate['rate'] / 20_000:.1f}x), write() {rate['write_us']:.1f} us "
-        f"per call in the producer, {rate['bytes'] / rate['messages']:.0f} B/msg on disk (zstd)",
+        f"per call in the producer, writer thread {rate['writer_us']:.1f} us CPU per message "
+        f"(= {1e6 / rate['writer_us']:,.0f} msg/s per core, independent of the machine's load), "
+        f"{rate['bytes'] / rate['messages']:.0f} B/msg on disk (zstd)",
         f"- demo rate: {demo['rate']:,.0f} msg/s for {args.seconds:.0f} s: writer thread "
         f"**{100 * demo['writer_cpu_share']:.2f} % of one core** (target < 5 %; "
-        f"{5 / max(100 * demo['writer_cpu_share'], 1e-9):.1f}x margin), whole process "
-        f"{100 * demo['process_cpu_share']:.2f} %, dropped {demo['dropped']}",
+        f"{5 / max(100 * demo['writer_cpu_share'], 1e-9):.1f}x margin; median of 3, range "
+        f"{100 * shares[0]:.2f}-{100 * shares[-1]:.2f} %), whole process "
+        f"{100 * demo['process_cpu_share']:.2f} %, dropped {sum(d['dropped'] for d in demos)}",
     ]
     print("\n".join(lines))
     if args.append:
         stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
         with open(args.append, "a") as f:
             f.write(f"\n## runlog (`bench/bench_runlog.py`, {stamp})\n\n")
-            f.write(f"Machine: {machine()}.\n\n")
+            f.write(f"Machine: {desc}.\n\n")
             f.write("\n".join(lines) + "\n")
     return 0
 

@@ -1,7 +1,7 @@
 """RunLogger: MCAP (JSON encoding) written by a thread fed from a bounded queue.
 
 The control loop's ``write`` only appends a reference to a bounded deque (no lock,
-~1 us) and never blocks; the writer thread wakes every 20 ms, encodes and writes.
+~1 us) and never blocks; the writer thread wakes every 50 ms, encodes and writes.
 If the queue is full the message is dropped and counted (``dropped``,
 ``dropped_by_topic``), and the writer thread reports drops in-band as a WARNING on
 `/events` and in the final ``runlog_stats`` metadata record — never silently.
@@ -205,7 +205,7 @@ class RunLogger:
         # deque append/popleft are atomic under the GIL: no lock on the hot path.
         self._buffer: collections.deque[Any] = collections.deque()
         self._queue_size = queue_size
-        self._poll_s = min(0.02, self.flush_interval_s / 2)
+        self._poll_s = min(0.05, self.flush_interval_s / 2)
         self._stop = threading.Event()
         # Events survive a full queue: a small side buffer drained first.
         self._priority: collections.deque[Any] = collections.deque()
@@ -438,7 +438,7 @@ class RunLogger:
 
     def _run(self) -> None:
         # Polling instead of waking on every put: at the demo's ~1000 msg/s this
-        # keeps the thread at ~1/poll_s wake-ups per second, a fraction of the CPU.
+        # keeps the thread at 1/poll_s wake-ups per second, whatever the message rate.
         cpu0 = time.thread_time()
         last_flush = time.monotonic()
         dirty = False
