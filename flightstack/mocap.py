@@ -671,20 +671,24 @@ class MocapClient:
             self._stats["unknown_bodies"] += 1
             name = f"rigid_body_{b.body_id}"
             self._request_modeldef()
-        p = np.array(b.position, dtype=float)
+        x, y, z = b.position
         qx, qy, qz, qw = b.quat_xyzw
-        q = np.array([qw, qx, qy, qz], dtype=float)
         valid = b.tracking_valid
-        norm = float(np.linalg.norm(q)) if np.all(np.isfinite(q)) else math.nan
-        if valid and not (np.all(np.isfinite(p)) and abs(norm - 1.0) < 1e-3):
-            self._stats["bad_values"] += 1
-            valid = False
         if valid:
-            q = q / norm
+            # Plain floats: this runs for every body of every frame.
+            norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+            finite = math.isfinite(x + y + z) and math.isfinite(norm)
+            if not (finite and abs(norm - 1.0) < 1e-3):
+                self._stats["bad_values"] += 1
+                valid = False
+        if valid:
+            p = np.array([x, y, z])
+            q = np.array([qw / norm, qx / norm, qy / norm, qz / norm])
             if self._yup:
                 p, q = frames.vec_from_motive_yup(p), frames.quat_from_motive_yup(q)
         else:
             self._stats["invalid"] += 1
+            p, q = np.array([x, y, z]), np.array([qw, qx, qy, qz])
         err = float(b.mean_error) if math.isfinite(b.mean_error) else math.nan
         return RigidBodyPose(b.body_id, name, p, q, valid, err)
 

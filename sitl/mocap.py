@@ -23,10 +23,10 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
-from planner import frames
 from planner.config import param
 from sitl.errors import SitlError
 
@@ -118,14 +118,13 @@ def default_bodies(vehicles: int = 1) -> list[tuple[str, int]]:
     return [("vehicle", 1), ("pole", 2)] + [(f"vehicle{i}", i + 1) for i in range(2, vehicles + 1)]
 
 
-@dataclass(frozen=True)
-class BodyMeasurement:
-    """One body in one frame, our frame (Z up)."""
+class BodyMeasurement(NamedTuple):
+    """One body in one frame, our frame (Z up), plain floats (made at up to 1 kHz)."""
 
     name: str
     body_id: int
-    p: np.ndarray
-    q: np.ndarray  # (w, x, y, z)
+    p: tuple[float, float, float]
+    q: tuple[float, float, float, float]  # (w, x, y, z)
     mean_error: float
     tracking_valid: bool
 
@@ -155,7 +154,7 @@ class MocapModel:
         self._frame_number = 0
         self._queue: deque[MocapSample] = deque()
         self._silenced = False
-        self._offsets: dict[str, np.ndarray] = {}
+        self._offsets: dict[str, tuple[float, float, float]] = {}
         self.stats = {
             "frames_captured": 0,
             "frames_dropped": 0,
@@ -182,41 +181,40 @@ class MocapModel:
         self._frame_number += 1
         self.stats["frames_captured"] += 1
         cfg = self.config
-        rng = self._rng
-        measured = []
-        # Draw every random number for every frame, so injections and drops
-        # never shift the noise of later frames.
-        for name, body_id in self.bodies:
-            dp = rng.normal(0.0, 1.0, 3) * cfg.noise_pos
-            dtheta = rng.normal(0.0, 1.0, 3) * cfg.noise_ang
-            outlier = rng.random() < cfg.outlier_prob
-            direction = rng.normal(0.0, 1.0, 3)
-            err = abs(rng.normal(0.0, 1.0)) * cfg.noise_pos
-            pose = poses.get(name)
-            if pose is None:
-                self.stats["bodies_untracked"] += 1
-                measured.append(
-                    BodyMeasurement(
-                        name, body_id, np.zeros(3), np.array([1.0, 0, 0, 0]), 0.0, False
-                    )
-                )
-                continue
-            p = np.asarray(pose[0], dtype=float) + dp
-            if outlier:
-                self.stats["outliers"] += 1
-                p = p + cfg.outlier_size * direction / max(np.linalg.norm(direction), 1e-12)
-            if name in self._offsets:
-                p = p + self._offsets[name]
-            q = frames.quat_multiply(np.asarray(pose[1], dtype=float), _quat_exp(dtheta))
-            q = q / np.linalg.norm(q)
-            measured.append(BodyMeasurement(name, body_id, p, q, float(err), True))
-        dropped = rng.random() < cfg.drop_prob
+        n = len(self.bodies)
+        # One draw of every random number for every frame, so drops, silences
+        # and missing bodies never shift the noise of later frames.
+        z = self._rng.standard_normal((n, 10)).tolist()
+        u = self._rng.random(n + 1).tolist()
         if self._silenced:
             self.stats["frames_silenced"] += 1
             return
-        if dropped:
+        if u[n] < cfg.drop_prob:
             self.stats["frames_dropped"] += 1
             return
+        noise_pos, noise_ang = cfg.noise_pos, cfg.noise_ang
+        measured = []
+        for i, (name, body_id) in enumerate(self.bodies):
+            pose = poses.get(name)
+            if pose is None:
+                self.stats["bodies_untracked"] += 1
+                measured.append(BodyMeasurement(name, body_id, _ZERO3, _IDENTITY, 0.0, False))
+                continue
+            zi = z[i]
+            x, y, w = _floats(pose[0])
+            x, y, w = x + noise_pos * zi[0], y + noise_pos * zi[1], w + noise_pos * zi[2]
+            if u[i] < cfg.outlier_prob:
+                self.stats["outliers"] += 1
+                d = math.sqrt(zi[6] ** 2 + zi[7] ** 2 + zi[8] ** 2) or 1.0
+                k = cfg.outlier_size / d
+                x, y, w = x + k * zi[6], y + k * zi[7], w + k * zi[8]
+            offset = self._offsets.get(name)
+            if offset is not None:
+                x, y, w = x + offset[0], y + offset[1], w + offset[2]
+            q = _perturb(pose[1], noise_ang * zi[3], noise_ang * zi[4], noise_ang * zi[5])
+            measured.append(
+                BodyMeasurement(name, body_id, (x, y, w), q, noise_pos * abs(zi[9]), True)
+            )
         self._queue.append(
             MocapSample(self._frame_number, float(t), float(t) + cfg.latency, tuple(measured))
         )
@@ -241,12 +239,29 @@ class MocapModel:
         if dp is None or not np.any(np.asarray(dp, dtype=float)):
             self._offsets.pop(body_name, None)
         else:
-            self._offsets[body_name] = np.asarray(dp, dtype=float).reshape(3)
+            self._offsets[body_name] = tuple(float(c) for c in np.asarray(dp).reshape(3))
 
 
-def _quat_exp(rotvec: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) of a rotation vector."""
-    angle = float(np.linalg.norm(rotvec))
+def _floats(v) -> list[float]:
+    return v.tolist() if isinstance(v, np.ndarray) else [float(c) for c in v]
+
+
+_ZERO3 = (0.0, 0.0, 0.0)
+_IDENTITY = (1.0, 0.0, 0.0, 0.0)
+
+
+def _perturb(q, rx: float, ry: float, rz: float) -> tuple[float, float, float, float]:
+    """Unit ``q * exp(r)`` (w, x, y, z): a small rotation r in the body frame."""
+    w1, x1, y1, z1 = _floats(q)
+    angle = math.sqrt(rx * rx + ry * ry + rz * rz)
     if angle < 1e-12:
-        return np.array([1.0, *(0.5 * rotvec)])
-    return np.concatenate([[math.cos(angle / 2)], math.sin(angle / 2) * rotvec / angle])
+        w2, x2, y2, z2 = 1.0, 0.5 * rx, 0.5 * ry, 0.5 * rz
+    else:
+        k = math.sin(0.5 * angle) / angle
+        w2, x2, y2, z2 = math.cos(0.5 * angle), k * rx, k * ry, k * rz
+    w = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
+    x = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
+    y = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
+    z = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    return (w / norm, x / norm, y / norm, z / norm)

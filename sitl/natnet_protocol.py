@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass
+from typing import NamedTuple
 
 # Message ids (NatNetTypes.h).
 NAT_CONNECT = 0
@@ -150,8 +151,7 @@ def pack_model_def(version: str, bodies: list[tuple[str, int]]) -> bytes:
     return pack_packet(NAT_MODELDEF, b"".join(parts))
 
 
-@dataclass(frozen=True)
-class WireBody:
+class WireBody(NamedTuple):
     """One rigid body as it goes on the wire (Motive's frame, quaternion x, y, z, w)."""
 
     body_id: int

@@ -62,6 +62,8 @@ class NatNetMocap:
         self.config = config
         self.model = MocapModel(config, bodies, seed)
         self._version = config.natnet_version
+        self._yup = config.up_axis == "y"
+        self._next_expiry_check = 0.0
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         try:
@@ -210,9 +212,11 @@ class NatNetMocap:
             self._clients.pop(addr, None)
 
     def _expire_clients(self) -> None:
-        if not self._clients:
+        now = time.monotonic()
+        if not self._clients or now < self._next_expiry_check:
             return
-        limit = time.monotonic() - self.config.client_timeout
+        self._next_expiry_check = now + 0.1
+        limit = now - self.config.client_timeout
         for addr, heard in list(self._clients.items()):
             if heard < limit:
                 del self._clients[addr]
@@ -227,21 +231,13 @@ class NatNetMocap:
             self._stats["send_errors"] += 1
 
     def _pack(self, sample: MocapSample, t_transmit: float) -> bytes:
-        yup = self.config.up_axis == "y"
         wire = []
         for b in sample.bodies:
-            p, q = b.p, b.q
-            if yup and b.tracking_valid:
-                p, q = frames.vec_to_motive_yup(p), frames.quat_to_motive_yup(q)
-            wire.append(
-                proto.WireBody(
-                    b.body_id,
-                    tuple(float(x) for x in p),
-                    (float(q[1]), float(q[2]), float(q[3]), float(q[0])),
-                    b.mean_error,
-                    b.tracking_valid,
-                )
-            )
+            p, (w, x, y, z) = b.p, b.q
+            if self._yup and b.tracking_valid:
+                p = tuple(frames.vec_to_motive_yup(p).tolist())
+                w, x, y, z = frames.quat_to_motive_yup(b.q).tolist()
+            wire.append(proto.WireBody(b.body_id, p, (x, y, z, w), b.mean_error, b.tracking_valid))
         stamp_capture = _ticks(sample.t_capture)
         return proto.pack_frame(
             self._version,
