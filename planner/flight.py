@@ -10,7 +10,7 @@ RK4 compiled once into a CasADi function (``mapaccum`` over a chunk of steps,
 one call per chunk) and the events are located inside their step by
 regula falsi on the same RK4 step with a shorter dt, so event times carry the
 integrator's accuracy rather than the step's. One prediction of the seed's
-throw takes about a millisecond (bench/README.md).
+throw takes about 2 ms (bench/README.md).
 """
 
 from __future__ import annotations
@@ -26,9 +26,9 @@ from planner.config import PoleConfig
 from planner.errors import PlannerError
 from planner.models import attached_to_free, pole_free_flight
 
-#: Fixed RK4 step, s. The pole turns at a few rad/s; RK4's error per 0.65 s
-#: flight at 5 ms is below 1e-7 m (tests/planner/test_flight.py).
-DT = 0.005
+#: Fixed RK4 step, s. The pole turns at a few rad/s; RK4's error over a 1.5 s
+#: flight at 10 ms is below 1e-6 m (tests/planner/test_flight.py).
+DT = 0.01
 _CHUNK = 40  # RK4 steps per CasADi call
 TIPS = ("lower", "release", "far")
 
@@ -113,20 +113,26 @@ def _tip_z(s_p: np.ndarray, L: float, tip: str):
 def _refine(step, prm, x0: np.ndarray, g0: float, g1: float, dt: float, event) -> tuple:
     """Regula falsi (Illinois) for the time in (0, dt] where event(step(x0, tau)) = 0."""
     lo, hi, glo, ghi = 0.0, dt, g0, g1
-    x = None
-    tau = hi
-    for _ in range(40):
-        tau = hi - ghi * (hi - lo) / (ghi - glo) if ghi != glo else 0.5 * (lo + hi)
+    x = np.asarray(step(x0, prm, dt)).ravel()
+    tau, side = dt, 0
+    for _ in range(30):
+        new = hi - ghi * (hi - lo) / (ghi - glo)
+        done = abs(new - tau) < 1e-11
+        tau = new
         x = np.asarray(step(x0, prm, tau)).ravel()
         g = event(x)
-        if abs(g) < 1e-10 or hi - lo < 1e-10:
+        if done or g == 0.0:
             break
         if (g > 0) == (glo > 0):
             lo, glo = tau, g
-            ghi *= 0.5
+            if side == -1:
+                ghi *= 0.5  # the same end kept twice: Illinois step
+            side = -1
         else:
             hi, ghi = tau, g
-            glo *= 0.5
+            if side == 1:
+                glo *= 0.5
+            side = 1
     return tau, x
 
 

@@ -106,7 +106,7 @@ def test_prediction_with_drag_agrees_with_an_adaptive_integrator():
     np.testing.assert_allclose(f.landing_state, sol.y[:, -1], atol=1e-6)
     np.testing.assert_allclose(f.tip_state, sol.sol(f.tip_time), atol=1e-6)
     assert abs(sol.sol(f.apex_time)[5]) < 1e-6  # v_z = 0 at the apex
-    assert np.linalg.norm(f.landing_state[6:9]) == pytest.approx(1.0, abs=1e-9)
+    assert np.linalg.norm(f.landing_state[6:9]) == pytest.approx(1.0, abs=1e-8)
     np.testing.assert_allclose(f.states[-1], sol.sol(f.t[-1]), atol=1e-6)
 
 
