@@ -78,6 +78,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=20.0, help="sim seconds per rate")
     ap.add_argument("--append", help="append a results section to this markdown file")
     args = ap.parse_args()
+    load = os.getloadavg()[0]
     rows = [run(rate, args.seconds) for rate in (200.0, 1000.0)]
     lines = [
         "| mocap rate | frames | dropped | server µs/frame | client µs/frame | real-time factor |",
@@ -91,7 +92,10 @@ def main() -> None:
     table = "\n".join(lines)
     print(table)
     if args.append:
-        machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores"
+        machine = (
+            f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+            f"load average {load:.1f} at the start"
+        )
         with open(args.append, "a", encoding="utf-8") as fh:
             fh.write(
                 "\n## NatNet mocap path (bench/bench_natnet.py)\n\n"
