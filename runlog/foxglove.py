@@ -13,7 +13,7 @@ import enum
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import Any, ClassVar
 
 from runlog.message import Message
 
@@ -345,3 +345,38 @@ def vehicle_pole_scene(
             )
         )
     return SceneUpdate(entities=entities)
+
+
+def write_vehicle_pole(
+    logger: Any,
+    log_time_ns: int,
+    p_vehicle: Sequence[float],
+    q_vehicle_wxyz: Sequence[float],
+    p_pole: Sequence[float] | None = None,
+    n_pole: Sequence[float] | None = None,
+    pole_length: float = 1.24,
+    *,
+    attached: bool = True,
+) -> None:
+    """Write `/tf` (world -> vehicle, world -> pole) and `/scene` for Foxglove's 3D panel.
+
+    ``logger`` is a :class:`runlog.RunLogger`. Scene updates are ~1.5 kB each:
+    30 Hz is plenty for viewing, so decimate the control rate.
+    """
+    logger.write(
+        "/tf", frame_transform(log_time_ns, "vehicle", p_vehicle, q_vehicle_wxyz), log_time_ns
+    )
+    if p_pole is not None and n_pole is not None:
+        q_pole = quaternion_z_to(n_pole)
+        pole_tf = FrameTransform(
+            timestamp=Time.from_ns(log_time_ns),
+            parent_frame_id=WORLD_FRAME,
+            child_frame_id="pole",
+            translation=_vec(p_pole),
+            rotation=q_pole,
+        )
+        logger.write("/tf", pole_tf, log_time_ns)
+    scene = vehicle_pole_scene(
+        log_time_ns, p_vehicle, q_vehicle_wxyz, p_pole, n_pole, pole_length, attached=attached
+    )
+    logger.write("/scene", scene, log_time_ns)

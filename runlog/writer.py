@@ -83,6 +83,20 @@ def log_level(level: str | int) -> int:
     return value
 
 
+def _ns(log_time_ns: int, topic: str) -> int:
+    """Validate a log time: an integer (numpy ints too) >= 0, in nanoseconds."""
+    try:
+        t = operator.index(log_time_ns)
+    except TypeError:
+        raise RunlogError(
+            f"log_time_ns on {topic!r} must be an integer of nanoseconds, got "
+            f"{log_time_ns!r}; use runlog.to_ns(seconds)"
+        ) from None
+    if t < 0:
+        raise RunlogError(f"log_time_ns must be >= 0, got {t} on {topic!r}")
+    return t
+
+
 @dataclasses.dataclass
 class _Topic:
     schema_name: str
@@ -269,9 +283,7 @@ class RunLogger:
             raise TopicError(
                 f"topic {topic!r} carries {spec.cls.__qualname__}, got {type(msg).__qualname__}"
             )
-        t = operator.index(log_time_ns)
-        if t < 0:
-            raise RunlogError(f"log_time_ns must be >= 0, got {t} on {topic!r}")
+        t = _ns(log_time_ns, topic)
         if len(self._buffer) >= self._queue_size:
             self.dropped += 1
             self.dropped_by_topic[topic] += 1
@@ -294,7 +306,7 @@ class RunLogger:
             caller = sys._getframe(1)
             file = caller.f_code.co_filename if file is None else file
             line = caller.f_lineno if line is None else line
-        t = operator.index(log_time_ns)
+        t = _ns(log_time_ns, EVENTS_TOPIC)
         msg = foxglove.Log(
             timestamp=foxglove.Time.from_ns(t),
             level=log_level(level),

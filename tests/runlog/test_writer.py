@@ -192,6 +192,8 @@ def test_bad_use_raises_clear_errors(tmp_path) -> None:
         log.write("/truth/pole", Vec(1, 2), 0)
     with pytest.raises(RunlogError, match=">= 0"):
         log.write("/truth/pole", _pole(0.0), -1)
+    with pytest.raises(RunlogError, match="to_ns"):
+        log.write("/truth/pole", _pole(0.0), 0.5)
     with pytest.raises(RunlogError, match="level"):
         log.event("x", 0, level="LOUD")
     log.close()
