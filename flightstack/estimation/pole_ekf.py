@@ -148,10 +148,13 @@ def pole_functions(pole: PoleConfig) -> PoleFunctions:
 
 def tangent_basis(n: np.ndarray) -> np.ndarray:
     """3x2 orthonormal basis of the plane normal to the unit vector n."""
-    ref = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.8 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(n, ref)
-    e1 /= np.linalg.norm(e1)
-    return np.column_stack([e1, np.cross(n, e1)])
+    x, y, z = float(n[0]), float(n[1]), float(n[2])
+    # e1 = n x e_x (or n x e_y near the x axis), e2 = n x e1; written out, since
+    # np.cross costs ~10 us and this runs on every frame.
+    e1 = (0.0, z, -y) if abs(x) < 0.8 else (-z, 0.0, x)
+    r = math.sqrt(e1[0] ** 2 + e1[1] ** 2 + e1[2] ** 2)
+    a, b, c = e1[0] / r, e1[1] / r, e1[2] / r
+    return np.array([[a, y * c - z * b], [b, z * a - x * c], [c, x * b - y * a]])
 
 
 def axis_of(q: np.ndarray) -> np.ndarray:
@@ -389,7 +392,11 @@ class FreePoleEKF(_PoleFilter):
         Q[6:9, 9:12] = -qw * h**2 / 2 * nx
         Q[9:12, 6:9] = Q[6:9, 9:12].T
         Q[9:12, 9:12] = qw * h * Pn
-        return project_unit_axis(xn, F @ P @ F.T + Q)
+        # F keeps the constraint's tangent space to the order of the step, so the
+        # covariance projection is left to the update; the state is renormalised.
+        xn[6:9] /= math.sqrt(xn[6] ** 2 + xn[7] ** 2 + xn[8] ** 2)
+        xn[9:12] -= (xn[6:9] @ xn[9:12]) * xn[6:9]
+        return xn, F @ P @ F.T + Q
 
     def predicted(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         x, P = self.ekf.x, self.ekf.P
@@ -398,7 +405,7 @@ class FreePoleEKF(_PoleFilter):
             h = min(rest, self.cfg.max_step)
             x, P = self.step(x, P, h)
             rest -= h
-        return x, P
+        return project_unit_axis(x, P)
 
     def predict(self, t: float) -> None:
         self.ekf.x, self.ekf.P = self.predicted(t)
