@@ -290,6 +290,10 @@ class ThrowTranscription:
             solver = self.solver("cold")
             args["x0"] = self.initial_guess(throw)
         else:
+            if warm.w.shape != (self.n_w,):
+                raise PlannerError(
+                    f"cannot warm-start {self.nodes} intervals from {len(warm.t) - 1}"
+                )
             solver = self.solver("warm")
             x0 = np.clip(warm.w, lbx, ubx)  # the new fixed ends move the warm point
             args.update(x0=x0, lam_x0=warm.lam_x, lam_g0=warm.lam_g)

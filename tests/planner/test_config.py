@@ -32,8 +32,8 @@ def test_every_shipped_field_is_documented_in_the_file():
                       (ThrowConfig, "throw.toml")):  # fmt: skip
         lines = (DEFAULT_CONFIG_DIR / name).read_text().splitlines()
         for f in dataclasses.fields(cls):
-            if f.name in ("substeps", "weights"):
-                continue  # substeps: code default (planner/throw.py); weights: a table
+            if f.name == "weights":
+                continue  # a table
             assert f.metadata.get("unit"), f.name
             i = next((i for i, ln in enumerate(lines) if ln.startswith(f"{f.name} ")), None)
             assert i is not None, f"{name}: {f.name} missing"
