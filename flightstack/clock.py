@@ -15,6 +15,7 @@ Both return times on the link's clock base (sim seconds, or monotonic seconds), 
 from __future__ import annotations
 
 import math
+import os
 import time
 from typing import Protocol
 
@@ -61,6 +62,20 @@ class LockstepClock:
 
     def now(self) -> float:
         return self._now
+
+
+def request_realtime_priority(priority: int = 50) -> bool:
+    """Ask for SCHED_FIFO for this process (as PX4 on Linux runs its loops).
+
+    On a loaded machine it is what keeps the 100 Hz deadlines: without it the loop
+    waits behind other processes for whole scheduler slices. Needs root or
+    CAP_SYS_NICE (or an rtprio limit); returns False, and changes nothing, otherwise.
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError, PermissionError):
+        return False
+    return True
 
 
 class RealTimeClock:
