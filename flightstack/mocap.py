@@ -598,9 +598,9 @@ class MocapClient:
             if len(data) < _HEADER.size:
                 raise _Malformed("no header")
             message_id, size = _HEADER.unpack_from(data)
-            if size != len(data) - _HEADER.size:
+            if size > len(data) - _HEADER.size:
                 raise _Malformed(f"header says {size} bytes, got {len(data) - 4}")
-            payload = data[_HEADER.size :]
+            payload = data[_HEADER.size : _HEADER.size + size]  # as the SDK, ignore the rest
             if message_id == NAT_FRAMEOFDATA:
                 return self._on_frame(payload, t_receive)
             if message_id == NAT_SERVERINFO:

@@ -114,11 +114,13 @@ def parse_request(data: bytes) -> Request:
     if len(data) < _HEADER.size:
         raise RequestError("truncated", f"{len(data)} bytes, no 4-byte header")
     message_id, size = _HEADER.unpack_from(data)
-    if size != len(data) - _HEADER.size:
+    if size > len(data) - _HEADER.size:
         raise RequestError("size", f"header says {size} payload bytes, got {len(data) - 4}")
     if message_id not in REQUEST_IDS:
         raise RequestError("unknown_id", f"message id {message_id}")
-    return Request(message_id, bytes(data[_HEADER.size :]))
+    # Bytes beyond the header's size are ignored: the SDK's PythonClient sends a
+    # NUL after its zero-size keep-alive and model-definition requests.
+    return Request(message_id, bytes(data[_HEADER.size : _HEADER.size + size]))
 
 
 def pack_packet(message_id: int, payload: bytes) -> bytes:

@@ -264,6 +264,29 @@ def test_requests_are_answered_like_motive() -> None:
         mocap.close()
 
 
+def test_requests_as_the_natnet_sdk_python_client_sends_them() -> None:
+    """SDK 4.1 PythonClient: a 271-byte NAT_CONNECT ("Ping", requested version at
+    265..268) and zero-size requests followed by a NUL the header does not count."""
+    mocap = NatNetMocap(exact(), BODIES, seed=1)
+    s = raw_socket()
+    try:
+        connect = bytearray(270)
+        connect[0:4] = b"Ping"
+        connect[265:269] = bytes([4, 1, 0, 0])
+        s.sendto(request(proto.NAT_CONNECT, bytes(connect) + b"\0"), mocap.address)
+        mocap.service(0.0)
+        assert recv_id(s)[0] == proto.NAT_SERVERINFO
+        s.sendto(struct.pack("<HH", proto.NAT_REQUEST_MODELDEF, 0) + b"\0", mocap.address)
+        s.sendto(struct.pack("<HH", proto.NAT_KEEPALIVE, 0) + b"\0", mocap.address)
+        mocap.service(0.0)
+        assert recv_id(s)[0] == proto.NAT_MODELDEF
+        stats = mocap.stats
+        assert stats["keepalives"] == 1 and stats["malformed"] == 0 and stats["clients"] == 1
+    finally:
+        s.close()
+        mocap.close()
+
+
 def test_silent_clients_are_forgotten_and_the_client_table_is_bounded() -> None:
     mocap = NatNetMocap(exact(client_timeout=1.0), BODIES, seed=1)
     socks = [raw_socket() for _ in range(MAX_CLIENTS + 2)]
