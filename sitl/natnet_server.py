@@ -77,7 +77,8 @@ class NatNetMocap:
         self._clients: dict[tuple[str, int], float] = {}  # address -> last heard (monotonic)
         self._last_sample: MocapSample | None = None
         self._last_transmit = 0.0
-        self._server_info = proto.pack_server_info(self._version, data_port=config.port + 1)
+        data_port = min(self.address[1] + 1, 65535)  # reported only: unicast uses one socket
+        self._server_info = proto.pack_server_info(self._version, data_port=data_port)
         self._model_def = proto.pack_model_def(self._version, self.model.bodies)
         self._stats: dict[str, int] = {
             "requests": 0,
@@ -127,7 +128,7 @@ class NatNetMocap:
         self.model.capture(t, poses)
 
     def set_silenced(self, silenced: bool) -> None:
-        """Fault injection ``mocap_silence``: no frames leave while silenced."""
+        """Fault injection ``mocap_silence``: frames captured while silenced are not sent."""
         self.model.set_silenced(silenced)
 
     def set_offset(self, body_name: str, dp) -> None:
