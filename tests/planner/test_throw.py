@@ -181,3 +181,31 @@ def test_flightstack_plan_command_writes_plan_and_figure(tmp_path):
     text = proc.stdout
     assert "Solve_Succeeded" in text and "re-integration at T" in text
     assert "apex z =" in text and "lands" in text and "lower tip through z = 1.5 m" in text
+
+
+def test_hand_assembled_derivatives_equal_casadi_ad():
+    """grad_f, jac_g and the Lagrangian Hessian given to Ipopt equal CasADi's own AD of the
+    NLP (the scatter of overlapping interval blocks is where a bug would hide)."""
+    import casadi as ca
+
+    tr = ThrowTranscription(6, 2)
+    nlp = tr._nlp
+    x, p = nlp["x"], nlp["p"]
+    lam_f, lam_g = ca.MX.sym("lf"), ca.MX.sym("lg", tr.n_g)
+    lag = lam_f * nlp["f"] + ca.dot(lam_g, nlp["g"])
+    ref = ca.Function(
+        "ref", [x, p, lam_f, lam_g],
+        [ca.gradient(nlp["f"], x), ca.jacobian(nlp["g"], x), ca.triu(ca.hessian(lag, x)[0])],
+    )  # fmt: skip
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        xv = rng.normal(size=tr.n_w)
+        pv = [2.5, 0.62, 1.5, 1.0, 8.0]
+        lf, lg = rng.normal(), rng.normal(size=tr.n_g)
+        g_ref, J_ref, H_ref = (np.asarray(ca.densify(v)) for v in ref(xv, pv, lf, lg))
+        _, grad = tr._derivs["grad_f"](xv, pv)
+        _, jac = tr._derivs["jac_g"](xv, pv)
+        hess = tr._derivs["hess_lag"](xv, pv, lf, lg)
+        np.testing.assert_allclose(np.asarray(grad).ravel(), g_ref.ravel(), rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(np.asarray(ca.densify(jac)), J_ref, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(np.asarray(ca.densify(hess)), H_ref, rtol=1e-9, atol=1e-9)
