@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 
+from flightstack.errors import FlightstackError
 from planner.config import (
     PoleConfig,
     ThrowConfig,
@@ -60,13 +61,19 @@ def run(args: argparse.Namespace) -> int:
     plan = plan_throw(vehicle, pole, throw)
     total = time.perf_counter() - t0
     flight = predict_flight(plan_release_state(plan), pole, tip_height=args.catch_height)
-    out = save_plan(plan, args.out)
+    try:
+        out = save_plan(plan, args.out)
+    except OSError as exc:
+        raise FlightstackError(f"cannot write {args.out}: {exc.strerror or exc}") from None
     _summary(plan, flight, vehicle, throw, total)
     print(f"wrote {out}")
     if args.plot:
         from planner.plot import plot_plan
 
-        print(f"wrote {plot_plan(plan, args.plot, flight)}")
+        try:
+            print(f"wrote {plot_plan(plan, args.plot, flight)}")
+        except (OSError, ValueError) as exc:  # ValueError: unknown image format
+            raise FlightstackError(f"cannot write the figure {args.plot}: {exc}") from None
     return 0
 
 
