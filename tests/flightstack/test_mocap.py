@@ -473,3 +473,108 @@ def test_parse_address() -> None:
     for bad in ("host:0", "host:x", ":1510", "h:70000"):
         with pytest.raises(MocapError, match="host:port"):
             parse_address(bad)
+
+
+# --------------------------------------------------------------------------- Motive-like packets
+
+# Hand-built packets with every dataset Motive may stream (byte layout of the NatNet
+# SDK's PythonClient), to cover the decoder paths our own server never sends.
+
+
+def _s(text: str) -> bytes:
+    return text.encode() + b"\0"
+
+
+def _i(*values: int) -> bytes:
+    return struct.pack(f"<{len(values)}i", *values)
+
+
+def _f(*values: float) -> bytes:
+    return struct.pack(f"<{len(values)}f", *values)
+
+
+def _rb(body_id: int, p, q_xyzw, err: float, valid: bool) -> bytes:
+    return _i(body_id) + _f(*p, *q_xyzw, err) + struct.pack("<h", 1 if valid else 0)
+
+
+def _dataset(sized: bool, count: int, body: bytes) -> bytes:
+    return _i(count) + (_i(len(body)) if sized else b"") + body
+
+
+def motive_frame(version: tuple[int, int]) -> bytes:
+    sized, v4 = version >= (4, 1), version >= (4, 0)
+    parts = [_i(4711)]
+    parts.append(_dataset(sized, 1, _s("all") + _i(2) + _f(1, 2, 3, 4, 5, 6)))  # marker sets
+    parts.append(_dataset(sized, 1, _f(7, 8, 9)))  # legacy unlabeled markers
+    bodies = _rb(1, (0.5, -0.25, 1.5), (0.0, 0.0, 0.6, 0.8), 0.0004, True)
+    bodies += _rb(2, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0), 0.0, False)
+    parts.append(_dataset(sized, 2, bodies))
+    skeleton = _i(9, 1) + _rb(10, (1, 1, 1), (0, 0, 0, 1), 0.0, True)
+    parts.append(_dataset(sized, 1, skeleton))
+    if sized:  # assets: id, rigid bodies, markers
+        asset = _i(3, 1) + _rb(11, (2, 2, 2), (0, 0, 0, 1), 0.0, True) + _i(0)
+        parts.append(_dataset(sized, 1, asset))
+    labeled = b"".join(_i(k) + _f(k, k, k, 0.01) + struct.pack("<h", 0) + _f(0.0) for k in (1, 2))
+    parts.append(_dataset(sized, 2, labeled))
+    plate = _i(1, 2) + _i(1) + _f(0.5) + _i(1) + _f(0.25)  # id, 2 channels of 1 frame
+    parts.append(_dataset(sized, 1, plate))
+    parts.append(_dataset(sized, 0, b""))  # devices
+    suffix = struct.pack("<IIdQQQ", 0, 0, 12.5, 1_000_000, 1_002_000, 1_004_000)
+    if v4:
+        suffix += struct.pack("<II", 12, 1 << 31)
+    parts.append(suffix + struct.pack("<h", 0) + _i(0))
+    payload = b"".join(parts)
+    return struct.pack("<HH", 7, len(payload)) + payload
+
+
+def motive_model_def(version: tuple[int, int]) -> bytes:
+    sized, v4 = version >= (4, 1), version >= (4, 0)
+
+    def rb_desc(name: str, body_id: int, markers: int) -> bytes:
+        out = _s(name) + _i(body_id, -1) + _f(0, 0, 0) + _i(markers)
+        out += _f(*([0.01] * 3 * markers)) + _i(*range(markers))
+        if v4:
+            out += b"".join(_s(f"{name}_{k}") for k in range(markers))
+        return out
+
+    datasets = [
+        (0, _s("all") + _i(2) + _s("m1") + _s("m2")),
+        (1, rb_desc("vehicle", 1, 3)),
+        (2, _s("skel") + _i(9, 1) + rb_desc("skel_hip", 10, 2)),
+        (1, rb_desc("pole", 2, 0)),
+        (5, _s("cam1") + _f(1, 2, 3) + _f(0, 0, 0, 1)),
+    ]
+    payload = _i(len(datasets)) + b"".join(
+        _i(kind) + (_i(len(body)) if sized else b"") + body for kind, body in datasets
+    )
+    return struct.pack("<HH", 5, len(payload)) + payload
+
+
+@pytest.mark.parametrize("version", [(3, 0), (3, 1), (4, 0), (4, 1)])
+def test_decoder_reads_full_motive_packets(version) -> None:
+    names = decode_model_def(motive_model_def(version)[4:], version)
+    assert names == {1: "vehicle", 2: "pole"}
+    raw = decode_frame(motive_frame(version)[4:], version)
+    assert raw.frame_number == 4711 and raw.timestamp == 12.5
+    stamps = (raw.stamp_mid_exposure, raw.stamp_data_received, raw.stamp_transmit)
+    assert stamps == (1_000_000, 1_002_000, 1_004_000)
+    vehicle, pole = raw.bodies
+    assert vehicle.body_id == 1 and vehicle.tracking_valid
+    np.testing.assert_allclose(vehicle.position, (0.5, -0.25, 1.5))
+    np.testing.assert_allclose(vehicle.quat_xyzw, (0.0, 0.0, 0.6, 0.8), atol=1e-7)
+    assert pole.body_id == 2 and not pole.tracking_valid
+
+
+def test_client_turns_a_motive_frame_into_records(rigs) -> None:
+    rig = rigs(exact(), relay=True)  # NatNet 3.1 session
+    rig.step(2)
+    rig.relay.inject(motive_frame((3, 1)))
+    (frame,) = rig.client.poll()
+    assert frame.frame_number == 4711
+    assert frame.t_capture == pytest.approx(rig.t - 0.004)  # (transmit - mid) / 1 MHz
+    v = frame.bodies["vehicle"]
+    np.testing.assert_allclose(v.p, (0.5, -0.25, 1.5))
+    np.testing.assert_allclose(v.q, (0.8, 0.0, 0.0, 0.6), atol=1e-7)  # (w, x, y, z)
+    assert v.mean_error == pytest.approx(0.0004)
+    assert not frame.bodies["pole"].tracking_valid
+    assert rig.client.stats["invalid"] == 1
