@@ -65,7 +65,10 @@ class PhysicsConfig:
         "beside vehicle 1",
     )
     start_position: tuple[float, ...] = param(
-        (0.0, 0.0, 1.0), unit="m", doc="start point of vehicle 1 (z ignored for start = ground)"
+        (0.0, 0.0, 2.0),
+        unit="m",
+        doc="start point of vehicle 1 (z ignored for start = ground); the seed's throw dips "
+        "1.0 m below where it starts",
     )
     vehicle_spacing: float = param(
         2.0, unit="m", lo=0.0, hi=50.0, doc="vehicles 2..N start this far apart along +y"
