@@ -337,7 +337,7 @@ def test_held_vehicle_and_pole_stay_put_and_push_is_ignored():
     w.push_pole(3.0)
     assert w.step(1.0) == []
     veh, pole = w.vehicle(0), w.pole()
-    assert np.allclose(veh.p, (0, 0, 1)) and np.allclose(veh.q, (1, 0, 0, 0))
+    assert np.allclose(veh.p, w.physics.start_position) and np.allclose(veh.q, (1, 0, 0, 0))
     assert pole.attached and np.allclose(pole.n, (0, 0, 1))
 
 
@@ -347,7 +347,8 @@ def test_several_vehicles_start_apart_and_move_independently():
     w.step(0.5)
     ps = [w.vehicle(i).p for i in range(3)]
     assert [p[1] for p in ps] == pytest.approx([0.0, 2.0, 4.0])
-    assert ps[0][2] == pytest.approx(1.0) and ps[1][2] == pytest.approx(1.0) and ps[2][2] > 1.1
+    z0 = w.physics.start_position[2]
+    assert ps[0][2] == pytest.approx(z0) and ps[1][2] == pytest.approx(z0) and ps[2][2] > z0 + 0.1
     topics = [t for t, _ in w.truth_messages()]
     assert topics == ["/truth/vehicle", "/truth/vehicle2", "/truth/vehicle3", "/truth/pole",
                       "/truth/contact"]  # fmt: skip
