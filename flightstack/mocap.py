@@ -204,6 +204,7 @@ _RB = struct.Struct("<i3f4ffh")
 _SUFFIX_TIMES = struct.Struct("<IIdQQQ")
 _SERVER_INFO = struct.Struct("<256s4B4B")
 _SERVER_CLOCK = struct.Struct("<Q")
+_PARAMS = struct.Struct("<h")
 
 
 def _packet(message_id: int, payload: bytes = b"") -> bytes:
@@ -314,6 +315,7 @@ class _RawFrame:
     stamp_mid_exposure: int
     stamp_data_received: int
     stamp_transmit: int
+    models_changed: bool = False
 
 
 def decode_frame(payload: bytes, version: tuple[int, ...]) -> _RawFrame:
@@ -372,8 +374,8 @@ def decode_frame(payload: bytes, version: tuple[int, ...]) -> _RawFrame:
     _tc, _tcs, timestamp, mid, received, transmit = r.take(_SUFFIX_TIMES)
     if v >= (4, 0):
         r.skip(8)  # precision timestamp (s, fraction)
-    r.skip(2)  # frame params
-    return _RawFrame(frame_number, bodies, timestamp, mid, received, transmit)
+    (params,) = r.take(_PARAMS)
+    return _RawFrame(frame_number, bodies, timestamp, mid, received, transmit, bool(params & 0x02))
 
 
 # --------------------------------------------------------------------------- client
@@ -431,6 +433,7 @@ class MocapClient:
         self._behind = 0  # consecutive frames older than the last accepted one
         self._last_keepalive = time.monotonic()
         self._last_modeldef_request = -math.inf
+        self._modeldef_wanted = False
         self._connected = False
         self._pending: list[MocapFrame] = []
         self._stats = dict.fromkeys(
@@ -552,6 +555,7 @@ class MocapClient:
             if t >= deadline:
                 return
             if t >= next_send:
+                self._modeldef_wanted |= request == NAT_REQUEST_MODELDEF
                 self._send(request, payload)
                 next_send = t + _RESEND
             ready, _, _ = select.select(
@@ -610,10 +614,12 @@ class MocapClient:
                     raise _Malformed(f"server info changed the version to {info.natnet_version}")
                 self._info = info
             elif message_id == NAT_MODELDEF:
-                if self._info is None:
-                    self._stats["before_connect"] += 1
+                if self._info is None or not self._modeldef_wanted:
+                    # Only answers to our requests: a stray packet must not rename bodies.
+                    self._stats["other"] += 1
                 else:
                     self._names = decode_model_def(payload, self._info.natnet_version)
+                    self._modeldef_wanted = False
             elif message_id in (NAT_RESPONSE, NAT_MESSAGESTRING, NAT_UNRECOGNIZED_REQUEST):
                 self._stats["other"] += 1
             else:
@@ -647,6 +653,8 @@ class MocapClient:
         self._last_number = number
         self._behind = 0
         self._stats["frames"] += 1
+        if raw.models_changed:  # Motive's "tracked model list changed" flag
+            self._request_modeldef()
         t_capture = t_receive - self._latency(raw)
         bodies: dict[str, RigidBodyPose] = {}
         for b in raw.bodies:
@@ -696,4 +704,5 @@ class MocapClient:
         t = time.monotonic()
         if t - self._last_modeldef_request >= 1.0:
             self._last_modeldef_request = t
+            self._modeldef_wanted = True
             self._send(NAT_REQUEST_MODELDEF)
