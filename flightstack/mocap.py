@@ -31,8 +31,15 @@ frames, a repeated number as a duplicate and an older one as out of order
 (both discarded); a large backward jump, or several older frames in a row
 (after a corrupted frame number), restarts the sequence (``resets``).
 Tracking-invalid bodies are kept with ``tracking_valid = False`` and counted; a
-datagram that does not decode is counted as malformed and dropped. Nothing a
-sender does can raise out of :meth:`MocapClient.poll`.
+datagram that does not decode is counted as malformed and dropped. Only the
+server's address is listened to (others count as ``foreign``), model
+definitions only as answers to our requests, and a server info that changes
+the NatNet version mid-session is refused. Nothing a sender does can raise out
+of :meth:`MocapClient.poll`.
+
+Keep-alives go out from :meth:`MocapClient.poll` once per ``keepalive_interval``
+of wall time; after a longer starvation (a caller that did not poll) the client
+sends NAT_CONNECT again, since the server may have forgotten it.
 """
 
 from __future__ import annotations
