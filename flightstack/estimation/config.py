@@ -156,6 +156,21 @@ class EstimatorConfig:
         3.0, unit="s", lo=0.1, hi=20.0, doc="longest free flight predicted"
     )
     ground: float = param(0.0, unit="m", lo=-10.0, hi=100.0, doc="ground height for the landing")
+    land_margin: float = param(
+        0.01,
+        unit="m",
+        lo=0.0,
+        hi=1.0,
+        doc="free pole whose lowest point is (or within one frame will be) this close to "
+        "the ground is at rest on it",
+    )
+    rest_noise: float = param(
+        0.01,
+        unit="m/sqrt(s)",
+        lo=1e-5,
+        hi=1.0,
+        doc="random walk of a pole at rest (position, and axis in rad/sqrt(s))",
+    )
 
     def validate(self) -> None:
         if self.vehicle_body == self.pole_body:

@@ -107,6 +107,7 @@ class PoleVehicleEstimator:
         self.pole_resets = 0
         self._last_reset_t: float | None = None
         self.frames = 0
+        self._frame_dt = 0.005  # latest frame interval (mocap period)
         self.frames_out_of_order = 0
         self.frames_without_pole = 0
         self.prediction: PolePrediction | None = None
@@ -141,6 +142,8 @@ class PoleVehicleEstimator:
             self.frames_out_of_order += 1
             return
         self.frames += 1
+        if self.t_frame is not None:
+            self._frame_dt = min(t - self.t_frame, 0.05)
         vb = frame.bodies.get(self.cfg.vehicle_body)
         pb = frame.bodies.get(self.cfg.pole_body)
         v_ok = vb is not None and vb.tracking_valid
@@ -169,14 +172,32 @@ class PoleVehicleEstimator:
         else:
             p_q, P_q = self.vehicle.x_prior[0:3], self.vehicle.P_prior[0:3, 0:3]
         if self.mode is None:
-            self.mode = ATTACHED
-            self.attached.reset(t, (p_meas - p_q)[0:2], self.cfg.noise_pos * 2)
-            self.t_pole = t
+            self._first_pole_frame(t, p_meas, n_meas, p_q)
             return
         if self.mode == ATTACHED:
             self._attached_frame(t, segments, p_meas, n_meas, p_q, P_q)
         else:
             self._free_frame(t, segments, p_meas, n_meas, p_q, P_q)
+
+    def _first_pole_frame(self, t, p_meas, n_meas, p_q) -> None:
+        """Attached if the lower tip sits on the vehicle, else free (or at rest)."""
+        self.t_pole = t
+        gap = float(np.linalg.norm(p_meas - self.pole_cfg.L * n_meas - p_q))
+        if gap <= self.cfg.release_gap:
+            self.mode = ATTACHED
+            self.attached.reset(t, (p_meas - p_q)[0:2], self.cfg.noise_pos * 2)
+            return
+        self.mode = FREE
+        self.free.reset(t, p_meas, n_meas)
+        self._check_resting(t)
+
+    def _check_resting(self, t: float) -> None:
+        x = self.free.x
+        z_low = float(x[2] - self.pole_cfg.L * abs(x[8]))
+        z_next = z_low + min(float(x[5]), 0.0) * self._frame_dt  # where it is at the next frame
+        if not self.free.resting and z_next <= self.cfg.ground + self.cfg.land_margin:
+            self.free.set_resting(2 * self._frame_dt)
+            self._event(t, "INFO", f"pole at rest on the ground (lowest point {z_low:.3f} m)")
 
     def _predict_pole(self, segments, t: float) -> None:
         if self.mode == ATTACHED or self._validating:
@@ -238,6 +259,7 @@ class PoleVehicleEstimator:
             self.t_pole = t
         if self.free.consecutive_rejections >= self.cfg.reset_after:
             self._reset_pole(t, "free", p_meas, n_meas, p_q)
+        self._check_resting(t)
         if not self._validating:
             return
         if att_ok and not self.free.rejected:
@@ -284,7 +306,8 @@ class PoleVehicleEstimator:
             s_p, P = self.free.predicted(max(now, self.free.t))
             f = self.free
             pole = PoleEstimate(now, FREE, s_p, None, P, f.nis, f.rejected)
-            self._update_prediction(now, s_p)
+            if not f.resting:
+                self._update_prediction(now, s_p)
         return veh, pole
 
     def _update_prediction(self, now: float, s_p: np.ndarray) -> None:

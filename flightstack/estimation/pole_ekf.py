@@ -362,11 +362,31 @@ class FreePoleEKF(_PoleFilter):
         super().__init__(cfg)
         self.pole = pole
         self._step = _Fast(pole_functions(pole).free_step)
+        self.resting = False
 
     def start(self, t: float, s_p: np.ndarray, P: np.ndarray) -> None:
         x, P = project_unit_axis(np.asarray(s_p, dtype=float), P)
         self.ekf.x, self.ekf.P, self.t = x, P, t
         self.consecutive_rejections = 0
+        self.resting = False
+
+    def set_resting(self, dt: float) -> None:
+        """The pole lies on the ground: v = Omega = 0 exactly, p and n a slow random walk.
+
+        The contact happened within ``dt`` of now, so p and n get the variance of
+        the motion over ``dt`` that the stop may have cut short.
+        """
+        self.resting = True
+        x, P = self.ekf.x.copy(), self.ekf.P.copy()
+        n = x[6:9]
+        P[0:3, 0:3] += (float(np.linalg.norm(x[3:6])) * dt) ** 2 * np.eye(3)
+        P[6:9, 6:9] += (float(np.linalg.norm(x[9:12])) * dt) ** 2 * (np.eye(3) - np.outer(n, n))
+        x[3:6] = 0.0
+        x[9:12] = 0.0
+        for block in (slice(3, 6), slice(9, 12)):
+            P[block, :] = 0.0
+            P[:, block] = 0.0
+        self.ekf.x, self.ekf.P = x, P
 
     def reset(self, t: float, p: np.ndarray, n: np.ndarray) -> None:
         """Start from one measurement: p and n measured, v and Omega unknown."""
@@ -377,6 +397,13 @@ class FreePoleEKF(_PoleFilter):
         self.start(t, x, P)
 
     def step(self, x: np.ndarray, P: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+        if self.resting:
+            q = self.cfg.rest_noise**2 * h
+            n = x[6:9]
+            Q = np.zeros((12, 12))
+            Q[0:3, 0:3] = q * np.eye(3)
+            Q[6:9, 6:9] = q * (np.eye(3) - np.outer(n, n))
+            return x, P + Q
         xn, A = self._step(x, h)
         Ah = A * h
         F = np.eye(12) + Ah + 0.5 * Ah @ Ah

@@ -15,8 +15,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.integrate import solve_ivp
 from scipy.stats import chi2
-from test_estimation_sim import Truth, mocap_frames, simulate
+from test_estimation_sim import Truth, mocap_frames, pole_quat, simulate
 
 from flightstack.estimation import (
     FREE,
@@ -27,6 +28,7 @@ from flightstack.estimation import (
 )
 from flightstack.estimation.pole_ekf import project_unit_axis
 from flightstack.mocap import MocapFrame, RigidBodyPose
+from planner import models
 from planner.config import PoleConfig, VehicleConfig, load_spec
 from planner.errors import ConfigError
 
@@ -347,3 +349,68 @@ def test_config_errors_name_the_field(tmp_path):
     f.write_text('pole_body = "vehicle"\n')
     with pytest.raises(ConfigError, match="pole_body"):
         load_spec(EstimatorConfig, f)
+
+
+# --------------------------------------------------------------------------- ground
+
+
+def _static_frames(p_pole, n_pole, p_veh, duration: float, seed: int, drop_at: float = 0.0):
+    """Frames of a vehicle at rest and a pole that falls from its pose at t = 0 onto
+    the ground (free flight (16), (22), (25) until its lowest point reaches z = 0)
+    and then rests there, as the SITL's pole does."""
+    rng = np.random.default_rng(seed)
+    s0 = np.concatenate([p_pole, np.zeros(3), n_pole / np.linalg.norm(n_pole), np.zeros(3)])
+
+    def f(_t, s):
+        return models.pole_free_flight(s, POLE.L, POLE.mass, POLE.c_z, POLE.c_xy, POLE.c_rot)
+
+    def ground(_t, s):
+        return s[2] - POLE.L * abs(s[8])
+
+    ground.terminal = True
+    sol = solve_ivp(f, (0, duration), s0, events=ground, dense_output=True, rtol=1e-9)
+    t_land = float(sol.t_events[0][0]) if sol.t_events[0].size else 0.0
+    s_land = sol.sol(t_land) if t_land > 0 else s0
+    out = []
+    q_veh = np.array([1.0, 0, 0, 0])
+    for k in range(int(duration * 200)):
+        t = k / 200
+        s = sol.sol(t) if t < t_land else s_land
+        bodies = {
+            "vehicle": RigidBodyPose(1, "vehicle", p_veh + rng.normal(0, 1e-3, 3), q_veh, True, 0),
+            "pole": RigidBodyPose(
+                2, "pole", s[0:3] + rng.normal(0, 1e-3, 3), pole_quat(s[6:9], rng), True, 0
+            ),
+        }
+        out.append(MocapFrame(k, t, t + 0.03, bodies))
+    return out, t_land
+
+
+def test_pole_lying_on_the_ground_is_free_at_rest():
+    """start = ground: the pole lies beside the vehicle; no attached mode, no resets."""
+    frames, _ = _static_frames(np.array([0.5, 0.3, 0.0]), np.array([1.0, 0.2, 0.0]),
+                               np.array([0.0, 0.0, 0.0]), 1.5, seed=30)  # fmt: skip
+    est = PoleVehicleEstimator(VEH, POLE, EstimatorConfig())
+    for f in frames:
+        est.update_mocap(f)
+        assert not est.diverged, est.diverged.reason
+    _v, p = est.estimate(frames[-1].t_capture + 0.03)
+    assert p.mode == FREE and est.free.resting and est.pole_resets == 0
+    assert np.linalg.norm(p.p - [0.5, 0.3, 0.0]) < 0.003
+    assert np.allclose(p.v, 0) and np.allclose(p.omega, 0)
+
+
+def test_pole_falling_to_the_ground_comes_to_rest():
+    frames, t_land = _static_frames(np.array([0.0, 0.0, 1.2]), np.array([0.3, 0.0, 1.0]),
+                                    np.array([2.0, 0.0, 0.0]), 2.0, seed=31)  # fmt: skip
+    assert 0.2 < t_land < 0.6
+    est = PoleVehicleEstimator(VEH, POLE, EstimatorConfig())
+    rest_at = None
+    for f in frames:
+        est.update_mocap(f)
+        if rest_at is None and est.free.resting:
+            rest_at = f.t_capture
+    assert est.mode == FREE and rest_at is not None
+    assert abs(rest_at - t_land) < 0.03
+    assert est.pole_resets == 0 and not est.diverged
+    assert any("rest" in e.message for e in est.pop_events())
