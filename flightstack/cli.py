@@ -10,7 +10,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+
+# The loops here invert 3x3..12x12 matrices every few ms; OpenBLAS's worker
+# threads only add wake-up latency to those (halves the lockstep demo's speed on
+# a busy 2-core machine). Must be set before numpy loads; a user's value wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from flightstack.errors import FlightstackError
 from planner.errors import PlannerError

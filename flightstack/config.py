@@ -168,7 +168,17 @@ class RecoverConfig:
         doc="peak deceleration of the recovery trajectory (below g - a_q_min)",
     )
     min_duration_s: float = param(1.0, unit="s", lo=0.2, hi=10.0, doc="shortest recovery")
-    hover_s: float = param(1.0, unit="s", lo=0.0, hi=30.0, doc="hover at the end before landing")
+    hover_s: float = param(0.5, unit="s", lo=0.0, hi=30.0, doc="hover after the recovery")
+    descend_to_m: float = param(
+        1.0,
+        unit="m",
+        lo=0.2,
+        hi=50.0,
+        doc="then descend under our control to this height above ground before AUTO.LAND",
+    )
+    descent_speed: float = param(
+        2.0, unit="m/s", lo=0.1, hi=5.0, doc="mean speed of that descent (AUTO.LAND is slower)"
+    )
     predict_s: float = param(2.0, unit="s", lo=0.2, hi=10.0, doc="horizon of the pole prediction")
     land_timeout_s: float = param(
         30.0, unit="s", lo=1.0, hi=600.0, doc="abort if not landed and disarmed within this"

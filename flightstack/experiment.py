@@ -142,6 +142,8 @@ class Experiment:
         self.settled_since: float | None = None
         self._settle: np.ndarray | None = None
         self._t_arrived = 0.0
+        self._t_traj = 0.0
+        self._descending = False
         self.balance_target = np.zeros(3)
         self.traj: Quintic | None = None
         self.abort_reason: str | None = None
@@ -163,7 +165,7 @@ class Experiment:
     def _event(self, text: str, level: str = "INFO") -> None:
         if self.logger is not None:
             self.logger.event(text, self._ns(self.now), level=level, name="flightstack")
-        log.log(logging.getLevelName(level), "t=%.3f %s", self.now, text)
+        log.debug("t=%.3f %s", self.now, text)  # the run log has it; no console noise
 
     def _enter(self, phase: str, text: str = "") -> None:
         self.phase = phase
@@ -308,6 +310,7 @@ class Experiment:
         target = s.p.copy()
         target[2] = max(target[2], b.ground_z + b.ground_clearance_m - z_low)
         self.balance_target = target
+        self._t_arrived = self.now
         self.balance.set_reference(s.p, s.yaw)
         self._enter(
             BALANCE,
@@ -432,16 +435,30 @@ class Experiment:
                 "WARNING",
             )
         self.monitors.saturation.reset()
+        self._t_traj = self.now
+        self._descending = False
         self._enter(RECOVER, f"to ({traj.p1[0]:.2f}, {traj.p1[1]:.2f}, {traj.p1[2]:.2f}) m")
         return self._step_recover(s)
 
     def _step_recover(self, s: ControlState | None) -> Command:
         s = self._require_state(s)
         s.pole_attached = False
-        t = self.now - self.t_phase
-        p_ref, v_ref, a_ref = self.traj.at(t)
-        if t >= self.traj.T + self.cfg.recover.hover_s:
+        rc = self.cfg.recover
+        t = self.now - self._t_traj
+        if self._descending is False and t >= self.traj.T + rc.hover_s:
+            # Clear of the pole and at rest: come down quickly under our own
+            # control; AUTO.LAND's slow descent then covers only the last metre.
+            p0 = self.traj.p1
+            p1 = np.array([p0[0], p0[1], self.cfg.balance.ground_z + rc.descend_to_m])
+            T = max(1.0, abs(p0[2] - p1[2]) / rc.descent_speed)
+            if p0[2] > p1[2]:
+                self.traj = Quintic.fit(p0, np.zeros(3), np.zeros(3), p1, T)
+                self._event(f"recovery: descend to {p1[2]:.2f} m in {T:.1f} s")
+            self._t_traj, t = self.now, 0.0
+            self._descending = True
+        elif self._descending and t >= self.traj.T + rc.hover_s:
             self._pending_land = True
+        p_ref, v_ref, a_ref = self.traj.at(t)
         return self.recovery.compute(s, p_ref, v_ref, a_ref)
 
     # ------------------------------------------------------------------ safety
@@ -451,7 +468,9 @@ class Experiment:
         now = self.now
         if self.phase not in (STREAM, OFFBOARD, *FLYING):
             return None
-        v = m.link.check(now, self.link.heartbeat_age(now))
+        st = self.link.state
+        telemetry_age = now - max(st.attitude_time, st.position_time)
+        v = m.link.check(now, self.link.heartbeat_age(now), telemetry_age)
         if v is None:
             v = m.mocap.check(now)
         if v is not None or self.phase not in FLYING or s is None:

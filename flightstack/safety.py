@@ -158,18 +158,27 @@ class MocapSilenceMonitor:
 
 
 class LinkLossMonitor:
-    """The vehicle's heartbeat must not be silent longer than ``timeout``."""
+    """The vehicle must not fall silent for longer than ``timeout``.
+
+    Silence is the age of the newest message from the vehicle: its HEARTBEAT or
+    its 50 Hz telemetry. A HEARTBEAT alone comes once a second, so one lost or
+    late heartbeat would already exceed a 1 s timeout on a healthy lossy link;
+    the telemetry keeps the verdict to what the issue means, a dead link.
+    """
 
     name = "link loss"
 
     def __init__(self, timeout: float) -> None:
         self.timeout = timeout
 
-    def check(self, now: float, heartbeat_age: float) -> Violation | None:
-        if heartbeat_age <= self.timeout:
+    def check(
+        self, now: float, heartbeat_age: float, telemetry_age: float = math.inf
+    ) -> Violation | None:
+        age = min(heartbeat_age, telemetry_age)
+        if age <= self.timeout:
             return None
         return Violation(
-            self.name, now, f"no vehicle heartbeat for {heartbeat_age:.2f} s (> {self.timeout:g} s)"
+            self.name, now, f"no message from the vehicle for {age:.2f} s (> {self.timeout:g} s)"
         )
 
 

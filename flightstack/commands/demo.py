@@ -1,15 +1,204 @@
-"""`flightstack demo` (not implemented yet)."""
+"""`flightstack demo`: one complete simulated experiment, start to report.
+
+Plans the throw (``DIR/plan.json``), starts the SITL as its own process
+(``python -m sitl``, lockstep by default, on free ports, truth log
+``DIR/sitl.mcap``), flies it (``DIR/run.mcap``), stops the SITL with SIGINT,
+analyzes (``DIR/report/summary.json`` and PNGs) and prints a short summary.
+The SITL is reached only over MAVLink and NatNet, as a real vehicle would be.
+
+Exit 0 when the throw met the success criterion and the vehicle landed; 3
+after an abort, 1 when the flight ended but the throw missed the criterion.
+"""
 
 from __future__ import annotations
 
 import argparse
+import datetime as dt
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
 
 from flightstack.errors import FlightstackError
 
+SITL_START_TIMEOUT_S = 60.0
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    pass
+    parser.add_argument("--out", type=Path, metavar="DIR", help="run directory (runs/<time>)")
+    parser.add_argument("--seed", type=int, default=1, help="SITL seed (default 1)")
+    parser.add_argument(
+        "--realtime", action="store_true", help="run on the wall clock instead of lockstep"
+    )
+    parser.add_argument("--config", help="config directory (default configs/)")
+    parser.add_argument(
+        "--backend", choices=("pymavlink", "mavsdk"), default="pymavlink", help="MAVLink backend"
+    )
+    parser.add_argument(
+        "--sitl-arg",
+        action="append",
+        default=[],
+        metavar="ARG",
+        help="extra argument for the SITL, e.g. --sitl-arg=--inject=link_loss@1:2 or "
+        "--sitl-arg=--link-loss=0.02 (repeatable)",
+    )
+    parser.add_argument("--no-plots", action="store_true", help="summary.json only, no PNGs")
+    parser.add_argument("--quiet", action="store_true", help="print only the summary")
+
+
+class SitlProcess:
+    """``python -m sitl`` as a child process; learns the NatNet address from its banner."""
+
+    def __init__(self, argv: list[str], log_path: Path) -> None:
+        self.log_path = log_path
+        self._log = log_path.open("w")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "sitl", *argv],
+            stdout=self._log,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        self.natnet: tuple[str, int] | None = None
+        self._banner = threading.Event()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stderr is not None
+        for line in self.proc.stderr:
+            self._log.write(line)
+            self._log.flush()
+            if self.natnet is None and line.startswith("sitl:") and "NatNet" in line:
+                addr = line.split("NatNet", 1)[1].split(",", 1)[0].strip()
+                host, _, port = addr.rpartition(":")
+                if port.isdigit():
+                    self.natnet = (host, int(port))
+                self._banner.set()
+        self._banner.set()
+
+    def wait_ready(self, timeout: float) -> tuple[str, int]:
+        if not self._banner.wait(timeout) or self.natnet is None:
+            self.stop()
+            tail = self.log_path.read_text().strip().splitlines()[-1:] or ["no output"]
+            raise FlightstackError(f"the SITL did not start: {tail[0]} (see {self.log_path})")
+        return self.natnet
+
+    def stop(self, timeout: float = 15.0) -> int | None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        self._reader.join(timeout=5)
+        self._log.close()
+        return self.proc.returncode
+
+
+def default_out() -> Path:
+    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / stamp
 
 
 def run(args: argparse.Namespace) -> int:
-    raise FlightstackError("'demo' is not implemented yet")
+    from flightstack.commands.fly import fly, make_link
+    from flightstack.config import load_experiment_config
+    from planner.config import load_planner_configs
+    from planner.plan import save_plan
+    from planner.throw import plan_throw
+
+    out: Path = args.out or default_out()
+    out.mkdir(parents=True, exist_ok=True)
+    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))
+    t_wall = time.monotonic()
+
+    say(f"demo: planning the throw -> {out / 'plan.json'}")
+    pc = load_planner_configs(args.config)
+    plan = plan_throw(pc.vehicle, pc.pole, pc.throw)
+    save_plan(plan, out / "plan.json")
+
+    cfgs = load_experiment_config(args.config)
+    # Our end of the link first, on a free port; the SITL sends to it.
+    link = make_link(args.backend, "udpin:127.0.0.1:0", cfgs, 1)
+    port = link.local_address[1]
+    mode = "--realtime" if args.realtime else "--lockstep"
+    sitl_argv = [
+        "--mavlink", f"udpout:127.0.0.1:{port}", "--natnet", "127.0.0.1:0", mode,
+        "--seed", str(args.seed), "--log", str(out / "sitl.mcap"),
+    ]  # fmt: skip
+    if args.config:
+        sitl_argv += ["--config", str(args.config)]
+    sitl_argv += args.sitl_arg
+    say(f"demo: starting the SITL ({mode[2:]}, seed {args.seed})")
+    sitl = SitlProcess(sitl_argv, out / "sitl.log")
+    try:
+        natnet = sitl.wait_ready(SITL_START_TIMEOUT_S)
+        fly_args = argparse.Namespace(
+            config=args.config,
+            connect=link.url,
+            natnet=f"{natnet[0]}:{natnet[1]}",
+            plan=str(out / "plan.json"),
+            log=str(out / "run.mcap"),
+            backend=args.backend,
+            lockstep=not args.realtime,
+            sysid=1,
+            quiet=args.quiet,
+        )
+
+        def progress(phase: str, now: float, text: str) -> None:
+            say(f"demo: t = {now:6.2f} s  {phase:<9} {text}")
+
+        outcome = fly(fly_args, progress, link=link, plan=plan)
+    finally:
+        sitl.stop()
+    sim_s = outcome.t_end
+    wall_s = time.monotonic() - t_wall
+
+    say("demo: analyzing")
+    from flightstack.analysis import analyze_run
+
+    summary = analyze_run(out, plots=not args.no_plots)
+    print(format_summary(summary, outcome, out, sim_s, wall_s))
+    if not outcome.success:
+        print(f"flightstack demo: ABORT in {outcome.last_phase}: {outcome.reason}", file=sys.stderr)
+        return outcome.exit_code
+    if not summary.get("success"):
+        reasons = "; ".join(summary.get("success_reasons", [])) or "criterion not met"
+        print(f"flightstack demo: throw failed: {reasons}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def format_summary(summary: dict, outcome, out: Path, sim_s: float, wall_s: float) -> str:
+    """The few lines a user wants after a demo."""
+    lines = []
+    rel = summary.get("release", {})
+    if rel.get("available") is False or "delta" not in rel:
+        lines.append(f"release: {rel.get('note', 'not seen')}")
+    else:
+        d, tol = rel["delta"], rel.get("tolerance", {})
+        lines.append(
+            f"release {rel['after_throw_start_s']:.3f} s after the throw began "
+            f"(plan T = {rel['plan_T']:.3f} s)"
+        )
+        lines.append(
+            f"  against the plan: dx {d['x_q']:+.3f} m, dz {d['z_q']:+.3f} m, "
+            f"|dv| {d['v']:.3f} m/s, dtheta {d['theta']:+.3f} rad, dalpha {d['alpha']:+.3f} rad, "
+            f"dalpha_dot {d['alpha_dot']:+.3f} rad/s"
+        )
+        if tol:
+            lines.append(
+                f"  tolerances:       |dx|,|dz| <= {tol['x_q']:g} m, |dv| <= {tol['v']:g} m/s, "
+                f"angles <= {tol['theta']:g} rad, rate <= {tol['alpha_dot']:g} rad/s, "
+                f"time <= {tol['t_release']:g} s"
+            )
+    verdict = "SUCCESS" if summary.get("success") else "FAILED"
+    flight = "landed and disarmed" if outcome.success else f"ABORT: {outcome.reason}"
+    lines.append(f"throw {verdict}; flight: {flight}")
+    rtf = f", {sim_s / wall_s:.1f}x real time" if wall_s > 0 else ""
+    lines.append(f"{sim_s:.1f} s simulated in {wall_s:.1f} s wall{rtf}")
+    lines.append(f"run directory: {out}")
+    return "\n".join(lines)

@@ -80,8 +80,12 @@ def load_or_plan(path: str | None, config: str | None, quiet: bool = False):
     return plan_throw(c.vehicle, c.pole, c.throw)
 
 
-def fly(args: argparse.Namespace, progress=None):
-    """Set everything up, run the experiment, tear down; returns the Outcome."""
+def fly(args: argparse.Namespace, progress=None, link=None, plan=None):
+    """Set everything up, run the experiment, tear down; returns the Outcome.
+
+    ``link`` / ``plan``: already made ones (the demo binds its link first, so
+    the SITL can be pointed at its port); they are closed here too.
+    """
     from flightstack.clock import LockstepClock, RealTimeClock
     from flightstack.config import load_experiment_config
     from flightstack.estimation.estimator import PoleVehicleEstimator
@@ -92,9 +96,11 @@ def fly(args: argparse.Namespace, progress=None):
 
     cfgs = load_experiment_config(args.config)
     exp = cfgs.experiment
-    plan = load_or_plan(args.plan, args.config, getattr(args, "quiet", False))
+    if plan is None:
+        plan = load_or_plan(args.plan, args.config, getattr(args, "quiet", False))
     natnet = parse_host_port(args.natnet or exp.mocap.server, "--natnet")
-    link = make_link(args.backend, args.connect, cfgs, args.sysid)
+    if link is None:
+        link = make_link(args.backend, args.connect, cfgs, args.sysid)
     logger = None
     mocap = None
     try:
