@@ -15,11 +15,12 @@ import os
 from pathlib import Path
 from typing import Any
 
-from flightstack.analysis.load import load_run
+from flightstack.analysis.load import RunData, load_run
 from flightstack.analysis.plots import make_plots
 from flightstack.analysis.summary import build_analysis, build_summary
 from flightstack.analysis.throw import STATE_NAMES, ThrowCriteria
 from flightstack.errors import FlightstackError
+from runlog import decode_metadata
 
 _log = logging.getLogger(__name__)
 
@@ -37,6 +38,21 @@ def load_plan_file(path: Path) -> Any:
         return load_plan(path)
     except PlannerError as exc:
         raise FlightstackError(str(exc)) from exc
+
+
+def plan_from_log(run: RunData) -> Any:
+    """The plan the flight stack recorded in run.mcap (metadata `plan`), if any."""
+    record = run.metadata.get("plan")
+    if record is None:
+        return None
+    from planner.errors import PlannerError
+    from planner.plan import plan_from_json
+
+    try:
+        return plan_from_json(decode_metadata(record), f"{run.path} metadata 'plan'")
+    except PlannerError as exc:
+        _log.warning("%s", exc)
+        return None
 
 
 def _json_safe(obj: Any) -> Any:
@@ -93,7 +109,7 @@ def analyze_run(
     out_dir = Path(out) if out is not None else run_dir / "report"
     run = load_run(run_path)
     truth_data = load_run(truth_path) if truth_path is not None else None
-    plan_obj = load_plan_file(plan_path) if plan_path is not None else None
+    plan_obj = load_plan_file(plan_path) if plan_path is not None else plan_from_log(run)
     analysis = build_analysis(run, truth_data, plan_obj, plan_path, criteria)
     summary = build_summary(analysis)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -181,10 +197,12 @@ def render_report(s: dict[str, Any]) -> str:
         note = "" if info["status"] == "ok" else f" — _{info['status']}_"
         lines += [f"### {info['title']}{note}", "", f"![{info['title']}]({name})", ""]
     for key, title in (
+        ("outcome", "Experiment outcome (flight stack)"),
         ("tracking", "Tracking per phase"),
         ("estimator", "Estimator against truth"),
         ("nis", "NIS"),
         ("setpoints", "Setpoint rate and jitter"),
+        ("timing", "Loop timing"),
         ("mavlink", "MAVLink link"),
         ("mocap", "Motion capture"),
         ("runlog", "Logger"),

@@ -28,7 +28,8 @@ from flightstack.analysis.throw import (
 from runlog import decode_metadata
 
 ERROR_LEVEL = 4  # foxglove.LogLevel.ERROR
-NIS_GATE_PROBABILITY = 0.99
+NIS_GATE_PROBABILITY = 0.9999  # flightstack.estimation's default gate_probability
+POLE_NIS_DOF = 5
 
 
 def not_in_log(*topics: str) -> dict[str, Any]:
@@ -141,10 +142,18 @@ def section_logs(a: Analysis) -> dict[str, Any]:
         }
 
     out = {"run": describe(a.run)}
+    if out["run"]["seed"] is None and a.truth is not None:
+        out["run"]["seed"] = a.truth.run.get("seed")  # the SITL's seed drives the world
     out["truth"] = describe(a.truth) if a.truth is not None else not_in_log("sitl.mcap")
     out["truth_clock_offset_s"] = a.truth_offset_s
     out["truth_clock_alignment"] = a.offset_method
-    out["plan"] = str(a.plan_path) if a.plan_path else None
+    out["plan"] = (
+        str(a.plan_path)
+        if a.plan_path
+        else "run.mcap metadata 'plan'"
+        if a.plan is not None
+        else None
+    )
     return out
 
 
@@ -253,14 +262,29 @@ def estimate_vs_truth(a: Analysis) -> dict[str, Any] | None:
 
 
 def _sigma(est: TopicData) -> np.ndarray | None:
-    """Position std (N, 3) from the estimate's covariance diagonal, if logged."""
-    for key in ("sigma_p", "std_p"):
-        if key in est and np.ndim(est[key]) == 2:
-            return np.asarray(est[key], dtype=float)[:, :3]
-    key = _find(est, "P_diag", "cov_diag", "covariance_diag", "var_diag")
-    if key is not None and np.ndim(est[key]) == 2 and est[key].shape[1] >= 3:
-        return np.sqrt(np.clip(np.asarray(est[key], dtype=float)[:, :3], 0, None))
-    return None
+    """Pole position std (N, 3) from the estimate's covariance diagonal, if logged.
+
+    ``flightstack.estimation`` logs ``cov_diag`` of s_p = (p, v, n, Omega) in free
+    flight (12 values) and of (a, b, a', b') while attached (4 values); attached,
+    p = p_q + (a, b, sqrt(L^2 - a^2 - b^2)) (27) gives sigma_x = sigma_a,
+    sigma_y = sigma_b, sigma_z = |n_x/n_z| sigma_a + |n_y/n_z| sigma_b to first
+    order (the vehicle's own position variance, ~1 mm^2, is left out).
+    """
+    key = _find(est, "cov_diag", "P_diag", "covariance_diag", "var_diag")
+    if key is None:
+        return None
+    rows = est[key]
+    n = np.asarray(est["n"], dtype=float) if "n" in est and np.ndim(est["n"]) == 2 else None
+    out = np.full((len(rows), 3), np.nan)
+    for i, row in enumerate(rows):
+        var = np.clip(np.asarray(row, dtype=float).ravel(), 0.0, None)
+        if var.size >= 12 or (var.size >= 3 and var.size != 4):
+            out[i] = np.sqrt(var[:3])
+        elif var.size == 4 and n is not None and abs(n[i, 2]) > 1e-6:
+            sa, sb = np.sqrt(var[0]), np.sqrt(var[1])
+            sz = abs(n[i, 0] / n[i, 2]) * sa + abs(n[i, 1] / n[i, 2]) * sb
+            out[i] = [sa, sb, sz]
+    return out if np.isfinite(out).any() else None
 
 
 def section_estimator(a: Analysis) -> dict[str, Any]:
@@ -295,8 +319,23 @@ def section_estimator(a: Analysis) -> dict[str, Any]:
     return out
 
 
+def config_value(run: RunData, *path: str, default: Any = None) -> Any:
+    """A value of the run record's resolved config, e.g. ("experiment", "estimator", ...)."""
+    node: Any = run.run.get("config", {})
+    for key in path:
+        if not isinstance(node, dict) or key not in node:
+            return default
+        node = node[key]
+    return node
+
+
 def nis_data(a: Analysis) -> tuple[np.ndarray, np.ndarray, float, int] | None:
-    """(t, NIS, gate, dof) of the pole estimator, if logged."""
+    """(t, NIS, gate, dof) of the pole estimator, if logged.
+
+    The pole measurement is the position (3) and the two tangent components of
+    the axis (``pole_ekf``): 5 degrees of freedom; the gate is the chi-square
+    quantile at the run's ``estimator.gate_probability``.
+    """
     est = a.run.get("/estimate/pole")
     if est is None:
         return None
@@ -305,13 +344,10 @@ def nis_data(a: Analysis) -> tuple[np.ndarray, np.ndarray, float, int] | None:
         return None
     nis = np.asarray(est[key], dtype=float)
     dof_key = _find(est, "nis_dof", "dof")
-    dof = int(np.nanmax(est[dof_key])) if dof_key else 3
-    gate_key = _find(est, "nis_gate", "gate")
-    if gate_key is not None and np.isfinite(est[gate_key]).any():
-        gate = float(np.nanmax(est[gate_key]))
-    else:
-        gate = float(chi2.ppf(NIS_GATE_PROBABILITY, dof))
-    return est.t, nis, gate, dof
+    dof = int(np.nanmax(est[dof_key])) if dof_key else POLE_NIS_DOF
+    prob = config_value(a.run, "experiment", "estimator", "gate_probability")
+    prob = float(prob) if isinstance(prob, int | float) else NIS_GATE_PROBABILITY
+    return est.t, nis, float(chi2.ppf(prob, dof)), dof
 
 
 def section_nis(a: Analysis) -> dict[str, Any]:
@@ -320,7 +356,7 @@ def section_nis(a: Analysis) -> dict[str, Any]:
         return not_in_log("/estimate/pole (nis)")
     _, nis, gate, dof = data
     finite = nis[np.isfinite(nis)]
-    return {
+    out = {
         "available": True,
         "dof": dof,
         "gate": gate,
@@ -328,6 +364,16 @@ def section_nis(a: Analysis) -> dict[str, Any]:
         **_stats(finite),
         "above_gate_fraction": float(np.mean(finite > gate)) if finite.size else None,
     }
+    est = a.run.topics["/estimate/pole"]
+    if "rejected" in est:
+        out["rejected_fraction"] = float(np.mean(est["rejected"].astype(bool)))
+    if "mode" in est:
+        modes = est["mode"].astype(str)
+        out["mean_by_mode"] = {
+            m: float(np.nanmean(nis[modes == m])) if np.isfinite(nis[modes == m]).any() else None
+            for m in sorted(set(modes))
+        }
+    return out
 
 
 def section_setpoints(a: Analysis) -> dict[str, Any]:
@@ -353,14 +399,60 @@ def section_setpoints(a: Analysis) -> dict[str, Any]:
     return out
 
 
+def section_timing(a: Analysis) -> dict[str, Any]:
+    """Per-tick compute time and mocap-frame-to-setpoint latency (`/timing/loop`)."""
+    loop = a.run.get("/timing/loop")
+    if loop is None or not loop.n:
+        return not_in_log("/timing/loop")
+    out: dict[str, Any] = {"available": True, "ticks": loop.n}
+    for key in ("compute_ms", "frame_to_setpoint_ms"):
+        if key in loop:
+            out[key] = _stats(loop[key])
+    if "frames" in loop:
+        out["ticks_without_mocap_frame"] = int(np.sum(np.asarray(loop["frames"]) == 0))
+    jitter = a.run.metadata.get("clock")
+    if jitter is not None and "jitter" in jitter:
+        out["realtime_clock"] = decode_metadata(jitter)["jitter"]
+    return out
+
+
+def section_outcome(a: Analysis) -> dict[str, Any]:
+    """The experiment's own verdict (`/experiment/result`, last record)."""
+    res = a.run.get("/experiment/result")
+    if res is None or not res.n:
+        return not_in_log("/experiment/result")
+    out: dict[str, Any] = {"available": True}
+    for key in res:
+        if key == "log_time":
+            continue
+        v = np.asarray(res[key])[-1]
+        out[key] = v.item() if hasattr(v, "item") else v
+    return out
+
+
 def section_mavlink(a: Analysis) -> dict[str, Any]:
     tele = {k: v for k, v in a.run.matching("/telemetry/").items() if "seq" in v and v.n}
     stats_topic = next(
         (d for d in a.run.topics.values() if d.schema_name.endswith("LinkStats") and d.n), None
     )
-    if not tele and stats_topic is None:
+    link_meta = a.run.metadata.get("link_stats")
+    if not tele and stats_topic is None and link_meta is None:
         return not_in_log("/telemetry/* (seq)")
     out: dict[str, Any] = {"available": True}
+    if link_meta is not None:
+        # The link's own counters see every packet, logged or not: the best figure.
+        ls = decode_metadata(link_meta)
+        received = (
+            sum(ls.get("received", {}).values()) if isinstance(ls.get("received"), dict) else 0
+        )
+        lost = int(ls.get("seq_lost", 0) or 0)
+        out["link_stats"] = ls
+        out["packet_loss"] = {
+            "source": "link counters (run.mcap metadata link_stats)",
+            "received": received,
+            "lost": lost,
+            "loss_fraction": lost / (lost + received) if lost + received else None,
+        }
     if tele:
         # MAVLink seq counts every message of one (sysid, compid), so merge topics.
         t = np.concatenate([d.log_time_ns for d in tele.values()])
@@ -391,13 +483,22 @@ def section_mavlink(a: Analysis) -> dict[str, Any]:
                 "reordered": int(np.sum(d >= 128)),
                 "loss_fraction": lost / (lost + received) if lost + received else None,
             }
-        out["senders"] = senders
-        out["note"] = (
-            "loss from gaps in logged telemetry; an upper bound if not every MAVLink "
-            "message the vehicle sends is logged"
+        out["seq_gaps"] = senders
+        out["seq_gaps_note"] = (
+            "gaps in the logged telemetry's MAVLink seq: an upper bound of the loss, since "
+            "messages the link received but did not log also advance seq"
         )
+        if "packet_loss" not in out:
+            lost = sum(v["lost_from_seq_gaps"] for v in senders.values())
+            got = sum(v["received"] for v in senders.values())
+            out["packet_loss"] = {
+                "source": "seq gaps of logged telemetry (upper bound; no link_stats in log)",
+                "received": got,
+                "lost": lost,
+                "loss_fraction": lost / (lost + got) if lost + got else None,
+            }
         out["received_by_topic"] = {k: v.n for k, v in sorted(tele.items())}
-    if stats_topic is not None:
+    if stats_topic is not None and "link_stats" not in out:
         last = {
             k: stats_topic[k][-1].item()
             if hasattr(stats_topic[k][-1], "item")
@@ -411,7 +512,7 @@ def section_mavlink(a: Analysis) -> dict[str, Any]:
 
 def section_mocap(a: Analysis) -> dict[str, Any]:
     bodies = {k: v for k, v in a.run.matching("/mocap/").items() if v.n}
-    if not bodies:
+    if not bodies and "mocap_stats" not in a.run.metadata:
         return not_in_log("/mocap/*")
     out: dict[str, Any] = {"available": True, "bodies": {}}
     for topic, d in sorted(bodies.items()):
@@ -432,6 +533,8 @@ def section_mocap(a: Analysis) -> dict[str, Any]:
                 np.asarray(d["t_receive"], float) - np.asarray(d["t_capture"], float), 1e3
             )
         out["bodies"][topic.removeprefix("/mocap/")] = entry
+    if "mocap_stats" in a.run.metadata:
+        out["client_stats"] = decode_metadata(a.run.metadata["mocap_stats"])
     return out
 
 
@@ -483,7 +586,9 @@ def build_summary(a: Analysis) -> dict[str, Any]:
         "tracking": section_tracking(a),
         "estimator": section_estimator(a),
         "nis": section_nis(a),
+        "outcome": section_outcome(a),
         "setpoints": section_setpoints(a),
+        "timing": section_timing(a),
         "mavlink": section_mavlink(a),
         "mocap": section_mocap(a),
         "events": events,

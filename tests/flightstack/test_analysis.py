@@ -9,20 +9,19 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
 from pathlib import Path
-from typing import ClassVar
 
 import numpy as np
 import pytest
 
 from flightstack.analysis import ThrowCriteria, analyze_directory, analyze_run, load_run
 from flightstack.cli import main as cli_main
+from flightstack.estimation.pole_ekf import PoleEstimateMsg
 from flightstack.mocap import MocapBody
 from flightstack.telemetry import Setpoint, TelemetryAttitude
 from planner.models import G, throw_dynamics_2d
 from planner.plan import FORMAT, INPUT_NAMES, STATE_NAMES
-from runlog import Message, RunLogger, to_ns
+from runlog import RunLogger, to_ns
 from sitl.truth import TruthContact, TruthPole, TruthVehicle
 
 L = 0.62
@@ -30,21 +29,7 @@ M_P = 0.02
 T = 1.0
 T_BALANCE = 1.0  # throw starts at this sim time
 RATE = 100.0
-
-
-@dataclass
-class PoleEstimate(Message):
-    """The DESIGN.md fields of /estimate/pole (as the estimator will log them)."""
-
-    SCHEMA_NAME: ClassVar[str] = "test.PoleEstimate"
-    t: float
-    mode: str
-    p: list[float]
-    v: list[float]
-    n: list[float]
-    omega: list[float]
-    P_diag: list[float]
-    nis: float
+SIGMA = 0.0025  # logged estimate std: 2 sigma = 5 mm covers the 4 mm synthetic error
 
 
 def make_plan(path: Path, nodes: int = 51) -> dict:
@@ -165,17 +150,20 @@ def make_run(
             if with_estimate:
                 err = 0.004 * math.sin(7 * t)
                 est_p = (p_q + L * np.array(n) + [err, 0, -err]).tolist()
+                ab = [L * n[0], 0.0, L * math.cos(alpha) * alpha_dot, 0.0]
                 run.write(
                     "/estimate/pole",
-                    PoleEstimate(
+                    PoleEstimateMsg(
                         t,
                         "attached" if attached else "free",
                         est_p,
                         [vx, 0, vz],
                         n,
                         [0, alpha_dot, 0],
-                        [1e-5] * 10,
-                        2.0 + math.sin(t) + (20.0 if k == 200 else 0.0),
+                        *(ab if attached else [None] * 4),
+                        [SIGMA**2] * (4 if attached else 12),
+                        2.0 + math.sin(t) + (50.0 if k == 200 else 0.0),
+                        k == 200,
                     ),
                     ns,
                 )
@@ -252,7 +240,7 @@ def test_summary_sections(good_run) -> None:
     frames = int(round((T_BALANCE + T + 0.5) * 400)) // 2 + 1
     assert body["dropped_frames"] == len([f for f in range(1, frames) if f % 100 == 7])
     assert body["received"] + body["dropped_frames"] == frames and body["duplicates"] == 0
-    sender = s["mavlink"]["senders"]["1/1"]
+    sender = s["mavlink"]["seq_gaps"]["1/1"]
     assert sender["lost_from_seq_gaps"] == 3  # at t = 0.5, 1.5, 2.5 s
     phases = s["tracking"]["phases"]
     assert set(phases) == {"balance", "throw", "recover"}
@@ -261,8 +249,11 @@ def test_summary_sections(good_run) -> None:
     est = s["estimator"]
     assert est["all"]["p_error"]["max"] == pytest.approx(0.004 * math.sqrt(2), rel=0.05)
     assert set(est) >= {"attached", "free"}
+    assert est["free"]["p_within_2sigma_fraction"] == 1.0
+    assert est["attached"]["p_within_2sigma_fraction"] > 0.5
     nis = s["nis"]
-    assert nis["dof"] == 3 and nis["above_gate_fraction"] == pytest.approx(1 / nis["n"])
+    assert nis["dof"] == 5 and nis["above_gate_fraction"] == pytest.approx(1 / nis["n"])
+    assert nis["rejected_fraction"] == pytest.approx(1 / nis["n"])
     messages = [e["message"] for e in s["events"]]
     assert (
         messages.index("mode OFFBOARD")
