@@ -414,3 +414,16 @@ def test_pole_falling_to_the_ground_comes_to_rest():
     assert abs(rest_at - t_land) < 0.03
     assert est.pole_resets == 0 and not est.diverged
     assert any("rest" in e.message for e in est.pop_events())
+
+
+@pytest.mark.parametrize("mismatch", [0.95, 1.1])
+def test_thrust_mismatch_estimated_and_release_detected(mismatch):
+    """The vehicle really makes ``mismatch`` x the commanded thrust (the SITL's
+    thrust_mismatch): the thrust scale k absorbs it, release and accuracy hold."""
+    truth = simulate(VEH, POLE, 3.3, throw_at=THROW_AT, seed=4, thrust_mismatch=mismatch)
+    r = run(truth, mocap_frames(truth, seed=24))
+    assert abs(r.est.vehicle.kf.x[6] - mismatch) < 0.01
+    assert 0.0 <= r.est.release_time - truth.release_time <= 0.02
+    pos, vel, axis = free_errors(truth, r)
+    assert pos <= 0.005 and vel <= 0.05 and axis <= 1.0, (pos, vel, axis)
+    assert attached_errors(truth, r) <= 0.5
