@@ -405,3 +405,43 @@ def test_port_in_use_is_a_one_line_error() -> None:
 def test_default_bodies_name_more_vehicles_after_the_pole() -> None:
     assert default_bodies(1) == [("vehicle", 1), ("pole", 2)]
     assert default_bodies(3)[2:] == [("vehicle2", 3), ("vehicle3", 4)]
+
+
+# --------------------------------------------------------------------------- end to end
+
+
+@pytest.mark.slow
+def test_flightstack_client_follows_the_real_sitl_in_lockstep() -> None:
+    """The SITL process's NatNet stream, read by the flight stack's client on the
+    lockstep clock: frames due at each tick arrive before its SYSTEM_TIME marker."""
+    from sitl_harness import HOVER, LockstepClient, client, client_port, running_sitl
+
+    from flightstack.mocap import MocapClient
+
+    conn = client()
+    try:
+        with running_sitl([client_port(conn)]) as srv:
+            lc = LockstepClient(conn)
+            mocap = MocapClient(server=srv.natnet_address, now=lambda: lc.t)
+            mocap.connect(timeout=10.0)  # the SITL answers while it waits for MAVLink
+            frames_in = []
+
+            def on_marker(t: float, c: LockstepClient) -> None:
+                frames_in.extend(mocap.poll())
+
+            lc.run(1.0, lambda t: ((0.0, 0.0, 0.0), HOVER), script=on_marker)
+            stats = mocap.stats
+            mocap.close()
+            start = np.array(srv.config.physics.start_position)
+            latency, rate = srv.config.mocap.latency, srv.config.mocap.rate_hz
+    finally:
+        conn.close()
+    assert len(frames_in) >= 0.9 * rate * (1.0 - latency)
+    assert stats["dropped"] == stats["malformed"] == 0
+    for f in frames_in:
+        assert f.t_capture * rate == pytest.approx(round(f.t_capture * rate), abs=1e-3)
+        assert latency - 1e-6 <= f.t_receive - f.t_capture < latency + 0.0101
+        vehicle, pole = f.bodies["vehicle"], f.bodies["pole"]
+        assert vehicle.tracking_valid and pole.tracking_valid
+        np.testing.assert_allclose(vehicle.p, start, atol=0.05)  # held still at the start
+        assert pole.p[2] > vehicle.p[2] + 0.3  # balanced on top
