@@ -17,6 +17,7 @@ outgoing ones through ``down``, both in the caller's clock (sim time in lockstep
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import socket
 import time
@@ -99,6 +100,7 @@ class MavlinkEndpoint:
         kind, host, port = parse_url(url)
         self._fixed_peer = kind == "udpout"
         self.peer: tuple[str, int] | None = (host, port) if self._fixed_peer else None
+        self._last_source: tuple[str, int] | None = None
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self.sock.bind((host, 0) if self._fixed_peer else (host, port))
@@ -106,6 +108,8 @@ class MavlinkEndpoint:
             self.sock.close()
             raise SitlError(f"MAVLink {url}: cannot bind: {exc.strerror or exc}") from None
         self.sock.setblocking(False)
+        with contextlib.suppress(OSError):  # room for a burst while the sim is busy
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
         self.mav = mavlink2.MAVLink(_NullFile(), srcSystem=sysid, srcComponent=compid)
         self.signing = signing_key is not None
         if signing_key is not None:
@@ -118,7 +122,13 @@ class MavlinkEndpoint:
                 msgid == mavlink2.MAVLINK_MSG_ID_HEARTBEAT
             )
         self.stats: Counter[str] = Counter()
-        self.heard_client = False  # a valid message has arrived
+        # a valid message has arrived (checked on arrival, before the link's faults, by a
+        # parser of its own so the real one's signing state is untouched)
+        self.heard_valid = False
+        self._probe = mavlink2.MAVLink(_NullFile(), srcSystem=sysid, srcComponent=compid)
+        if signing_key is not None:
+            self._probe.signing.secret_key = signing_key
+            self._probe.signing.allow_unsigned_callback = self.mav.signing.allow_unsigned_callback
         self.setpoint_stamps: list[int] = []  # time_boot_ms of raw setpoints since last take
 
     @property
@@ -142,6 +152,8 @@ class MavlinkEndpoint:
                 log.debug("%s recv error: %s", self.name, exc)
                 continue
             self.stats["datagrams_in"] += 1
+            if not self.heard_valid and self.decode_datagram(data, self._probe):
+                self.heard_valid = True
             self.setpoint_stamps.extend(peek_setpoint_ms(data))
             if not self._fixed_peer:
                 self._last_source = addr
@@ -156,72 +168,62 @@ class MavlinkEndpoint:
         out: list[mavlink2.MAVLink_message] = []
         for data in self.link.up.pop_due(t):
             out.extend(self.decode_datagram(data))
-        if out:
-            self.heard_client = True
-            if not self._fixed_peer and getattr(self, "_last_source", None):
-                self.peer = self._last_source
+        if out and not self._fixed_peer and self._last_source is not None:
+            self.peer = self._last_source
         return out
 
-    def decode_datagram(self, data: bytes) -> list[mavlink2.MAVLink_message]:
-        """Split one datagram into frames; keep the good ones, count the rest."""
+    def decode_datagram(self, data: bytes, parser=None) -> list[mavlink2.MAVLink_message]:
+        """Split one datagram into frames; keep the good ones, count the rest.
+
+        A client's datagram holds whole frames, so the first garbage byte, truncated
+        frame or CRC error ends it: the rest is dropped with it (counted once).
+        """
         msgs = []
         i, n = 0, len(data)
-        bad = False
-        while i < n:
+        bad = None
+        while i < n and bad is None:
             magic = data[i]
             if magic == MAGIC_V2:
-                if n - i < 12:
-                    self.stats["truncated"] += 1
-                    bad = True
-                    break
-                size = 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+                size = 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0) if n - i >= 3 else 12
                 if i + size > n:
-                    self.stats["truncated"] += 1
-                    bad = True
+                    bad = "truncated"
                     break
-                frame = bytearray(data[i : i + size])
+                msg = self._decode_frame(bytearray(data[i : i + size]), parser)
                 i += size
-                msg = self._decode_frame(frame)
-                if msg is None:
-                    bad = True
+                if isinstance(msg, str):
+                    bad = msg
                 else:
                     msgs.append(msg)
-            elif magic == MAGIC_V1:
-                size = 8 + data[i + 1] if i + 1 < n else n - i
-                self.stats["mavlink1"] += 1
-                bad = True
-                i += size
+            elif magic == MAGIC_V1 and i + 1 < n and i + 8 + data[i + 1] <= n:
+                self.stats["mavlink1"] += parser is None
+                i += 8 + data[i + 1]
             else:
-                self.stats["garbage"] += 1
-                bad = True
-                j = i + 1
-                while j < n and data[j] not in (MAGIC_V1, MAGIC_V2):
-                    j += 1
-                i = j
-        if bad:
-            self.stats["datagrams_bad"] += 1
+                bad = "garbage"
+        if parser is None:
+            if bad is not None:
+                self.stats[bad] += 1
+            if bad is not None or len(msgs) == 0:
+                self.stats["datagrams_bad"] += 1
         return msgs
 
-    def _decode_frame(self, frame: bytearray) -> mavlink2.MAVLink_message | None:
+    def _decode_frame(self, frame: bytearray, parser=None) -> mavlink2.MAVLink_message | str:
+        """The message, or the name of the counter its defect goes to."""
         signed = bool(frame[2] & 1)
         try:
-            msg = self.mav.decode(frame)
+            msg = (parser or self.mav).decode(frame)
         except mavlink2.MAVError as exc:
             text = str(exc)
             if "CRC" in text:
-                self.stats["bad_crc"] += 1
-            elif "signature" in text:
-                self.stats["bad_signature" if signed else "unsigned_rejected"] += 1
-            else:
-                self.stats["malformed"] += 1
-            return None
+                return "bad_crc"
+            if "signature" in text:
+                return "bad_signature" if signed else "unsigned_rejected"
+            return "malformed"
         except Exception:  # a payload pymavlink cannot unpack: count, never crash the loop
-            self.stats["malformed"] += 1
-            return None
+            return "malformed"
         if isinstance(msg, mavlink2.MAVLink_unknown):
-            self.stats["unknown_msgid"] += 1
-            return None
-        self.stats["messages_in"] += 1
+            return "unknown_msgid"
+        if parser is None:
+            self.stats["messages_in"] += 1
         return msg
 
     def target_ok(self, msg: mavlink2.MAVLink_message) -> bool:
@@ -243,12 +245,11 @@ class MavlinkEndpoint:
         return buf
 
     def send(self, msg: mavlink2.MAVLink_message, t: float) -> None:
-        """Queue a message on the down link (faults apply); :meth:`flush` puts it out."""
+        """Send through the down link faults: now, or once its delay is over (:meth:`flush`)."""
         if self.peer is None:
             return
         self.link.down.push(self.pack(msg), t)
-        if self.link.down.transparent and not len(self.link.down):
-            self.flush(t)
+        self.flush(t)
 
     def send_now(self, msg: mavlink2.MAVLink_message) -> None:
         """Send at once, past the link faults (the lockstep tick marker)."""

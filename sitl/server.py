@@ -387,9 +387,10 @@ class SitlServer:
                 ep.poll(t)
 
     def _heartbeats(self, t: float) -> None:
+        """The wall-second HEARTBEAT of a waiting sim: sim time stands still, so it goes
+        out past the link faults (a delay in sim time would never elapse)."""
         for v in self.vehicles:
-            v.send_heartbeat(t)
-            v.flush(t)
+            v.send_heartbeat_now()
 
     def _wait_first_client(self) -> None:
         t = self.world.t
@@ -398,7 +399,7 @@ class SitlServer:
 
         def heard() -> bool:
             return self._stop.is_set() or any(
-                ep.stats["datagrams_in"] > 0 for v in self.vehicles for ep in v.endpoints
+                ep.heard_valid for v in self.vehicles for ep in v.endpoints
             )
 
         self.waiter.wait(
@@ -414,7 +415,7 @@ class SitlServer:
     def _wait_setpoints(self) -> None:
         t = self._k / self.rate_hz
         marker_ms = self._stamp_before_wait
-        waiting = [v for v in self.vehicles if v.endpoints[0].heard_client]
+        waiting = [v for v in self.vehicles if v.endpoints[0].heard_valid]
         answered = set()
 
         def done() -> bool:

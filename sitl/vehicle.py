@@ -330,6 +330,11 @@ class MavlinkVehicle:
         for ep in self.endpoints:
             ep.send(self._heartbeat(), t)
 
+    def send_heartbeat_now(self) -> None:
+        """Past the link faults (while the lockstep sim waits and sim time stands still)."""
+        for ep in self.endpoints:
+            ep.send_now(self._heartbeat())
+
     def tick_marker(self, t: float) -> mav.MAVLink_message:
         return mav.MAVLink_system_time_message(
             time_unix_usec=self._now_ns(t) // 1000, time_boot_ms=_ms(t)

@@ -147,7 +147,8 @@ def test_commands_streams_and_timesync():
         for cap in ("MAVLINK2", "COMMAND_INT", "PARAM_FLOAT", "SET_ATTITUDE_TARGET"):
             assert av.capabilities & getattr(M, "MAV_PROTOCOL_CAPABILITY_" + cap)
         home = got["HOME_POSITION"][0]
-        assert home.z == pytest.approx(-1.0, abs=1e-6)  # start 1 m up, NED
+        z0 = srv.config.physics.start_position[2]
+        assert home.z == pytest.approx(-z0, abs=1e-6)  # the hover start point, NED
         results = {(m.command, m.result) for m in got["COMMAND_ACK"]}
         assert (M.MAV_CMD_REQUEST_MESSAGE, M.MAV_RESULT_UNSUPPORTED) in results
         assert (M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAV_RESULT_ACCEPTED) in results

@@ -1,0 +1,67 @@
+"""Lockstep determinism: same seed + same client traffic -> identical truth logs (faults on)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from pymavlink import mavutil
+from sitl_harness import HOVER, LockstepClient, client, client_port, running_sitl
+
+import runlog
+
+M = mavutil.mavlink
+pytestmark = pytest.mark.slow
+
+FAULTS = {"loss": 0.05, "delay_s": 0.004, "jitter_s": 0.003, "duplicate": 0.03, "corrupt": 0.02}
+INJECT = [
+    {"kind": "pole_push", "t": 0.3, "value": 0.4},
+    {"kind": "thrust_loss", "t": 0.6, "dur": 0.2, "value": 0.8},
+    {"kind": "link_loss", "t": 0.9, "dur": 0.1},
+]
+
+
+def script(t, c):
+    ms = round(t * 1000)
+    if 100 <= ms <= 500 and ms % 100 == 0:  # repeated: the lossy link drops some
+        c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    if 1200 <= ms <= 1600 and ms % 100 == 0:
+        c.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6)
+
+
+def setpoint(t):
+    return (0.3 * math.sin(7 * t), 0.8 * math.sin(5 * t), 0.0), HOVER + 0.05 * math.sin(3 * t)
+
+
+def fly(tmp_path, name, seed):
+    conn = client()
+    path = tmp_path / f"{name}.mcap"
+    overrides = {"seed": seed, "links": {"offboard": {"up": FAULTS, "down": FAULTS}}}
+    with running_sitl(
+        [client_port(conn)], overrides, inject=INJECT, duration=2.5, log_path=path
+    ) as srv:
+        LockstepClient(conn).run(2.5, setpoint, script)
+        links = srv.summary()["vehicles"][0]["links"]["offboard1"]
+    records = [(topic, t, data) for topic, t, data in runlog.read(path)]
+    return records, links
+
+
+def truth(records):
+    return [r for r in records if r[0].startswith("/truth/")]
+
+
+def test_same_seed_same_truth(tmp_path):
+    a, links = fly(tmp_path, "a", seed=7)
+    b, _ = fly(tmp_path, "b", seed=7)
+    assert links["up"]["lost"] > 0 and links["up"]["duplicated"] > 0
+    assert links["endpoint"]["bad_crc"] > 0  # corrupted datagrams reached the parser
+    ta, tb = truth(a), truth(b)
+    assert len(ta) > 3 * 200 * 2  # three topics at 200 Hz for > 2 s
+    assert ta == tb
+    events = lambda recs: [d["message"] for topic, _, d in recs if topic == "/events"]  # noqa: E731
+    assert events(a) == events(b)
+    texts = " ".join(events(a))
+    for kind in ("pole_push", "thrust_loss", "link_loss", "OFFBOARD"):
+        assert kind in texts
+    c, _ = fly(tmp_path, "c", seed=8)  # other faults hit other setpoints
+    assert truth(c) != ta
