@@ -21,6 +21,7 @@ from flightstack.analysis.summary import (  # noqa: E402
     Analysis,
     estimate_vs_truth,
     nis_data,
+    phase_segments,
 )
 from flightstack.analysis.throw import (  # noqa: E402
     STATE_NAMES,
@@ -159,8 +160,29 @@ def plot_setpoints(a: Analysis, path: Path) -> str:
     ax.grid(alpha=0.3)
     for ax in axes:
         _mark_release(ax, a)
-    axes[0].set_title(title)
+        _shade_phases(ax, a)
+    axes[0].set_title(title + " (background: phase)")
     return _save(fig, path)
+
+
+PHASE_COLORS = {
+    "throw": "tab:orange",
+    "balance": "tab:green",
+    "recover": "tab:purple",
+    "abort": "tab:red",
+    "land": "tab:gray",
+}
+
+
+def _shade_phases(ax: plt.Axes, a: Analysis) -> None:
+    """Background colour per /setpoint phase, labelled once at the top."""
+    sp = a.run.get("/setpoint")
+    if sp is None or "phase" not in sp:
+        return
+    for name, t0, t1, _ in phase_segments(sp):
+        color = PHASE_COLORS.get(name.lower())
+        if color is not None:
+            ax.axvspan(t0 - a.t0, t1 - a.t0, color=color, alpha=0.07, lw=0)
 
 
 def plot_normal_force(a: Analysis, path: Path) -> str:
@@ -196,42 +218,64 @@ def plot_normal_force(a: Analysis, path: Path) -> str:
     return _save(fig, path)
 
 
+def _window(a: Analysis, t: np.ndarray) -> np.ndarray:
+    """Mask of the interesting span: 1 s before the throw to 1.5 s after the release."""
+    if a.t_throw is None:
+        return np.ones(len(t), dtype=bool)
+    end = a.t_throw + (a.plan.T if a.plan is not None else 2.5) + 1.5
+    if a.throw.t_release is not None:
+        end = a.truth_t_to_run(a.throw.t_release) + 1.5
+    return (t >= a.t_throw - 1.0) & (t <= end)
+
+
 def plot_estimate(a: Analysis, path: Path) -> str:
-    """Pole estimate against truth with ±2σ (position, and tilt α)."""
+    """Pole estimate against truth: values (left) and error with ±2σ (right)."""
     title = "Pole estimate vs truth"
     if a.run.get("/estimate/pole") is None:
         return _placeholder(path, title, "not in log: /estimate/pole")
     ev = estimate_vs_truth(a)
     if ev is None or "p" not in ev:
         return _placeholder(path, title, "not in log: /truth/pole or estimate p")
-    t = ev["t"] - a.t0
-    est, tru = ev["p"]
-    fig, axes = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
+    m = _window(a, ev["t"])
+    t = ev["t"][m] - a.t0
+    est, tru = ev["p"][0][m], ev["p"][1][m]
+    sigma = ev["sigma_p"][m] if "sigma_p" in ev else None
+    fig, axes = plt.subplots(4, 2, figsize=(11, 9), sharex=True)
     for i, axis in enumerate("xyz"):
-        ax = axes[i]
+        ax, ax_e = axes[i]
         ax.plot(t, tru[:, i], color="k", lw=1, label="truth")
-        ax.plot(t, est[:, i], color="tab:red", lw=1, label="estimate")
-        if "sigma_p" in ev:
-            s = 2 * ev["sigma_p"][:, i]
-            ax.fill_between(
-                t, est[:, i] - s, est[:, i] + s, color="tab:red", alpha=0.2, label="±2σ"
-            )
+        ax.plot(t, est[:, i], color="tab:red", lw=1, ls="--", label="estimate")
         ax.set_ylabel(f"pole p_{axis} [m]")
-        ax.grid(alpha=0.3)
-        ax.legend(loc="upper left", fontsize=7)
-    ax = axes[3]
+        err = (est[:, i] - tru[:, i]) * 1e3
+        ax_e.plot(t, err, color="tab:red", lw=1, label="estimate - truth")
+        if sigma is not None:
+            s2 = 2e3 * sigma[:, i]
+            ax_e.fill_between(t, -s2, s2, color="tab:blue", alpha=0.2, label="±2σ (estimator)")
+        ax_e.set_ylabel(f"error p_{axis} [mm]")
+        finite = np.abs(err[np.isfinite(err)])
+        if finite.size:  # a reset spike must not flatten the plot
+            lim = max(3 * float(np.percentile(finite, 95)), 1.0)
+            ax_e.set_ylim(-lim, lim)
+    ax, ax_e = axes[3]
     if "n" in ev:
-        ax.plot(t, alpha_of_axis(ev["n"][1]), color="k", lw=1, label="α truth")
-        ax.plot(t, alpha_of_axis(ev["n"][0]), color="tab:red", lw=1, label="α estimate")
-        ax.legend(loc="upper left", fontsize=7)
+        a_t, a_e = alpha_of_axis(ev["n"][1][m]), alpha_of_axis(ev["n"][0][m])
+        ax.plot(t, a_t, color="k", lw=1, label="truth")
+        ax.plot(t, a_e, color="tab:red", lw=1, ls="--", label="estimate")
+        ax_e.plot(t, np.degrees(np.angle(np.exp(1j * (a_e - a_t)))), color="tab:red", lw=1)
     else:
         ax.text(0.5, 0.5, "n not in log", transform=ax.transAxes, ha="center")
     ax.set_ylabel("α [rad]")
-    ax.grid(alpha=0.3)
-    for ax in axes:
+    ax_e.set_ylabel("error α [deg]")
+    for ax in axes.ravel():
+        ax.grid(alpha=0.3)
         _mark_release(ax, a)
-    axes[0].set_title(title)
-    axes[-1].set_xlabel("time since throw start [s]" if a.t_throw is not None else "time [s]")
+    axes[0, 0].legend(loc="best", fontsize=7)
+    axes[0, 1].legend(loc="best", fontsize=7)
+    axes[0, 0].set_title(title)
+    axes[0, 1].set_title("error with the estimator's ±2σ")
+    xlabel = "time since throw start [s]" if a.t_throw is not None else "time [s]"
+    axes[3, 0].set_xlabel(xlabel)
+    axes[3, 1].set_xlabel(xlabel)
     return _save(fig, path)
 
 
@@ -243,7 +287,11 @@ def plot_nis(a: Analysis, path: Path) -> str:
         return _placeholder(path, title, "not in log: /estimate/pole (nis)")
     t, nis, gate, dof = data
     fig, ax = plt.subplots(figsize=(8, 3.5))
-    ax.semilogy(t - a.t0, np.clip(nis, 1e-3, None), ".", ms=2, label="NIS")
+    est = a.run.topics["/estimate/pole"]
+    modes = est["mode"].astype(str) if "mode" in est else np.full(len(t), "NIS")
+    for mode in sorted(set(modes)):
+        m = modes == mode
+        ax.semilogy(t[m] - a.t0, np.clip(nis[m], 1e-3, None), ".", ms=2, label=mode)
     ax.axhline(gate, color="tab:red", label=f"gate {gate:.1f}")
     ax.axhline(dof, color="tab:green", ls="--", label=f"expected {dof}")
     _mark_release(ax, a)

@@ -254,6 +254,19 @@ def estimate_vs_truth(a: Analysis) -> dict[str, Any] | None:
         if key in est and key in pole and np.ndim(est[key]) == 2:
             out[key] = (np.asarray(est[key], dtype=float), pole.interp(key, tt))
     sigma = _sigma(est)
+    veh = a.run.get("/estimate/vehicle")
+    if (
+        sigma is not None
+        and veh is not None
+        and "cov_diag" in veh
+        and np.ndim(veh["cov_diag"]) == 2
+    ):
+        # Attached, the pole's position inherits the vehicle's position variance.
+        var_q = veh.interp("cov_diag", est.t)[:, :3]
+        attached = (
+            est["mode"].astype(str) == "attached" if "mode" in est else np.zeros(len(tt), bool)
+        )
+        sigma[attached] = np.sqrt(sigma[attached] ** 2 + np.clip(var_q[attached], 0, None))
     if sigma is not None:
         out["sigma_p"] = sigma
     if "mode" in est:
@@ -268,7 +281,7 @@ def _sigma(est: TopicData) -> np.ndarray | None:
     flight (12 values) and of (a, b, a', b') while attached (4 values); attached,
     p = p_q + (a, b, sqrt(L^2 - a^2 - b^2)) (27) gives sigma_x = sigma_a,
     sigma_y = sigma_b, sigma_z = |n_x/n_z| sigma_a + |n_y/n_z| sigma_b to first
-    order (the vehicle's own position variance, ~1 mm^2, is left out).
+    order; :func:`estimate_vs_truth` adds the vehicle estimate's position variance.
     """
     key = _find(est, "cov_diag", "P_diag", "covariance_diag", "var_diag")
     if key is None:
