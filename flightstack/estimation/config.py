@@ -164,6 +164,14 @@ class EstimatorConfig:
         doc="free pole whose lowest point is (or within one frame will be) this close to "
         "the ground is at rest on it",
     )
+    rest_settle: float = param(
+        0.3,
+        unit="s",
+        lo=0.0,
+        hi=5.0,
+        doc="after touching the ground the pole may bounce or fall flat: for this long a "
+        "rejected frame restarts the resting pole at once, without counting as a reset",
+    )
     rest_noise: float = param(
         0.01,
         unit="m/sqrt(s)",

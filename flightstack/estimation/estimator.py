@@ -108,6 +108,7 @@ class PoleVehicleEstimator:
         self._last_reset_t: float | None = None
         self.frames = 0
         self._frame_dt = 0.005  # latest frame interval (mocap period)
+        self._rest_time = -math.inf  # when the free pole came to rest on the ground
         self.frames_out_of_order = 0
         self.frames_without_pole = 0
         self.prediction: PolePrediction | None = None
@@ -197,6 +198,7 @@ class PoleVehicleEstimator:
         z_next = z_low + min(float(x[5]), 0.0) * self._frame_dt  # where it is at the next frame
         if not self.free.resting and z_next <= self.cfg.ground + self.cfg.land_margin:
             self.free.set_resting(2 * self._frame_dt)
+            self._rest_time = t
             self._event(t, "INFO", f"pole at rest on the ground (lowest point {z_low:.3f} m)")
 
     def _predict_pole(self, segments, t: float) -> None:
@@ -257,6 +259,12 @@ class PoleVehicleEstimator:
             att_ok = self._attached_update(p_meas, n_meas, p_q, P_q)
         if self.free.apply(inn_free):
             self.t_pole = t
+        elif self.free.resting and t - self._rest_time <= self.cfg.rest_settle:
+            # The landing itself (a bounce, falling flat): start again where it lies.
+            self.free.reset(t, p_meas, n_meas)
+            self.free.set_resting(0.0)
+            self.t_pole = t
+            self._event(t, "INFO", "pole settled on the ground")
         if self.free.consecutive_rejections >= self.cfg.reset_after:
             self._reset_pole(t, "free", p_meas, n_meas, p_q)
         self._check_resting(t)

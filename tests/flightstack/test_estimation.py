@@ -26,7 +26,7 @@ from flightstack.estimation import (
     PoleVehicleEstimator,
     VehicleEstimateMsg,
 )
-from flightstack.estimation.pole_ekf import project_unit_axis
+from flightstack.estimation.pole_ekf import axis_of, project_unit_axis
 from flightstack.mocap import MocapFrame, RigidBodyPose
 from planner import models
 from planner.config import PoleConfig, VehicleConfig, load_spec
@@ -354,10 +354,11 @@ def test_config_errors_name_the_field(tmp_path):
 # --------------------------------------------------------------------------- ground
 
 
-def _static_frames(p_pole, n_pole, p_veh, duration: float, seed: int, drop_at: float = 0.0):
+def _static_frames(p_pole, n_pole, p_veh, duration: float, seed: int, flat: bool = False):
     """Frames of a vehicle at rest and a pole that falls from its pose at t = 0 onto
     the ground (free flight (16), (22), (25) until its lowest point reaches z = 0)
-    and then rests there, as the SITL's pole does."""
+    and then rests there; ``flat``: it then lies flat, axis reversed, as the SITL's
+    pole does (sitl/world.py)."""
     rng = np.random.default_rng(seed)
     s0 = np.concatenate([p_pole, np.zeros(3), n_pole / np.linalg.norm(n_pole), np.zeros(3)])
 
@@ -371,6 +372,11 @@ def _static_frames(p_pole, n_pole, p_veh, duration: float, seed: int, drop_at: f
     sol = solve_ivp(f, (0, duration), s0, events=ground, dense_output=True, rtol=1e-9)
     t_land = float(sol.t_events[0][0]) if sol.t_events[0].size else 0.0
     s_land = sol.sol(t_land) if t_land > 0 else s0
+    if flat:
+        n_flat = -np.array([s_land[6], s_land[7], 0.0])
+        s_land = np.concatenate(
+            [[s_land[0], s_land[1], 0.0], np.zeros(3), n_flat / np.linalg.norm(n_flat), np.zeros(3)]
+        )
     out = []
     q_veh = np.array([1.0, 0, 0, 0])
     for k in range(int(duration * 200)):
@@ -400,9 +406,10 @@ def test_pole_lying_on_the_ground_is_free_at_rest():
     assert np.allclose(p.v, 0) and np.allclose(p.omega, 0)
 
 
-def test_pole_falling_to_the_ground_comes_to_rest():
+@pytest.mark.parametrize("flat", [False, True])
+def test_pole_falling_to_the_ground_comes_to_rest(flat):
     frames, t_land = _static_frames(np.array([0.0, 0.0, 1.2]), np.array([0.3, 0.0, 1.0]),
-                                    np.array([2.0, 0.0, 0.0]), 2.0, seed=31)  # fmt: skip
+                                    np.array([2.0, 0.0, 0.0]), 2.0, seed=31, flat=flat)  # fmt: skip
     assert 0.2 < t_land < 0.6
     est = PoleVehicleEstimator(VEH, POLE, EstimatorConfig())
     rest_at = None
@@ -414,6 +421,9 @@ def test_pole_falling_to_the_ground_comes_to_rest():
     assert abs(rest_at - t_land) < 0.03
     assert est.pole_resets == 0 and not est.diverged
     assert any("rest" in e.message for e in est.pop_events())
+    _v, p = est.estimate(frames[-1].t_capture + 0.03)
+    last = frames[-1].bodies["pole"]
+    assert np.linalg.norm(p.p - last.p) < 0.005 and p.n @ axis_of(last.q) > 0.999
 
 
 @pytest.mark.parametrize("mismatch", [0.95, 1.1])
