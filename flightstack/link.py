@@ -26,6 +26,7 @@ Non-blocking use: :meth:`send_command` returns a :class:`PendingCommand` that
 
 from __future__ import annotations
 
+import collections
 import errno
 import logging
 import math
@@ -371,7 +372,9 @@ class MavlinkLink:
         self._boot = time.monotonic()
         self._lockstep = False
         self._sim_time = 0.0
-        self._ticks: list[int] = []  # tick markers (time_boot_ms) not yet taken by the clock
+        # Tick markers (time_boot_ms) not yet taken by the clock; queued from the start,
+        # so markers that arrive before the LockstepClock exists are not lost.
+        self._ticks: collections.deque[int] = collections.deque(maxlen=100_000)
         self._tick_ms: int | None = None  # the marker the loop is answering now
         self._tick_answered = True
         self._decoded: list[tuple[Any, Any]] = []  # decoded, not yet applied (msg, addr)
@@ -474,7 +477,7 @@ class MavlinkLink:
         return self._take_tick()
 
     def _take_tick(self) -> int:
-        ms = self._ticks.pop(0)
+        ms = self._ticks.popleft()
         if not self._tick_answered:
             self.stats.ticks_unanswered += 1
         self._tick_ms = ms
@@ -556,8 +559,7 @@ class MavlinkLink:
                 t, sysid, compid, seq, int(msg.time_boot_ms), int(msg.time_unix_usec)
             )
             st.time_boot_s = max(st.time_boot_s, msg.time_boot_ms / 1000.0)
-            if self._lockstep:
-                self._ticks.append(int(msg.time_boot_ms))
+            self._ticks.append(int(msg.time_boot_ms))
         elif mtype == "HEARTBEAT":
             if msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
                 return  # another component of the system (camera, companion)
@@ -765,14 +767,24 @@ class MavlinkLink:
         self._last_setpoint_wall = time.monotonic()
         return ms, thrust, rates.tolist(), True
 
-    def _keepalive(self) -> None:
-        """Keep the stream alive during a blocking wait (re-send the last setpoint)."""
+    def _keepalive(self, done: Callable[[], bool]) -> None:
+        """Keep the stream alive during a blocking wait (re-send the last setpoint).
+
+        Lockstep: answer the current tick if the loop has not, then take and answer
+        further ticks only while the wait goes on, so a command acknowledged before
+        the next marker leaves that marker to the clock.
+        """
         if self._last_setpoint is None:
             return
         if self._lockstep:
-            while self._ticks or not self._tick_answered:
+            while not done():
                 if self._tick_answered:
+                    if not self._ticks:
+                        return
                     self._take_tick()
+                    self._service_commands()  # retries and timeouts run in sim time
+                    if done():
+                        return
                 self._encode_setpoint(self._sim_time, *self._last_setpoint)
                 self.stats.keepalive_setpoints += 1
                 self._pump(stop_at_marker=True)
@@ -899,7 +911,9 @@ class MavlinkLink:
             # Lockstep without a setpoint to hold: markers queue up for the clock (the
             # loop answers them afterwards) and decoding goes on past them to the ACK.
             self._pump(stop_at_marker=self._lockstep and self._last_setpoint is not None)
-            self._keepalive()
+            if done():
+                return
+            self._keepalive(done)
             self._service()
             if done() or time.monotonic() > wall_limit:
                 return
