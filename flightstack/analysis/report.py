@@ -131,11 +131,128 @@ def _fmt(x: Any, digits: int = 3) -> str:
 
 
 def _section(title: str, data: Any) -> list[str]:
-    lines = [f"## {title}", ""]
+    """A collapsible section with the summary's JSON of one topic area."""
     if isinstance(data, dict) and data.get("available") is False:
-        return [*lines, f"_{data.get('note', 'not in log')}_", ""]
-    lines += ["```json", json.dumps(data, indent=1)[:4000], "```", ""]
-    return lines
+        return [f"### {title}", "", f"_{data.get('note', 'not in log')}_", ""]
+    text = json.dumps(data, indent=1)
+    if len(text) > 6000:
+        text = text[:6000] + "\n... (see summary.json)"
+    return [
+        f"### {title}",
+        "",
+        "<details><summary>details</summary>",
+        "",
+        "```json",
+        text,
+        "```",
+        "",
+        "</details>",
+        "",
+    ]
+
+
+def _get(d: Any, *path: str) -> Any:
+    for key in path:
+        if not isinstance(d, dict) or key not in d:
+            return None
+        d = d[key]
+    return d
+
+
+def key_facts(s: dict[str, Any]) -> list[tuple[str, str]]:
+    """The one-glance table: each row says "not in log" when its source is missing."""
+    nil = "not in log"
+    rows = []
+    rel = s["release"]
+    rows.append(
+        (
+            "release vs plan T",
+            nil if rel.get("available") is False else f"{rel['delta']['t_release'] * 1e3:+.0f} ms",
+        )
+    )
+    thr = _get(s, "tracking", "throw_vs_plan")
+    if isinstance(thr, dict) and "x_q" in thr:
+        rows.append(
+            (
+                "throw tracking RMS (x, z, θ, α)",
+                f"{thr['x_q']['rms'] * 100:.1f} cm, {thr['z_q']['rms'] * 100:.1f} cm, "
+                f"{thr['theta']['rms']:.3f} rad, {thr['alpha']['rms']:.3f} rad",
+            )
+        )
+    else:
+        rows.append(("throw tracking RMS", nil))
+    est = s["estimator"]
+    att = _get(est, "attached", "p_error", "rms")
+    free = _get(est, "free", "p_error", "rms")
+    rows.append(
+        (
+            "pole estimate RMS position error (attached / free)",
+            nil if est.get("available") is False else f"{_mm(att)} / {_mm(free)}",
+        )
+    )
+    nis = s["nis"]
+    rows.append(
+        (
+            "pole NIS mean / rejected",
+            nil
+            if nis.get("available") is False
+            else f"{_nis_means(nis)} (expected {nis['dof']}) / "
+            f"{100 * (nis.get('rejected_fraction') or 0):.1f} % rejected",
+        )
+    )
+    sp = s["setpoints"]
+    rows.append(
+        (
+            "setpoint rate / jitter p99",
+            nil
+            if sp.get("available") is False
+            else f"{_fmt(sp['rate_hz'])} Hz / {sp['jitter_ms'].get('p99', 0):.3f} ms "
+            f"({sp['clock']} clock)",
+        )
+    )
+    tm = s.get("timing", {})
+    rows.append(
+        (
+            "loop compute p99",
+            nil if tm.get("available") is False else f"{_fmt(_get(tm, 'compute_ms', 'p99'))} ms",
+        )
+    )
+    loss = _get(s, "mavlink", "packet_loss")
+    rows.append(
+        (
+            "MAVLink packet loss",
+            nil
+            if loss is None
+            else f"{loss['lost']} of {loss['lost'] + loss['received']} "
+            f"({100 * (loss['loss_fraction'] or 0):.2f} %, {loss['source']})",
+        )
+    )
+    bodies = _get(s, "mocap", "bodies") or {}
+    rows.append(
+        (
+            "mocap frames dropped",
+            ", ".join(
+                f"{k}: {v.get('dropped_frames', '?')} of {v['received']}" for k, v in bodies.items()
+            )
+            or nil,
+        )
+    )
+    rows.append(("aborts / failsafes / errors", str(len(s["aborts"]))))
+    outcome = s.get("outcome", {})
+    if outcome.get("available") is not False:
+        rows.append(("flight stack outcome", f"{outcome.get('outcome')}: {outcome.get('reason')}"))
+    return rows
+
+
+def _nis_means(nis: dict[str, Any]) -> str:
+    by_mode = nis.get("mean_by_mode")
+    if by_mode:
+        return ", ".join(f"{m} {_fmt(v)}" for m, v in by_mode.items())
+    return _fmt(nis.get("mean"))
+
+
+def _mm(x: Any) -> str:
+    return "–" if x is None else f"{x * 1e3:.1f} mm"
 
 
 def render_report(s: dict[str, Any]) -> str:
@@ -165,6 +282,9 @@ def render_report(s: dict[str, Any]) -> str:
             f", clock alignment: {logs['truth_clock_alignment']})"
         )
     lines += [f"- plan: `{logs['plan']}`" if logs["plan"] else "- plan: not found", ""]
+    lines += ["| at a glance | |", "|---|---|"]
+    lines += [f"| {k} | {v} |" for k, v in key_facts(s)]
+    lines.append("")
     rel = s["release"]
     lines += ["## Release against the plan", ""]
     if rel.get("available") is False:
@@ -196,6 +316,7 @@ def render_report(s: dict[str, Any]) -> str:
     for name, info in s.get("plots", {}).items():
         note = "" if info["status"] == "ok" else f" — _{info['status']}_"
         lines += [f"### {info['title']}{note}", "", f"![{info['title']}]({name})", ""]
+    lines += ["## Details", ""]
     for key, title in (
         ("outcome", "Experiment outcome (flight stack)"),
         ("tracking", "Tracking per phase"),
