@@ -145,6 +145,13 @@ class ThrowPhaseConfig:
         hi=2.0,
         doc="after the plan's T, keep u_T this long waiting for the release, then abort",
     )
+    release_lead_s: float = param(
+        0.02,
+        unit="s",
+        lo=0.0,
+        hi=0.1,
+        doc="command the release (least thrust) this long before T: the thrust lag's head start",
+    )
     release_earliest_s: float = param(
         0.5, unit="s", lo=0.0, hi=20.0, doc="releases are not accepted before T minus this"
     )

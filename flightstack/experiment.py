@@ -128,7 +128,14 @@ class Experiment:
         c = exp.control
         self.balance = BalanceController(self.vehicle, self.pole, c.balance, self.dt, c.model_lag)
         self.throw = ThrowController(
-            plan, self.vehicle, self.pole.L, c.throw, self.dt, self.balance, c.model_lag
+            plan,
+            self.vehicle,
+            self.pole.L,
+            c.throw,
+            self.dt,
+            self.balance,
+            c.model_lag,
+            release_lead=exp.throw.release_lead_s,
         )
         self.recovery = RecoveryController(self.vehicle, c.recover)
         self.lag = InputLag(self.vehicle.rate_tau, self.vehicle.thrust_tau)

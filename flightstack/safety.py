@@ -146,7 +146,9 @@ class MocapSilenceMonitor:
 
     def check(self, now: float) -> Violation | None:
         if self.last is None:
-            return Violation(self.name, now, "no mocap frame received yet")
+            # Silence counts from the first check: frames take the mocap latency
+            # to arrive after the sim clock starts.
+            self.last = now
         gap = now - self.last
         if gap <= self.max_gap:
             return None

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -98,6 +99,12 @@ class SitlProcess:
         return self.proc.returncode
 
 
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def default_out() -> Path:
     stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
     return Path("runs") / stamp
@@ -122,8 +129,12 @@ def run(args: argparse.Namespace) -> int:
 
     cfgs = load_experiment_config(args.config)
     # Our end of the link first, on a free port; the SITL sends to it.
-    link = make_link(args.backend, "udpin:127.0.0.1:0", cfgs, 1)
-    port = link.local_address[1]
+    if args.backend == "pymavlink":
+        link = make_link(args.backend, "udpin:127.0.0.1:0", cfgs, 1)
+        port = link.local_address[1]
+    else:  # MAVSDK binds by itself: ask the OS for a free port, then hand it over
+        port = free_udp_port()
+        link = make_link(args.backend, f"udpin:127.0.0.1:{port}", cfgs, 1)
     mode = "--realtime" if args.realtime else "--lockstep"
     sitl_argv = [
         "--mavlink", f"udpout:127.0.0.1:{port}", "--natnet", "127.0.0.1:0", mode,

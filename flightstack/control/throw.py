@@ -64,8 +64,10 @@ class ThrowController:
         dt: float,
         hover: BalanceController,
         model_lag: bool = True,
+        release_lead: float = 0.0,
     ) -> None:
         self.vehicle = vehicle
+        self.release_lead = release_lead
         self.L = L
         self.dt = dt
         self.hover = hover
@@ -144,13 +146,14 @@ class ThrowController:
         lag_a_q: float = G,
         lag_omega: np.ndarray | None = None,
     ) -> Command:
-        """Setpoint at ``t_rel`` seconds into the throw; after T the release command."""
+        """Setpoint at ``t_rel`` seconds into the throw; from T - release_lead the release."""
         lag_omega = np.zeros(3) if lag_omega is None else lag_omega
         k = self.index(t_rel)
-        if k >= self.N:
-            # Past T the pole must go: F_N (64) is ~0 at T by design, so the
-            # least thrust makes it clearly negative within a few ms instead of
-            # leaving the release to the sign of small tracking errors.
+        if k >= self.N or t_rel >= self.T - self.release_lead - 1e-9:
+            # At T the pole must go: F_N (64) is ~0 at T by design, so the least
+            # thrust makes it clearly negative within a few ms instead of leaving
+            # the release to the sign of small tracking errors. Starting it
+            # ``release_lead`` early lets the thrust lag bring F_N to 0 at T.
             a_q, omega_y = self.vehicle.a_q_min, self.u_ref[self.N][1]
         else:
             dx = self.deviation(t_rel, s, lag_a_q, lag_omega[1])

@@ -1,0 +1,105 @@
+"""The lockstep demo: a successful throw, flown and logged as issue 4 asks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from planner.plan import load_plan
+
+pytestmark = pytest.mark.slow
+
+PHASES = ["connect", "arm", "stream", "offboard", "balance", "throw", "recover", "land",
+          "disarm", "done"]  # fmt: skip
+
+
+def test_demo_writes_the_run_directory(demo_run):
+    d = demo_run.dir
+    for name in ("plan.json", "run.mcap", "sitl.mcap", "report/summary.json"):
+        assert (d / name).is_file(), name
+    assert len(list((d / "report").glob("*.png"))) >= 6
+    assert "throw SUCCESS" in demo_run.stdout
+    assert str(d) in demo_run.stdout
+
+
+def test_demo_throw_meets_the_success_criterion(demo_run):
+    s = demo_run.summary()
+    assert s["success"] is True, s.get("success_reasons")
+    rel = s["release"]
+    assert abs(rel["after_throw_start_s"] - rel["plan_T"]) <= 0.1
+    assert abs(rel["delta"]["x_q"]) <= 0.05 and abs(rel["delta"]["z_q"]) <= 0.05
+    assert rel["delta"]["v"] <= 0.15
+
+
+def test_release_time_from_truth_matches_the_plan(demo_run):
+    """Independent of the analysis code: the SITL's contact log against the plan's T."""
+    plan = load_plan(demo_run.dir / "plan.json")
+    t_throw = demo_run.event_time("phase throw")
+    contact = demo_run.topics("sitl.mcap")["/truth/contact"]
+    t_rel = next(t for t, m in contact if t > t_throw and not m["attached"])
+    assert abs(t_rel - t_throw - plan.T) <= 0.1
+
+
+def test_every_phase_in_order_and_every_setpoint_tagged(demo_run):
+    phases = [
+        text.split()[1].rstrip(":") for _, text in demo_run.events() if text.startswith("phase ")
+    ]
+    assert phases == PHASES
+    sp = demo_run.topics()["/setpoint"]
+    tagged = {m["phase"] for _, m in sp}
+    assert {"balance", "throw", "recover"} <= tagged
+    # one setpoint per lockstep tick, every one within the vehicle's bounds
+    t = np.array([m["t"] for _, m in sp])
+    assert np.all(np.diff(t) > 0)
+    from planner.config import VehicleConfig
+
+    v = VehicleConfig()
+    for _, m in sp:
+        assert v.a_q_min - 1e-9 <= m["a_q_sent"] <= v.a_q_max + 1e-9
+        assert max(abs(w) for w in m["omega_sent"]) <= v.omega_max + 1e-9
+
+
+def test_release_detected_from_estimates_after_the_truth_release(demo_run):
+    """The flight stack saw the release itself (estimator), shortly after it happened."""
+    t_detect = demo_run.event_time("release detected")
+    t_throw = demo_run.event_time("phase throw")
+    contact = demo_run.topics("sitl.mcap")["/truth/contact"]
+    t_true = next(t for t, m in contact if t > t_throw and not m["attached"])
+    assert t_detect is not None
+    assert t_true - 0.01 <= t_detect <= t_true + 0.1
+
+
+def test_recovery_keeps_clear_of_the_pole(demo_run):
+    """From SITL truth: after the release the vehicle separates from the free pole
+    without a dip until [recover] clearance_m, and never comes back within it."""
+    from flightstack.config import RecoverConfig
+
+    clearance = RecoverConfig().clearance_m
+    tr = demo_run.topics("sitl.mcap")
+    t_throw = demo_run.event_time("phase throw")
+    pole = {round(t, 3): m for t, m in tr["/truth/pole"]}
+    t_free = next(t for t, m in tr["/truth/contact"] if t > t_throw and not m["attached"])
+    d = []
+    for t, m in tr["/truth/vehicle"]:
+        p = pole.get(round(t, 3))
+        if p is None or t < t_free or p["p"][2] < 0.2:  # until the pole is down
+            continue
+        c, n = np.array(p["p"]), np.array(p["n"])
+        x = np.array(m["p"])
+        s = np.clip(np.dot(x - c, n), -0.62, 0.62)
+        d.append(float(np.linalg.norm(x - (c + s * n))))
+    first = next(i for i, di in enumerate(d) if di >= clearance)
+    assert np.all(np.diff(d[: first + 1]) > -1e-4)
+    assert min(d[first:]) >= clearance
+
+
+def test_run_log_topics_and_odometry(demo_run):
+    topics = demo_run.topics()
+    for name in ("/setpoint", "/mocap/vehicle", "/mocap/pole", "/estimate/pole",
+                 "/estimate/vehicle", "/telemetry/HEARTBEAT", "/telemetry/ATTITUDE",
+                 "/telemetry/LOCAL_POSITION_NED", "/events", "/tf", "/scene", "/timing/loop",
+                 "/control/throw", "/experiment/result"):  # fmt: skip
+        assert topics.get(name), name
+    assert topics["/experiment/result"][-1][1]["outcome"] == "success"
+    sitl_events = [text for _, text in demo_run.events("sitl.mcap")]
+    assert any("receiving ODOMETRY" in e for e in sitl_events)
