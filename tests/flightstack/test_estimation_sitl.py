@@ -1,0 +1,178 @@
+"""Estimator accuracy against SITL truth in lockstep (issue 5's accuracy list).
+
+One ``flightstack demo`` (lockstep, seed 1, default noise 1 mm / 0.5 deg,
+200 Hz, 30 ms latency; ``tests/e2e/conftest.py``'s ``run_demo``) gives
+``run.mcap`` (what the flight logged, ``/estimate/pole`` included) and
+``sitl.mcap`` (``/truth/pole``, ``/truth/contact``). Two checks:
+
+- the estimate the demo flew on, as logged, against the truth at the same sim times;
+- a replay of the logged mocap frames, telemetry rates and setpoints through a
+  fresh :class:`PoleVehicleEstimator`, tick by tick as the loop fed them, for
+  what the log does not hold: the release time in capture time and the
+  tip-crossing prediction 0.3 s ahead.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+import runlog
+from flightstack.estimation import FREE, EstimatorConfig, PoleVehicleEstimator
+from flightstack.mocap import MocapFrame, RigidBodyPose
+from planner import frames
+from planner.config import PoleConfig, VehicleConfig
+
+pytestmark = pytest.mark.slow
+
+_E2E = Path(__file__).resolve().parent.parent / "e2e" / "conftest.py"
+POLE = PoleConfig()
+RATES = ("rollspeed", "pitchspeed", "yawspeed")
+
+
+def _run_demo():
+    spec = importlib.util.spec_from_file_location("e2e_conftest_for_estimation", _E2E)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # its dataclasses look their module up
+    spec.loader.exec_module(mod)
+    return mod.run_demo
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    run = _run_demo()(tmp_path_factory.mktemp("estimation_demo") / "run", "--seed", "1")
+    if run.returncode != 0:
+        pytest.fail(f"flightstack demo exited {run.returncode}: {run.stderr.strip()[-500:]}")
+    return run
+
+
+class Truth:
+    def __init__(self, path: Path):
+        pole, contact = [], []
+        for topic, _ns, m in runlog.read(path):
+            if topic == "/truth/pole":
+                pole.append(m)
+            elif topic == "/truth/contact":
+                contact.append(m)
+        self.t = np.array([m["t"] for m in pole])
+        self.p = np.array([m["p"] for m in pole])
+        self.v = np.array([m["v"] for m in pole])
+        self.n = np.array([m["n"] for m in pole])
+        self.attached = np.array([m["attached"] for m in pole])
+        self.release = next(m["t"] for m in contact if not m["attached"])
+        moving = np.linalg.norm(self.v, axis=1) > 1e-9
+        after = np.flatnonzero((self.t > self.release) & ~moving)
+        self.landing = float(self.t[after[0]]) if after.size else float(self.t[-1])
+
+    def at(self, t: float) -> int | None:
+        i = int(np.clip(np.searchsorted(self.t, t), 1, len(self.t) - 1))
+        i = i if abs(self.t[i] - t) < abs(self.t[i - 1] - t) else i - 1
+        return i if abs(self.t[i] - t) < 1e-6 else None
+
+
+def _deg(a, b) -> float:
+    return float(np.degrees(np.arccos(np.clip(np.dot(a, b), -1.0, 1.0))))
+
+
+def _errors(truth: Truth, estimates):
+    """(attached tilt errors, free (pos, vel, axis) errors, NIS by mode) of (t, msg)s."""
+    att, free, nis = [], [], {"attached": [], "free": []}
+    for t, m in estimates:
+        i = truth.at(t)
+        if i is None:
+            continue
+        if m["mode"] == "attached" and truth.attached[i]:
+            att.append(_deg(m["n"], truth.n[i]))
+        elif m["mode"] == FREE and truth.release + 0.05 < t < truth.landing - 0.02:
+            dp = np.linalg.norm(np.array(m["p"]) - truth.p[i])
+            dv = np.linalg.norm(np.array(m["v"]) - truth.v[i])
+            free.append((dp, dv, _deg(m["n"], truth.n[i])))
+        if m["nis"] is not None and (m["mode"] == "attached" or t < truth.landing):
+            nis[m["mode"]].append(m["nis"])
+    rms = lambda x: np.sqrt(np.mean(np.square(x), axis=0))  # noqa: E731
+    return rms(att), rms(free), {k: np.array(v) for k, v in nis.items()}
+
+
+def test_logged_estimate_against_truth(demo):
+    truth = Truth(demo.dir / "sitl.mcap")
+    logged = [(m["t"], m) for _t, m in demo.topics()["/estimate/pole"]]
+    tilt, (pos, vel, axis), nis = _errors(truth, logged)
+    assert tilt <= 0.5, tilt
+    assert pos <= 0.005 and vel <= 0.05 and axis <= 1.0, (pos, vel, axis)
+    # The logged NIS repeats between frames; each mode's mean must sit in a band
+    # that allows for it (half the samples are repeats: 2x the iid variance).
+    for mode, values in nis.items():
+        k = len(values) / 2
+        lo, hi = chi2.ppf(0.025, 5 * k) / k, chi2.ppf(0.975, 5 * k) / k
+        assert lo <= np.mean(values) <= hi, (mode, np.mean(values), lo, hi)
+
+
+def _replay(demo, on_tick):
+    """Feed the logged frames, rates and setpoints to a new estimator as the loop did."""
+    topics = demo.topics()
+    bodies: dict[int, dict] = {}
+    meta: dict[int, tuple[float, float]] = {}
+    for topic in ("/mocap/vehicle", "/mocap/pole"):
+        for _t, m in topics[topic]:
+            bodies.setdefault(m["frame_number"], {})[m["body"]] = RigidBodyPose(
+                m["id"], m["body"], np.array(m["p"]), np.array(m["q"]), m["tracking_valid"],
+                m["mean_error"],
+            )  # fmt: skip
+            meta[m["frame_number"]] = (m["t_capture"], m["t_receive"])
+    mocap = [
+        (meta[k][1], MocapFrame(k, meta[k][0], meta[k][1], bodies[k]))
+        for k in sorted(bodies, key=lambda k: (meta[k][1], k))
+    ]
+    att = [
+        (m["time_boot_ms"] / 1000, frames.rates_frd_to_flu([m[k] for k in RATES]))
+        for _t, m in topics["/telemetry/ATTITUDE"]
+    ]
+    est = PoleVehicleEstimator(VehicleConfig(), POLE, EstimatorConfig())
+    fi = ai = 0
+    for _t, sp in topics["/setpoint"]:
+        now = sp["t"]
+        while ai < len(att) and att[ai][0] <= now + 1e-9:
+            est.set_angular_rate(*att[ai])
+            ai += 1
+        while fi < len(mocap) and mocap[fi][0] <= now + 1e-9:
+            est.update_mocap(mocap[fi][1])
+            fi += 1
+        est.estimate(now)
+        on_tick(est, now)
+        est.set_inputs(now, sp["a_q_sent"], sp["omega_sent"])
+    return est
+
+
+def test_replay_release_and_tip_crossing_prediction(demo):
+    truth = Truth(demo.dir / "sitl.mcap")
+    i_rel = int(np.searchsorted(truth.t, truth.release))
+    s_rel = np.concatenate([truth.p[i_rel], truth.n[i_rel]])
+    height = float(s_rel[2] - POLE.L * abs(s_rel[5])) - 0.3  # below the release tip
+    z_tip = truth.p[:, 2] - POLE.L * np.abs(truth.n[:, 2])
+    j = int(np.flatnonzero((truth.t > truth.release) & (z_tip <= height))[0])
+    w = (z_tip[j - 1] - height) / (z_tip[j - 1] - z_tip[j])
+    t_cross = truth.t[j - 1] + w * (truth.t[j] - truth.t[j - 1])
+    n_c = truth.n[j - 1] + w * (truth.n[j] - truth.n[j - 1])
+    p_c = truth.p[j - 1] + w * (truth.p[j] - truth.p[j - 1])
+    tip_true = p_c - POLE.L * np.sign(n_c[2]) * n_c / np.linalg.norm(n_c)
+    assert t_cross - truth.release > 0.35, "the flight is too short for a 0.3 s look-ahead"
+    seen = {}
+
+    def on_tick(est, now):
+        est.tip_height = height
+        if est.prediction is not None and abs(now - (t_cross - 0.3)) <= 0.005 + 1e-9:
+            seen.setdefault("pred", est.prediction)
+
+    est = _replay(demo, on_tick)
+    assert est.release_time is not None
+    # F_N crosses zero between two frames: the estimate's crossing may land on the
+    # frame before the truth's; at most four frames late.
+    assert -0.005 - 1e-9 <= est.release_time - truth.release <= 0.02
+    pred = seen["pred"]
+    assert np.linalg.norm(pred.tip_position - tip_true) <= 0.02
+    assert abs(pred.tip_time - t_cross) <= 0.01
