@@ -172,6 +172,7 @@ def section_release(a: Analysis) -> dict[str, Any]:
         "delta": r.delta,
         "tolerance": r.tolerance,
         "within": r.within,
+        "origin_xz": r.origin_xz,
     }
 
 

@@ -1,6 +1,7 @@
 """The throw's success criterion (issue 4, "Success of a throw"), from SITL truth.
 
-The THROW phase starts at the run log's `/events` entry ``phase throw`` (else
+The THROW phase starts at the run log's `/events` entry ``phase throw`` (or
+``phase throw: <details>``; else
 the first `/setpoint` whose phase is ``throw``). The release is the first truth
 sample after that with the pole no longer attached (`/truth/contact` ``attached``,
 else `/truth/pole` ``attached``). At the release the flown 2D state of the seed's
@@ -101,8 +102,8 @@ def alpha_dot_of(n: np.ndarray, omega: np.ndarray) -> np.ndarray:
 def throw_start(run: RunData) -> float | None:
     """Log time (s) at which the THROW phase began, or None."""
     for ev in run.events:
-        words = ev["message"].split()
-        if len(words) >= 2 and words[0] == "phase" and words[1] == THROW_PHASE:
+        words = ev["message"].split(":", 1)[0].split()  # "phase throw: from ..." too
+        if words == ["phase", THROW_PHASE]:
             return ev["t"]
     sp = run.get("/setpoint")
     if sp is not None and "phase" in sp:

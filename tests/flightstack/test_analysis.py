@@ -119,7 +119,8 @@ def make_run(
         if k % 4 == 0:  # 100 Hz control tick
             phase = "balance" if t < T_BALANCE else "throw" if attached else "recover"
             if phase != prev_phase:
-                run.event(f"phase {phase}", ns, name="offboard")
+                detail = ": from (0.3, -0.2, 1.0) m, T = 1 s" if phase == "throw" else ""
+                run.event(f"phase {phase}{detail}", ns, name="offboard")
             prev_phase = phase
             u = [float(np.interp(tau, plan["t"], plan["input"][i])) for i in INPUT_NAMES]
             run.write(
@@ -257,7 +258,7 @@ def test_summary_sections(good_run) -> None:
     messages = [e["message"] for e in s["events"]]
     assert (
         messages.index("mode OFFBOARD")
-        < messages.index("phase throw")
+        < messages.index("phase throw: from (0.3, -0.2, 1.0) m, T = 1 s")
         < messages.index("phase recover")
     )
     assert [e["message"] for e in s["aborts"]] == ["abort: synthetic failsafe test"]

@@ -1,0 +1,102 @@
+"""`flightstack analyze` on a real lockstep SITL run (`flightstack demo`): every logged
+message validates against its channel's schema, the release found by the analysis is
+the one in the raw truth log, every plot is drawn, and a cut run log still analyzes."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jsonschema
+import pytest
+
+import runlog
+from flightstack.analysis import analyze_run
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def demo_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("sitl") / "demo"
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.run(
+        [sys.executable, "-m", "flightstack.cli", "demo", "--out", str(out), "--seed", "3"],
+        capture_output=True,
+        text=True,
+        timeout=280,
+        env=env,
+        cwd=REPO,
+    )
+    if not (out / "run.mcap").is_file() or not (out / "sitl.mcap").is_file():
+        pytest.fail(f"demo wrote no logs (exit {proc.returncode}): {proc.stderr[-2000:]}")
+    return out
+
+
+@pytest.mark.slow
+def test_real_logs_validate_against_their_schemas(demo_dir: Path) -> None:
+    for name in ("run.mcap", "sitl.mcap"):
+        reader = runlog.LogReader(demo_dir / name)
+        validators: dict[str, jsonschema.Draft202012Validator] = {}
+        count = 0
+        for rec in reader:
+            v = validators.get(rec.topic)
+            if v is None:
+                schema = reader.schemas[rec.topic][1]
+                jsonschema.Draft202012Validator.check_schema(schema)
+                v = validators[rec.topic] = jsonschema.Draft202012Validator(schema)
+            v.validate(rec.data)
+            count += 1
+        assert reader.complete and count > 1000, name
+        assert reader.schemas["/events"][0] == "foxglove.Log"
+    reader = runlog.LogReader(demo_dir / "run.mcap")
+    for _ in reader.records(topics=["/setpoint"]):
+        pass
+    run_topics = set(reader.schemas)
+    assert {"/setpoint", "/events", "/tf", "/scene", "/estimate/pole"} <= run_topics
+
+
+@pytest.mark.slow
+def test_analysis_release_matches_raw_truth(demo_dir: Path, tmp_path: Path) -> None:
+    s = analyze_run(demo_dir, out=tmp_path / "report")
+    t_throw = next(
+        t
+        for topic, t, d in runlog.read(demo_dir / "run.mcap", ["/events"])
+        if d["message"].startswith("phase throw")
+    )
+    t_release = next(
+        t
+        for _, t, d in runlog.read(demo_dir / "sitl.mcap", ["/truth/contact"])
+        if t >= t_throw and not d["attached"]
+    )
+    rel = s["release"]
+    assert rel["t_release"] == pytest.approx(t_release * 1e-9, abs=1e-9)
+    assert rel["after_throw_start_s"] == pytest.approx((t_release - t_throw) * 1e-9, abs=1e-9)
+    x_release = [
+        d["p"][0]
+        for _, t, d in runlog.read(demo_dir / "sitl.mcap", ["/truth/vehicle"])
+        if t == t_release
+    ]
+    assert rel["flown"]["x_q"] + rel["origin_xz"][0] == pytest.approx(x_release[0], abs=1e-9)
+    assert isinstance(s["success"], bool)
+    assert s["setpoints"]["rate_hz"] == pytest.approx(100.0, rel=1e-3)
+    assert s["mavlink"]["packet_loss"]["lost"] >= 0
+    for name, info in s["plots"].items():
+        assert info["status"] == "ok", name
+        assert (tmp_path / "report" / name).stat().st_size > 5000
+    assert json.loads((tmp_path / "report" / "summary.json").read_text())["release"]
+
+
+@pytest.mark.slow
+def test_cut_real_log_still_analyzes(demo_dir: Path, tmp_path: Path) -> None:
+    run_dir = tmp_path / "cut"
+    run_dir.mkdir()
+    data = (demo_dir / "run.mcap").read_bytes()
+    (run_dir / "run.mcap").write_bytes(data[: len(data) // 2])  # killed mid-flight
+    (run_dir / "sitl.mcap").write_bytes((demo_dir / "sitl.mcap").read_bytes())
+    s = analyze_run(run_dir, plan=demo_dir / "plan.json", plots=False)
+    assert s["logs"]["run"]["complete"] is False
+    assert s["setpoints"]["count"] > 100
