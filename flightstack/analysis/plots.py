@@ -304,30 +304,52 @@ def plot_nis(a: Analysis, path: Path) -> str:
 
 
 def plot_timing(a: Analysis, path: Path) -> str:
-    """Setpoint period histogram (and mocap inter-arrival times)."""
+    """Setpoint period, mocap capture intervals and loop compute time histograms."""
     title = "Timing"
     sp = a.run.get("/setpoint")
     mocap = {k: v for k, v in a.run.matching("/mocap/").items() if v.n > 1}
-    if (sp is None or sp.n < 2) and not mocap:
-        return _placeholder(path, title, "not in log: /setpoint, /mocap/*")
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    loop = a.run.get("/timing/loop")
+    if (sp is None or sp.n < 2) and not mocap and loop is None:
+        return _placeholder(path, title, "not in log: /setpoint, /mocap/*, /timing/loop")
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.5))
+    ax = axes[0]
     if sp is not None and sp.n > 1:
-        period = np.diff(sp.t) * 1e3
-        axes[0].hist(period, bins=60, color="tab:blue")
-        axes[0].set_yscale("log")
-        axes[0].set_title(f"setpoint period ({a.run.clock} clock)")
-        axes[0].set_xlabel("period [ms]")
+        ax.hist(np.diff(sp.t) * 1e3, bins=60, color="tab:blue")
+        ax.set_yscale("log")
+        ax.set_title(f"setpoint period ({a.run.clock} clock)")
     else:
-        axes[0].text(0.5, 0.5, "not in log: /setpoint", transform=axes[0].transAxes, ha="center")
+        ax.text(0.5, 0.5, "not in log: /setpoint", transform=ax.transAxes, ha="center")
+    ax.set_xlabel("period [ms]")
+    ax = axes[1]
     for topic, d in sorted(mocap.items()):
-        axes[1].hist(np.diff(d.t) * 1e3, bins=60, alpha=0.5, label=topic)
+        tc = np.asarray(d["t_capture"], float) if "t_capture" in d else d.t
+        ax.hist(np.diff(tc) * 1e3, bins=60, alpha=0.5, label=topic)
     if mocap:
-        axes[1].set_yscale("log")
-        axes[1].legend(fontsize=7)
+        ax.set_yscale("log")
+        ax.legend(fontsize=7)
+        ax.set_title("mocap capture interval (gaps = drops)")
     else:
-        axes[1].text(0.5, 0.5, "not in log: /mocap/*", transform=axes[1].transAxes, ha="center")
-    axes[1].set_title("mocap inter-arrival")
-    axes[1].set_xlabel("interval [ms]")
+        ax.text(0.5, 0.5, "not in log: /mocap/*", transform=ax.transAxes, ha="center")
+    ax.set_xlabel("interval [ms]")
+    ax = axes[2]
+    if loop is not None and "compute_ms" in loop and loop.n:
+        ax.hist(
+            np.asarray(loop["compute_ms"], float), bins=60, color="tab:green", label="tick compute"
+        )
+        if "frame_to_setpoint_ms" in loop and np.isfinite(loop["frame_to_setpoint_ms"]).any():
+            ax.hist(
+                loop["frame_to_setpoint_ms"][np.isfinite(loop["frame_to_setpoint_ms"])],
+                bins=60,
+                color="tab:purple",
+                alpha=0.5,
+                label="mocap frame -> setpoint",
+            )
+        ax.set_yscale("log")
+        ax.legend(fontsize=7)
+        ax.set_title("loop (wall clock)")
+    else:
+        ax.text(0.5, 0.5, "not in log: /timing/loop", transform=ax.transAxes, ha="center")
+    ax.set_xlabel("time [ms]")
     return _save(fig, path)
 
 
