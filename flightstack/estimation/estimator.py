@@ -259,7 +259,11 @@ class PoleVehicleEstimator:
             att_ok = self._attached_update(p_meas, n_meas, p_q, P_q)
         if self.free.apply(inn_free):
             self.t_pole = t
-        elif self.free.resting and t - self._rest_time <= self.cfg.rest_settle:
+        elif (
+            self.free.resting
+            and t - self._rest_time <= self.cfg.rest_settle
+            and self.free.consecutive_rejections >= 2  # a new pose, not one outlier
+        ):
             # The landing itself (a bounce, falling flat): start again where it lies.
             self.free.reset(t, p_meas, n_meas)
             self.free.set_resting(0.0)

@@ -43,12 +43,24 @@ def _run_demo():
     return mod.run_demo
 
 
-@pytest.fixture(scope="module")
-def demo(tmp_path_factory):
-    run = _run_demo()(tmp_path_factory.mktemp("estimation_demo") / "run", "--seed", "1")
+def _demo(tmp_path_factory, *extra):
+    run = _run_demo()(tmp_path_factory.mktemp("estimation_demo") / "run", "--seed", "1", *extra)
     if run.returncode != 0:
         pytest.fail(f"flightstack demo exited {run.returncode}: {run.stderr.strip()[-500:]}")
     return run
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    return _demo(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def degraded_demo(tmp_path_factory):
+    """5 % of the mocap frames dropped, 1 % of the bodies' positions outliers."""
+    cfg = tmp_path_factory.mktemp("estimation_config")
+    (cfg / "sitl.toml").write_text("[mocap]\ndrop_prob = 0.05\noutlier_prob = 0.01\n")
+    return _demo(tmp_path_factory, "--config", str(cfg))
 
 
 class Truth:
@@ -92,24 +104,36 @@ def _errors(truth: Truth, estimates):
             dp = np.linalg.norm(np.array(m["p"]) - truth.p[i])
             dv = np.linalg.norm(np.array(m["v"]) - truth.v[i])
             free.append((dp, dv, _deg(m["n"], truth.n[i])))
-        if m["nis"] is not None and (m["mode"] == "attached" or t < truth.landing):
+        if (
+            m["nis"] is not None
+            and not m["rejected"]
+            and (m["mode"] == "attached" or t < truth.landing)
+        ):
             nis[m["mode"]].append(m["nis"])
     rms = lambda x: np.sqrt(np.mean(np.square(x), axis=0))  # noqa: E731
     return rms(att), rms(free), {k: np.array(v) for k, v in nis.items()}
 
 
-def test_logged_estimate_against_truth(demo):
+def _check_logged(demo, factor: float) -> None:
     truth = Truth(demo.dir / "sitl.mcap")
     logged = [(m["t"], m) for _t, m in demo.topics()["/estimate/pole"]]
     tilt, (pos, vel, axis), nis = _errors(truth, logged)
-    assert tilt <= 0.5, tilt
-    assert pos <= 0.005 and vel <= 0.05 and axis <= 1.0, (pos, vel, axis)
-    # The logged NIS repeats between frames; each mode's mean must sit in a band
-    # that allows for it (half the samples are repeats: 2x the iid variance).
+    assert tilt <= factor * 0.5, tilt
+    assert pos <= factor * 0.005 and vel <= factor * 0.05 and axis <= factor * 1.0, (pos, vel, axis)
+    # The logged NIS (accepted frames) repeats between frames; each mode's mean must
+    # sit in a band that allows for it (half the samples are repeats: 2x the variance).
     for mode, values in nis.items():
         k = len(values) / 2
         lo, hi = chi2.ppf(0.025, 5 * k) / k, chi2.ppf(0.975, 5 * k) / k
         assert lo <= np.mean(values) <= hi, (mode, np.mean(values), lo, hi)
+
+
+def test_logged_estimate_against_truth(demo):
+    _check_logged(demo, 1.0)
+
+
+def test_logged_estimate_with_drops_and_outliers(degraded_demo):
+    _check_logged(degraded_demo, 1.5)
 
 
 def _replay(demo, on_tick):
