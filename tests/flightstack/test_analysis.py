@@ -13,14 +13,24 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 
-from flightstack.analysis import ThrowCriteria, analyze_directory, analyze_run, load_run
+from flightstack.analysis import (
+    RunData,
+    ThrowCriteria,
+    TopicData,
+    analyze_directory,
+    analyze_run,
+    evaluate_throw,
+    load_run,
+)
 from flightstack.cli import main as cli_main
 from flightstack.estimation.pole_ekf import PoleEstimateMsg
 from flightstack.mocap import MocapBody
 from flightstack.telemetry import Setpoint, TelemetryAttitude
 from planner.models import G, throw_dynamics_2d
-from planner.plan import FORMAT, INPUT_NAMES, STATE_NAMES
+from planner.plan import FORMAT, INPUT_NAMES, STATE_NAMES, Plan
 from runlog import RunLogger, to_ns
 from sitl.truth import TruthContact, TruthPole, TruthVehicle
 
@@ -334,3 +344,81 @@ def test_cli_analyze(tmp_path: Path, capsys) -> None:
     (tmp_path / "bad.mcap").write_text("not mcap")
     assert cli_main(["analyze", str(tmp_path / "bad.mcap")]) == 2
     assert "not an MCAP" in capsys.readouterr().err
+
+
+def _topic(name: str, t: list[float], **cols: list) -> TopicData:
+    ns = np.array([to_ns(x) for x in t], dtype=np.int64)
+    arrays = {k: np.asarray(v, dtype=bool if k == "attached" else float) for k, v in cols.items()}
+    return TopicData(name, "", ns, arrays)
+
+
+def _run_data(topics: dict[str, TopicData], events: list[dict]) -> RunData:
+    return RunData(Path("mem"), topics, {}, {}, "sim", True, events=events)
+
+
+deltas = st.tuples(
+    st.floats(-0.2, 0.2),  # dt_release
+    st.floats(-0.1, 0.1),  # dx
+    st.floats(-0.1, 0.1),  # dz
+    st.floats(-0.2, 0.2),  # dvx
+    st.floats(-0.2, 0.2),  # dvz
+    st.floats(-0.1, 0.1),  # dtheta
+    st.floats(-0.1, 0.1),  # dalpha
+    st.floats(-0.5, 0.5),  # dalpha_dot
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(deltas)
+def test_criterion_is_exactly_the_issue_4_box(d: tuple[float, ...]) -> None:
+    dt, dx, dz, dvx, dvz, dth, dal, dad = d
+    crit = ThrowCriteria()
+    margins = [
+        abs(dt) - crit.release_time_s,
+        abs(dx) - crit.position_m,
+        abs(dz) - crit.position_m,
+        math.hypot(dvx, dvz) - crit.velocity_mps,
+        abs(dth) - crit.angle_rad,
+        abs(dal) - crit.angle_rad,
+        abs(dad) - crit.rate_radps,
+    ]
+    assume(all(abs(m) > 1e-6 for m in margins))  # no coin flips on the boundary
+    s_T = np.array([1.5, 2.0, 0.3, 5.5, -0.48, 0.48, 2.5])
+    plan = Plan(
+        t=np.array([0.0, 2.5]),
+        state=np.vstack([np.zeros(7), s_T]),
+        input=np.zeros((2, 2)),
+        F_N_per_mass=np.zeros(2),
+        params={"L": L, "m_p": M_P, "g": G, "T": 2.5},
+        solver={},
+    )
+    t0, origin = 10.0, np.array([0.2, -0.1, 1.0])
+    t_rel = t0 + 2.5 + dt
+    x, z, vx, vz, th, al, ad = s_T + [dx, dz, dvx, dvz, dth, dal, dad]
+    truth = _run_data(
+        {
+            "/truth/vehicle": _topic(
+                "/truth/vehicle",
+                [t0, t_rel],
+                p=[origin, origin + [x, 0.0, z]],
+                v=[[0, 0, 0], [vx, 0, vz]],
+                q=[[1, 0, 0, 0], [math.cos(th / 2), 0, math.sin(th / 2), 0]],
+            ),
+            "/truth/pole": _topic(
+                "/truth/pole",
+                [t0, t_rel],
+                n=[[0, 0, 1], [math.sin(al), 0, math.cos(al)]],
+                omega=[[0, 0, 0], [0, ad, 0]],
+            ),
+            "/truth/contact": _topic("/truth/contact", [t0, t_rel], attached=[True, False]),
+        },
+        [],
+    )
+    run = _run_data({}, [{"t": t0, "level": 2, "name": "x", "message": "phase throw"}])
+    result = evaluate_throw(run, truth, plan, crit)
+    assert result.success is all(m < 0 for m in margins)
+    got = [
+        result.delta[k]
+        for k in ("t_release", "x_q", "z_q", "vx_q", "vz_q", "theta", "alpha", "alpha_dot")
+    ]
+    assert np.allclose(got, d, atol=1e-6)
