@@ -280,11 +280,12 @@ def quaternion_z_to(n: Sequence[float]) -> Quaternion:
     if not norm > 0.0:
         return Quaternion()
     nx, ny, nz = nx / norm, ny / norm, nz / norm
-    # q = (1 + e_z.n, e_z x n) normalised; e_z x n = (-ny, nx, 0).
-    w = 1.0 + nz
-    if w < 1e-9:  # n = -e_z: half turn about x
-        return Quaternion(x=1.0, y=0.0, z=0.0, w=0.0)
+    # q = (1 + e_z.n, e_z x n) normalised; e_z x n = (-ny, nx, 0). Near n = -e_z,
+    # 1 + nz = (nx^2 + ny^2) / (1 - nz) avoids the cancellation.
+    w = 1.0 + nz if nz >= 0.0 else (nx * nx + ny * ny) / (1.0 - nz)
     s = math.sqrt(w * w + nx * nx + ny * ny)
+    if s == 0.0:  # n = -e_z exactly: half turn about x
+        return Quaternion(x=1.0, y=0.0, z=0.0, w=0.0)
     return Quaternion(x=-ny / s, y=nx / s, z=0.0, w=w / s)
 
 

@@ -228,6 +228,7 @@ class RunLogger:
         self._topics_lock = threading.Lock()
         self._closed = False
         self._close_lock = threading.Lock()
+        self._drop_lock = threading.Lock()
         self.dropped = 0
         self.dropped_by_topic: collections.Counter[str] = collections.Counter()
         self.written = 0
@@ -285,8 +286,7 @@ class RunLogger:
             )
         t = _ns(log_time_ns, topic)
         if len(self._buffer) >= self._queue_size:
-            self.dropped += 1
-            self.dropped_by_topic[topic] += 1
+            self._count_drop(topic)
             return False
         self._buffer.append((spec, topic, msg, t))
         return True
@@ -319,8 +319,7 @@ class RunLogger:
             raise LoggerClosedError(f"event {text!r} after {self.path} was closed")
         spec = self._topics.get(EVENTS_TOPIC) or self._add_topic(EVENTS_TOPIC, msg)
         if len(self._priority) >= self._priority_max:
-            self.dropped += 1
-            self.dropped_by_topic[EVENTS_TOPIC] += 1
+            self._count_drop(EVENTS_TOPIC)
             return False
         self._priority.append((spec, EVENTS_TOPIC, msg, t))
         return True
@@ -331,6 +330,11 @@ class RunLogger:
             raise LoggerClosedError(f"metadata {name!r} after {self.path} was closed")
         record = {k: json.dumps(v, default=_json_config_default) for k, v in data.items()}
         self._priority.append((_META, name, record))
+
+    def _count_drop(self, topic: str) -> None:
+        with self._drop_lock:  # rare path: exact counts even with several producers
+            self.dropped += 1
+            self.dropped_by_topic[topic] += 1
 
     @property
     def queue_depth(self) -> int:
@@ -357,9 +361,7 @@ class RunLogger:
             _log.error("runlog writer of %s did not finish in %.1f s", self.path, timeout_s)
             return
         while self._buffer:  # a write racing with close() is counted, not lost silently
-            late = self._buffer.popleft()
-            self.dropped += 1
-            self.dropped_by_topic[late[1]] += 1
+            self._count_drop(self._buffer.popleft()[1])
         try:
             self._writer.add_metadata(
                 "runlog_stats", {k: json.dumps(v) for k, v in self.stats().items()}
