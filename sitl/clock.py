@@ -26,7 +26,7 @@ import numpy as np
 class RealtimePacer:
     """Absolute-deadline pacing of sim time on the monotonic clock."""
 
-    def __init__(self, spin_s: float = 0.0004, keep: int = 200_000) -> None:
+    def __init__(self, spin_s: float = 0.0005, keep: int = 200_000) -> None:
         self.spin_s = spin_s
         self._t0: float | None = None
         self._late = np.zeros(keep)

@@ -34,6 +34,7 @@ MAGIC_V2 = 0xFD
 MAGIC_V1 = 0xFE
 _SIGNING_EPOCH = 1420070400  # 2015-01-01, MAVLink signing timestamps count 10 us from here
 MSG_ID_SET_ATTITUDE_TARGET = mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET
+MAX_DATAGRAM = 1400  # bytes of frames packed into one outgoing datagram (one Ethernet MTU)
 
 
 def parse_url(url: str) -> tuple[str, str, int]:
@@ -245,11 +246,10 @@ class MavlinkEndpoint:
         return buf
 
     def send(self, msg: mavlink2.MAVLink_message, t: float) -> None:
-        """Send through the down link faults: now, or once its delay is over (:meth:`flush`)."""
+        """Queue on the down link (faults apply); :meth:`flush` sends what is due."""
         if self.peer is None:
             return
         self.link.down.push(self.pack(msg), t)
-        self.flush(t)
 
     def send_now(self, msg: mavlink2.MAVLink_message) -> None:
         """Send at once, past the link faults (the lockstep tick marker)."""
@@ -257,8 +257,15 @@ class MavlinkEndpoint:
             self._sendto(self.pack(msg))
 
     def flush(self, t: float) -> None:
+        """Put out what is due, several frames to a datagram as PX4 does (fewer syscalls)."""
+        batch = b""
         for data in self.link.down.pop_due(t):
-            self._sendto(data)
+            if len(batch) + len(data) > MAX_DATAGRAM:
+                self._sendto(batch)
+                batch = b""
+            batch += data
+        if batch:
+            self._sendto(batch)
 
     def _sendto(self, data: bytes) -> None:
         try:

@@ -22,6 +22,7 @@ truth log.
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import threading
@@ -32,7 +33,6 @@ from typing import Any
 
 import numpy as np
 
-from planner import frames
 from planner.config import PoleConfig, VehicleConfig, to_dict
 from runlog import RunLogger, sanitize, to_ns, unix_ns
 from sitl.autopilot import Autopilot
@@ -48,17 +48,19 @@ from sitl.world import World
 
 log = logging.getLogger(__name__)
 
-_EZ = np.array([0.0, 0.0, 1.0])
-
 
 def pole_quaternion(n) -> np.ndarray:
-    """Attitude of the pole's rigid body: body z along the axis n, no twist."""
-    n = np.asarray(n, dtype=float)
-    axis = np.cross(_EZ, n)
-    s = float(np.linalg.norm(axis))
+    """Attitude of the pole's rigid body: body z along the axis n, no twist.
+
+    The shortest rotation from e_z to n: axis e_z x n = (-n_y, n_x, 0), angle acos(n_z).
+    """
+    nx, ny, nz = float(n[0]), float(n[1]), float(n[2])
+    s = math.hypot(nx, ny)
     if s < 1e-12:
-        return np.array([1.0, 0.0, 0.0, 0.0]) if n[2] > 0 else np.array([0.0, 1.0, 0.0, 0.0])
-    return frames.quat_from_axis_angle(axis, math.atan2(s, float(n[2])))
+        return np.array([1.0, 0.0, 0.0, 0.0]) if nz > 0 else np.array([0.0, 1.0, 0.0, 0.0])
+    half = 0.5 * math.atan2(s, nz)
+    k = math.sin(half) / s
+    return np.array([math.cos(half), -ny * k, nx * k, 0.0])
 
 
 def mocap_bodies(n_vehicles: int) -> list[tuple[str, int]]:
@@ -107,6 +109,7 @@ class SitlServer:
         self.waiter = LockstepWaiter(config.clock.lockstep_timeout_s)
         self.pacer = RealtimePacer()
         self._k = 0  # substeps done (mirrors world.t = k / rate)
+        self._truth_cache: tuple = (None, None)
 
     def _open(self, urls, gcs_url, log_path, run_meta) -> None:
         cfg = self.config
@@ -181,6 +184,9 @@ class SitlServer:
             if self.lockstep:
                 self._wait_first_client()
             else:
+                # long-lived objects out of the collector's way: fewer, shorter GC pauses
+                gc.collect()
+                gc.freeze()
                 self.pacer.start(self.world.t)
             while not self._stop.is_set():
                 if self.duration is not None and self.world.t >= self.duration - 1e-9:
@@ -262,11 +268,14 @@ class SitlServer:
                 self.mocap.service(t)
             self._incoming(t)
             self._injections(t)
+            if not self.lockstep:  # answers go out within a substep
+                for v in self.vehicles:
+                    v.flush(t)
         self.ticks += 1
         t_end = self._k / self.rate_hz
         self.mocap.service(t_end)
         for i, v in enumerate(self.vehicles):
-            v.send_telemetry(t_end, self.world.vehicle(i))
+            v.send_telemetry(t_end, self._truth(i))
             self._drain_events(v, t_end)
             v.flush(t_end)
         if self.lockstep:
@@ -293,10 +302,17 @@ class SitlServer:
         while (tc := self.mocap.next_capture_time(0.0)) <= t + 1e-9:
             self.mocap.capture(tc, self._poses())
 
+    def _truth(self, i: int):
+        """Vehicle i's truth now, computed once per substep count."""
+        key = (i, self._k)
+        if self._truth_cache[0] != key:
+            self._truth_cache = (key, self.world.vehicle(i))
+        return self._truth_cache[1]
+
     def _poses(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         poses = {}
         for i in range(len(self.vehicles)):
-            tr = self.world.vehicle(i)
+            tr = self._truth(i)
             poses["vehicle" if i == 0 else f"vehicle{i + 1}"] = (tr.p, tr.q)
         pole = self.world.pole()
         poses["pole"] = (pole.p, pole_quaternion(pole.n))
@@ -318,7 +334,7 @@ class SitlServer:
                 if not msgs:
                     continue
                 if truth is None:
-                    truth = self.world.vehicle(i)
+                    truth = self._truth(i)
                 for msg in msgs:
                     v.handle(ep, msg, t, truth)
             if truth is not None:
@@ -331,7 +347,7 @@ class SitlServer:
 
     def _autopilots(self, t: float) -> None:
         for i, v in enumerate(self.vehicles):
-            cmd = v.ap.update(t, self.world.vehicle(i))
+            cmd = v.ap.update(t, self._truth(i))
             self._sync(i)
             self.world.command(i, cmd.rates_flu, cmd.thrust)
             v.new_setpoint = False

@@ -151,6 +151,8 @@ class MavlinkVehicle:
         self._streams = {id(ep): _Streams(_stream_rates(config)) for ep in endpoints}
         self.stats: Counter[str] = Counter()
         self.new_setpoint = False
+        self._motion_key: Any = None
+        self._motion: tuple = ()
 
     def set_system_time_rate(self, hz: float) -> None:
         """Stream SYSTEM_TIME on every link (real time; lockstep sends it as the tick marker)."""
@@ -413,14 +415,19 @@ class MavlinkVehicle:
                 drop_rate_comm=0, errors_comm=0, errors_count1=0, errors_count2=0,
                 errors_count3=0, errors_count4=0,
             )  # fmt: skip
-        # the rest describe the motion
-        q_ned = frames.quat_to_ned_frd(truth.q)
-        w_frd = frames.rates_flu_to_frd(truth.omega)
-        p_ned = frames.vec_to_ned(truth.p)
-        v_ned = frames.vec_to_ned(truth.v)
+        # the rest describe the motion, converted once per truth sample
+        if self._motion_key is not truth:
+            self._motion_key = truth
+            self._motion = (
+                frames.quat_to_ned_frd(truth.q),
+                frames.rates_flu_to_frd(truth.omega).tolist(),
+                frames.vec_to_ned(truth.p).tolist(),
+                frames.vec_to_ned(truth.v),
+                frames.attitude_ned_frd_euler(truth.q),
+            )
+        q_ned, w_frd, p_ned, v_ned, euler = self._motion
         if msgid == M.MAVLINK_MSG_ID_ATTITUDE:
-            roll, pitch, yaw = frames.attitude_ned_frd_euler(truth.q)
-            return M.MAVLink_attitude_message(ms, roll, pitch, yaw, *w_frd)
+            return M.MAVLink_attitude_message(ms, *euler, *w_frd)
         if msgid == M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
             return M.MAVLink_attitude_quaternion_message(ms, *q_ned, *w_frd, [0.0] * 4)
         if msgid == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
@@ -435,8 +442,7 @@ class MavlinkVehicle:
         if msgid == M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             lat, lon, alt = self._geodetic(truth.p)
             rel = round(float(truth.p[2] - self.home_p[2]) * 1000)
-            _, _, yaw = frames.attitude_ned_frd_euler(truth.q)
-            hdg = round(math.degrees(yaw) % 360.0 * 100) % 36000
+            hdg = round(math.degrees(euler[2]) % 360.0 * 100) % 36000
             vx, vy, vz = (int(np.clip(round(c * 100), -32768, 32767)) for c in v_ned)
             return M.MAVLink_global_position_int_message(ms, lat, lon, alt, rel, vx, vy, vz, hdg)
         return None

@@ -1,0 +1,167 @@
+"""SITL benchmarks: lockstep real-time factor and real-time step jitter.
+
+1. Lockstep real-time factor: the SITL (this process) at 1 kHz physics, 200 Hz motion
+   capture with one NatNet client receiving every frame, 100 Hz ticks, against a minimal
+   lockstep client in its own process that answers each SYSTEM_TIME marker with one
+   SET_ATTITUDE_TARGET (real UDP, real MAVLink bytes). RTF = sim time / wall time
+   between the client's first and last marker. Target >= 50x.
+2. Real-time step jitter: ``--realtime`` at 500 Hz physics; lateness of each physics
+   step's release against its absolute wall-clock deadline. Target p99 <= 1 ms.
+
+Run: ``/work/venv/bin/python bench/bench_sitl.py [--sim-s 20] [--rt-s 5]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from planner.config import PoleConfig, VehicleConfig
+from sitl.config import load_sitl_config
+from sitl.server import SitlServer
+
+CLIENT = r"""
+import socket, struct, sys, time
+from pymavlink.dialects.v20 import common as mav
+port, until_ms = int(sys.argv[1]), int(sys.argv[2])
+natnet = (sys.argv[3], int(sys.argv[4]))
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM); s.bind(("127.0.0.1", port))
+n = socket.socket(socket.AF_INET, socket.SOCK_DGRAM); n.bind(("127.0.0.1", 0))
+n.setblocking(False)
+n.sendto(struct.pack("<HH", 0, 0), natnet)  # NAT_CONNECT; frames are drained every marker
+frames = 0
+print("ready", flush=True)
+packer = mav.MAVLink(None, srcSystem=245, srcComponent=191)
+hb = bytes(mav.MAVLink_heartbeat_message(18, 8, 0, 0, 0, 3).pack(packer))
+first = peer = None
+markers = 0
+while True:
+    data, addr = s.recvfrom(65536)
+    if peer is None:
+        peer = addr
+        s.sendto(hb, peer)
+    i = 0
+    while i + 12 <= len(data) and data[i] == 0xFD:
+        plen = data[i + 1]
+        msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+        if msgid == 2:  # SYSTEM_TIME: the tick marker
+            ms = struct.unpack_from("<I", data[i + 10 : i + 10 + plen] + bytes(12), 8)[0]
+            now = time.perf_counter()
+            if first is None:
+                first = (now, ms)
+            markers += 1
+            sp = mav.MAVLink_set_attitude_target_message(ms, 1, 1, 128, [1, 0, 0, 0], 0, 0, 0, 0.52)
+            s.sendto(bytes(sp.pack(packer)), peer)
+            try:
+                while True:
+                    n.recv(65536)
+                    frames += 1
+            except BlockingIOError:
+                pass
+            if ms % 1000 == 0:
+                n.sendto(struct.pack("<HH", 10, 0), natnet)  # keep-alive
+            if ms >= until_ms:
+                print(f"{(ms - first[1]) / 1000} {now - first[0]} {markers} {frames}", flush=True)
+                sys.exit(0)
+        i += 12 + plen + (13 if data[i + 2] & 1 else 0)
+"""
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def bench_lockstep(sim_s: float) -> dict:
+    port = free_port()
+    cfg = load_sitl_config(
+        None,
+        {"mocap": {"port": 0, "rate_hz": 200.0}, "physics": {"rate_hz": 1000.0},
+         "clock": {"tick_hz": 100.0}},
+    )  # fmt: skip
+    srv = SitlServer(
+        cfg, VehicleConfig(), PoleConfig(),
+        mavlink_urls=[f"udpout:127.0.0.1:{port}"], duration=sim_s,
+    )  # fmt: skip
+    host, nport = srv.natnet_address
+    client = subprocess.Popen(
+        [sys.executable, "-c", CLIENT, str(port), str(round(sim_s * 1000)), host, str(nport)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert client.stdout.readline().strip() == "ready"
+    t0 = time.perf_counter()
+    srv.run()  # in the main thread, as `python -m sitl` runs it; ends at duration
+    line = client.stdout.readline().split()
+    client.wait(timeout=60)
+    sim, wall, markers, frames = float(line[0]), float(line[1]), int(line[2]), int(line[3])
+    return {
+        "sim_s": sim,
+        "wall_s": wall,
+        "rtf": sim / wall,
+        "markers": markers,
+        "natnet_frames": frames,
+        "lockstep_timeouts": srv.waiter.timeouts,
+        "total_wall_s": time.perf_counter() - t0,
+    }
+
+
+def bench_realtime(wall_s: float) -> dict:
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    cfg = load_sitl_config(
+        None,
+        {
+            "mocap": {"port": 0},
+            "physics": {"rate_hz": 500.0},
+            "clock": {"mode": "realtime", "truth_hz": 500.0},
+        },  # fmt: skip
+    )
+    srv = SitlServer(
+        cfg, VehicleConfig(), PoleConfig(),
+        mavlink_urls=[f"udpout:127.0.0.1:{sink.getsockname()[1]}"], duration=wall_s,
+    )  # fmt: skip
+    srv.run()  # telemetry piles up in the sink's socket buffer; the kernel drops the rest
+    sink.close()
+    late = srv.pacer.lateness()[50:] * 1e3  # skip the start-up transient
+    return {
+        "steps": len(late),
+        "p50_ms": float(np.percentile(late, 50)),
+        "p99_ms": float(np.percentile(late, 99)),
+        "max_ms": float(late.max()),
+    }
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--sim-s", type=float, default=20.0, help="lockstep sim seconds")
+    p.add_argument("--rt-s", type=float, default=5.0, help="real-time wall seconds")
+    args = p.parse_args()
+    load = os.getloadavg()[0]
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+          f"load {load:.2f}, Python {platform.python_version()}")  # fmt: skip
+    ls = bench_lockstep(args.sim_s)
+    print(
+        f"lockstep 1 kHz physics / 200 Hz mocap / 100 Hz setpoints: {ls['sim_s']:.1f} sim s in "
+        f"{ls['wall_s']:.2f} wall s = {ls['rtf']:.1f}x real time (target >= 50x); "
+        f"{ls['markers']} markers, {ls['natnet_frames']} NatNet frames received, "
+        f"{ls['lockstep_timeouts']} timeouts"
+    )
+    rt = bench_realtime(args.rt_s)
+    print(
+        f"real time 500 Hz: {rt['steps']} steps, lateness p50 {rt['p50_ms']:.3f} ms, "
+        f"p99 {rt['p99_ms']:.3f} ms (target <= 1 ms), max {rt['max_ms']:.3f} ms"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

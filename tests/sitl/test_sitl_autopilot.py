@@ -1,0 +1,161 @@
+"""The commander and its internal position controller, against the real world physics."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pymavlink.dialects.v20 import common as mav
+
+from planner import frames
+from planner.config import PoleConfig, VehicleConfig
+from sitl.autopilot import MAIN_AUTO, MAIN_OFFBOARD, SUB_AUTO_LAND, SUB_AUTO_LOITER, Autopilot
+from sitl.config import AutopilotConfig, load_sitl_config
+from sitl.params import default_params, encode_int
+from sitl.world import World
+
+VEH = VehicleConfig()
+PHYS = load_sitl_config(None, {"physics": {"start": "ground"}}).physics
+WORLD = World(VEH, PoleConfig(), PHYS, 1, 0)
+
+
+def autopilot(cfg: AutopilotConfig | None = None, held: bool = False) -> Autopilot:
+    cfg = cfg or AutopilotConfig()
+    params = default_params(
+        sysid=1,
+        com_of_loss_t=cfg.com_of_loss_t,
+        loss_action=cfg.offboard_loss_action,
+        hover_thrust=VEH.hover_thrust,
+    )
+    return Autopilot(1, cfg, VEH, params, held=held)
+
+
+def fly(ap: Autopilot, seconds: float, t0: float = 0.0, dt: float = 0.01) -> list:
+    WORLD.set_armed(0, ap.armed)
+    out = []
+    for k in range(round(seconds / dt)):
+        t = t0 + k * dt
+        cmd = ap.update(t, WORLD.vehicle(0))
+        WORLD.set_armed(0, ap.armed)
+        WORLD.command(0, cmd.rates_flu, cmd.thrust)
+        WORLD.step(dt)
+        out.append(WORLD.vehicle(0))
+    return out
+
+
+def test_offboard_needs_a_stream_and_times_out():
+    ap = autopilot()
+    assert ap.request_mode(0.0, MAIN_OFFBOARD, 0) == mav.MAV_RESULT_DENIED
+    for k in range(50):  # 0.5 s of setpoints: not yet
+        ap.on_setpoint(k * 0.01, np.zeros(3), 0.5)
+    assert ap.request_mode(0.5, MAIN_OFFBOARD, 0) == mav.MAV_RESULT_DENIED
+    for k in range(50, 100):
+        ap.on_setpoint(k * 0.01, np.zeros(3), 0.5)
+    assert ap.request_mode(0.99, MAIN_OFFBOARD, 0) == mav.MAV_RESULT_ACCEPTED
+    truth = WORLD.vehicle(0)
+    ap.update(1.0, truth)
+    assert ap.mode_name == "OFFBOARD"
+    ap.update(0.99 + 0.99, truth)  # within COM_OF_LOSS_T of the last setpoint
+    assert ap.mode_name == "OFFBOARD"
+    ap.update(0.99 + 1.01, truth)
+    assert ap.mode == (MAIN_AUTO, SUB_AUTO_LOITER) and ap.in_failsafe
+    kinds = [e.kind for e in ap.drain_events()]
+    assert kinds.count("failsafe") == 1 and "mode" in kinds
+
+
+def test_com_of_loss_t_and_action_are_live_parameters():
+    ap = autopilot()
+    ap.params.set("COM_OF_LOSS_T", 0.3, mav.MAV_PARAM_TYPE_REAL32)
+    ap.params.set("COM_OBL_ACT", encode_int(0), mav.MAV_PARAM_TYPE_INT32)
+    for k in range(120):
+        ap.on_setpoint(k * 0.01, np.zeros(3), 0.5)
+    assert ap.request_mode(1.19, MAIN_OFFBOARD, 0) == mav.MAV_RESULT_ACCEPTED
+    truth = WORLD.vehicle(0)
+    ap.update(1.19 + 0.29, truth)
+    assert ap.mode_name == "OFFBOARD"
+    ap.update(1.19 + 0.31, truth)
+    assert ap.mode == (MAIN_AUTO, SUB_AUTO_LAND)
+
+
+def test_disarm_in_the_air_needs_force():
+    ap = autopilot()
+    ap.request_arm(0.0, True, False, on_ground=True)
+    assert ap.request_arm(1.0, False, False, on_ground=False) == mav.MAV_RESULT_DENIED
+    assert ap.armed
+    assert ap.request_arm(1.0, False, True, on_ground=False) == mav.MAV_RESULT_ACCEPTED
+    assert not ap.armed
+
+
+def test_hover_start_is_released_only_armed_in_offboard_with_setpoints():
+    ap = autopilot(held=True)
+    truth = WORLD.vehicle(0)
+    for k in range(110):
+        ap.on_setpoint(k * 0.01, np.zeros(3), 0.5)
+        ap.update(k * 0.01, truth)
+    assert ap.held  # not armed
+    ap.request_mode(1.1, MAIN_OFFBOARD, 0)
+    ap.update(1.1, truth)
+    assert ap.held  # in OFFBOARD but not armed
+    ap.request_arm(1.1, True, False, on_ground=False)
+    ap.update(1.11, truth)
+    assert not ap.held
+
+
+@settings(max_examples=8, deadline=None)
+@given(
+    v=st.tuples(*[st.floats(-1.5, 1.5)] * 3),
+    tilt=st.floats(0.0, 0.4),
+    heading=st.floats(-math.pi, math.pi),
+    yaw=st.floats(-1.0, 1.0),
+)
+def test_hold_stops_and_returns_to_where_it_was(v, tilt, heading, yaw):
+    """AUTO.LOITER from a moving, tilted state: the position where hold began is regained."""
+    p0 = np.array([0.0, 0.0, 3.0])
+    axis = [math.cos(heading), math.sin(heading), 0.0]
+    q = frames.quat_multiply(
+        frames.quat_from_axis_angle([0, 0, 1], yaw), frames.quat_from_axis_angle(axis, tilt)
+    )
+    WORLD.set_vehicle_state(0, p0, v, q)
+    ap = autopilot()
+    ap.request_arm(0.0, True, False, on_ground=False)
+    assert ap.request_mode(0.0, MAIN_AUTO, SUB_AUTO_LOITER, WORLD.vehicle(0)) == 0
+    traj = fly(ap, 6.0)
+    end = traj[-1]
+    assert np.linalg.norm(end.p - p0) < 0.1
+    assert np.linalg.norm(end.v) < 0.1
+    _, _, yaw_end = frames.euler_zyx_from_rotmat(frames.quat_to_rotmat(end.q))
+    assert abs(yaw_end - yaw) < 0.1  # holds its heading
+    assert all(not tr.on_ground for tr in traj)
+
+
+def test_land_descends_at_land_speed_and_disarms():
+    WORLD.set_vehicle_state(0, [0.5, -0.5, 1.5])
+    cfg = AutopilotConfig()
+    ap = autopilot(cfg)
+    ap.request_arm(0.0, True, False, on_ground=False)
+    ap.request_mode(0.0, MAIN_AUTO, SUB_AUTO_LAND, WORLD.vehicle(0))
+    traj = fly(ap, 5.0)
+    mid = [tr.v[2] for tr in traj if 0.6 < tr.p[2] < 1.0]
+    assert mid and np.allclose(mid, -cfg.land_speed, atol=0.1)
+    assert traj[-1].on_ground
+    assert np.linalg.norm(traj[-1].p[:2] - [0.5, -0.5]) < 0.1
+    assert not ap.armed  # auto-disarm after auto_disarm_s on the ground
+
+
+@pytest.mark.parametrize("mismatch", [0.9, 1.1])
+def test_hold_absorbs_a_thrust_mismatch(mismatch):
+    phys = load_sitl_config(None, {"physics": {"start": "ground", "thrust_mismatch": mismatch}})
+    world = World(VEH, PoleConfig(), phys.physics, 1, 0)
+    world.set_vehicle_state(0, [0.0, 0.0, 2.0])
+    ap = autopilot()
+    ap.request_arm(0.0, True, False, on_ground=False)
+    ap.request_mode(0.0, MAIN_AUTO, SUB_AUTO_LOITER, world.vehicle(0))
+    world.set_armed(0, True)
+    for k in range(800):
+        cmd = ap.update(k * 0.01, world.vehicle(0))
+        world.command(0, cmd.rates_flu, cmd.thrust)
+        world.step(0.01)
+    assert abs(world.vehicle(0).p[2] - 2.0) < 0.05  # the height integral took it out
