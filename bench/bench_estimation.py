@@ -33,6 +33,19 @@ def stats(xs) -> str:
     return f"median {np.median(a):7.1f} us  p90 {np.percentile(a, 90):7.1f} us  (n = {len(a)})"
 
 
+class Timer:
+    """Wall time and this thread's CPU time of a block (the CPU time leaves out
+    what the shared cores spent on other processes)."""
+
+    def __enter__(self):
+        self.w, self.c = time.perf_counter(), time.thread_time()
+        return self
+
+    def __exit__(self, *exc):
+        self.wall = time.perf_counter() - self.w
+        self.cpu = time.thread_time() - self.c
+
+
 def main() -> None:
     veh, pole = VehicleConfig(), PoleConfig()
     truth = simulate(veh, pole, 3.3, throw_at=2.0, seed=4)
@@ -43,6 +56,7 @@ def main() -> None:
     upd = {"attached": [], "free": []}
     estimate = {"attached": [], "free": []}
     ekf = {"attached": [], "free": []}
+    ekf_cpu = {"attached": [], "free": []}
     pred = []
     fi = 0
     for k, (_t, a_q, omega) in enumerate(truth.commands):
@@ -58,20 +72,22 @@ def main() -> None:
             n = axis_of(pb.q)
             if est.mode == FREE:
                 x, P = est.free.x.copy(), est.free.P.copy()
-                t0 = time.perf_counter()
-                est.free.predict(est.free.t + 0.005)
-                est.free.apply(est.free.innovation(pb.p, n))
-                ekf["free"].append(time.perf_counter() - t0)
+                with Timer() as tm:
+                    est.free.predict(est.free.t + 0.005)
+                    est.free.apply(est.free.innovation(pb.p, n))
+                ekf["free"].append(tm.wall)
+                ekf_cpu["free"].append(tm.cpu)
                 est.free.ekf.x, est.free.ekf.P = x, P
                 est.free.t -= 0.005
             else:
                 x, P = est.attached.x.copy(), est.attached.P.copy()
                 seg = [(0.005, np.array([0.0, 0.0, 0.0]))]
                 d = pb.p - f.bodies["vehicle"].p
-                t0 = time.perf_counter()
-                est.attached.predict(seg, est.attached.t + 0.005)
-                est.attached.apply(est.attached.innovation(d, n, 2e-6 * np.eye(3)))
-                ekf["attached"].append(time.perf_counter() - t0)
+                with Timer() as tm:
+                    est.attached.predict(seg, est.attached.t + 0.005)
+                    est.attached.apply(est.attached.innovation(d, n, 2e-6 * np.eye(3)))
+                ekf["attached"].append(tm.wall)
+                ekf_cpu["attached"].append(tm.cpu)
                 est.attached.ekf.x, est.attached.ekf.P = x, P
                 est.attached.t -= 0.005
         n_pred = est.prediction
@@ -88,6 +104,7 @@ def main() -> None:
     print(f"estimator construction (CasADi functions built): {t_build * 1e3:.1f} ms")
     for mode in ("attached", "free"):
         print(f"pole EKF predict + update, {mode:8s}: {stats(ekf[mode])}")
+        print(f"  the same, CPU time of the thread:  {stats(ekf_cpu[mode])}")
     for mode in ("attached", "free"):
         print(f"update_mocap (vehicle + pole), {mode:8s}: {stats(upd[mode])}")
         print(f"estimate(now), 30 ms ahead, {mode:8s}: {stats(estimate[mode])}")

@@ -180,6 +180,13 @@ class EstimatorConfig:
         doc="random walk of a pole at rest (position, and axis in rad/sqrt(s))",
     )
 
+    jit: bool = param(
+        True,
+        unit="-",
+        doc="compile the EKF's RK4 steps with the C compiler at start (about 2 s, once per "
+        "process); false, or no compiler, uses CasADi's virtual machine (~8x slower)",
+    )
+
     def validate(self) -> None:
         if self.vehicle_body == self.pole_body:
             raise ConfigError(

@@ -94,7 +94,7 @@ class PoleVehicleEstimator:
         self.vehicle = VehicleFilter(vehicle, cfg, self.inputs)
         self.attached = AttachedPoleEKF(pole, cfg)
         self.free = FreePoleEKF(pole, cfg)
-        self._handover = _Fast(pole_functions(pole).handover)
+        self._handover = _Fast(pole_functions(pole, cfg.jit).handover)
         self.mode: str | None = None  # None until the first pole frame
         self.t_frame: float | None = None
         self.t_pole: float | None = None  # newest accepted pole measurement

@@ -36,7 +36,10 @@ second order in the errors (well below 1e-6 rad at sub-degree errors).
 from __future__ import annotations
 
 import functools
+import logging
 import math
+import os
+import tempfile
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -50,7 +53,11 @@ from planner import models
 from planner.config import PoleConfig
 from runlog import Message
 
+log = logging.getLogger(__name__)
+
 TOPIC_POLE = "/estimate/pole"
+_EYE3 = np.eye(3)
+_EYE12 = np.eye(12)
 
 
 # --------------------------------------------------------------------------- CasADi functions
@@ -91,9 +98,35 @@ class PoleFunctions:
     handover: ca.Function  # (p_q, v_q, x4) -> (s_p, d s_p / d(p_q, v_q, x4))
 
 
+# The C source goes to the temp directory (the working directory may be read-only).
+_JIT_OPTS = {
+    "jit": True,
+    "compiler": "shell",
+    "jit_cleanup": True,
+    "jit_options": {
+        "flags": ["-O1"],
+        "verbose": False,
+        "directory": tempfile.gettempdir() + os.sep,
+    },
+}
+
+
+def _function(name: str, inputs, outputs, jit: bool) -> ca.Function:
+    """A CasADi Function, compiled by the C compiler if ``jit`` (VM if that fails)."""
+    if jit:
+        try:
+            return ca.Function(name, inputs, outputs, _JIT_OPTS)
+        except RuntimeError as exc:
+            log.warning("C compilation of %s failed, using CasADi's VM: %s", name, exc)
+    return ca.Function(name, inputs, outputs)
+
+
 @functools.lru_cache(maxsize=8)
-def pole_functions(pole: PoleConfig) -> PoleFunctions:
-    """Build the CasADi functions from ``planner.models`` for ``pole``."""
+def pole_functions(pole: PoleConfig, jit: bool = False) -> PoleFunctions:
+    """Build the CasADi functions from ``planner.models`` for ``pole``.
+
+    ``jit`` compiles the two RK4 steps (free: ~25 us in CasADi's VM, ~3 us
+    compiled; about 2 s of compilation, once per process)."""
     L, mass = pole.L, pole.mass
     x = ca.SX.sym("x", 4)
     acc = ca.SX.sym("acc", 3)
@@ -108,7 +141,7 @@ def pole_functions(pole: PoleConfig) -> PoleFunctions:
     k3 = f_att(x + dt / 2 * k2)
     k4 = f_att(x + dt * k3)
     xn = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    att_step = ca.Function("att_step", [x, acc, dt], [xn, ca.densify(ca.jacobian(xn, x))])
+    att_step = _function("att_step", [x, acc, dt], [xn, ca.densify(ca.jacobian(xn, x))], jit)
 
     n = models.pole_axis(x[0], x[1], L)  # (27)
     att_axis = ca.Function("att_axis", [x], [n, ca.densify(ca.jacobian(n, x))])
@@ -132,7 +165,7 @@ def pole_functions(pole: PoleConfig) -> PoleFunctions:
     sn = s + dt / 6 * (j1 + 2 * j2 + 2 * j3 + j4)
     A = ca.densify(ca.jacobian(j1, s))
     sn_c, A_c = ca.cse([sn, A])
-    free_step = ca.Function("free_step", [s, dt], [sn_c, A_c])
+    free_step = _function("free_step", [s, dt], [sn_c, A_c], jit)
 
     p_q = ca.SX.sym("p_q", 3)
     v_q = ca.SX.sym("v_q", 3)
@@ -245,7 +278,7 @@ class AttachedPoleEKF(_PoleFilter):
     def __init__(self, pole: PoleConfig, cfg: EstimatorConfig):
         super().__init__(cfg)
         self.pole = pole
-        fns = pole_functions(pole)
+        fns = pole_functions(pole, cfg.jit)
         self._step = _Fast(fns.att_step)
         self._axis = _Fast(fns.att_axis)
         self._force = _Fast(fns.att_force)
@@ -340,17 +373,22 @@ def project_unit_axis(x: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndar
     r = float(np.linalg.norm(n_raw))
     n = n_raw / r
     om = x[9:12]
-    Pn = np.eye(3) - np.outer(n, n)
+    Pn = _EYE3 - np.outer(n, n)
     dn = Pn / r
-    J = np.eye(12)
-    J[6:9, 6:9] = dn
-    J[9:12, 9:12] = Pn
-    J[9:12, 6:9] = -(np.outer(n, om) + float(n @ om) * np.eye(3)) @ dn
+    no = float(n @ om)
+    # J is the identity but for its (n, Omega) rows, which only touch (n, Omega)
+    # columns: J P J^T is done on that 6x6 block's rows and columns (~4x cheaper).
+    Jb = np.zeros((6, 6))
+    Jb[0:3, 0:3] = dn
+    Jb[3:6, 3:6] = Pn
+    Jb[3:6, 0:3] = -(np.outer(n, om) + no * _EYE3) @ dn
     x = x.copy()
     x[6:9] = n
-    x[9:12] = om - float(n @ om) * n
-    P = J @ P @ J.T
-    return x, 0.5 * (P + P.T)
+    x[9:12] = om - no * n
+    M = P.copy()
+    M[6:12, :] = Jb @ P[6:12, :]
+    M[:, 6:12] = M[:, 6:12] @ Jb.T
+    return x, 0.5 * (M + M.T)
 
 
 class FreePoleEKF(_PoleFilter):
@@ -361,8 +399,11 @@ class FreePoleEKF(_PoleFilter):
     def __init__(self, pole: PoleConfig, cfg: EstimatorConfig):
         super().__init__(cfg)
         self.pole = pole
-        self._step = _Fast(pole_functions(pole).free_step)
+        self._step = _Fast(pole_functions(pole, cfg.jit).free_step)
         self.resting = False
+        self._H = np.zeros((5, 12))
+        self._H[0:3, 0:3] = _EYE3
+        self._R = np.diag([cfg.noise_pos**2] * 3 + [cfg.noise_ang**2] * 2)
 
     def start(self, t: float, s_p: np.ndarray, P: np.ndarray) -> None:
         x, P = project_unit_axis(np.asarray(s_p, dtype=float), P)
@@ -406,24 +447,31 @@ class FreePoleEKF(_PoleFilter):
             return x, P + Q
         xn, A = self._step(x, h)
         Ah = A * h
-        F = np.eye(12) + Ah + 0.5 * Ah @ Ah
+        F = _EYE12 + Ah + 0.5 * Ah @ Ah
         n = xn[6:9]
-        Pn = np.eye(3) - np.outer(n, n)
-        qa, qw = self.cfg.free_accel_noise**2, self.cfg.free_ang_accel_noise**2
-        Q = np.zeros((12, 12))
-        Q[0:3, 0:3] = qa * h**3 / 3 * np.eye(3)
-        Q[0:3, 3:6] = Q[3:6, 0:3] = qa * h**2 / 2 * np.eye(3)
-        Q[3:6, 3:6] = qa * h * np.eye(3)
+        Q = self._q_linear(h).copy()
+        Pn = _EYE3 - np.outer(n, n)
+        qw = self.cfg.free_ang_accel_noise**2
         nx = models.skew(n)
-        Q[6:9, 6:9] = qw * h**3 / 3 * Pn
-        Q[6:9, 9:12] = -qw * h**2 / 2 * nx
+        Q[6:9, 6:9] = (qw * h**3 / 3) * Pn
+        Q[6:9, 9:12] = (-qw * h**2 / 2) * nx
         Q[9:12, 6:9] = Q[6:9, 9:12].T
-        Q[9:12, 9:12] = qw * h * Pn
+        Q[9:12, 9:12] = (qw * h) * Pn
         # F keeps the constraint's tangent space to the order of the step, so the
         # covariance projection is left to the update; the state is renormalised.
         xn[6:9] /= math.sqrt(xn[6] ** 2 + xn[7] ** 2 + xn[8] ** 2)
         xn[9:12] -= (xn[6:9] @ xn[9:12]) * xn[6:9]
         return xn, F @ P @ F.T + Q
+
+    @functools.lru_cache(maxsize=8)  # noqa: B019 - one filter per estimator, few step sizes
+    def _q_linear(self, h: float) -> np.ndarray:
+        """The (p, v) part of Q: white acceleration noise on (16)."""
+        qa = self.cfg.free_accel_noise**2
+        Q = np.zeros((12, 12))
+        Q[0:3, 0:3] = qa * h**3 / 3 * _EYE3
+        Q[0:3, 3:6] = Q[3:6, 0:3] = qa * h**2 / 2 * _EYE3
+        Q[3:6, 3:6] = qa * h * _EYE3
+        return Q
 
     def predicted(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         x, P = self.ekf.x, self.ekf.P
@@ -435,20 +483,26 @@ class FreePoleEKF(_PoleFilter):
         return project_unit_axis(x, P)
 
     def predict(self, t: float) -> None:
-        self.ekf.x, self.ekf.P = self.predicted(t)
-        self.t = t
+        x, P = self.ekf.x, self.ekf.P
+        rest = t - self.t
+        while rest > 1e-9:
+            h = min(rest, self.cfg.max_step)
+            x, P = self.step(x, P, h)
+            rest -= h
+        self.ekf.x, self.ekf.P, self.t = x, P, t  # projected at the update
 
     def innovation(self, p_meas: np.ndarray, n_meas: np.ndarray) -> Innovation:
         """h = (p, B^T n), linear in s_p for the basis B of the predicted axis."""
         x = self.ekf.x
         B = tangent_basis(x[6:9])
-        H = np.zeros((5, 12))
-        H[0:3, 0:3] = np.eye(3)
+        H = self._H.copy()
         H[3:5, 6:9] = B.T
-        R = np.diag([self.cfg.noise_pos**2] * 3 + [self.cfg.noise_ang**2] * 2)
-        z = np.concatenate([p_meas, B.T @ n_meas])
-        hx = np.concatenate([x[0:3], [0.0, 0.0]])
-        return self._innovation(z, hx, H, R, self.ekf.P)
+        z = np.empty(5)
+        z[0:3] = p_meas
+        z[3:5] = B.T @ n_meas
+        hx = np.zeros(5)
+        hx[0:3] = x[0:3]
+        return self._innovation(z, hx, H, self._R, self.ekf.P)
 
     def _after_update(self) -> None:
         self.ekf.x, self.ekf.P = project_unit_axis(self.ekf.x, self.ekf.P)
