@@ -4,9 +4,10 @@ Both modes use filterpy's :class:`~filterpy.kalman.ExtendedKalmanFilter` for the
 measurement update (its Joseph-form covariance update) with our own predict:
 the nominal state is integrated by RK4 on the planner's model and the
 covariance by the model's Jacobian, both from CasADi functions built once per
-pole (``ca.jacobian`` on SX symbols) and evaluated through CasADi's zero-copy
-numeric buffers (a plain ``Function`` call costs ~20 us of Python conversion,
-the buffer ~0.2 us; bench/README.md).
+pole (``ca.jacobian`` on SX symbols), the RK4 steps compiled by the C
+compiler when ``[estimator] jit`` is on, and evaluated through CasADi's
+zero-copy numeric buffers (a plain ``Function`` call costs ~20 us of Python
+conversion, the buffer ~0.2 us; bench/README.md).
 
 Attached: ``x = (a, b, a', b')``; process (47)-(48) driven by the vehicle's
 acceleration, discrete Jacobian of the RK4 step; white noise on (a'', b'').
@@ -23,11 +24,13 @@ the per-axis rotation noise of the mocap and the NIS is chi-square with 5 (3 +
 2) degrees of freedom.
 
 Unit norm of n (free mode): renormalisation with covariance projection. After
-each predict and update n <- n/|n| and Omega <- Omega - (n.Omega) n (the axial
-rate carries no energy (37) and is unobservable), and P <- J P J^T with J the
-Jacobian of that map. P then has rank 10, the dimension of the constraint
-manifold, with exactly zero variance along n and along the axial rate; the
-model keeps |n| and n.Omega, so F maps that tangent space into itself. Chosen
+each update (and for every reported estimate) n <- n/|n| and
+Omega <- Omega - (n.Omega) n (the axial rate carries no energy (37) and is
+unobservable), and P <- J P J^T with J the Jacobian of that map. P then has
+rank 10, the dimension of the constraint manifold, with exactly zero variance
+along n and along the axial rate; the model keeps |n| and n.Omega, so F maps
+that tangent space into itself (to the order of the step: the state alone is
+renormalised after each predict step, the covariance at the next update). Chosen
 over a tangent-plane error state because the 12 model coordinates, the CasADi
 Jacobians and filterpy's update are used unchanged; the two differ only at
 second order in the errors (well below 1e-6 rad at sub-degree errors).
