@@ -271,3 +271,49 @@ def test_px4_mode_encoding_roundtrip(main, sub):
 def test_offboard_mode_decodes():
     assert px4_mode_name(PX4_OFFBOARD) == "OFFBOARD"
     assert px4_mode_name(4 << 16 | 3 << 24) == "AUTO.LOITER"
+
+
+def test_tcp_transport_reassembles_a_byte_stream():
+    """tcp: the stream is cut at arbitrary points; the parser must reassemble frames."""
+    import threading
+
+    server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    port = server.getsockname()[1]
+    got: list = []
+
+    class _Null:
+        def write(self, _data: bytes) -> None:
+            pass
+
+    def serve() -> None:
+        conn, _ = server.accept()
+        mav = mavlink2.MAVLink(_Null(), srcSystem=1, srcComponent=1)
+        parser = mavlink2.MAVLink(_Null())
+        data = b""
+        for _ in range(3):
+            hb = mavlink2.MAVLink_heartbeat_message(2, 12, 1, 1 << 16, 4, 3).pack(mav)
+            pos = mavlink2.MAVLink_local_position_ned_message(5, 1.0, 2.0, 3.0, 0, 0, 0).pack(mav)
+            data += hb + pos
+        for i in range(0, len(data), 3):  # 3-byte chunks
+            conn.sendall(data[i : i + 3])
+            time.sleep(0.0005)
+        conn.settimeout(2.0)
+        try:
+            while len(got) < 1:
+                got.extend(parser.parse_buffer(conn.recv(4096)) or [])
+        except TimeoutError:
+            pass
+        conn.close()
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    with MavlinkLink(f"tcp:127.0.0.1:{port}", VehicleConfig(), link_cfg=FAST) as link:
+        link.connect(timeout_s=3.0)
+        _poll_until(link, lambda: link.stats.received.get("LOCAL_POSITION_NED", 0) >= 3)
+        assert link.state.position[2] == pytest.approx(-3.0)
+        assert link.stats.bad_packets == 0
+        thread.join(timeout=3)
+    server.close()
+    assert got and got[0].get_type() == "HEARTBEAT"  # we announced ourselves over TCP
