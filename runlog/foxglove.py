@@ -283,7 +283,7 @@ def quaternion_z_to(n: Sequence[float]) -> Quaternion:
     # q = (1 + e_z.n, e_z x n) normalised; e_z x n = (-ny, nx, 0). Near n = -e_z,
     # 1 + nz = (nx^2 + ny^2) / (1 - nz) avoids the cancellation.
     w = 1.0 + nz if nz >= 0.0 else (nx * nx + ny * ny) / (1.0 - nz)
-    s = math.sqrt(w * w + nx * nx + ny * ny)
+    s = math.hypot(w, nx, ny)  # no underflow for tiny nx, ny
     if s == 0.0:  # n = -e_z exactly: half turn about x
         return Quaternion(x=1.0, y=0.0, z=0.0, w=0.0)
     return Quaternion(x=-ny / s, y=nx / s, z=0.0, w=w / s)

@@ -49,7 +49,7 @@ def test_truncated_anywhere_reads_a_prefix(tmp_path: Path, chunk_size: int) -> N
             assert cut < seed_at
             continue
         assert got == expected[: len(got)], f"cut at {cut} is not a prefix"
-        assert not reader.complete
+        assert reader.complete is (cut >= len(data) - 8)  # footer read, only magic cut
         if cut > run_end:
             assert "run" in reader.metadata  # written first, survives any later cut
         seen_lengths.add(len(got))

@@ -132,7 +132,7 @@ def test_event_fields_follow_foxglove_log(tmp_path) -> None:
     events = [d for _, _, d in runlog.read(path)]
     assert events[0]["timestamp"] == {"sec": 1, "nsec": 500_000_001}
     assert events[0]["level"] == foxglove.LogLevel.WARNING
-    assert events[0]["file"].endswith("test_writer.py") and events[0]["line"] > 0
+    assert events[0]["file"].endswith("test_runlog_writer.py") and events[0]["line"] > 0
     assert events[1] == {
         "timestamp": {"sec": 2, "nsec": 0},
         "level": 1,
