@@ -317,3 +317,35 @@ def test_tcp_transport_reassembles_a_byte_stream():
         thread.join(timeout=3)
     server.close()
     assert got and got[0].get_type() == "HEARTBEAT"  # we announced ourselves over TCP
+
+
+_RATE = st.floats(min_value=-10.0, max_value=10.0, allow_nan=False)
+
+
+@given(
+    st.tuples(_RATE, _RATE, _RATE),
+    st.floats(min_value=1.0, max_value=20.0, allow_nan=False),
+    st.sampled_from([0.0, 0.3, 1.0]),
+)
+@settings(max_examples=150, deadline=None)
+def test_wire_encoding_property(omega, a_q, curve):
+    """Any in-bounds command: the bytes on the wire carry (p, -q, -r) and a thrust that
+    the vehicle's own mapping turns back into a_q (what the SITL decodes)."""
+    vehicle = VehicleConfig(thrust_curve=curve)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rx:
+        rx.bind(("127.0.0.1", 0))
+        rx.settimeout(2.0)
+        port = rx.getsockname()[1]
+        with MavlinkLink(f"udpout:127.0.0.1:{port}", vehicle, link_cfg=FAST) as link:
+            sp = link.send_rates_thrust(0.0, omega, a_q)
+            data, _ = rx.recvfrom(65535)
+    msg = mavlink2.MAVLink(None).decode(bytearray(data))
+    assert msg.get_type() == "SET_ATTITUDE_TARGET" and msg.type_mask == 128
+    p, q, r = omega
+    # float32 on the wire
+    assert msg.body_roll_rate == pytest.approx(p, abs=1e-5)
+    assert msg.body_pitch_rate == pytest.approx(-q, abs=1e-5)
+    assert msg.body_yaw_rate == pytest.approx(-r, abs=1e-5)
+    assert 0.0 <= msg.thrust <= 1.0
+    assert vehicle.thrust_to_accel(msg.thrust) == pytest.approx(a_q, rel=1e-5, abs=1e-5)
+    assert not sp.saturated

@@ -219,3 +219,38 @@ def test_mavsdk_backend_realtime_plugins_fly():
     assert seen["vx"] > 0.05
     assert seen["age"] < 1.5
     assert np.isfinite(summary.get("t", np.nan))
+
+
+def _truth(path) -> list:
+    import runlog
+
+    return [(topic, t, d) for topic, t, d in runlog.read(str(path)) if topic == "/truth/vehicle"]
+
+
+def test_lockstep_runs_are_deterministic_through_the_link(tmp_path):
+    """Same seed, same script, a lossy link (retries in sim time): identical truth logs.
+
+    The link sends nothing on the wall clock once ticking (heartbeats and command
+    retries run in sim time), so the SITL sees the same traffic in both runs.
+    """
+    logs = []
+    for run in range(2):
+        log = tmp_path / f"sitl{run}.mcap"
+        cfg = LinkConfig(command_timeout_s=0.05, command_retries=12)
+        with MavlinkLink("udpin:127.0.0.1:0", VEHICLE, link_cfg=cfg) as link:
+            with sitl(
+                link.local_address[1], "--lockstep", "--duration", "3", "--seed", "11",
+                "--link-loss", "0.2", "--log", str(log),
+            ) as summary:  # fmt: skip
+                link.connect(timeout_s=20)
+                clock = LockstepClock(link)
+                script = {5: lambda t: link.arm(), 120: lambda t: link.set_offboard()}
+                script.update({("omega", k): [0.0, 0.4, 0.1] for k in range(150, 180)})
+                _fly(link, clock, 3.0, script)
+        assert summary.get("returncode") == 0, summary.get("stderr")
+        assert summary["lockstep_timeouts"] == 0
+        logs.append(_truth(log))
+    assert len(logs[0]) > 100
+    xs = [d["p"][0] for _, _, d in logs[0]]
+    assert max(xs) - min(xs) > 0.01  # the vehicle flew: equality is not vacuous
+    assert logs[0] == logs[1]
