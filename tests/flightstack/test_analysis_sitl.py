@@ -24,7 +24,18 @@ def demo_dir(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("sitl") / "demo"
     env = dict(os.environ, PYTHONPATH=str(REPO))
     proc = subprocess.run(
-        [sys.executable, "-m", "flightstack.cli", "demo", "--out", str(out), "--seed", "3"],
+        [
+            sys.executable,
+            "-m",
+            "flightstack.cli",
+            "demo",
+            "--out",
+            str(out),
+            "--seed",
+            "3",
+            "--quiet",
+            "--no-plots",
+        ],
         capture_output=True,
         text=True,
         timeout=280,
