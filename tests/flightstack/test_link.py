@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import select
 import socket
 import struct
 import time
@@ -349,3 +350,31 @@ def test_wire_encoding_property(omega, a_q, curve):
     assert 0.0 <= msg.thrust <= 1.0
     assert vehicle.thrust_to_accel(msg.thrust) == pytest.approx(a_q, rel=1e-5, abs=1e-5)
     assert not sp.saturated
+
+
+def test_serial_transport_over_a_pty():
+    """A serial URL (``/dev/...:BAUD``) on a pseudo-terminal: the vehicle writes the master."""
+    import os
+
+    master, slave = os.openpty()
+    path = os.ttyname(slave)
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    try:
+        with MavlinkLink(f"{path}:921600", VehicleConfig(), link_cfg=FAST) as link:
+            hb = mavlink2.MAVLink_heartbeat_message(2, 12, 129, 6 << 16, 4, 3).pack(mav)
+            os.write(master, hb[:5])
+            os.write(master, hb[5:])
+            link.connect(timeout_s=3.0)
+            assert link.state.armed and link.state.flight_mode == "OFFBOARD"
+            link.send_rates_thrust(0.0, [0.0, 0.0, 0.0], 9.81)
+            parser = mavlink2.MAVLink(None)
+            got: list = []
+            deadline = time.monotonic() + 2.0
+            while "SET_ATTITUDE_TARGET" not in got and time.monotonic() < deadline:
+                if select.select([master], [], [], 0.1)[0]:  # never block the test
+                    data = os.read(master, 4096)
+                    got += [m.get_type() for m in parser.parse_buffer(data) or []]
+            assert "HEARTBEAT" in got and "SET_ATTITUDE_TARGET" in got
+    finally:
+        os.close(master)
+        os.close(slave)
