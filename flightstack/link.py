@@ -63,6 +63,7 @@ from flightstack.telemetry import (
 )
 from planner import frames
 from planner.config import VehicleConfig, param
+from planner.models import G
 
 log = logging.getLogger(__name__)
 
@@ -377,7 +378,7 @@ class MavlinkLink:
         self._ticks: collections.deque[int] = collections.deque(maxlen=100_000)
         self._tick_ms: int | None = None  # the marker the loop is answering now
         self._tick_answered = True
-        self._decoded: list[tuple[Any, Any]] = []  # decoded, not yet applied (msg, addr)
+        self._decoded: collections.deque[tuple[Any, Any]] = collections.deque()  # (msg, addr)
         self._pending: list[Telemetry] = []  # applied, not yet returned by poll()
         self._commands: list[PendingCommand] = []
         self._last_seq: dict[tuple[int, int], int] = {}
@@ -528,7 +529,7 @@ class MavlinkLink:
             if not self._decoded and not self._read_transport():
                 return
             while self._decoded:
-                msg, addr = self._decoded.pop(0)
+                msg, addr = self._decoded.popleft()
                 try:
                     self._apply(msg, addr)
                 except Exception as exc:  # a hostile value must not kill the loop
@@ -661,6 +662,7 @@ class MavlinkLink:
         return now - self.state.last_heartbeat_time
 
     def heartbeat_lost(self, now: float) -> bool:
+        """The vehicle's heartbeat has been silent longer than ``heartbeat_timeout_s``."""
         return self.heartbeat_age(now) > self.cfg.heartbeat_timeout_s
 
     def _send_heartbeat(self) -> None:
@@ -721,7 +723,7 @@ class MavlinkLink:
             self.stats.setpoints_nonfinite += 1
             log.warning("non-finite setpoint %s, %s replaced by level hover", omega, a_req)
             omega_sent = np.zeros(3)
-            a_sent = 9.81
+            a_sent = G
             saturated = True
         else:
             omega_sent = np.clip(omega, -v.omega_max, v.omega_max)
