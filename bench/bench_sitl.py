@@ -114,7 +114,7 @@ def bench_lockstep(sim_s: float) -> dict:
     }
 
 
-def bench_realtime(wall_s: float) -> dict:
+def bench_realtime(wall_s: float, priority: int = 0) -> dict:
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sink.bind(("127.0.0.1", 0))
     cfg = load_sitl_config(
@@ -140,6 +140,18 @@ def bench_realtime(wall_s: float) -> dict:
     }
 
 
+def bench_idle_pacer(wall_s: float) -> dict:
+    """The machine's floor: the same pacer at 500 Hz with no work at all."""
+    from sitl.clock import RealtimePacer
+
+    pacer = RealtimePacer()
+    pacer.start(0.0)
+    for k in range(round(wall_s * 500)):
+        pacer.wait_until(k * 0.002)
+    late = pacer.lateness()[50:] * 1e3
+    return {"p50_ms": float(np.percentile(late, 50)), "p99_ms": float(np.percentile(late, 99))}
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sim-s", type=float, default=20.0, help="lockstep sim seconds")
@@ -155,11 +167,18 @@ def main() -> int:
         f"{ls['markers']} markers, {ls['natnet_frames']} NatNet frames received, "
         f"{ls['lockstep_timeouts']} timeouts"
     )
-    rt = bench_realtime(args.rt_s)
+    idle = bench_idle_pacer(args.rt_s)
     print(
-        f"real time 500 Hz: {rt['steps']} steps, lateness p50 {rt['p50_ms']:.3f} ms, "
-        f"p99 {rt['p99_ms']:.3f} ms (target <= 1 ms), max {rt['max_ms']:.3f} ms"
+        f"machine floor, pacer alone at 500 Hz: p50 {idle['p50_ms']:.3f} ms, "
+        f"p99 {idle['p99_ms']:.3f} ms"
     )
+    for prio in (0, 50):
+        rt = bench_realtime(args.rt_s, prio)
+        how = "normal scheduling" if prio == 0 else f"SCHED_FIFO {prio}"
+        print(
+            f"real time 500 Hz ({how}): {rt['steps']} steps, lateness p50 {rt['p50_ms']:.3f} "
+            f"ms, p99 {rt['p99_ms']:.3f} ms (target <= 1 ms), max {rt['max_ms']:.3f} ms"
+        )
     return 0
 
 

@@ -51,6 +51,14 @@ class ClockConfig:
         hi=10.0,
         doc="wall time the lockstep clock waits for a tick's setpoint before it runs on",
     )
+    realtime_priority: int = param(
+        0,
+        unit="-",
+        lo=0,
+        hi=99,
+        doc="real time only: SCHED_FIFO priority of the loop (0: normal scheduling); needs "
+        "the right to use it (root or CAP_SYS_NICE), as PX4 SITL on Linux",
+    )
     truth_hz: float = param(
         200.0,
         unit="Hz",

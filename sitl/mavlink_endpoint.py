@@ -104,7 +104,10 @@ class MavlinkEndpoint:
         self._last_source: tuple[str, int] | None = None
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
-            self.sock.bind((host, 0) if self._fixed_peer else (host, port))
+            if self._fixed_peer:  # loopback stays on loopback; elsewhere any interface
+                self.sock.bind(("127.0.0.1" if host.startswith("127.") else "0.0.0.0", 0))
+            else:
+                self.sock.bind((host, port))
         except OSError as exc:
             self.sock.close()
             raise SitlError(f"MAVLink {url}: cannot bind: {exc.strerror or exc}") from None

@@ -25,6 +25,7 @@ from __future__ import annotations
 import gc
 import logging
 import math
+import os
 import threading
 import time
 from collections import Counter
@@ -187,6 +188,7 @@ class SitlServer:
                 # long-lived objects out of the collector's way: fewer, shorter GC pauses
                 gc.collect()
                 gc.freeze()
+                self._realtime_priority()
                 self.pacer.start(self.world.t)
             while not self._stop.is_set():
                 if self.duration is not None and self.world.t >= self.duration - 1e-9:
@@ -197,6 +199,17 @@ class SitlServer:
             self._event(self.world.t, "sitl stopped")
         finally:
             self.close()
+
+    def _realtime_priority(self) -> None:
+        prio = self.config.clock.realtime_priority
+        if prio <= 0:
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        except (OSError, AttributeError) as exc:
+            self._event(self.world.t, f"realtime_priority {prio} not granted: {exc}", "WARNING")
+        else:
+            self._event(self.world.t, f"real-time loop at SCHED_FIFO priority {prio}")
 
     def summary(self) -> dict[str, Any]:
         """Counters of everything (for tests, benchmarks and the CLI's exit line)."""

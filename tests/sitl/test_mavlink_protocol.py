@@ -159,3 +159,51 @@ def test_commands_streams_and_timesync():
         assert v.stats["setpoint_refused_mask"] == 1
         assert v.endpoints[0].stats["wrong_target"] == 1
         assert not v.ap.armed
+
+
+def test_external_vision_is_reported_and_command_int_works():
+    conn = client()
+    with running_sitl([client_port(conn)]) as srv:
+        c = LockstepClient(conn)
+
+        def script(t, c):
+            mav = c.conn.mav
+            if 0.2 <= t < 0.6:  # 50 Hz... here every tick: ODOMETRY as a mocap bridge sends it
+                mav.odometry_send(
+                    round(t * 1e6), M.MAV_FRAME_LOCAL_FRD, M.MAV_FRAME_BODY_FRD, 0.0, 0.0, -2.0,
+                    [1, 0, 0, 0], math.nan, math.nan, math.nan, math.nan, math.nan, math.nan,
+                    [math.nan] + [0.0] * 20, [math.nan] + [0.0] * 20,
+                )  # fmt: skip
+            if math.isclose(t, 0.30):
+                mav.command_int_send(
+                    1, 1, 0, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 1, 0, 0, 0, 0, 0, 0
+                )
+
+        keep = (
+            "SYS_STATUS",
+            "STATUSTEXT",
+            "COMMAND_ACK",
+            "EXTENDED_SYS_STATE",
+            "GLOBAL_POSITION_INT",
+        )
+        c.run(1.6, hover, script, keep=keep)
+        by = {}
+        for m in c.received:
+            by.setdefault(m.get_type(), []).append(m)
+        vision = M.MAV_SYS_STATUS_SENSOR_VISION_POSITION
+        health = [bool(m.onboard_control_sensors_health & vision) for m in by["SYS_STATUS"]]
+        assert health[0] is False and True in health and health[-1] is False  # on, then lost
+        assert all(m.onboard_control_sensors_present & vision for m in by["SYS_STATUS"])
+        texts = [m.text for m in by["STATUSTEXT"]]
+        assert "external vision: receiving ODOMETRY" in texts
+        assert "external vision: lost" in texts
+        assert [(m.command, m.result) for m in by["COMMAND_ACK"]] == [
+            (M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_RESULT_ACCEPTED)
+        ]
+        assert srv.vehicles[0].ap.vision_count == 40
+        # held in the hover start: in the air, at the start point's altitude
+        assert by["EXTENDED_SYS_STATE"][-1].landed_state == M.MAV_LANDED_STATE_IN_AIR
+        g = by["GLOBAL_POSITION_INT"][-1]
+        z0 = srv.config.physics.start_position[2]
+        assert g.relative_alt == 0 and g.alt == round((srv.config.mavlink.home_alt_m + z0) * 1000)
+        assert g.lat == round(srv.config.mavlink.home_lat_deg * 1e7)
