@@ -189,7 +189,11 @@ def test_listen_mocap_hears_the_sitl_in_real_time(tmp_path):
         assert proc.returncode == 0, proc.stderr
     finally:
         sitl.terminate()
-        sitl.wait(10)
+        try:
+            sitl.wait(10)
+        except subprocess.TimeoutExpired:
+            sitl.kill()
+            sitl.wait()
     got = _frames(proc.stdout)
     assert len(got) == 3
     L = _pole().L
