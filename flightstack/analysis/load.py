@@ -115,6 +115,8 @@ def _flatten(data: Any, prefix: str, out: dict[str, Any]) -> None:
 def _column(values: list[Any]) -> np.ndarray:
     """The best array for one field's values across messages."""
     sample = next((v for v in values if v is not None), None)
+    if sample is None:  # e.g. an optional float that was never set
+        return np.full(len(values), np.nan)
     if isinstance(sample, bool):
         if all(isinstance(v, bool) for v in values):
             return np.array(values, dtype=bool)

@@ -336,9 +336,10 @@ def plot_timing(a: Analysis, path: Path) -> str:
         ax.hist(
             np.asarray(loop["compute_ms"], float), bins=60, color="tab:green", label="tick compute"
         )
-        if "frame_to_setpoint_ms" in loop and np.isfinite(loop["frame_to_setpoint_ms"]).any():
+        f2s = np.asarray(loop.get("frame_to_setpoint_ms", []), dtype=float)
+        if np.isfinite(f2s).any():
             ax.hist(
-                loop["frame_to_setpoint_ms"][np.isfinite(loop["frame_to_setpoint_ms"])],
+                f2s[np.isfinite(f2s)],
                 bins=60,
                 color="tab:purple",
                 alpha=0.5,

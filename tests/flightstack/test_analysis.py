@@ -27,6 +27,7 @@ from flightstack.analysis import (
 )
 from flightstack.cli import main as cli_main
 from flightstack.estimation.pole_ekf import PoleEstimateMsg
+from flightstack.messages import LoopTiming
 from flightstack.mocap import MocapBody
 from flightstack.telemetry import Setpoint, TelemetryAttitude
 from planner.models import G, throw_dynamics_2d
@@ -150,6 +151,7 @@ def make_run(
                 ),
                 ns,
             )
+            run.write("/timing/loop", LoopTiming(t, k // 4, 1.0 + (k % 8) / 4, 2, None, phase), ns)
             seq += 2 if k % 400 == 200 else 1  # one telemetry packet lost per second
             run.write(
                 "/telemetry/ATTITUDE",
@@ -273,6 +275,7 @@ def test_summary_sections(good_run) -> None:
     )
     assert [e["message"] for e in s["aborts"]] == ["abort: synthetic failsafe test"]
     assert s["runlog"]["run"]["stats"]["dropped"] == 0
+    assert s["timing"]["compute_ms"]["max"] == 2.0 and s["timing"]["frame_to_setpoint_ms"]["n"] == 0
 
 
 def test_plots_are_nonempty_pngs_and_report_links_them(good_run) -> None:
