@@ -42,7 +42,7 @@ class EstimatorConfig:
         source="sitl.toml [mocap] noise_ang default (0.5 deg)",
     )
     vehicle_accel_noise: float = param(
-        0.5,
+        0.3,
         unit="m/s^2/sqrt(Hz)",
         lo=1e-3,
         hi=100.0,
@@ -56,7 +56,7 @@ class EstimatorConfig:
         doc="vehicle filter: random walk of the thrust scale factor (thrust-curve mismatch)",
     )
     attached_accel_noise: float = param(
-        0.5,
+        0.3,
         unit="m/s^2/sqrt(Hz)",
         lo=1e-3,
         hi=100.0,

@@ -115,6 +115,8 @@ def _errors(truth: Truth, estimates):
 
 
 def _check_logged(demo, factor: float) -> None:
+    """Issue 5's bounds times ``factor`` (1.5 with drops and outliers; for the NIS
+    band, its half-widths)."""
     truth = Truth(demo.dir / "sitl.mcap")
     logged = [(m["t"], m) for _t, m in demo.topics()["/estimate/pole"]]
     tilt, (pos, vel, axis), nis = _errors(truth, logged)
@@ -125,6 +127,7 @@ def _check_logged(demo, factor: float) -> None:
     for mode, values in nis.items():
         k = len(values) / 2
         lo, hi = chi2.ppf(0.025, 5 * k) / k, chi2.ppf(0.975, 5 * k) / k
+        lo, hi = 5 - factor * (5 - lo), 5 + factor * (hi - 5)
         assert lo <= np.mean(values) <= hi, (mode, np.mean(values), lo, hi)
 
 
