@@ -325,10 +325,17 @@ class PendingCommand:
     deadline: float
     attempts: int = 1
     result: CommandResult | None = None
+    future: Any = None  # a backend's own call in flight (MAVSDK plugins) instead of retries
 
     @property
     def done(self) -> bool:
         return self.result is not None
+
+
+def _mode_action(mode: str) -> tuple[str, int, tuple[float, ...]]:
+    """MAV_CMD_DO_SET_MODE to PX4 ``mode``: param1 custom-mode flag, param2 main, param3 sub."""
+    main, sub = px4_custom_mode(mode)
+    return f"set_mode {mode}", MAV_CMD_DO_SET_MODE, (MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub)
 
 
 class _Sink:
@@ -866,15 +873,18 @@ class MavlinkLink:
 
     def _on_ack(self, command: int, result: int) -> None:
         for pc in self._commands:
-            if pc.command == command and not pc.done:
+            if pc.command == command and not pc.done and pc.future is None:
                 if result == mavlink2.MAV_RESULT_IN_PROGRESS:
                     pc.deadline = self.now() + self.cfg.command_timeout_s
                     return
                 self._finish(pc, result)
                 return
 
-    def _finish(self, pc: PendingCommand, result: int) -> None:
-        name = "TIMEOUT" if result < 0 else MAV_RESULTS.get(result, f"UNKNOWN({result})")
+    def _finish(self, pc: PendingCommand, result: int, name: str | None = None) -> None:
+        if name is None:
+            name = "TIMEOUT" if result < 0 else MAV_RESULTS.get(result, f"UNKNOWN({result})")
+        if pc.future is not None and not pc.future.done():
+            pc.future.cancel()
         pc.result = CommandResult(
             pc.command, pc.name, result, name, pc.attempts, self.now() - pc.started
         )
@@ -883,7 +893,7 @@ class MavlinkLink:
     def _service_commands(self) -> None:
         now = self.now()
         for pc in list(self._commands):
-            if now < pc.deadline:
+            if pc.future is not None or now < pc.deadline:
                 continue
             if pc.attempts > self.cfg.command_retries:
                 self.stats.command_timeouts += 1
@@ -924,27 +934,47 @@ class MavlinkLink:
     def command(self, name: str, command: int, *params: float) -> CommandResult:
         return self.wait(self.send_command(name, command, *params))
 
+    #: The vehicle actions: name -> (label, command, params).
+    ACTIONS: dict[str, tuple[str, int, tuple[float, ...]]] = {
+        "arm": ("arm", MAV_CMD_COMPONENT_ARM_DISARM, (1.0,)),
+        "disarm": ("disarm", MAV_CMD_COMPONENT_ARM_DISARM, (0.0,)),
+        "offboard": _mode_action("OFFBOARD"),
+        "hold": _mode_action("AUTO.LOITER"),
+        "land": _mode_action("AUTO.LAND"),
+    }
+
+    def request(self, action: str) -> PendingCommand:
+        """Start ``action`` ("arm", "disarm", "offboard", "hold", "land") without waiting.
+
+        :meth:`poll` retries it and fills ``result``; the loop goes on streaming.
+        The blocking :meth:`arm` ... :meth:`land` are ``wait(request(...))``.
+        """
+        try:
+            name, command, params = self.ACTIONS[action]
+        except KeyError:
+            raise ValueError(
+                f"unknown action {action!r}: one of {', '.join(self.ACTIONS)}"
+            ) from None
+        return self.send_command(name, command, *params)
+
     def arm(self) -> CommandResult:
-        return self.command("arm", MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+        return self.wait(self.request("arm"))
 
     def disarm(self) -> CommandResult:
-        return self.command("disarm", MAV_CMD_COMPONENT_ARM_DISARM, 0.0)
+        return self.wait(self.request("disarm"))
 
     def set_mode(self, mode: str) -> CommandResult:
         """MAV_CMD_DO_SET_MODE with PX4's (main, sub) of ``mode`` ("OFFBOARD", "AUTO.LAND")."""
-        main, sub = px4_custom_mode(mode)
-        return self.command(
-            f"set_mode {mode}", MAV_CMD_DO_SET_MODE, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub
-        )
+        return self.command(*_mode_action(mode)[:2], *_mode_action(mode)[2])
 
     def set_offboard(self) -> CommandResult:
-        return self.set_mode("OFFBOARD")
+        return self.wait(self.request("offboard"))
 
     def hold(self) -> CommandResult:
-        return self.set_mode("AUTO.LOITER")
+        return self.wait(self.request("hold"))
 
     def land(self) -> CommandResult:
-        return self.set_mode("AUTO.LAND")
+        return self.wait(self.request("land"))
 
     # ------------------------------------------------------------------ close
 

@@ -38,11 +38,22 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from flightstack.link import LinkConfig, LinkError, MavlinkLink
+from flightstack.link import LinkConfig, LinkError, MavlinkLink, PendingCommand
 from flightstack.telemetry import CommandResult
 from planner.config import VehicleConfig
 
 log = logging.getLogger(__name__)
+
+MAV_CMD_NAV_LAND = 21
+#: MAVSDK Action/Offboard result names -> MAV_RESULT-like codes (-1: timeout).
+_MAVSDK_RESULT_CODES = {
+    "TIMEOUT": -1,
+    "BUSY": 1,
+    "COMMAND_DENIED": 2,
+    "COMMAND_DENIED_LANDED_STATE_UNKNOWN": 2,
+    "COMMAND_DENIED_NOT_LANDED": 2,
+    "UNSUPPORTED": 3,
+}
 
 
 def mavsdk_url(url: str) -> str:
@@ -342,23 +353,41 @@ class MavsdkLink(MavlinkLink):
 
     # ------------------------------------------------------------------ commands
 
-    def _plugin_command(self, name: str, command: int, call: Callable[[], Any]) -> CommandResult:
-        """Run a blocking MAVSDK plugin call, keeping the link serviced meanwhile."""
-        t0 = time.monotonic()
-        future = asyncio.run_coroutine_threadsafe(self._in_executor(call), self._loop)
-        wall_limit = t0 + (self.cfg.command_retries + 1) * self.cfg.command_timeout_s + 5.0
-        self._block_until(future.done, wall_limit)
-        elapsed = time.monotonic() - t0
-        if not future.done():
-            future.cancel()
-            return CommandResult(command, name, -1, "TIMEOUT", 1, elapsed)
-        exc = future.exception()
-        if exc is None:
-            return CommandResult(command, name, 0, "ACCEPTED", 1, elapsed)
-        result = getattr(exc, "result", None)
-        rname = getattr(result, "name", type(exc).__name__)
-        code = {"TIMEOUT": -1, "COMMAND_DENIED": 2, "UNSUPPORTED": 3, "BUSY": 1}.get(rname, 4)
-        return CommandResult(command, name, code, rname, 1, elapsed)
+    def request(self, action: str) -> PendingCommand:
+        """Real time: the MAVSDK plugin call (Action, Offboard.start) runs on the event
+        loop and :meth:`poll` completes the result; lockstep: raw COMMAND_LONG with
+        sim-time retries, as the pymavlink backend."""
+        if self._lockstep or self._system is None:
+            return super().request(action)
+        calls: dict[str, Callable[[], Any]] = {
+            "arm": lambda: self._action().arm(),
+            "disarm": lambda: self._action().disarm(),
+            "offboard": lambda: self._offboard.start(),
+            "hold": lambda: self._action().hold(),
+            "land": lambda: self._action().land(),
+        }
+        if action not in calls:
+            return super().request(action)  # raises the one-line ValueError
+        label, command, _ = self.ACTIONS[action]
+        if action == "land":
+            label, command = "land", MAV_CMD_NAV_LAND
+        future = asyncio.run_coroutine_threadsafe(self._in_executor(calls[action]), self._loop)
+        pc = PendingCommand(command, label, (), self.now(), math.inf, future=future)
+        self._commands.append(pc)
+        return pc
+
+    def _service_commands(self) -> None:
+        for pc in list(self._commands):
+            if pc.future is None or not pc.future.done():
+                continue
+            exc = None if pc.future.cancelled() else pc.future.exception()
+            if exc is None:
+                self._finish(pc, 0)
+                continue
+            result = getattr(exc, "result", None)
+            name = getattr(result, "name", type(exc).__name__)
+            self._finish(pc, _MAVSDK_RESULT_CODES.get(name, 4), name)
+        super()._service_commands()
 
     async def _in_executor(self, call: Callable[[], Any]) -> Any:
         return await asyncio.get_running_loop().run_in_executor(None, call)
@@ -370,32 +399,10 @@ class MavsdkLink(MavlinkLink):
             self._plugins["action"] = Action(self._system._system)
         return self._plugins["action"]
 
-    def arm(self) -> CommandResult:
-        if self._lockstep:
-            return super().arm()
-        return self._plugin_command("arm", 400, lambda: self._action().arm())
-
-    def disarm(self) -> CommandResult:
-        if self._lockstep:
-            return super().disarm()
-        return self._plugin_command("disarm", 400, lambda: self._action().disarm())
-
-    def set_offboard(self) -> CommandResult:
-        if self._lockstep:
-            return super().set_offboard()
-        return self._plugin_command("set_mode OFFBOARD", 176, lambda: self._offboard.start())
-
-    def hold(self) -> CommandResult:
-        if self._lockstep:
-            return super().hold()
-        return self._plugin_command("set_mode AUTO.LOITER", 176, lambda: self._action().hold())
-
     def land(self) -> CommandResult:
-        if self._lockstep:
-            return super().land()
-        res = self._plugin_command("land", 21, lambda: self._action().land())
+        res = super().land()
         if res.result_name == "UNSUPPORTED":  # a vehicle without MAV_CMD_NAV_LAND
-            return super().land()
+            return self.set_mode("AUTO.LAND")
         return res
 
     # ------------------------------------------------------------------ close

@@ -378,3 +378,22 @@ def test_serial_transport_over_a_pty():
     finally:
         os.close(master)
         os.close(slave)
+
+
+def test_request_completes_in_poll_without_blocking_the_loop():
+    with _link() as link, ScriptedVehicle(_port(link), drop_acks=1) as veh:
+        link.connect(timeout_s=3.0)
+        pc = link.request("arm")
+        assert not pc.done  # returned at once, before any ACK
+        sent = 0
+        deadline = time.monotonic() + 3.0
+        while not pc.done and time.monotonic() < deadline:
+            link.send_rates_thrust(time.monotonic(), [0, 0, 0], 9.81)  # the loop streams on
+            sent += 1
+            link.poll()
+            time.sleep(0.01)
+        assert pc.done and pc.result.ok and pc.result.attempts == 2
+        assert sent >= 5 and link.stats.keepalive_setpoints == 0
+        assert veh.armed
+        with pytest.raises(ValueError, match="unknown action 'jump'"):
+            link.request("jump")

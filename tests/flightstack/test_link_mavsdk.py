@@ -102,3 +102,13 @@ def test_mavsdk_link_lockstep_follows_markers_through_mavlink_direct():
         stamps = [m.time_boot_ms for _, m in veh.setpoints]
         assert stamps == veh.markers_sent
         assert all(m.body_pitch_rate == pytest.approx(-0.1) for _, m in veh.setpoints)
+
+
+def test_mavsdk_request_runs_the_plugin_call_in_the_background():
+    port = _free_port()
+    with ScriptedVehicle(port, deny=(400,)) as veh, _link(port) as link:
+        link.connect(timeout_s=5.0)
+        pc = link.request("arm")
+        _poll_until(link, lambda: pc.done)
+        assert not pc.result.ok and pc.result.result_name == "COMMAND_DENIED"
+        assert not veh.armed
