@@ -134,6 +134,7 @@ class MavlinkEndpoint:
             self._probe.signing.secret_key = signing_key
             self._probe.signing.allow_unsigned_callback = self.mav.signing.allow_unsigned_callback
         self.setpoint_stamps: list[int] = []  # time_boot_ms of raw setpoints since last take
+        self.count_setpoints = True  # lockstep only; real time never takes them
 
     @property
     def local_address(self) -> tuple[str, int]:
@@ -158,7 +159,8 @@ class MavlinkEndpoint:
             self.stats["datagrams_in"] += 1
             if not self.heard_valid and self.decode_datagram(data, self._probe):
                 self.heard_valid = True
-            self.setpoint_stamps.extend(peek_setpoint_ms(data))
+            if self.count_setpoints:
+                self.setpoint_stamps.extend(peek_setpoint_ms(data))
             if not self._fixed_peer:
                 self._last_source = addr
             self.link.up.push(data, t)

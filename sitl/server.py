@@ -148,6 +148,8 @@ class SitlServer:
             mv = MavlinkVehicle(i, ap, params, eps, cfg.mavlink, truth.p, unix_offset=unix_offset)
             if not self.lockstep:
                 mv.set_system_time_rate(1.0)
+                for ep in eps:
+                    ep.count_setpoints = False
             self.vehicles.append(mv)
             self.world.set_armed(i, False)
         self._world_armed = [False] * cfg.vehicles

@@ -65,3 +65,24 @@ def test_same_seed_same_truth(tmp_path):
         assert kind in texts
     c, _ = fly(tmp_path, "c", seed=8)  # other faults hit other setpoints
     assert truth(c) != ta
+
+
+def test_uplink_delay_shifts_the_response_in_sim_time(tmp_path):
+    """A 50 ms up-link delay (sim time) moves the vehicle's response 50 ms later, exactly."""
+
+    def pulse(t):
+        return (0.0, 0.6 if 1.5 <= t < 1.6 else 0.0, 0.0), HOVER
+
+    def onset(delay):
+        conn = client()
+        path = tmp_path / f"d{delay}.mcap"
+        faults = {"links": {"offboard": {"up": {"delay_s": delay}}}}
+        with running_sitl([client_port(conn)], faults, duration=2.0, log_path=path):
+            LockstepClient(conn).run(2.0, pulse, script)
+        for topic, t, d in runlog.read(path):
+            if topic == "/truth/vehicle" and abs(d["omega"][1]) > 0.05:
+                return t / 1e9
+        raise AssertionError("no response")
+
+    base, late = onset(0.0), onset(0.05)
+    assert late - base == pytest.approx(0.05, abs=0.0051)  # resolved to a 5 ms segment
