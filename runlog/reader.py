@@ -50,7 +50,8 @@ class Record:
 class LogReader:
     """Iterate over the messages of one MCAP file, tolerating an unfinished file.
 
-    After iteration: ``metadata`` (name -> dict of str), ``schemas`` (topic ->
+    After iteration: ``metadata`` (name -> dict of str; records of the same name
+    merged), ``schemas`` (topic ->
     (schema name, JSON schema)), ``complete`` (footer reached), ``malformed``
     (messages whose JSON could not be decoded; skipped).
     """
@@ -91,7 +92,9 @@ class LogReader:
                         channels[inner.id] = inner
                         self._note_schema(inner, schemas)
                     elif isinstance(inner, Metadata):
-                        self.metadata[inner.name] = dict(inner.metadata)
+                        # Records of one name merge (later keys win): a writer may add
+                        # to "clock" or "run" at the end without hiding the first record.
+                        self.metadata.setdefault(inner.name, {}).update(inner.metadata)
                     elif isinstance(inner, Footer):
                         self.complete = True
 

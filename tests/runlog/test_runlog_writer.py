@@ -3,6 +3,7 @@ metadata, events, drop counting, bad input."""
 
 from __future__ import annotations
 
+import json
 import math
 import threading
 
@@ -115,11 +116,12 @@ def test_run_and_clock_metadata(tmp_path) -> None:
     path = tmp_path / "meta.mcap"
     with RunLogger(path, clock="unix", run={"config": {"a": [1, 2]}, "seed": 3}) as log:
         log.add_metadata("plan", {"T": 2.5, "format": "pole-throw-plan/1"})
+        log.add_metadata("clock", {"jitter": {"p99_ms": 0.2}})  # merges, hides nothing
     run = runlog.read_run(path)
     assert run["config"] == {"a": [1, 2]} and run["seed"] == 3 and run["clock"] == "unix"
     assert run["version"] and "git_commit" in run
     meta = runlog.read_metadata(path)
-    assert meta["clock"]["name"] == "unix"
+    assert meta["clock"]["name"] == "unix" and json.loads(meta["clock"]["jitter"])["p99_ms"] == 0.2
     assert runlog.decode_metadata(meta["plan"]) == {"T": 2.5, "format": "pole-throw-plan/1"}
     assert runlog.decode_metadata(meta["runlog_stats"])["dropped"] == 0
 
