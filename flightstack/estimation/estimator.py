@@ -109,6 +109,7 @@ class PoleVehicleEstimator:
         self.frames = 0
         self._frame_dt = 0.005  # latest frame interval (mocap period)
         self._rest_time = -math.inf  # when the free pole came to rest on the ground
+        self._now = -math.inf  # latest estimate() time
         self.frames_out_of_order = 0
         self.frames_without_pole = 0
         self.prediction: PolePrediction | None = None
@@ -303,6 +304,7 @@ class PoleVehicleEstimator:
 
     def estimate(self, now: float) -> tuple[VehicleEstimate, PoleEstimate]:
         """Vehicle and pole predicted to ``now`` (same clock as the frames' capture times)."""
+        self._now = max(self._now, now)
         veh, segments = self.vehicle.predict_to(now)
         if self.mode is None or not veh.valid:
             return veh, PoleEstimate(
@@ -335,9 +337,9 @@ class PoleVehicleEstimator:
     @property
     def diverged(self) -> Divergence:
         """For the safety monitor "estimator divergence" (see the module docstring)."""
-        now = self.t_frame
-        if now is None or self.mode is None:
+        if self.t_frame is None or self.mode is None:
             return Divergence(False)
+        now = max(self.t_frame, self._now)  # frames may have stopped coming
         for name, t_reset in (("pole", self._last_reset_t), ("vehicle", self.vehicle.last_reset_t)):
             if t_reset is not None and now - t_reset <= self.cfg.divergence_hold:
                 return Divergence(

@@ -437,3 +437,15 @@ def test_thrust_mismatch_estimated_and_release_detected(mismatch):
     pos, vel, axis = free_errors(truth, r)
     assert pos <= 0.005 and vel <= 0.05 and axis <= 1.0, (pos, vel, axis)
     assert attached_errors(truth, r) <= 0.5
+
+
+def test_stale_estimate_counts_as_diverged(balance):
+    frames = mocap_frames(balance, seed=25)
+    est = PoleVehicleEstimator(VEH, POLE, EstimatorConfig(max_extrapolation=0.1))
+    for _t, f in frames[:100]:
+        est.update_mocap(f)
+    t_last = frames[99][1].t_capture
+    est.estimate(t_last + 0.05)
+    assert not est.diverged
+    est.estimate(t_last + 0.15)  # no frame for 0.15 s
+    assert est.diverged and "no accepted pole frame" in est.diverged.reason
