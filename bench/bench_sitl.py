@@ -122,7 +122,7 @@ def bench_realtime(wall_s: float, priority: int = 0) -> dict:
         {
             "mocap": {"port": 0},
             "physics": {"rate_hz": 500.0},
-            "clock": {"mode": "realtime", "truth_hz": 500.0},
+            "clock": {"mode": "realtime", "realtime_priority": priority},
         },  # fmt: skip
     )
     srv = SitlServer(

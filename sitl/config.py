@@ -64,7 +64,7 @@ class ClockConfig:
         unit="Hz",
         lo=200.0,
         hi=2000.0,
-        doc="truth log rate (physics rate or decimated, at least 200 Hz); divides physics rate",
+        doc="least truth log rate: every k-th physics step with k = floor(rate_hz / truth_hz)",
     )
 
 
@@ -278,15 +278,11 @@ class SitlConfig:
 
     def validate(self) -> None:
         rate = self.physics.rate_hz
-        for name, r in (
-            ("clock.tick_hz", self.clock.tick_hz),
-            ("clock.truth_hz", self.clock.truth_hz),
-        ):
-            ratio = rate / r
-            if r > rate or abs(ratio - round(ratio)) > 1e-9:
-                raise ConfigError(
-                    f"physics.rate_hz = {rate:g} must be a whole multiple of {name} = {r:g}"
-                )
+        tick = self.clock.tick_hz
+        if tick > rate or abs(rate / tick - round(rate / tick)) > 1e-9:
+            raise ConfigError(
+                f"physics.rate_hz = {rate:g} must be a whole multiple of clock.tick_hz = {tick:g}"
+            )
 
 
 def load_sitl_config(

@@ -93,7 +93,7 @@ class SitlServer:
         self.tick_hz = config.clock.tick_hz
         self.rate_hz = config.physics.rate_hz
         self.substeps_per_tick = round(self.rate_hz / self.tick_hz)
-        self.truth_every = round(self.rate_hz / config.clock.truth_hz)
+        self.truth_every = max(1, int(self.rate_hz // config.clock.truth_hz))  # >= truth_hz
         self._stop = threading.Event()
         self.ticks = 0
         self.stats: Counter[str] = Counter()
