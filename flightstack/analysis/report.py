@@ -170,6 +170,18 @@ def key_facts(s: dict[str, Any]) -> list[tuple[str, str]]:
             nil if rel.get("available") is False else f"{rel['delta']['t_release'] * 1e3:+.0f} ms",
         )
     )
+    est_rel = s.get("release_estimated", {})
+    if est_rel.get("available"):
+        lag = ""
+        if rel.get("available") is not False:
+            lag = f", {1e3 * (est_rel['t_release'] - rel['t_release']):+.0f} ms after the truth's"
+        rows.append(
+            (
+                "release seen by the estimator",
+                f"{est_rel['after_throw_start_s']:.3f} s after throw start{lag}; criterion on "
+                f"estimates: {'met' if est_rel['success'] else 'not met'}",
+            )
+        )
     thr = _get(s, "tracking", "throw_vs_plan")
     if isinstance(thr, dict) and "x_q" in thr:
         rows.append(
@@ -318,6 +330,7 @@ def render_report(s: dict[str, Any]) -> str:
         lines += [f"### {info['title']}{note}", "", f"![{info['title']}]({name})", ""]
     lines += ["## Details", ""]
     for key, title in (
+        ("release_estimated", "Release from the flight stack's estimates"),
         ("outcome", "Experiment outcome (flight stack)"),
         ("tracking", "Tracking per phase"),
         ("estimator", "Estimator against truth"),

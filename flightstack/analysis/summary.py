@@ -157,6 +157,59 @@ def section_logs(a: Analysis) -> dict[str, Any]:
     return out
 
 
+def estimates_as_truth(run: RunData) -> RunData | None:
+    """The flight stack's own estimates in the truth topics' shape, for real flights.
+
+    /estimate/vehicle -> /truth/vehicle (p, v, q); /estimate/pole -> /truth/pole
+    (n, omega) and /truth/contact (attached = mode "attached").
+    """
+    veh, pole = run.get("/estimate/vehicle"), run.get("/estimate/pole")
+    if veh is None or pole is None or not veh.n or not pole.n:
+        return None
+    if not {"p", "v", "q"} <= set(veh) or not {"n", "omega", "mode"} <= set(pole):
+        return None
+    attached = pole["mode"].astype(str) == "attached"
+    topics = {
+        "/truth/vehicle": TopicData(
+            "/truth/vehicle", veh.schema_name, veh.log_time_ns, {k: veh[k] for k in ("p", "v", "q")}
+        ),
+        "/truth/pole": TopicData(
+            "/truth/pole",
+            pole.schema_name,
+            pole.log_time_ns,
+            {k: pole[k] for k in ("p", "n", "omega")},
+        ),
+        "/truth/contact": TopicData(
+            "/truth/contact", pole.schema_name, pole.log_time_ns, {"attached": attached}
+        ),
+    }
+    return RunData(run.path, topics, run.metadata, run.run, run.clock, run.complete)
+
+
+def section_release_estimated(a: Analysis) -> dict[str, Any]:
+    """The criterion applied to the flight stack's estimates (no truth needed).
+
+    What a real flight can report; with a SITL run it shows how far the stack's
+    own view of the release is from the truth's.
+    """
+    est = estimates_as_truth(a.run)
+    if est is None:
+        return not_in_log("/estimate/vehicle", "/estimate/pole")
+    r = evaluate_throw(a.run, est, a.plan, a.criteria)
+    if r.t_release is None:
+        return {"available": False, "note": "; ".join(r.reasons)}
+    return {
+        "available": True,
+        "success": r.success,
+        "reasons": r.reasons,
+        "t_release": r.t_release,
+        "after_throw_start_s": r.release_after_start_s,
+        "flown": r.flown,
+        "delta": r.delta,
+        "within": r.within,
+    }
+
+
 def section_release(a: Analysis) -> dict[str, Any]:
     r = a.throw
     if r.t_release is None:
@@ -597,6 +650,7 @@ def build_summary(a: Analysis) -> dict[str, Any]:
         "criteria": asdict(a.criteria),
         "logs": section_logs(a),
         "release": section_release(a),
+        "release_estimated": section_release_estimated(a),
         "tracking": section_tracking(a),
         "estimator": section_estimator(a),
         "nis": section_nis(a),

@@ -27,6 +27,7 @@ from flightstack.analysis import (
 )
 from flightstack.cli import main as cli_main
 from flightstack.estimation.pole_ekf import PoleEstimateMsg
+from flightstack.estimation.vehicle import VehicleEstimateMsg
 from flightstack.messages import LoopTiming
 from flightstack.mocap import MocapBody
 from flightstack.telemetry import Setpoint, TelemetryAttitude
@@ -164,6 +165,10 @@ def make_run(
                 err = 0.004 * math.sin(7 * t)
                 est_p = (p_q + L * np.array(n) + [err, 0, -err]).tolist()
                 ab = [L * n[0], 0.0, L * math.cos(alpha) * alpha_dot, 0.0]
+                veh_msg = VehicleEstimateMsg(
+                    t, list(p_q), [vx, 0, vz], q, [0, 0, 0], 1.0, [1e-6] * 7
+                )
+                run.write("/estimate/vehicle", veh_msg, ns)
                 run.write(
                     "/estimate/pole",
                     PoleEstimateMsg(
@@ -275,6 +280,9 @@ def test_summary_sections(good_run) -> None:
     )
     assert [e["message"] for e in s["aborts"]] == ["abort: synthetic failsafe test"]
     assert s["runlog"]["run"]["stats"]["dropped"] == 0
+    # The synthetic estimates equal the truth, so the stack's own view agrees.
+    est_rel = s["release_estimated"]
+    assert est_rel["t_release"] == pytest.approx(s["release"]["t_release"], abs=0.011)
     assert s["timing"]["compute_ms"]["max"] == 2.0 and s["timing"]["frame_to_setpoint_ms"]["n"] == 0
 
 
