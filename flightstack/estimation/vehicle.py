@@ -41,6 +41,7 @@ from runlog import Message
 TOPIC_VEHICLE = "/estimate/vehicle"
 _EZ = np.array([0.0, 0.0, 1.0])
 _GVEC = np.array([0.0, 0.0, G])
+GROUND_MARGIN = 0.05  # m: a vehicle this close to the ground may be standing on it
 _K_BOUNDS = (0.5, 2.0)  # thrust scale factor: beyond this the thrust mapping is wrong, not off
 
 
@@ -202,12 +203,15 @@ class VehicleFilter:
         c = frames.quat_to_rotmat(q_mid)[:, 2] * a_mean
         return _Shape(q1 / np.linalg.norm(q1), a1, w1), c
 
-    def _transition(self, h: float, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _transition(
+        self, h: float, c: np.ndarray, gravity: bool = True
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         F = np.eye(7)
         F[0:3, 3:6] = h * np.eye(3)
         F[0:3, 6] = 0.5 * h * h * c
         F[3:6, 6] = h * c
-        u = np.concatenate([-0.5 * h * h * _GVEC, -h * _GVEC, [0.0]])
+        g = _GVEC if gravity else np.zeros(3)
+        u = np.concatenate([-0.5 * h * h * g, -h * g, [0.0]])
         qa = self.cfg.vehicle_accel_noise**2
         Q = np.zeros((7, 7))
         Q[0:3, 0:3] = qa * h**3 / 3 * np.eye(3)
@@ -228,8 +232,17 @@ class VehicleFilter:
             while rest > 1e-9:
                 h = min(rest, self.cfg.max_step)
                 shape, c = self._advance_shape(shape, tb - rest, tb - rest + h)
-                F, u, Q = self._transition(h, c)
-                segments.append((h, float(x[6]) * c - _GVEC))
+                acc = float(x[6]) * c - _GVEC
+                if x[2] <= self.cfg.ground + GROUND_MARGIN and acc[2] < 0 and x[5] <= 0.1:
+                    # On the ground with less than hover thrust: it holds the vehicle
+                    # (and the thrust scale learns nothing from it).
+                    F, u, Q = self._transition(h, np.zeros(3), gravity=False)
+                    x = x.copy()
+                    x[3:6] = 0.0
+                    acc = np.zeros(3)
+                else:
+                    F, u, Q = self._transition(h, c)
+                segments.append((h, acc))
                 x = F @ x + u
                 P = F @ P @ F.T + Q
                 rest -= h

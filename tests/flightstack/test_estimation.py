@@ -449,3 +449,18 @@ def test_stale_estimate_counts_as_diverged(balance):
     assert not est.diverged
     est.estimate(t_last + 0.15)  # no frame for 0.15 s
     assert est.diverged and "no accepted pole frame" in est.diverged.reason
+
+
+def test_vehicle_standing_on_the_ground():
+    """start = ground: disarmed, idle thrust commanded; the ground holds the vehicle."""
+    frames, _ = _static_frames(np.array([0.5, 0.3, 0.0]), np.array([1.0, 0.2, 0.0]),
+                               np.array([0.0, 0.0, 0.03]), 1.0, seed=32)  # fmt: skip
+    est = PoleVehicleEstimator(VEH, POLE, EstimatorConfig())
+    for k, f in enumerate(frames):
+        if k % 2 == 0:
+            est.set_inputs(f.t_capture, 0.5, np.zeros(3))
+        est.update_mocap(f)
+    v, _p = est.estimate(frames[-1].t_capture + 0.03)
+    assert est.vehicle.frames_rejected == 0 and est.vehicle.resets == 0 and not est.diverged
+    assert np.linalg.norm(v.p - [0.0, 0.0, 0.03]) < 0.002 and np.linalg.norm(v.v) < 0.01
+    assert abs(v.thrust_scale - 1.0) < 1e-3  # nothing to learn on the ground
