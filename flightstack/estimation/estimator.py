@@ -22,6 +22,13 @@ Contact vs free flight, from the measurements and the known inputs only:
   ``release_gap`` from the vehicle for ``release_gap_frames`` frames (pole
   knocked off, thrust far off): free flight, no way back.
 
+Ground: a free pole whose lowest point reaches the ground (``land_margin``) is
+at rest there: v = Omega = 0 and p, n a slow random walk; for ``rest_settle`` s
+a new pose seen in two rejected frames in a row (the SITL lays a landed pole
+flat) restarts it where it lies, without counting as a reset. The first pole
+frame decides the mode: attached if its lower tip sits on the vehicle
+(``release_gap``), else free (e.g. the pole lying on the ground at start).
+
 Gating: each filter rejects a frame whose NIS exceeds the ``gate_probability``
 chi-square quantile; ``reset_after`` consecutive rejections restart that filter
 from the measurement, and a reset raises :attr:`~PoleVehicleEstimator.diverged`
