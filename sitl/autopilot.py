@@ -266,6 +266,11 @@ class Autopilot:
         return self._track(truth, self._target_p, np.zeros(3), self._z_integral)
 
     def _track(self, truth: Any, p_ref: np.ndarray, v_ref: np.ndarray, z_int: float) -> Command:
+        """PD(+I on height) on position: the wanted acceleration a = p'' + g e_z.
+
+        The vehicle model p'' = R e_z a_q - g e_z (the seed's vehicle dynamics, (4) of the
+        paper) makes a the thrust vector: tilt e_z of the body toward it, a_q = a . R e_z.
+        """
         c = self.config
         a = c.pos_kp * (p_ref - np.asarray(truth.p)) + c.pos_kd * (v_ref - np.asarray(truth.v))
         a[2] += G + c.pos_ki * z_int
