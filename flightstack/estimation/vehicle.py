@@ -13,8 +13,8 @@ propagates the previous attitude with the body rate (telemetry when fresh,
 otherwise the commanded rate through ``rate_tau``) and pulls it toward each
 measurement by ``attitude_gain``.
 
-Ground: within ``GROUND_MARGIN`` of ``[estimator] ground``, descending no faster
-than 0.1 m/s and with less than hover thrust, the vehicle stands on the ground
+Ground: within ``GROUND_MARGIN`` of ``[estimator] ground``, not climbing (faster
+than 0.1 m/s) and with less than hover thrust, the vehicle stands on the ground
 (acceleration 0), so a disarmed or idling vehicle is not predicted to sink.
 
 Latency: frames are stamped with their capture time; the filter state lives at
