@@ -11,7 +11,7 @@ vehicle actually produces lags the command by ``VehicleConfig.thrust_tau``
 Attitude: the measured quaternion, smoothed by a complementary filter that
 propagates the previous attitude with the body rate (telemetry when fresh,
 otherwise the commanded rate through ``rate_tau``) and pulls it toward each
-measurement by ``attitude_gain``.
+measurement by ``ATTITUDE_GAIN``.
 
 Ground: within ``GROUND_MARGIN`` of ``[estimator] ground``, not climbing (faster
 than 0.1 m/s) and with less than hover thrust, the vehicle stands on the ground
