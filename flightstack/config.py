@@ -47,17 +47,22 @@ class BalanceWeights:
 
 @dataclass(frozen=True)
 class ThrowWeights:
-    """TVLQR weights on the deviation from the plan, 2D state (51)-(60)."""
+    """TVLQR weights on the deviation from the plan, 2D state (51)-(60).
+
+    Velocity and pole-rate weights are low on purpose: their estimates carry
+    the most noise (~3 cm/s, ~0.05 rad/s per tick), and high gains on them turn
+    it into rate commands of several rad/s (tests/flightstack/test_control.py).
+    """
 
     x: float = param(200.0, unit="1/m^2", lo=0.0, hi=1e7, doc="x_q deviation")
     z: float = param(200.0, unit="1/m^2", lo=0.0, hi=1e7, doc="z_q deviation")
-    vx: float = param(20.0, unit="s^2/m^2", lo=0.0, hi=1e7, doc="vx_q deviation")
-    vz: float = param(20.0, unit="s^2/m^2", lo=0.0, hi=1e7, doc="vz_q deviation")
+    vx: float = param(5.0, unit="s^2/m^2", lo=0.0, hi=1e7, doc="vx_q deviation")
+    vz: float = param(5.0, unit="s^2/m^2", lo=0.0, hi=1e7, doc="vz_q deviation")
     theta: float = param(10.0, unit="1/rad^2", lo=0.0, hi=1e7, doc="pitch deviation")
     alpha: float = param(200.0, unit="1/rad^2", lo=0.0, hi=1e7, doc="pole tilt deviation")
-    alpha_dot: float = param(5.0, unit="s^2/rad^2", lo=0.0, hi=1e7, doc="pole tilt rate deviation")
-    thrust: float = param(0.05, unit="s^4/m^2", lo=1e-6, hi=1e6, doc="thrust correction")
-    rate: float = param(0.2, unit="s^2/rad^2", lo=1e-6, hi=1e6, doc="pitch-rate correction")
+    alpha_dot: float = param(1.0, unit="s^2/rad^2", lo=0.0, hi=1e7, doc="pole tilt rate deviation")
+    thrust: float = param(0.2, unit="s^4/m^2", lo=1e-6, hi=1e6, doc="thrust correction")
+    rate: float = param(1.0, unit="s^2/rad^2", lo=1e-6, hi=1e6, doc="pitch-rate correction")
     final_scale: float = param(
         5.0, unit="-", lo=0.0, hi=1e4, doc="terminal cost = final_scale x stage cost at T"
     )
@@ -82,6 +87,23 @@ class ControlConfig:
         unit="-",
         doc="design the LQRs on the model augmented with the rate and thrust lags",
         source="VehicleConfig.rate_tau, thrust_tau (Hehn & D'Andrea 2011: ~20 ms)",
+    )
+    command_delay_s: float = param(
+        0.0,
+        unit="s",
+        lo=0.0,
+        hi=0.2,
+        doc="uplink delay of the setpoints: the loop predicts the state to now + this and "
+        "reads the plan there (a Smith-predictor-like compensation)",
+    )
+    measure_delay: bool = param(
+        True,
+        unit="-",
+        doc="lockstep: use the downlink delay measured from telemetry stamps (sim time) "
+        "when larger than command_delay_s (symmetric link faults assumed)",
+    )
+    max_delay_s: float = param(
+        0.1, unit="s", lo=0.0, hi=1.0, doc="largest delay the loop compensates"
     )
     balance: BalanceWeights = section(BalanceWeights)
     throw: ThrowWeights = section(ThrowWeights)
@@ -122,9 +144,9 @@ class BalanceConfig:
     )
     vel_tol: float = param(0.1, unit="m/s", lo=0.001, hi=1.0, doc="vehicle speed")
     pole_tilt_tol: float = param(
-        0.03, unit="rad", lo=0.001, hi=0.5, doc="pole tilt from the vertical"
+        0.015, unit="rad", lo=0.001, hi=0.5, doc="pole tilt from the vertical"
     )
-    pole_rate_tol: float = param(0.2, unit="rad/s", lo=0.001, hi=5.0, doc="pole tilt rate")
+    pole_rate_tol: float = param(0.1, unit="rad/s", lo=0.001, hi=5.0, doc="pole tilt rate")
     filter_s: float = param(
         0.2,
         unit="s",
@@ -224,6 +246,13 @@ class SafetyConfig:
         lo=0.0,
         hi=3.0,
         doc="pole lost when its centre is this much below L cos(tilt) over the vehicle",
+    )
+    pole_gap_m: float = param(
+        0.1,
+        unit="m",
+        lo=0.01,
+        hi=2.0,
+        doc="pole lost when its measured lower tip is this far from the vehicle",
     )
     mocap_silence_s: float = param(
         0.05, unit="s", lo=0.005, hi=5.0, doc="longest gap between mocap frames", source="issue 4"

@@ -19,6 +19,7 @@ offboard, land, disarm) keep the setpoint stream alive while they wait.
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import time
@@ -43,6 +44,7 @@ from flightstack.control.recover import Quintic
 from flightstack.errors import FlightstackError
 from flightstack.messages import ExperimentResult, LoopTiming, RecoveryPlan, ThrowTracking
 from flightstack.safety import Monitors, Violation
+from flightstack.telemetry import TelemetryAttitude
 from planner import frames
 from planner.models import G
 from runlog import foxglove, to_ns
@@ -143,6 +145,11 @@ class Experiment:
         self.phase = CONNECT
         self.t_phase = 0.0
         self.now = 0.0
+        # Control time: when this tick's setpoint will act on the vehicle. The
+        # estimate is predicted to it and the plan read at it (see _update_delay).
+        self.t_ctl = 0.0
+        self.delay = exp.control.command_delay_s
+        self._delay_samples: collections.deque[float] = collections.deque(maxlen=200)
         self.ticks = 0
         self.t_throw: float | None = None
         self.t_release: float | None = None
@@ -155,6 +162,8 @@ class Experiment:
         self.traj: Quintic | None = None
         self.abort_reason: str | None = None
         self.compute_ms: list[float] = []
+        self.estimator_errors = 0
+        self._last_frame = None
         self._last_frame_wall: float | None = None
         self._veh = None
         self._pole = None
@@ -230,20 +239,30 @@ class Experiment:
             topic = getattr(rec, "TOPIC", None)
             if topic:
                 self._write(topic, rec, self.now)
-        st = self.link.state
-        if np.all(np.isfinite(st.omega)):
-            self.est.set_angular_rate(st.attitude_time, st.omega)
+            if isinstance(rec, TelemetryAttitude):
+                self._delay_samples.append(self.now - rec.time_boot_ms / 1000.0)
         frames_in = self.mocap.poll()
         for f in frames_in:
-            self.est.update_mocap(f)
+            try:
+                self.est.update_mocap(f)
+            except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+                # A numerical failure inside the estimator must not take the loop
+                # down (an abort still has to land the vehicle); it counts as
+                # divergence while flying.
+                self.estimator_errors += 1
+                if self.estimator_errors == 1:
+                    self._event(f"estimator error: {exc}", "WARNING")
             self.monitors.mocap.frame(f.t_receive)
             for topic, msg in f.log_records():
                 self._write(topic, msg, f.t_receive)
         if frames_in:
             self._last_frame_wall = time.monotonic()
+            self._last_frame = frames_in[-1]
         for ev in self.est.pop_events():
             self._event(f"estimator: {ev.message}", ev.level)
-        veh, pole = self.est.estimate(self.now)
+        self._update_delay()
+        self.t_ctl = self.now + self.delay
+        veh, pole = self.est.estimate(self.t_ctl)
         self._veh, self._pole = veh, pole
         self._state = self._control_state(veh, pole)
         if self._state is not None:
@@ -254,11 +273,29 @@ class Experiment:
                 self._log_scene(veh, pole)
         return len(frames_in)
 
+    def _update_delay(self) -> None:
+        """The uplink delay the loop compensates: configured, or measured in lockstep.
+
+        In lockstep every telemetry stamp is sim time and a delayed message is
+        delivered with the first tick marker after its due time, so now -
+        time_boot_ms is the downlink delay rounded up to a tick; the mean of
+        those, less half a tick, estimates the mean delay (unbiased for a
+        delay spread over the tick, as jitter makes it). The link's faults are
+        configured per direction; the downlink's stands in for the uplink's.
+        """
+        c = self.cfg.control
+        if not (c.measure_delay and getattr(self.clock, "lockstep", False)):
+            return
+        if self._delay_samples:
+            mean = float(np.mean(self._delay_samples))
+            measured = max(0.0, mean - 0.5 * self.dt) if mean > 1e-6 else 0.0
+            self.delay = min(max(c.command_delay_s, measured), c.max_delay_s)
+
     def _control_state(self, veh, pole) -> ControlState | None:
         if veh is None or not getattr(veh, "valid", False):
             return None
         R = frames.quat_to_rotmat(veh.q)
-        s = ControlState(self.now, np.asarray(veh.p, float), np.asarray(veh.v, float), R)
+        s = ControlState(self.t_ctl, np.asarray(veh.p, float), np.asarray(veh.v, float), R)
         if getattr(pole, "valid", False) and pole.mode == "attached" and pole.ab is not None:
             s.a, s.b, s.a_dot, s.b_dot = (float(x) for x in pole.ab)
             s.pole_attached = True
@@ -285,7 +322,7 @@ class Experiment:
         return self.balance.compute(s, self.lag.a_q, self.lag.omega)
 
     def _step(self, s: ControlState | None) -> Command:
-        self.lag.advance(self.now)
+        self.lag.advance(self.t_ctl)
         if self.phase == CONNECT:
             self._enter(ARM)
             return self._hover_command(s)
@@ -381,14 +418,14 @@ class Experiment:
 
     def _start_throw(self, s: ControlState) -> None:
         self.throw.start(s)
-        self.t_throw = self.now
+        self.t_throw = self.t_ctl
         self.monitors.saturation.reset()
         p = s.p
         self._enter(THROW, f"from ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m, T = {self.plan.T:g} s")
 
     def _step_throw(self, s: ControlState | None) -> Command:
         s = self._require_state(s)
-        t_rel = self.now - self.t_throw
+        t_rel = self.t_ctl - self.t_throw
         T = self.plan.T
         tc = self.cfg.throw
         if self._pole is not None and getattr(self._pole, "valid", False):
@@ -442,7 +479,7 @@ class Experiment:
                 "WARNING",
             )
         self.monitors.saturation.reset()
-        self._t_traj = self.now
+        self._t_traj = self.t_ctl
         self._descending = False
         self._enter(RECOVER, f"to ({traj.p1[0]:.2f}, {traj.p1[1]:.2f}, {traj.p1[2]:.2f}) m")
         return self._step_recover(s)
@@ -451,7 +488,7 @@ class Experiment:
         s = self._require_state(s)
         s.pole_attached = False
         rc = self.cfg.recover
-        t = self.now - self._t_traj
+        t = self.t_ctl - self._t_traj
         if self._descending is False and t >= self.traj.T + rc.hover_s:
             # Clear of the pole and at rest: come down quickly under our own
             # control; AUTO.LAND's slow descent then covers only the last metre.
@@ -461,7 +498,7 @@ class Experiment:
             if p0[2] > p1[2]:
                 self.traj = Quintic.fit(p0, np.zeros(3), np.zeros(3), p1, T)
                 self._event(f"recovery: descend to {p1[2]:.2f} m in {T:.1f} s")
-            self._t_traj, t = self.now, 0.0
+            self._t_traj, t = self.t_ctl, 0.0
             self._descending = True
         elif self._descending and t >= self.traj.T + rc.hover_s:
             self._pending_land = True
@@ -487,35 +524,62 @@ class Experiment:
             lambda: m.tilt.check(now, s.R),
             lambda: m.saturation.check(now, cmd.saturated),
         ]
+        pole_expected = self.phase == BALANCE or (
+            self.phase == THROW
+            and self.t_ctl - self.t_throw < self.plan.T - self.cfg.throw.release_earliest_s
+        )
+        if pole_expected:
+            # before the estimator's verdict: a lost pole is why it would diverge
+            checks.append(lambda: self._check_pole(now))
+        if self.estimator_errors:
+            checks.append(
+                lambda: Violation(m.estimator.name, now, "the estimator failed on a mocap frame")
+            )
         if m.divergence_checks:
             div = self.est.diverged
             if self.phase == RECOVER and "pole" in getattr(div, "reason", ""):
                 div = None  # the free pole's estimate no longer steers the vehicle
             checks.append(lambda: m.estimator.check(now, div))
-        pole_expected = self.phase == BALANCE or (
-            self.phase == THROW
-            and self.now - self.t_throw < self.plan.T - self.cfg.throw.release_earliest_s
-        )
-        if pole_expected and self._pole is not None and getattr(self._pole, "valid", False):
-            pole = self._pole
-            checks.append(lambda: m.pole.check(now, pole.mode, pole.n, pole.p, s.p))
         for check in checks:
             v = check()
             if v is not None:
                 return v
         return None
 
+    def _check_pole(self, now: float) -> Violation | None:
+        """Pole lost? From the newest mocap frame, and the estimator's mode."""
+        pole = self._pole
+        mode = pole.mode if pole is not None and getattr(pole, "valid", False) else None
+        frame = self._last_frame
+        if frame is None:
+            return self.monitors.pole.check(now, mode, [np.nan] * 3)
+        est = self.cfg.estimator
+        pb = frame.bodies.get(est.pole_body)
+        vb = frame.bodies.get(est.vehicle_body)
+        if pb is None or vb is None or not (pb.tracking_valid and vb.tracking_valid):
+            return self.monitors.pole.check(now, mode, [np.nan] * 3)
+        n = frames.quat_to_rotmat(pb.q)[:, 2]
+        return self.monitors.pole.check(now, mode, n, pb.p, vb.p)
+
     # ------------------------------------------------------------------ send
 
     def _send(self, cmd: Command) -> None:
+        # Keep the rate loop linear: a step larger than ang_accel_max * rate_tau
+        # would meet the vehicle's angular-acceleration limit, a lag the models
+        # (ours and the estimator's) do not have.
+        v = self.vehicle
+        if v.rate_tau > 0:
+            step = v.ang_accel_max * v.rate_tau
+            cmd.omega = np.clip(cmd.omega, self.lag.omega - step, self.lag.omega + step)
         sp = self.link.send_rates_thrust(self.now, cmd.omega, cmd.a_q)
         sp.phase = self.phase
         sp.saturated = bool(sp.saturated or cmd.saturated)
         self._write("/setpoint", sp, self.now)
         a_sent = float(sp.a_q_sent)
         w_sent = np.asarray(sp.omega_sent, dtype=float)
-        self.est.set_inputs(self.now, a_sent, w_sent)
-        self.lag.command(self.now, Command(a_sent, w_sent))
+        # stamped with the time they act on the vehicle (see _update_delay)
+        self.est.set_inputs(self.t_ctl, a_sent, w_sent)
+        self.lag.command(self.t_ctl, Command(a_sent, w_sent))
         veh = self._veh
         if veh is not None and getattr(veh, "valid", False):
             self.link.send_odometry(self.now, veh.p, veh.q, veh.v)
@@ -535,6 +599,7 @@ class Experiment:
                 frames=frames_n,
                 frame_to_setpoint_ms=latency,
                 phase=self.phase,
+                delay_ms=self.delay * 1000.0,
             ),
             self.now,
         )
@@ -597,17 +662,21 @@ class Experiment:
         return out
 
     def _land_after_abort(self) -> bool:
-        """Command AUTO.LAND, keep streaming until on the ground, then disarm."""
+        """Command AUTO.LAND (again each second while refused or unanswered), keep the
+        setpoint stream, wait until on the ground, then disarm."""
         link = self.link
+        t0 = self.now
+        last_try = -math.inf
         try:
-            if link.state.armed and link.state.flight_mode != "AUTO.LAND":
-                res = link.land()
-                self._event(f"abort: land command {res}", "INFO" if res.ok else "WARNING")
-            t0 = self.now
             while not self._landed():
                 if self.now - t0 > self.cfg.recover.land_timeout_s:
                     self._event("abort: vehicle not seen on the ground", "WARNING")
                     return False
+                st = link.state
+                if st.armed and st.flight_mode != "AUTO.LAND" and self.now - last_try >= 1.0:
+                    res = link.land()
+                    last_try = self.now
+                    self._event(f"abort: land command {res}", "INFO" if res.ok else "WARNING")
                 self.now = self.clock.next_tick()
                 self._receive()
                 self._send(self._hover_command(self._state))

@@ -75,6 +75,9 @@ class LoopTiming(Message):
         }
     )
     phase: str
+    delay_ms: float = field(
+        default=0.0, metadata={"unit": "ms", "description": "uplink delay compensated"}
+    )
 
 
 @dataclass

@@ -76,24 +76,28 @@ class TiltMonitor:
 
 
 class PoleLostMonitor:
-    """While the pole should be on the vehicle: not free, not tilted past the cup, not low.
+    """While the pole should be on the vehicle: not free, not tilted past the cup, not off it.
 
     ``tilt_max`` is the cup's limit (``PoleConfig.cup_tilt_limit`` unless the safety
-    config narrows it). "Too low": the measured pole centre is more than ``low_m``
-    below where an attached pole of that tilt would be (L cos(tilt) above the vehicle).
+    config narrows it). Judged on the newest mocap frame (pole axis n and centre,
+    vehicle position), so it does not wait for the estimator: "too low" means the
+    pole's centre is more than ``low_m`` below where an attached pole of that tilt
+    would be (L cos(tilt) above the vehicle), "off" that its lower tip p - L n is
+    more than ``gap_m`` from the vehicle; and the estimator must not see it free.
     """
 
     name = "pole lost"
 
-    def __init__(self, pole: PoleConfig, tilt_max: float, low_m: float) -> None:
+    def __init__(self, pole: PoleConfig, tilt_max: float, low_m: float, gap_m: float) -> None:
         self.L = pole.L
         self.tilt_max = tilt_max if tilt_max > 0 else pole.cup_tilt_limit
         self.low_m = low_m
+        self.gap_m = gap_m
 
     def check(
         self,
         now: float,
-        mode: str,
+        mode: str | None,
         n,
         p_pole=None,
         p_vehicle=None,
@@ -101,22 +105,31 @@ class PoleLostMonitor:
         if mode == "free":
             return Violation(self.name, now, "the estimator sees the pole in free flight")
         n = np.asarray(n, dtype=float)
-        if not np.all(np.isfinite(n)):
+        if not np.all(np.isfinite(n)) or np.linalg.norm(n) < 1e-9:
             return None
-        tilt = math.acos(max(-1.0, min(1.0, float(n[2]) / max(float(np.linalg.norm(n)), 1e-9))))
+        n = n / np.linalg.norm(n)
+        tilt = math.acos(max(-1.0, min(1.0, float(n[2]))))
         if tilt > self.tilt_max:
             return Violation(
                 self.name, now, f"pole tilt {math.degrees(tilt):.1f} deg beyond the cup's "
                 f"{math.degrees(self.tilt_max):.1f} deg"
             )  # fmt: skip
-        if p_pole is not None and p_vehicle is not None:
-            rel = float(np.asarray(p_pole)[2] - np.asarray(p_vehicle)[2])
-            expected = self.L * math.cos(tilt)
-            if math.isfinite(rel) and rel < expected - self.low_m:
-                return Violation(
-                    self.name, now, f"pole centre {rel:.2f} m above the vehicle, "
-                    f"expected {expected:.2f} m"
-                )  # fmt: skip
+        if p_pole is None or p_vehicle is None:
+            return None
+        p_pole = np.asarray(p_pole, dtype=float)
+        p_vehicle = np.asarray(p_vehicle, dtype=float)
+        if not (np.all(np.isfinite(p_pole)) and np.all(np.isfinite(p_vehicle))):
+            return None
+        gap = float(np.linalg.norm(p_pole - self.L * n - p_vehicle))
+        if gap > self.gap_m:
+            return Violation(self.name, now, f"pole's lower tip {gap:.2f} m off the vehicle")
+        rel = float(p_pole[2] - p_vehicle[2])
+        expected = self.L * math.cos(tilt)
+        if rel < expected - self.low_m:
+            return Violation(
+                self.name, now, f"pole centre {rel:.2f} m above the vehicle, "
+                f"expected {expected:.2f} m"
+            )  # fmt: skip
         return None
 
 
@@ -228,7 +241,7 @@ class Monitors:
         return cls(
             geofence=GeofenceMonitor(cfg.fence_min, cfg.fence_max),
             tilt=TiltMonitor(cfg.tilt_max),
-            pole=PoleLostMonitor(pole, cfg.pole_tilt_max, cfg.pole_low_m),
+            pole=PoleLostMonitor(pole, cfg.pole_tilt_max, cfg.pole_low_m, cfg.pole_gap_m),
             estimator=EstimatorMonitor(),
             mocap=MocapSilenceMonitor(cfg.mocap_silence_s),
             link=LinkLossMonitor(heartbeat_timeout_s),

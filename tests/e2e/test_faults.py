@@ -1,0 +1,84 @@
+"""Faults over the simulated MAVLink link and the SITL's fault injection (issue 4)."""
+
+from __future__ import annotations
+
+import pytest
+
+from sitl.config import find_sitl_config, load_sitl_config
+from tests.e2e.conftest import config_dir, run_demo
+
+pytestmark = pytest.mark.slow
+
+
+def _aborted_and_landed(run, *monitors: str) -> None:
+    """ABORT with a one-line reason naming the monitor, logged, vehicle down and disarmed."""
+    assert run.returncode == 3, run.stderr[-400:]
+    lines = [ln for ln in run.stderr.strip().splitlines() if ln.startswith("flightstack demo:")]
+    assert len(lines) == 1 and "ABORT" in lines[0], run.stderr[-400:]
+    monitor = next((m for m in monitors if m in lines[0]), None)
+    assert monitor is not None, (monitors, lines[0])
+    t_abort = run.event_time(f"abort: {monitor}")
+    assert t_abort is not None, run.events()
+    assert run.topics()["/experiment/result"][-1][1]["outcome"] == "abort"
+    # landed: the SITL disarmed the vehicle after the abort, on the ground
+    sitl = run.events("sitl.mcap")
+    assert any(t >= t_abort and "disarmed" in text for t, text in sitl), sitl[-5:]
+    assert run.topics("sitl.mcap")["/truth/vehicle"][-1][1]["p"][2] < 0.2
+
+
+def test_lossy_delayed_link_still_succeeds(tmp_path):
+    """2 % loss and 10 +- 5 ms delay, both directions (the SITL's link faults)."""
+    run = run_demo(
+        tmp_path / "run",
+        "--sitl-arg=--link-loss=0.02",
+        "--sitl-arg=--link-delay=0.01",
+        "--sitl-arg=--link-jitter=0.005",
+    )
+    assert run.returncode == 0, run.stderr[-400:]
+    assert run.summary()["success"] is True
+
+
+def test_total_link_loss_during_throw_hands_over_to_the_failsafe(tmp_path):
+    com_of_loss_t = load_sitl_config(find_sitl_config(None)).autopilot.com_of_loss_t
+    # T counts from the first OFFBOARD entry; the throw starts about 2 s later.
+    run = run_demo(tmp_path / "run", "--sitl-arg=--inject=link_loss@2.8:2.0")
+    sitl = run.events("sitl.mcap")
+    t_loss = next(t for t, text in sitl if text.startswith("injection link_loss"))
+    t_throw = run.event_time("phase throw")
+    assert t_throw is not None and t_throw < t_loss  # the loss hit the THROW phase
+    t_fs = next(t for t, text in sitl if t > t_loss and "failsafe" in text)
+    assert t_fs - t_loss <= com_of_loss_t + 0.2
+    # Our side aborts too: on the silent link after 1 s, or earlier when the
+    # failsafe's hold (not our throw) tips the pole off its cup.
+    _aborted_and_landed(run, "link loss", "pole lost")
+
+
+def test_mavsdk_backend_flies_the_demo(tmp_path):
+    run = run_demo(tmp_path / "run", "--backend", "mavsdk")
+    assert run.returncode == 0, run.stderr[-400:]
+    assert run.summary()["success"] is True
+    assert run.topics()["/setpoint"]
+
+
+SAFETY = {
+    "geofence": ("[safety]\nfence_max = [8.0, 5.0, 3.5]\n", []),
+    "tilt": ("[safety]\ntilt_max = 0.3\n", []),
+    # the plan tilts the pole to 0.1 rad 1 s into the throw: a narrower "cup" trips
+    # the monitor (an injected push makes the estimator reset first, see below)
+    "pole lost": ("[safety]\npole_tilt_max = 0.06\n", []),
+    "estimator divergence": (None, ["--sitl-arg=--inject=mocap_offset@1.0:1.0:0.03"]),
+    "estimator divergence (push)": (None, ["--sitl-arg=--inject=pole_push@1.0:0:2.5"]),
+    "mocap silence": (None, ["--sitl-arg=--inject=mocap_silence@1.0:0.3"]),
+    "link loss": (None, ["--sitl-arg=--inject=link_loss@1.0:3.0"]),
+    "saturation": (None, ["--sitl-arg=--inject=thrust_loss@1.0:3.0:0.4"]),
+}
+
+
+@pytest.mark.parametrize("monitor", list(SAFETY))
+def test_safety_monitor_aborts_and_lands(tmp_path, monitor):
+    toml, extra = SAFETY[monitor]
+    args = list(extra)
+    if toml is not None:
+        args += ["--config", str(config_dir(tmp_path, toml))]
+    run = run_demo(tmp_path / "run", *args)
+    _aborted_and_landed(run, monitor.split(" (")[0])
