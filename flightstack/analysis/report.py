@@ -403,9 +403,53 @@ def analyze_directory(
         except FlightstackError as exc:
             row = {"run": run_dir.name, "success": False, "reasons": f"analysis failed: {exc}"}
         rows.append(row)
-    (out_dir / "runs.json").write_text(json.dumps(_json_safe(rows), indent=2) + "\n")
+    table = {"stats": campaign_stats(rows), "runs": rows}
+    (out_dir / "runs.json").write_text(json.dumps(_json_safe(table), indent=2) + "\n")
     (out_dir / "runs.md").write_text(render_table(rows))
     return rows
+
+
+def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval of a success rate k/n (sound for small n and k = 0, n)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    lo = 0.0 if k == 0 else max(0.0, centre - half)  # exact ends, not rounded ones
+    hi = 1.0 if k == n else min(1.0, centre + half)
+    return lo, hi
+
+
+DELTA_COLUMNS = (
+    "release_dt_s",
+    "dx_m",
+    "dz_m",
+    "dv_mps",
+    "dtheta_rad",
+    "dalpha_rad",
+    "dalpha_dot_radps",
+)
+
+
+def campaign_stats(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Success rate (with its 95 % interval) and mean/std of each release error."""
+    ok = sum(1 for r in rows if r["success"])
+    lo, hi = wilson_interval(ok, len(rows))
+    stats: dict[str, Any] = {
+        "runs": len(rows),
+        "successes": ok,
+        "success_rate": ok / len(rows),
+        "success_rate_95ci": [lo, hi],
+        "deltas": {},
+    }
+    for c in DELTA_COLUMNS:
+        vals = [r[c] for r in rows if isinstance(r.get(c), int | float)]
+        if vals:
+            mean = sum(vals) / len(vals)
+            std = math.sqrt(sum((v - mean) ** 2 for v in vals) / len(vals))
+            stats["deltas"][c] = {"n": len(vals), "mean": mean, "std": std}
+    return stats
 
 
 def render_table(rows: list[dict[str, Any]]) -> str:
@@ -423,7 +467,22 @@ def render_table(rows: list[dict[str, Any]]) -> str:
         "aborts",
         "reasons",
     ]
-    lines = [f"# Runs: {ok} of {len(rows)} succeeded", "", "| " + " | ".join(cols) + " |"]
+    st = campaign_stats(rows)
+    lo, hi = st["success_rate_95ci"]
+    lines = [f"# Runs: {ok} of {len(rows)} succeeded", ""]
+    lines += [
+        f"Success rate {100 * st['success_rate']:.0f} % (95 % interval "
+        f"{100 * lo:.0f}-{100 * hi:.0f} %).",
+        "",
+    ]
+    if st["deltas"]:
+        lines += ["| release error | mean | std | n |", "|---|---|---|---|"]
+        lines += [
+            f"| {c} | {_fmt(d['mean'])} | {_fmt(d['std'])} | {d['n']} |"
+            for c, d in st["deltas"].items()
+        ]
+        lines.append("")
+    lines += ["| " + " | ".join(cols) + " |"]
     lines.append("|" + "---|" * len(cols))
     for r in rows:
         cells = []

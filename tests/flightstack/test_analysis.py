@@ -25,6 +25,7 @@ from flightstack.analysis import (
     evaluate_throw,
     load_run,
 )
+from flightstack.analysis.report import wilson_interval
 from flightstack.cli import main as cli_main
 from flightstack.estimation.pole_ekf import PoleEstimateMsg
 from flightstack.estimation.vehicle import VehicleEstimateMsg
@@ -329,7 +330,13 @@ def test_directory_of_runs_gives_a_table(tmp_path: Path) -> None:
     assert [(r["run"], r["success"]) for r in rows] == [("a", True), ("b", False)]
     table = (tmp_path / "campaign" / "report" / "runs.md").read_text()
     assert "1 of 2 succeeded" in table and "[a](" in table
-    assert json.loads((tmp_path / "campaign" / "report" / "runs.json").read_text())[1]["run"] == "b"
+    table_json = json.loads((tmp_path / "campaign" / "report" / "runs.json").read_text())
+    assert table_json["runs"][1]["run"] == "b"
+    stats = table_json["stats"]
+    assert stats["successes"] == 1 and stats["success_rate"] == 0.5
+    lo, hi = stats["success_rate_95ci"]
+    assert 0.0 < lo < 0.5 < hi < 1.0
+    assert stats["deltas"]["dx_m"]["mean"] == pytest.approx(0.05, abs=0.01)
 
 
 def test_cli_analyze(tmp_path: Path, capsys) -> None:
@@ -433,3 +440,17 @@ def test_criterion_is_exactly_the_issue_4_box(d: tuple[float, ...]) -> None:
         for k in ("t_release", "x_q", "z_q", "vx_q", "vz_q", "theta", "alpha", "alpha_dot")
     ]
     assert np.allclose(got, d, atol=1e-6)
+
+
+@given(st.integers(0, 200), st.integers(1, 200))
+def test_wilson_interval_contains_the_rate(k: int, n: int) -> None:
+    assume(k <= n)
+    lo, hi = wilson_interval(k, n)
+    assert 0.0 <= lo <= k / n <= hi <= 1.0
+    assert hi - lo < 2 * 1.96 * math.sqrt(0.25 / n) + 1e-9  # never wider than the worst case
+
+
+def test_wilson_interval_known_values() -> None:
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
+    assert wilson_interval(10, 10)[1] == pytest.approx(1.0)
