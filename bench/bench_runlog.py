@@ -26,6 +26,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
+import numpy as np
+
 from runlog import Message, RunLogger, foxglove, to_ns
 
 
@@ -131,6 +133,7 @@ def demo_rate_cpu(path: Path, seconds: float) -> dict[str, float]:
     start = time.perf_counter()
     k = 0
     n = 0
+    latencies: list[float] = []
     while True:
         target = start + k / 400.0
         now = time.perf_counter()
@@ -139,7 +142,9 @@ def demo_rate_cpu(path: Path, seconds: float) -> dict[str, float]:
         if target > now:
             time.sleep(target - now)
         for topic, msg in _messages(k, k / 400.0):
+            t0 = time.perf_counter()
             log.write(topic, msg, to_ns(k / 400.0))
+            latencies.append(time.perf_counter() - t0)
             n += 1
         k += 1
     wall = time.perf_counter() - start
@@ -151,6 +156,9 @@ def demo_rate_cpu(path: Path, seconds: float) -> dict[str, float]:
         "writer_cpu_share": log.writer_cpu_s / wall,
         "process_cpu_share": proc / wall,
         "dropped": log.dropped,
+        "write_p50_us": float(np.percentile(latencies, 50)) * 1e6,
+        "write_p99_us": float(np.percentile(latencies, 99)) * 1e6,
+        "write_max_us": max(latencies) * 1e6,
     }
 
 
@@ -198,7 +206,10 @@ def main() -> int:
         f"**{100 * demo['writer_cpu_share']:.2f} % of one core** (target < 5 %; "
         f"{5 / max(100 * demo['writer_cpu_share'], 1e-9):.1f}x margin; median of 3, range "
         f"{100 * shares[0]:.2f}-{100 * shares[-1]:.2f} %), whole process "
-        f"{100 * demo['process_cpu_share']:.2f} %, dropped {sum(d['dropped'] for d in demos)}",
+        f"{100 * demo['process_cpu_share']:.2f} %, dropped {sum(d['dropped'] for d in demos)}; "
+        f"write() on the control loop's side p50 {demo['write_p50_us']:.1f} us, "
+        f"p99 {demo['write_p99_us']:.1f} us, max {demo['write_max_us']:.0f} us "
+        "(the tail is likely GIL waits while the writer thread runs)",
     ]
     print("\n".join(lines))
     if args.append:
