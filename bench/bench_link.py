@@ -57,7 +57,8 @@ def vehicle(port: int, seconds: float, conn, rt: bool) -> None:
     arrivals: list[float] = []
     t0 = time.monotonic()
     next_hb = next_tel = t0
-    while time.monotonic() - t0 < seconds:
+    # Until the flight-stack side says stop (its connect may take seconds, e.g. MAVSDK).
+    while time.monotonic() - t0 < seconds and not conn.poll():
         now = time.monotonic()
         ms = int((now - t0) * 1000)
         if now >= next_hb:
@@ -102,7 +103,7 @@ def run(seconds: float, rate: float, backend: str, rt: bool) -> dict[str, dict[s
     )
     ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe()
-    proc = ctx.Process(target=vehicle, args=(port, seconds + 3.0, child, rt))
+    proc = ctx.Process(target=vehicle, args=(port, seconds + 60.0, child, rt))
     proc.start()
     got_rt = request_realtime_priority() if rt else False
     try:
@@ -117,13 +118,17 @@ def run(seconds: float, rate: float, backend: str, rt: bool) -> dict[str, dict[s
             done = time.monotonic()
             sends.append(done)
             body.append(done - now)
+        time.sleep(0.1)  # the last setpoints in flight
+        parent.send("stop")
         arrivals = np.asarray(parent.recv())
+        sent_ok = link.stats.sent.get("SET_ATTITUDE_TARGET", 0)
+        send_errors = link.stats.send_errors
     finally:
         proc.join(timeout=10)
         link.close()
     period = 1.0 / rate
     sent = np.asarray(sends)
-    arrivals = arrivals[(arrivals >= sent[0]) & (arrivals <= sent[-1] + 0.05)]
+    arrivals = arrivals[(arrivals >= sent[0] - 0.001) & (arrivals <= sent[-1] + 0.05)]
     return {
         "tick lateness": _stats(np.asarray(clock.lateness[1:]) * 1e3),
         "send period jitter": _stats(np.abs(np.diff(sent) - period) * 1e3),
@@ -132,6 +137,8 @@ def run(seconds: float, rate: float, backend: str, rt: bool) -> dict[str, dict[s
         "counts": {
             "rt": float(got_rt),
             "ticks": float(n),
+            "sent": float(sent_ok),
+            "send_errors": float(send_errors),
             "received": float(len(arrivals)),
             "overruns": float(clock.overruns),
         },
@@ -165,7 +172,8 @@ def main() -> None:
     c = res["counts"]
     lines.append("")
     lines.append(
-        f"ticks {c['ticks']:.0f}, setpoints received {c['received']:.0f}, "
+        f"ticks {c['ticks']:.0f}, setpoints sent {c['sent']:.0f} (errors {c['send_errors']:.0f}), "
+        f"received {c['received']:.0f}, "
         f"overruns {c['overruns']:.0f}; target: setpoint period jitter p99 <= 1 ms"
     )
     text = "\n".join(lines)

@@ -223,7 +223,8 @@ class MavsdkLink(MavlinkLink):
         try:
             self.vehicle_hover_thrust = float(self._run(get(), timeout_s=3.0))
         except Exception as exc:  # a vehicle without the parameter is still flyable
-            log.warning("cannot read MPC_THR_HOVER: %s", exc)
+            why = getattr(getattr(exc, "result", None), "name", None) or type(exc).__name__
+            log.warning("cannot read MPC_THR_HOVER from the vehicle (%s)", why)
             return
         ours = float(self.vehicle.hover_thrust)
         if abs(self.vehicle_hover_thrust - ours) > 0.02:
