@@ -69,7 +69,10 @@ SAFETY = {
     "estimator divergence": (None, ["--sitl-arg=--inject=mocap_offset@1.0:1.0:0.03"]),
     "estimator divergence (push)": (None, ["--sitl-arg=--inject=pole_push@1.0:0:2.5"]),
     "mocap silence": (None, ["--sitl-arg=--inject=mocap_silence@1.0:0.3"]),
-    "link loss": (None, ["--sitl-arg=--inject=link_loss@1.0:3.0"]),
+    # In BALANCE a dead link leaves the vehicle on its last setpoint and the pole
+    # falls before any 1 s timeout ("pole lost", the throw test above); near the
+    # top of the recovery (~5 s after OFFBOARD) the link-loss monitor itself trips.
+    "link loss": (None, ["--sitl-arg=--inject=link_loss@6.3:3.0"]),
     "saturation": (None, ["--sitl-arg=--inject=thrust_loss@1.0:3.0:0.4"]),
 }
 

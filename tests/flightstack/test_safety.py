@@ -1,0 +1,114 @@
+"""Each safety monitor: quiet on nominal input, a Violation naming it on a fault."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from flightstack.config import SafetyConfig
+from flightstack.estimation.estimator import Divergence
+from flightstack.safety import (
+    EstimatorMonitor,
+    GeofenceMonitor,
+    LinkLossMonitor,
+    MocapSilenceMonitor,
+    Monitors,
+    PoleLostMonitor,
+    SaturationMonitor,
+    TiltMonitor,
+)
+from planner.config import PoleConfig
+from planner.models import rotation_from_vector
+
+POLE = PoleConfig()
+
+
+@settings(max_examples=100, deadline=None)
+@given(p=st.tuples(*[st.floats(-20, 20)] * 3))
+def test_geofence_flags_exactly_the_points_outside(p):
+    m = GeofenceMonitor((-1, -2, 0), (3, 2, 5))
+    inside = -1 <= p[0] <= 3 and -2 <= p[1] <= 2 and 0 <= p[2] <= 5
+    v = m.check(1.0, p)
+    assert (v is None) == inside
+    if v is not None:
+        assert v.monitor == "geofence" and "fence" in v.reason and v.t == 1.0
+    assert m.check(1.0, [math.nan] * 3) is None
+
+
+@settings(max_examples=100, deadline=None)
+@given(phi=st.tuples(*[st.floats(-2.0, 2.0)] * 3))
+def test_tilt_against_the_thrust_axis_angle(phi):
+    R = rotation_from_vector(phi)
+    tilt = math.acos(np.clip(R[2, 2], -1, 1))
+    v = TiltMonitor(0.8).check(0.0, R)
+    assert (v is not None) == (tilt > 0.8)
+
+
+def test_pole_lost_by_tilt_gap_height_and_mode():
+    m = PoleLostMonitor(POLE, 0.0, low_m=0.15, gap_m=0.1)
+    assert m.tilt_max == POLE.cup_tilt_limit  # 0 = the cup's own limit
+    pv = np.array([0.0, 0.0, 2.0])
+    n = np.array([math.sin(0.3), 0.0, math.cos(0.3)])
+    assert m.check(0.0, "attached", n, pv + POLE.L * n, pv) is None
+    tilted = np.array([math.sin(1.0), 0.0, math.cos(1.0)])
+    assert "tilt" in m.check(0.0, "attached", tilted).reason
+    assert "tip" in m.check(0.0, "attached", n, pv + POLE.L * n + [0.2, 0, 0], pv).reason
+    low = pv + POLE.L * n - [0, 0, 0.09]
+    # 9 cm low with the tip 9 cm off: the gap test (10 cm) passes, the height (15 cm) too
+    assert m.check(0.0, "attached", n, low, pv) is None
+    narrow = PoleLostMonitor(POLE, 0.0, low_m=0.05, gap_m=0.5)
+    assert "above the vehicle" in narrow.check(0.0, "attached", n, low, pv).reason
+    assert "free" in m.check(0.0, "free", n).reason
+    assert m.check(0.0, "attached", [math.nan] * 3) is None
+
+
+def test_estimator_monitor_passes_the_reason_through():
+    m = EstimatorMonitor()
+    assert m.check(0.0, Divergence(False)) is None
+    v = m.check(0.0, Divergence(True, "pole estimate reset"))
+    assert v.monitor == "estimator divergence" and v.reason == "pole estimate reset"
+
+
+@settings(max_examples=50, deadline=None)
+@given(gaps=st.lists(st.floats(0.001, 0.2), min_size=1, max_size=50))
+def test_mocap_silence_is_the_largest_gap(gaps):
+    m = MocapSilenceMonitor(0.05)
+    t = last = 0.0
+    assert m.check(t) is None  # silence counts from the first check
+    for g in gaps:
+        t += g
+        v = m.check(t)  # just before the frame arrives
+        assert (v is not None) == (t - last > 0.05)
+        m.frame(t)
+        last = t
+
+
+def test_link_loss_uses_the_newest_message():
+    m = LinkLossMonitor(1.0)
+    assert m.check(0.0, heartbeat_age=1.5, telemetry_age=0.02) is None  # one late heartbeat
+    v = m.check(0.0, heartbeat_age=1.5, telemetry_age=1.2)
+    assert v.monitor == "link loss" and "1.20 s" in v.reason
+    assert m.check(0.0, heartbeat_age=math.inf) is not None
+
+
+@settings(max_examples=50, deadline=None)
+@given(pattern=st.lists(st.booleans(), min_size=1, max_size=200))
+def test_saturation_trips_on_runs_longer_than_the_limit(pattern):
+    dt, limit = 0.01, 0.1
+    m = SaturationMonitor(limit)
+    since = None
+    for k, sat in enumerate(pattern):
+        since = (since if since is not None else k * dt) if sat else None
+        v = m.check(k * dt, sat)
+        assert (v is not None) == (since is not None and k * dt - since > limit)
+    m.reset()
+    assert m.check(10.0, True) is None
+
+
+def test_monitors_from_config():
+    m = Monitors.from_config(SafetyConfig(), POLE, 1.0)
+    assert m.link.timeout == 1.0 and m.mocap.max_gap == 0.05
+    assert m.pole.tilt_max == POLE.cup_tilt_limit
