@@ -103,6 +103,19 @@ def plot_plan_vs_flown(a: Analysis, path: Path) -> str:
                 )
     else:
         axes[0].text(0.5, 0.5, "truth not in log", transform=axes[0].transAxes, ha="center")
+    ctl = a.run.get("/control/throw")
+    if ctl is not None and ctl.n and "t_rel" in ctl and np.ndim(ctl["flown"]) == 2:
+        for ax, n in zip(axes, names, strict=True):
+            i = STATE_NAMES.index(n)
+            if i < ctl["flown"].shape[1]:
+                ax.plot(
+                    ctl["t_rel"],
+                    ctl["flown"][:, i],
+                    ":",
+                    color="tab:green",
+                    lw=1.2,
+                    label="flown (controller's estimate)",
+                )
     for ax, n in zip(axes, names, strict=True):
         ax.set_ylabel(LABELS[n])
         ax.grid(alpha=0.3)

@@ -289,6 +289,16 @@ def section_tracking(a: Analysis) -> dict[str, Any]:
         out["throw_vs_plan"] = {"available": False, "note": "no plan"}
     else:
         out["throw_vs_plan"] = not_in_log("/truth/vehicle", "/truth/pole")
+    ctl = a.run.get("/control/throw")
+    if ctl is not None and ctl.n and {"plan", "flown"} <= set(ctl) and np.ndim(ctl["flown"]) == 2:
+        # The controller's own view: the plan against its estimated 2D state.
+        err = np.asarray(ctl["flown"], float) - np.asarray(ctl["plan"], float)
+        out["throw_vs_plan_estimated"] = {
+            n: {"rms": _rms(err[:, i]), "max_abs": float(np.nanmax(np.abs(err[:, i])))}
+            for i, n in enumerate(STATE_NAMES[: err.shape[1]])
+        }
+    else:
+        out["throw_vs_plan_estimated"] = not_in_log("/control/throw")
     return out
 
 

@@ -29,7 +29,7 @@ from flightstack.analysis.report import wilson_interval
 from flightstack.cli import main as cli_main
 from flightstack.estimation.pole_ekf import PoleEstimateMsg
 from flightstack.estimation.vehicle import VehicleEstimateMsg
-from flightstack.messages import LoopTiming
+from flightstack.messages import LoopTiming, ThrowTracking
 from flightstack.mocap import MocapBody
 from flightstack.telemetry import Setpoint, TelemetryAttitude
 from planner.models import G, throw_dynamics_2d
@@ -153,6 +153,10 @@ def make_run(
                 ),
                 ns,
             )
+            if phase == "throw":
+                flown = [x + dx * min(tau / T, 1.0), z, vx, vz, theta, alpha, alpha_dot]
+                tracking = ThrowTracking(t, tau, list(s), flown, u, u)
+                run.write("/control/throw", tracking, ns)
             run.write("/timing/loop", LoopTiming(t, k // 4, 1.0 + (k % 8) / 4, 2, None, phase), ns)
             seq += 2 if k % 400 == 200 else 1  # one telemetry packet lost per second
             run.write(
@@ -265,6 +269,7 @@ def test_summary_sections(good_run) -> None:
     assert set(phases) == {"balance", "throw", "recover"}
     assert phases["throw"]["duration_s"] == pytest.approx(T, abs=0.02)
     assert s["tracking"]["throw_vs_plan"]["x_q"]["max_abs"] < 0.01
+    assert s["tracking"]["throw_vs_plan_estimated"]["alpha"]["max_abs"] == 0.0
     est = s["estimator"]
     assert est["all"]["p_error"]["max"] == pytest.approx(0.004 * math.sqrt(2), rel=0.05)
     assert set(est) >= {"attached", "free"}
