@@ -56,6 +56,7 @@ from flightstack.telemetry import (
     TelemetryHeartbeat,
     TelemetryLocalPositionNed,
     TelemetryStatusText,
+    TelemetrySysStatus,
     TelemetrySystemTime,
     VehicleLinkState,
     px4_custom_mode,
@@ -630,6 +631,18 @@ class MavlinkLink:
                 t, sysid, compid, seq, msg.vtol_state, msg.landed_state, name
             )
             st.landed_state = name
+        elif mtype == "SYS_STATUS":
+            vision = mavlink2.MAV_SYS_STATUS_SENSOR_VISION_POSITION
+            ok = bool(
+                msg.onboard_control_sensors_enabled & vision
+                and msg.onboard_control_sensors_health & vision
+            )
+            rec = TelemetrySysStatus(
+                t, sysid, compid, seq, msg.onboard_control_sensors_present,
+                msg.onboard_control_sensors_enabled, msg.onboard_control_sensors_health,
+                msg.load, msg.voltage_battery, msg.battery_remaining, ok,
+            )  # fmt: skip
+            st.vision_ok = ok
         elif mtype == "COMMAND_ACK":
             name = MAV_RESULTS.get(msg.result, f"UNKNOWN({msg.result})")
             rec = TelemetryCommandAck(t, sysid, compid, seq, msg.command, msg.result, name)

@@ -186,6 +186,25 @@ class TelemetryExtendedSysState(Message):
 
 
 @dataclass
+class TelemetrySysStatus(Message):
+    """SYS_STATUS: sensor bitmasks (vision = external ODOMETRY received), load, battery."""
+
+    SCHEMA_NAME: ClassVar[str] = "pole_acrobatics.telemetry.SysStatus"
+    TOPIC: ClassVar[str] = "/telemetry/SYS_STATUS"
+    t: float
+    sysid: int
+    compid: int
+    seq: int
+    sensors_present: int
+    sensors_enabled: int
+    sensors_health: int
+    load: int
+    voltage_battery: int
+    battery_remaining: int
+    vision_ok: bool
+
+
+@dataclass
 class TelemetrySystemTime(Message):
     """SYSTEM_TIME: in lockstep the SITL's tick marker (sim time)."""
 
@@ -234,6 +253,7 @@ Telemetry = (
     | TelemetryAttitudeQuaternion
     | TelemetryLocalPositionNed
     | TelemetryExtendedSysState
+    | TelemetrySysStatus
     | TelemetrySystemTime
     | TelemetryCommandAck
     | TelemetryStatusText
@@ -347,4 +367,6 @@ class VehicleLinkState:
     attitude_time: float = -math.inf
     position_time: float = -math.inf
     landed_state: str = "UNDEFINED"
+    #: SYS_STATUS says the vehicle's estimator gets our external vision (ODOMETRY).
+    vision_ok: bool = False
     time_boot_s: float = 0.0

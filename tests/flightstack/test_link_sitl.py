@@ -68,6 +68,9 @@ def _fly(link, clock, duration_s: float, script: dict) -> list[int]:
         if action is not None:
             action(now)
         link.send_rates_thrust(now, script.get(("omega", k), [0.0, 0.0, 0.0]), HOVER)
+        st = link.state
+        if script.get("odometry") and np.all(np.isfinite(st.position)):
+            link.send_odometry(now, st.position, st.attitude, st.velocity)  # mocap stand-in
         k += 1
         if link.now() >= duration_s - 1e-9:
             return stamps
@@ -93,6 +96,7 @@ def test_pymavlink_lockstep_modes_signs_and_exact_ticks():
                 340: lambda t: seen.update(hold_mode=link.state.flight_mode),
                 350: lambda t: seen.update(land=link.land()),
                 390: lambda t: seen.update(land_mode=link.state.flight_mode),
+                "odometry": True,
             }
             stamps = _fly(link, clock, 4.0, script)
         assert summary.get("returncode") == 0, summary.get("stderr")
@@ -106,6 +110,8 @@ def test_pymavlink_lockstep_modes_signs_and_exact_ticks():
         assert seen["q"][2] > 0.01  # pitched about +y (FLU) = nose down
         assert seen["hold_mode"] == "AUTO.LOITER" and seen["land_mode"] == "AUTO.LAND"
         assert link.stats.bad_packets == 0 and link.stats.seq_lost == 0
+        # ODOMETRY at 50 Hz reached the vehicle's estimator (SYS_STATUS vision bit).
+        assert 190 <= link.stats.sent["ODOMETRY"] <= 201 and link.state.vision_ok
 
 
 def test_heartbeat_watchdog_sees_injected_link_loss():
