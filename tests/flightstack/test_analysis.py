@@ -364,6 +364,10 @@ def test_cli_analyze(tmp_path: Path, capsys) -> None:
     assert "throw SUCCESS" in text and (out / "summary.json").is_file()
     assert cli_main(["analyze", str(tmp_path / "missing")]) == 2
     assert "no such" in capsys.readouterr().err
+    (tmp_path / "plan.json").write_text('{"format": "pole-throw-plan/1", "t": "soon"}')
+    assert cli_main(["analyze", str(run_dir), "--plan", str(tmp_path / "plan.json")]) == 2
+    err = capsys.readouterr().err
+    assert "plan.json" in err and "'t'" in err and len(err.strip().splitlines()) == 1
     (tmp_path / "bad.mcap").write_text("not mcap")
     assert cli_main(["analyze", str(tmp_path / "bad.mcap")]) == 2
     assert "not an MCAP" in capsys.readouterr().err
