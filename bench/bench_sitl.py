@@ -68,7 +68,8 @@ while True:
             if ms % 1000 == 0:
                 n.sendto(struct.pack("<HH", 10, 0), natnet)  # keep-alive
             if ms >= until_ms:
-                print(f"{(ms - first[1]) / 1000} {now - first[0]} {markers} {frames}", flush=True)
+                sim, cpu = (ms - first[1]) / 1000, time.process_time()
+                print(f"{sim} {now - first[0]} {markers} {frames} {cpu}", flush=True)
                 sys.exit(0)
         i += 12 + plen + (13 if data[i + 2] & 1 else 0)
 """
@@ -99,10 +100,13 @@ def bench_lockstep(sim_s: float) -> dict:
     )
     assert client.stdout.readline().strip() == "ready"
     t0 = time.perf_counter()
+    cpu0 = time.process_time()
     srv.run()  # in the main thread, as `python -m sitl` runs it; ends at duration
+    cpu = time.process_time() - cpu0
     line = client.stdout.readline().split()
     client.wait(timeout=60)
     sim, wall, markers, frames = float(line[0]), float(line[1]), int(line[2]), int(line[3])
+    client_cpu = float(line[4])
     return {
         "sim_s": sim,
         "wall_s": wall,
@@ -111,6 +115,8 @@ def bench_lockstep(sim_s: float) -> dict:
         "natnet_frames": frames,
         "lockstep_timeouts": srv.waiter.timeouts,
         "total_wall_s": time.perf_counter() - t0,
+        "server_cpu_us_per_tick": cpu / srv.ticks * 1e6,
+        "client_cpu_us_per_tick": client_cpu / markers * 1e6,
     }
 
 
@@ -166,6 +172,11 @@ def main() -> int:
         f"{ls['wall_s']:.2f} wall s = {ls['rtf']:.1f}x real time (target >= 50x); "
         f"{ls['markers']} markers, {ls['natnet_frames']} NatNet frames received, "
         f"{ls['lockstep_timeouts']} timeouts"
+    )
+    srv_us, cl_us = ls["server_cpu_us_per_tick"], ls["client_cpu_us_per_tick"]
+    print(
+        f"CPU per tick: SITL {srv_us:.0f} us, client {cl_us:.0f} us; RTF bound with a free core "
+        f"each {1e4 / max(srv_us, cl_us):.0f}x, on one shared core {1e4 / (srv_us + cl_us):.0f}x"
     )
     idle = bench_idle_pacer(args.rt_s)
     print(

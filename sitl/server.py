@@ -378,13 +378,10 @@ class SitlServer:
             self.world.set_held(i, False)
 
     def _drain_events(self, v: MavlinkVehicle, t: float) -> None:
-        state_changed = False
         for ev in v.ap.drain_events():
             self._event(ev.t, f"vehicle {v.sysid}: {ev.text}", ev.level)
             v.send_statustext(ev.text, ev.level, t)
-            state_changed |= ev.kind in ("mode", "armed", "disarmed")
-        if state_changed:  # clients see a mode or arming change at once, not up to 1 s later
-            v.send_heartbeat(t)
+        v.announce_state(t)  # clients see a mode or arming change at once, not up to 1 s later
 
     def _injections(self, t: float) -> None:
         starts = [v.ap.ever_offboard_t for v in self.vehicles if v.ap.ever_offboard_t is not None]

@@ -98,30 +98,39 @@ class _Streams:
     def __init__(self, defaults: dict[int, float]) -> None:
         self.defaults = defaults
         self.interval = {k: (1.0 / hz if hz > 0 else math.inf) for k, hz in defaults.items()}
-        self.next_due = dict.fromkeys(defaults, 0.0)
+        self.next_due = {k: 0.0 for k, iv in self.interval.items() if iv < math.inf}
+        self._earliest = 0.0
 
     def set_interval(self, msgid: int, interval_us: float) -> bool:
         if msgid not in self.defaults or not math.isfinite(interval_us):
             return False
         if interval_us < 0:
-            self.interval[msgid] = math.inf
+            iv = math.inf
         elif interval_us == 0:
             hz = self.defaults[msgid]
-            self.interval[msgid] = 1.0 / hz if hz > 0 else math.inf
+            iv = 1.0 / hz if hz > 0 else math.inf
         else:
-            self.interval[msgid] = max(interval_us * 1e-6, 1e-3)
+            iv = max(interval_us * 1e-6, 1e-3)
+        self.interval[msgid] = iv
+        if iv == math.inf:
+            self.next_due.pop(msgid, None)
+        else:
+            self.next_due.setdefault(msgid, 0.0)
+        self._earliest = min(self.next_due.values(), default=math.inf)
         return True
 
     def due(self, t: float) -> list[int]:
+        if t + 1e-9 < self._earliest:  # most ticks: nothing due, no loop
+            return []
         out = []
-        for msgid, iv in self.interval.items():
-            if iv == math.inf:
-                continue
-            if t + 1e-9 >= self.next_due[msgid]:
+        for msgid, nxt in self.next_due.items():
+            if t + 1e-9 >= nxt:
                 out.append(msgid)
+                iv = self.interval[msgid]
                 # keep the phase; after a long pause restart instead of bursting
-                nxt = self.next_due[msgid] + iv
+                nxt += iv
                 self.next_due[msgid] = nxt if nxt > t else t + iv
+        self._earliest = min(self.next_due.values())
         return out
 
 
@@ -152,7 +161,9 @@ class MavlinkVehicle:
         self.stats: Counter[str] = Counter()
         self.new_setpoint = False
         self._motion_key: Any = None
-        self._motion: tuple = ()
+        self._motion_cache: _Motion | None = None
+        self._builders = self._make_builders()
+        self._announced: tuple = (autopilot.mode, autopilot.armed)
 
     def set_system_time_rate(self, hz: float) -> None:
         """Stream SYSTEM_TIME on every link (real time; lockstep sends it as the tick marker)."""
@@ -288,7 +299,15 @@ class MavlinkVehicle:
             result = mav.MAV_RESULT_UNSUPPORTED
         self._ack(ep, msg, cmd, result, t)
 
+    def announce_state(self, t: float) -> None:
+        """A HEARTBEAT at once if mode or arming changed since the last one went out."""
+        state = (self.ap.mode, self.ap.armed)
+        if state != self._announced:
+            self.send_heartbeat(t)
+
     def _ack(self, ep, msg, cmd: int, result: int, t: float) -> None:
+        # the new state first: a client that sees the ACK has the heartbeat that shows it
+        self.announce_state(t)
         ack = mav.MAVLink_command_ack_message(
             command=cmd,
             result=result,
@@ -329,6 +348,7 @@ class MavlinkVehicle:
                     ep.send(msg, t)
 
     def send_heartbeat(self, t: float) -> None:
+        self._announced = (self.ap.mode, self.ap.armed)
         for ep in self.endpoints:
             ep.send(self._heartbeat(), t)
 
@@ -363,89 +383,108 @@ class MavlinkVehicle:
 
     def _build(self, msgid: int, t: float, truth: Any) -> mav.MAVLink_message | None:
         """The message ``msgid`` describing the vehicle now, or None if we do not make it."""
-        ms = _ms(t)
+        builder = self._builders.get(msgid)
+        return None if builder is None else builder(t, truth)
+
+    def _make_builders(self) -> dict:
         M = mav
-        if msgid == M.MAVLINK_MSG_ID_HEARTBEAT:
-            return self._heartbeat()
-        if msgid == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-            return M.MAVLink_autopilot_version_message(
-                capabilities=CAPABILITIES,
-                flight_sw_version=FLIGHT_SW_VERSION,
-                middleware_sw_version=0,
-                os_sw_version=0,
-                board_version=0,
-                flight_custom_version=[0] * 8,
-                middleware_custom_version=[0] * 8,
-                os_custom_version=[0] * 8,
-                vendor_id=0,
-                product_id=0,
-                uid=0x5117_0000 + self.sysid,
-                uid2=[0] * 18,
-            )
-        if msgid == M.MAVLINK_MSG_ID_HOME_POSITION:
-            lat, lon, alt = self._geodetic(self.home_p)
-            x, y, z = frames.vec_to_ned(self.home_p)
-            return M.MAVLink_home_position_message(
-                latitude=lat, longitude=lon, altitude=alt, x=x, y=y, z=z,
-                q=[1.0, 0.0, 0.0, 0.0], approach_x=0.0, approach_y=0.0, approach_z=0.0,
-                time_usec=round(t * 1e6),
-            )  # fmt: skip
-        if msgid == M.MAVLINK_MSG_ID_SYSTEM_TIME:
-            return self.tick_marker(t)
-        if msgid == M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
-            if truth.on_ground:
-                landed = M.MAV_LANDED_STATE_ON_GROUND
-            elif self.ap.mode == (MAIN_AUTO, SUB_AUTO_LAND):
-                landed = M.MAV_LANDED_STATE_LANDING
-            else:
-                landed = M.MAV_LANDED_STATE_IN_AIR
-            return M.MAVLink_extended_sys_state_message(
-                vtol_state=M.MAV_VTOL_STATE_UNDEFINED, landed_state=landed
-            )
-        if msgid == M.MAVLINK_MSG_ID_SYS_STATUS:
-            vision_ok = self.ap.vision_ok(t)
-            present = _SENSORS | _VISION
-            enabled = _SENSORS | (_VISION if self.ap.last_vision_t is not None else 0)
-            health = _SENSORS | (_VISION if vision_ok else 0)
-            return M.MAVLink_sys_status_message(
-                onboard_control_sensors_present=present,
-                onboard_control_sensors_enabled=enabled,
-                onboard_control_sensors_health=health,
-                load=100, voltage_battery=16200, current_battery=-1, battery_remaining=100,
-                drop_rate_comm=0, errors_comm=0, errors_count1=0, errors_count2=0,
-                errors_count3=0, errors_count4=0,
-            )  # fmt: skip
-        # the rest describe the motion, converted once per truth sample
+        return {
+            M.MAVLINK_MSG_ID_HEARTBEAT: lambda t, truth: self._heartbeat(),  # streamed
+            M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
+            M.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
+            M.MAVLINK_MSG_ID_SYSTEM_TIME: lambda t, truth: self.tick_marker(t),
+            M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
+            M.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
+            M.MAVLINK_MSG_ID_ATTITUDE: self._attitude,
+            M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self._attitude_quaternion,
+            M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position,
+            M.MAVLINK_MSG_ID_ODOMETRY: self._odometry,
+            M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position,
+        }
+
+    def _autopilot_version(self, t: float, truth: Any) -> mav.MAVLink_message:
+        return mav.MAVLink_autopilot_version_message(
+            capabilities=CAPABILITIES,
+            flight_sw_version=FLIGHT_SW_VERSION,
+            middleware_sw_version=0,
+            os_sw_version=0,
+            board_version=0,
+            flight_custom_version=[0] * 8,
+            middleware_custom_version=[0] * 8,
+            os_custom_version=[0] * 8,
+            vendor_id=0,
+            product_id=0,
+            uid=0x5117_0000 + self.sysid,
+            uid2=[0] * 18,
+        )
+
+    def _home_position(self, t: float, truth: Any) -> mav.MAVLink_message:
+        lat, lon, alt = self._geodetic(self.home_p)
+        x, y, z = frames.vec_to_ned(self.home_p)
+        return mav.MAVLink_home_position_message(
+            latitude=lat, longitude=lon, altitude=alt, x=x, y=y, z=z,
+            q=[1.0, 0.0, 0.0, 0.0], approach_x=0.0, approach_y=0.0, approach_z=0.0,
+            time_usec=round(t * 1e6),
+        )  # fmt: skip
+
+    def _extended_sys_state(self, t: float, truth: Any) -> mav.MAVLink_message:
+        if truth.on_ground:
+            landed = mav.MAV_LANDED_STATE_ON_GROUND
+        elif self.ap.mode == (MAIN_AUTO, SUB_AUTO_LAND):
+            landed = mav.MAV_LANDED_STATE_LANDING
+        else:
+            landed = mav.MAV_LANDED_STATE_IN_AIR
+        return mav.MAVLink_extended_sys_state_message(
+            vtol_state=mav.MAV_VTOL_STATE_UNDEFINED, landed_state=landed
+        )
+
+    def _sys_status(self, t: float, truth: Any) -> mav.MAVLink_message:
+        vision_ok = self.ap.vision_ok(t)
+        present = _SENSORS | _VISION
+        enabled = _SENSORS | (_VISION if self.ap.last_vision_t is not None else 0)
+        health = _SENSORS | (_VISION if vision_ok else 0)
+        return mav.MAVLink_sys_status_message(
+            onboard_control_sensors_present=present,
+            onboard_control_sensors_enabled=enabled,
+            onboard_control_sensors_health=health,
+            load=100, voltage_battery=16200, current_battery=-1, battery_remaining=100,
+            drop_rate_comm=0, errors_comm=0, errors_count1=0, errors_count2=0,
+            errors_count3=0, errors_count4=0,
+        )  # fmt: skip
+
+    def _motion(self, truth: Any) -> _Motion:
+        """The truth in MAVLink's frames, converted once per truth sample."""
         if self._motion_key is not truth:
             self._motion_key = truth
-            self._motion = (
-                frames.quat_to_ned_frd(truth.q),
-                frames.rates_flu_to_frd(truth.omega).tolist(),
-                frames.vec_to_ned(truth.p).tolist(),
-                frames.vec_to_ned(truth.v),
-                frames.attitude_ned_frd_euler(truth.q),
-            )
-        q_ned, w_frd, p_ned, v_ned, euler = self._motion
-        if msgid == M.MAVLINK_MSG_ID_ATTITUDE:
-            return M.MAVLink_attitude_message(ms, *euler, *w_frd)
-        if msgid == M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
-            return M.MAVLink_attitude_quaternion_message(ms, *q_ned, *w_frd, [0.0] * 4)
-        if msgid == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            return M.MAVLink_local_position_ned_message(ms, *p_ned, *v_ned)
-        if msgid == M.MAVLINK_MSG_ID_ODOMETRY:
-            v_body = frames.quat_to_rotmat(q_ned).T @ v_ned
-            cov = [math.nan] + [0.0] * 20
-            return M.MAVLink_odometry_message(
-                round(t * 1e6), M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_FRD, *p_ned, list(q_ned),
-                *v_body, *w_frd, cov, cov, 0, M.MAV_ESTIMATOR_TYPE_VISION, 100,
-            )  # fmt: skip
-        if msgid == M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
-            lat, lon, alt = self._geodetic(truth.p)
-            rel = round(float(truth.p[2] - self.home_p[2]) * 1000)
-            hdg = round(math.degrees(euler[2]) % 360.0 * 100) % 36000
-            vx, vy, vz = (int(np.clip(round(c * 100), -32768, 32767)) for c in v_ned)
-            return M.MAVLink_global_position_int_message(ms, lat, lon, alt, rel, vx, vy, vz, hdg)
-        return None
+            self._motion_cache = _Motion(truth)
+        return self._motion_cache
+
+    def _attitude(self, t: float, truth: Any) -> mav.MAVLink_message:
+        m = self._motion(truth)
+        return mav.MAVLink_attitude_message(_ms(t), *m.euler, *m.w_frd)
+
+    def _attitude_quaternion(self, t: float, truth: Any) -> mav.MAVLink_message:
+        m = self._motion(truth)
+        return mav.MAVLink_attitude_quaternion_message(_ms(t), *m.q_ned, *m.w_frd, _ZERO4)
+
+    def _local_position(self, t: float, truth: Any) -> mav.MAVLink_message:
+        m = self._motion(truth)
+        return mav.MAVLink_local_position_ned_message(_ms(t), *m.p_ned, *m.v_ned)
+
+    def _odometry(self, t: float, truth: Any) -> mav.MAVLink_message:
+        M, m = mav, self._motion(truth)
+        return M.MAVLink_odometry_message(
+            round(t * 1e6), M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_FRD, *m.p_ned, m.q_ned,
+            *m.v_body, *m.w_frd, _COV_UNKNOWN, _COV_UNKNOWN, 0, M.MAV_ESTIMATOR_TYPE_VISION, 100,
+        )  # fmt: skip
+
+    def _global_position(self, t: float, truth: Any) -> mav.MAVLink_message:
+        m = self._motion(truth)
+        lat, lon, alt = self._geodetic(truth.p)
+        rel = round(float(truth.p[2] - self.home_p[2]) * 1000)
+        hdg = round(math.degrees(m.euler[2]) % 360.0 * 100) % 36000
+        vx, vy, vz = (int(min(max(round(c * 100), -32768), 32767)) for c in m.v_ned)
+        return mav.MAVLink_global_position_int_message(_ms(t), lat, lon, alt, rel, vx, vy, vz, hdg)
 
     def _geodetic(self, p) -> tuple[int, int, int]:
         """Flat-earth lat, lon (1e-7 deg) and AMSL altitude (mm) of a point of our frame."""
@@ -455,6 +494,40 @@ class MavlinkVehicle:
         lon = self.config.home_lon_deg + math.degrees(e / (EARTH_RADIUS * math.cos(lat0)))
         alt = self.config.home_alt_m - d
         return round(lat * 1e7), round(lon * 1e7), round(alt * 1000)
+
+
+_ZERO4 = [0.0, 0.0, 0.0, 0.0]
+_COV_UNKNOWN = [math.nan] + [0.0] * 20  # MAVLink: NaN first element = covariance unknown
+
+
+class _Motion:
+    """One truth sample in NED / FRD (planner.frames), each part converted when first used."""
+
+    def __init__(self, truth: Any) -> None:
+        self._truth = truth
+        self.q_ned = frames.quat_to_ned_frd(truth.q).tolist()
+        self.w_frd = frames.rates_flu_to_frd(truth.omega).tolist()
+        self.p_ned = frames.vec_to_ned(truth.p).tolist()
+        self.v_ned = frames.vec_to_ned(truth.v).tolist()
+        self._R: np.ndarray | None = None
+        self._euler: tuple[float, float, float] | None = None
+
+    @property
+    def R(self) -> np.ndarray:
+        """FRD body to NED."""
+        if self._R is None:
+            self._R = frames.quat_to_rotmat(self.q_ned)
+        return self._R
+
+    @property
+    def euler(self) -> tuple[float, float, float]:
+        if self._euler is None:
+            self._euler = frames.euler_zyx_from_rotmat(self.R)
+        return self._euler
+
+    @property
+    def v_body(self) -> list[float]:
+        return (self.R.T @ np.asarray(self.v_ned)).tolist()
 
 
 def _ms(t: float) -> int:

@@ -39,7 +39,11 @@ async def fly(port: int) -> dict:
         await offboard.set_attitude_rate(AttitudeRate(0.0, 0.0, 0.0, HOVER))
         await asyncio.sleep(1.2)  # PX4 wants about a second of setpoints first
         await offboard.start()
-        out["mode_offboard"] = await telemetry.flight_mode()
+        for _ in range(20):
+            out["mode_offboard"] = await telemetry.flight_mode()
+            if out["mode_offboard"] == FlightMode.OFFBOARD:
+                break
+            await asyncio.sleep(0.05)
         out["pitch0"] = (await telemetry.attitude_euler()).pitch_deg
         # nose up in FRD: +20 deg/s pitch rate
         await offboard.set_attitude_rate(AttitudeRate(0.0, 20.0, 0.0, HOVER))
