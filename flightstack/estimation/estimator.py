@@ -132,7 +132,7 @@ class PoleVehicleEstimator:
 
     def set_angular_rate(self, t: float, omega_flu) -> None:
         """The vehicle's measured body rate (telemetry), FLU, at time ``t``."""
-        self.inputs.rate = (float(t), np.asarray(omega_flu, dtype=float).reshape(3))
+        self.inputs.set_rate(t, omega_flu)
 
     def pop_events(self) -> list[EstimatorEvent]:
         """Events since the last call (for ``/events``)."""

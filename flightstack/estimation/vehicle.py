@@ -9,9 +9,10 @@ vehicle actually produces lags the command by ``VehicleConfig.thrust_tau``
 (first order, solved exactly over each command segment).
 
 Attitude: the measured quaternion, smoothed by a complementary filter that
-propagates the previous attitude with the body rate (telemetry when fresh,
-otherwise the commanded rate through ``rate_tau``) and pulls it toward each
-measurement by ``ATTITUDE_GAIN``.
+propagates the previous attitude with the body rate and pulls it toward each
+measurement by ``ATTITUDE_GAIN``. The body rate is the commanded one through the
+emulated rate loop (first order ``rate_tau``, acceleration limited to
+``ang_accel_max``: :func:`lag_rate`), its state reset to each telemetry rate.
 
 Ground: within ``GROUND_MARGIN`` of ``[estimator] ground``, not climbing (faster
 than 0.1 m/s) and with less than hover thrust, the vehicle stands on the ground
@@ -99,7 +100,7 @@ class InputHistory:
 
     keep: float = 1.0  # s of history kept
     commands: deque = field(default_factory=deque)  # (t, a_q, omega (3,))
-    rate: tuple[float, np.ndarray] | None = None  # latest telemetry body rate (t, omega)
+    rates: deque = field(default_factory=deque)  # telemetry body rates (t, omega (3,))
 
     def set_inputs(self, t: float, a_q: float, omega) -> None:
         w = np.asarray(omega, dtype=float).reshape(3)
@@ -108,6 +109,22 @@ class InputHistory:
         self.commands.append((float(t), float(a_q), w))
         while len(self.commands) > 2 and self.commands[1][0] < t - self.keep:
             self.commands.popleft()
+
+    def set_rate(self, t: float, omega) -> None:
+        if self.rates and t <= self.rates[-1][0]:
+            return
+        self.rates.append((float(t), np.asarray(omega, dtype=float).reshape(3)))
+        while len(self.rates) > 1 and self.rates[0][0] < t - self.keep:
+            self.rates.popleft()
+
+    def rate_at(self, t: float) -> np.ndarray | None:
+        """The telemetry rate sampled at exactly ``t`` (a breakpoint), if any."""
+        for tr, w in reversed(self.rates):
+            if abs(tr - t) < 1e-9:
+                return w
+            if tr < t:
+                return None
+        return None
 
     def command_at(self, t: float) -> tuple[float, np.ndarray] | None:
         """The command in force at ``t`` (the first one if ``t`` precedes all)."""
@@ -121,8 +138,32 @@ class InputHistory:
         return chosen[1], chosen[2]
 
     def breakpoints(self, t0: float, t1: float) -> list[float]:
-        """Times in (t0, t1) where the command changes, with t0 and t1 at the ends."""
-        return [t0] + [c[0] for c in self.commands if t0 < c[0] < t1] + [t1]
+        """Times in (t0, t1) where the command changes or a rate was measured, with
+        t0 and t1 at the ends."""
+        inner = {c[0] for c in self.commands if t0 < c[0] < t1}
+        inner.update(r[0] for r in self.rates if t0 + 1e-9 < r[0] < t1 - 1e-9)
+        return [t0, *sorted(inner), t1]
+
+
+def lag_rate(w: np.ndarray, w_cmd: np.ndarray, h: float, tau: float, amax: float) -> np.ndarray:
+    """Body rate after ``h`` s of the emulated rate loop: first order with time
+    constant ``tau`` whose angular acceleration saturates at ``amax``, per axis
+    (the SITL's inner loop, issue 3), solved exactly for a constant command."""
+    out = np.empty(3)
+    for i in range(3):
+        e = float(w_cmd[i] - w[i])
+        sign = 1.0 if e >= 0 else -1.0
+        if tau <= 0:
+            out[i] = w[i] + sign * min(abs(e), amax * h)
+            continue
+        t_lin = (abs(e) - amax * tau) / amax  # saturated until |e| = amax tau
+        if t_lin >= h:
+            out[i] = w[i] + sign * amax * h
+        elif t_lin > 0:
+            out[i] = w_cmd[i] - sign * amax * tau * math.exp(-(h - t_lin) / tau)
+        else:
+            out[i] = w_cmd[i] - e * math.exp(-h / tau)
+    return out
 
 
 @dataclass
@@ -154,8 +195,7 @@ def _quat_log(q: np.ndarray) -> np.ndarray:
 class VehicleFilter:
     """Kalman filter of (p, v, k) with a complementary attitude filter (module docstring)."""
 
-    RATE_FRESH = 0.05  # s: a telemetry rate older than this gives way to the command
-    ATTITUDE_GAIN = 0.3  # share of each attitude measurement; ~0.4x the noise, no lag
+    ATTITUDE_GAIN = 0.2  # share of each attitude measurement: ~1/3 of its noise
 
     def __init__(self, vehicle: VehicleConfig, cfg: EstimatorConfig, inputs: InputHistory):
         self.vehicle = vehicle
@@ -183,25 +223,24 @@ class VehicleFilter:
 
     # ------------------------------------------------------------------ model
 
-    def _rate(self, t: float, w_eff: np.ndarray) -> np.ndarray:
-        r = self.inputs.rate
-        if r is not None and abs(t - r[0]) <= self.RATE_FRESH:
-            return r[1]
-        return w_eff
-
     def _advance_shape(self, shape: _Shape, t0: float, t1: float) -> tuple[_Shape, np.ndarray]:
         """Carry attitude and lags from t0 to t1 under one command; returns the
         new shape and the mean thrust vector R e_z a_eff over the interval."""
         h = t1 - t0
         cmd = self.inputs.command_at(t0)
         a_cmd, w_cmd = (shape.a_eff, shape.w_eff) if cmd is None else cmd
-        tau_a, tau_w = self.vehicle.thrust_tau, self.vehicle.rate_tau
+        tau_a = self.vehicle.thrust_tau
         ea = math.exp(-h / tau_a) if tau_a > 0 else 0.0
-        ew = math.exp(-h / tau_w) if tau_w > 0 else 0.0
         a1 = a_cmd + (shape.a_eff - a_cmd) * ea
         a_mean = a_cmd + (shape.a_eff - a_cmd) * (tau_a / h * (1.0 - ea) if h > 0 else 1.0)
-        w1 = w_cmd + (shape.w_eff - w_cmd) * ew
-        w = self._rate(t0, 0.5 * (shape.w_eff + w1))
+        # The rate loop's state is reset to each telemetry rate (at breakpoints).
+        w0 = self.inputs.rate_at(t0)
+        w0 = shape.w_eff if w0 is None else w0
+        w1 = lag_rate(w0, w_cmd, h, self.vehicle.rate_tau, self.vehicle.ang_accel_max)
+        measured = self.inputs.rate_at(t1)
+        w = 0.5 * (w0 + w1)
+        if measured is not None:
+            w1 = measured
         q_mid = frames.quat_multiply(shape.q, _quat_exp(w * 0.5 * h))
         q1 = frames.quat_multiply(shape.q, _quat_exp(w * h))
         c = frames.quat_to_rotmat(q_mid)[:, 2] * a_mean
@@ -316,7 +355,7 @@ class VehicleFilter:
             x, P, shape, segments = self.propagate(self.kf.x, self.kf.P, self.shape, self.t, now)
         else:
             x, P, shape = self.kf.x, self.kf.P, self.shape
-        omega = self._rate(now, shape.w_eff)
+        omega = shape.w_eff
         acc = float(x[6]) * frames.quat_to_rotmat(shape.q)[:, 2] * shape.a_eff - _GVEC
         return VehicleEstimate(
             t=now, p=x[0:3].copy(), v=x[3:6].copy(), q=shape.q.copy(), omega=omega.copy(),

@@ -27,12 +27,14 @@ from flightstack.estimation import (
     VehicleEstimateMsg,
 )
 from flightstack.estimation.pole_ekf import axis_of, project_unit_axis
+from flightstack.estimation.vehicle import lag_rate
 from flightstack.mocap import MocapFrame, RigidBodyPose
 from planner import models
 from planner.config import PoleConfig, VehicleConfig, load_spec
 from planner.errors import ConfigError
 
 VEH, POLE = VehicleConfig(), PoleConfig()
+G_ACC = models.G
 THROW_AT = 2.0
 
 
@@ -464,3 +466,37 @@ def test_vehicle_standing_on_the_ground():
     assert est.vehicle.frames_rejected == 0 and est.vehicle.resets == 0 and not est.diverged
     assert np.linalg.norm(v.p - [0.0, 0.0, 0.03]) < 0.002 and np.linalg.norm(v.v) < 0.01
     assert abs(v.thrust_scale - 1.0) < 1e-3  # nothing to learn on the ground
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.lists(st.floats(-10, 10), min_size=6, max_size=6),
+    st.floats(0.0005, 0.05),
+    st.floats(0.0005, 0.05),
+)
+def test_rate_loop_model(ws, h1, h2):
+    """lag_rate: approaches the command without overshoot, acceleration-limited,
+    and splitting a step changes nothing (it is the exact solution)."""
+    w, w_cmd = np.array(ws[:3]), np.array(ws[3:])
+    tau, amax = VEH.rate_tau, VEH.ang_accel_max
+    w1 = lag_rate(w, w_cmd, h1, tau, amax)
+    assert np.all(np.abs(w1 - w) <= amax * h1 + 1e-9)
+    assert np.all((w1 - w) * (w_cmd - w) >= -1e-12)  # toward the command
+    assert np.all(np.abs(w_cmd - w1) <= np.abs(w_cmd - w) + 1e-12)  # no overshoot
+    two = lag_rate(w1, w_cmd, h2, tau, amax)
+    np.testing.assert_allclose(two, lag_rate(w, w_cmd, h1 + h2, tau, amax), atol=1e-9)
+
+
+def test_telemetry_rate_resets_the_rate_loop(balance):
+    frames = mocap_frames(balance, seed=26)
+    est = PoleVehicleEstimator(VEH, POLE, EstimatorConfig())
+    for _t, f in frames[:40]:
+        est.update_mocap(f)
+    t = frames[39][1].t_capture
+    est.set_inputs(t, G_ACC, np.zeros(3))
+    est.set_angular_rate(t + 0.01, [0.5, -0.2, 0.1])
+    v, _p = est.estimate(t + 0.01)
+    np.testing.assert_allclose(v.omega, [0.5, -0.2, 0.1])
+    v2, _p = est.estimate(t + 0.03)  # decays toward the zero command through the loop
+    assert np.all(np.abs(v2.omega) < np.abs([0.5, -0.2, 0.1]))
+    assert np.all(v2.omega * np.array([0.5, -0.2, 0.1]) > 0)
