@@ -389,7 +389,7 @@ class MavlinkLink:
         self._decoded: collections.deque[tuple[Any, Any]] = collections.deque()  # (msg, addr)
         self._pending: list[Telemetry] = []  # applied, not yet returned by poll()
         self._commands: list[PendingCommand] = []
-        self._last_seq: dict[tuple[int, int], int] = {}
+        self._last_seq: dict[tuple[int, int], tuple[int, bytes]] = {}
         self._last_hb_sent_sim = -math.inf
         self._last_hb_sent_wall = -math.inf
         self._last_odom_time = -math.inf
@@ -557,9 +557,10 @@ class MavlinkLink:
             return
         if addr is not None:
             self._transport.accept_peer(addr)
-        self.stats.count_received(mtype)
         seq = msg.get_seq()
-        self._count_seq(sysid, compid, seq)
+        if not self._count_seq(sysid, compid, seq, msg):
+            return  # a duplicated datagram (same seq, same bytes): applied once
+        self.stats.count_received(mtype)
         t = self.now()
         st = self.state
         rec: Telemetry | None = None
@@ -658,22 +659,26 @@ class MavlinkLink:
     def _stamp(self, time_boot_ms: int) -> None:
         self.state.time_boot_s = max(self.state.time_boot_s, time_boot_ms / 1000.0)
 
-    def _count_seq(self, sysid: int, compid: int, seq: int) -> None:
+    def _count_seq(self, sysid: int, compid: int, seq: int, msg: Any) -> bool:
+        """Count loss from MAVLink ``seq``; False for an exact duplicate of the last frame."""
         if seq < 0:
-            return  # the backend does not see sequence numbers
+            return True  # the backend does not see sequence numbers
         key = (sysid, compid)
         last = self._last_seq.get(key)
-        self._last_seq[key] = seq
+        raw = msg.get_msgbuf()
         if last is None:
-            return
-        d = (seq - last) % 256
-        if d == 0:
+            self._last_seq[key] = (seq, raw)
+            return True
+        d = (seq - last[0]) % 256
+        if d == 0 and raw == last[1]:
             self.stats.seq_duplicates += 1
-        elif d < 128:
-            self.stats.seq_lost += d - 1
+            return False
+        if d < 128:
+            self.stats.seq_lost += max(0, d - 1)
+            self._last_seq[key] = (seq, raw)
         else:
-            self.stats.seq_reordered += 1
-            self._last_seq[key] = last  # keep counting from the newest
+            self.stats.seq_reordered += 1  # keep counting from the newest
+        return True
 
     # ------------------------------------------------------------------ heartbeat
 

@@ -397,3 +397,20 @@ def test_request_completes_in_poll_without_blocking_the_loop():
         assert veh.armed
         with pytest.raises(ValueError, match="unknown action 'jump'"):
             link.request("jump")
+
+
+def test_duplicated_datagrams_are_applied_once():
+    with _link() as link, ScriptedVehicle(_port(link)) as veh:
+        link.connect(timeout_s=3.0)
+        # Its own component (own seq stream): the double's thread cannot interleave.
+        other = mavlink2.MAVLink(None, srcSystem=1, srcComponent=2)
+        frame = mavlink2.MAVLink_statustext_message(6, b"hello").pack(other)
+        for _ in range(3):
+            veh.send_raw(frame)  # the link duplicated it
+        texts = []
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline and link.stats.seq_duplicates < 2:
+            texts += [r.text for r in link.poll() if r.TOPIC == "/telemetry/STATUSTEXT"]
+            time.sleep(0.005)
+        texts += [r.text for r in link.poll() if r.TOPIC == "/telemetry/STATUSTEXT"]
+        assert texts == ["hello"] and link.stats.seq_duplicates == 2
