@@ -159,6 +159,21 @@ def _get(d: Any, *path: str) -> Any:
     return d
 
 
+def _verdict(s: dict[str, Any]) -> str:
+    if s["success"]:
+        return "**Throw succeeded** (criterion of issue 4, from SITL truth)."
+    if s["logs"]["truth"].get("available") is False:
+        est = s.get("release_estimated", {})
+        own = (
+            f" On the flight stack's own estimates the criterion is "
+            f"{'met' if est['success'] else 'not met'}."
+            if est.get("available")
+            else ""
+        )
+        return f"**Throw not judged: no SITL truth log** (success is false).{own}"
+    return "**Throw FAILED** (criterion of issue 4, from SITL truth)."
+
+
 def key_facts(s: dict[str, Any]) -> list[tuple[str, str]]:
     """The one-glance table: each row says "not in log" when its source is missing."""
     nil = "not in log"
@@ -192,7 +207,17 @@ def key_facts(s: dict[str, Any]) -> list[tuple[str, str]]:
             )
         )
     else:
-        rows.append(("throw tracking RMS", nil))
+        thr = _get(s, "tracking", "throw_vs_plan_estimated")
+        if isinstance(thr, dict) and "x_q" in thr:
+            rows.append(
+                (
+                    "throw tracking RMS, controller's estimate (x, z, θ, α)",
+                    f"{thr['x_q']['rms'] * 100:.1f} cm, {thr['z_q']['rms'] * 100:.1f} cm, "
+                    f"{thr['theta']['rms']:.3f} rad, {thr['alpha']['rms']:.3f} rad",
+                )
+            )
+        else:
+            rows.append(("throw tracking RMS", nil))
     est = s["estimator"]
     att = _get(est, "attached", "p_error", "rms")
     free = _get(est, "free", "p_error", "rms")
@@ -273,8 +298,7 @@ def render_report(s: dict[str, Any]) -> str:
     lines = [
         f"# Run report: {Path(logs['run']['path']).parent.name or logs['run']['path']}",
         "",
-        f"**Throw {'succeeded' if s['success'] else 'FAILED'}** "
-        f"(criterion of issue 4). Summary: [summary.json](summary.json).",
+        f"{_verdict(s)} Summary: [summary.json](summary.json).",
         "",
     ]
     if s["success_reasons"]:
