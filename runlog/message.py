@@ -184,6 +184,8 @@ def _schema(hint: Any, where: str) -> dict[str, Any]:
         options = [a for a in args if a is not type(None)]
         inner = [_schema(a, where) for a in options]
         if type(None) in args:
+            if len(inner) == 1 and inner[0].get("type") == ["number", "null"]:
+                return inner[0]  # float | None: floats admit null already
             inner.append({"type": "null"})
         return inner[0] if len(inner) == 1 else {"anyOf": inner}
     if origin is typing.Literal:
