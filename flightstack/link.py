@@ -388,6 +388,9 @@ class MavlinkLink:
         self._tick_answered = True
         self._decoded: collections.deque[tuple[Any, Any]] = collections.deque()  # (msg, addr)
         self._pending: list[Telemetry] = []  # applied, not yet returned by poll()
+        # Lockstep: records and state times waiting for their tick's marker time.
+        self._unstamped: list[Telemetry] = []
+        self._unstamped_state: set[str] = set()
         self._commands: list[PendingCommand] = []
         self._last_seq: dict[tuple[int, int], tuple[int, bytes]] = {}
         self._last_hb_sent_sim = -math.inf
@@ -408,6 +411,14 @@ class MavlinkLink:
 
     def enable_lockstep(self) -> None:
         """Take time from the SITL's SYSTEM_TIME tick markers (called by LockstepClock)."""
+        if not self._lockstep:
+            # Times taken on the wall clock so far (connect) mean "sim start" now.
+            st = self.state
+            for name in ("last_heartbeat_time", "attitude_time", "position_time"):
+                if math.isfinite(getattr(st, name)):
+                    setattr(st, name, 0.0)
+            for rec in self._pending:
+                rec.t = 0.0
         self._lockstep = True
 
     def now(self) -> float:
@@ -565,11 +576,13 @@ class MavlinkLink:
         st = self.state
         rec: Telemetry | None = None
         if mtype == "SYSTEM_TIME":
-            rec = TelemetrySystemTime(
-                t, sysid, compid, seq, int(msg.time_boot_ms), int(msg.time_unix_usec)
-            )
-            st.time_boot_s = max(st.time_boot_s, msg.time_boot_ms / 1000.0)
-            self._ticks.append(int(msg.time_boot_ms))
+            ms = int(msg.time_boot_ms)
+            if self._lockstep:
+                self._restamp(ms / 1000.0)
+                t = ms / 1000.0
+            rec = TelemetrySystemTime(t, sysid, compid, seq, ms, int(msg.time_unix_usec))
+            st.time_boot_s = max(st.time_boot_s, ms / 1000.0)
+            self._ticks.append(ms)
         elif mtype == "HEARTBEAT":
             if msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
                 return  # another component of the system (camera, companion)
@@ -589,6 +602,7 @@ class MavlinkLink:
             st.connected, st.sysid, st.armed, st.flight_mode = True, sysid, armed, mode
             st.custom_mode, st.system_status = msg.custom_mode, msg.system_status
             st.last_heartbeat_time = t
+            self._unstamped_state.add("last_heartbeat_time")
         elif mtype == "ATTITUDE":
             rates = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=float)
             angles = (msg.roll, msg.pitch, msg.yaw)
@@ -601,6 +615,7 @@ class MavlinkLink:
                 q_ned = frames.rotmat_to_quat(frames.rotmat_from_euler_zyx(*angles))
                 st.attitude = frames.quat_from_ned_frd(q_ned)
             st.attitude_time = t
+            self._unstamped_state.add("attitude_time")
             self._stamp(msg.time_boot_ms)
         elif mtype == "ATTITUDE_QUATERNION":
             q = np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=float)
@@ -615,6 +630,7 @@ class MavlinkLink:
             st.attitude = frames.quat_from_ned_frd(q / norm)
             st.omega = frames.rates_frd_to_flu(rates)
             st.attitude_time = t
+            self._unstamped_state.add("attitude_time")
             self._stamp(msg.time_boot_ms)
         elif mtype == "LOCAL_POSITION_NED":
             pv = np.array([msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz], dtype=float)
@@ -625,6 +641,7 @@ class MavlinkLink:
             st.position = frames.vec_from_ned(pv[:3])
             st.velocity = frames.vec_from_ned(pv[3:])
             st.position_time = t
+            self._unstamped_state.add("position_time")
             self._stamp(msg.time_boot_ms)
         elif mtype == "EXTENDED_SYS_STATE":
             name = LANDED_STATES.get(msg.landed_state, f"UNKNOWN({msg.landed_state})")
@@ -655,6 +672,17 @@ class MavlinkLink:
             rec = TelemetryStatusText(t, sysid, compid, seq, msg.severity, text.rstrip("\x00"))
         if rec is not None:
             self._pending.append(rec)
+            if self._lockstep and mtype != "SYSTEM_TIME":
+                self._unstamped.append(rec)
+
+    def _restamp(self, t_marker: float) -> None:
+        """Lockstep: what arrived before marker k was sent at the end of tick k, t_k."""
+        for rec in self._unstamped:
+            rec.t = t_marker
+        for name in self._unstamped_state:
+            setattr(self.state, name, t_marker)
+        self._unstamped.clear()
+        self._unstamped_state.clear()
 
     def _stamp(self, time_boot_ms: int) -> None:
         self.state.time_boot_s = max(self.state.time_boot_s, time_boot_ms / 1000.0)

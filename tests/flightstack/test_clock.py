@@ -33,7 +33,11 @@ def test_lockstep_clock_follows_every_marker_in_order(burst):
         times, xs = [], []
         for _ in range(n):
             now = clock.next_tick()
-            link.poll()
+            records = link.poll()
+            # Sent at the end of this tick: stamped with its time, never an earlier one.
+            expected = (0.0, now) if not times else (now,)  # 0.0: heard before tick 1
+            assert records and all(r.t in expected for r in records)
+            assert link.state.position_time == now
             times.append(now)
             xs.append(link.state.position[0])
             sp = link.send_rates_thrust(now, [0.0, 0.0, 0.0], 9.81)
