@@ -3,19 +3,23 @@
 One ``flightstack demo`` (lockstep, seed 1, default noise 1 mm / 0.5 deg,
 200 Hz, 30 ms latency; ``tests/e2e/conftest.py``'s ``run_demo``) gives
 ``run.mcap`` (what the flight logged, ``/estimate/pole`` included) and
-``sitl.mcap`` (``/truth/pole``, ``/truth/contact``). Two checks:
+``sitl.mcap`` (``/truth/pole``, ``/truth/contact``). Checks:
 
 - the estimate the demo flew on, as logged, against the truth at the same sim times;
 - a replay of the logged mocap frames, telemetry rates and setpoints through a
   fresh :class:`PoleVehicleEstimator`, tick by tick as the loop fed them, for
   what the log does not hold: the release time in capture time and the
-  tip-crossing prediction 0.3 s ahead.
+  tip-crossing prediction 0.3 s ahead;
+- the same replay with 5 % of the frames dropped and 1 % outliers (bounds x 1.5).
+  Replayed rather than flown: the flight's own raw-mocap monitors are not this
+  test's subject.
 """
 
 from __future__ import annotations
 
 import importlib.util
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -53,14 +57,6 @@ def _demo(tmp_path_factory, *extra):
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
     return _demo(tmp_path_factory)
-
-
-@pytest.fixture(scope="module")
-def degraded_demo(tmp_path_factory):
-    """5 % of the mocap frames dropped, 1 % of the bodies' positions outliers."""
-    cfg = tmp_path_factory.mktemp("estimation_config")
-    (cfg / "sitl.toml").write_text("[mocap]\ndrop_prob = 0.05\noutlier_prob = 0.01\n")
-    return _demo(tmp_path_factory, "--config", str(cfg))
 
 
 class Truth:
@@ -114,12 +110,10 @@ def _errors(truth: Truth, estimates):
     return rms(att), rms(free), {k: np.array(v) for k, v in nis.items()}
 
 
-def _check_logged(demo, factor: float) -> None:
+def _check_errors(truth: Truth, estimates, factor: float) -> None:
     """Issue 5's bounds times ``factor`` (1.5 with drops and outliers; for the NIS
     band, its half-widths)."""
-    truth = Truth(demo.dir / "sitl.mcap")
-    logged = [(m["t"], m) for _t, m in demo.topics()["/estimate/pole"]]
-    tilt, (pos, vel, axis), nis = _errors(truth, logged)
+    tilt, (pos, vel, axis), nis = _errors(truth, estimates)
     assert tilt <= factor * 0.5, tilt
     assert pos <= factor * 0.005 and vel <= factor * 0.05 and axis <= factor * 1.0, (pos, vel, axis)
     # The logged NIS (accepted frames) repeats between frames; each mode's mean must
@@ -132,15 +126,40 @@ def _check_logged(demo, factor: float) -> None:
 
 
 def test_logged_estimate_against_truth(demo):
-    _check_logged(demo, 1.0)
+    logged = [(m["t"], m) for _t, m in demo.topics()["/estimate/pole"]]
+    _check_errors(Truth(demo.dir / "sitl.mcap"), logged, 1.0)
 
 
-def test_logged_estimate_with_drops_and_outliers(degraded_demo):
-    _check_logged(degraded_demo, 1.5)
+def test_replay_with_drops_and_outliers(demo):
+    """The demo's frames replayed with 5 % dropped and 1 % of the bodies' positions
+    outliers (a 0.2 m jump, the SITL's outlier model), seeded."""
+    rng = np.random.default_rng(7)
+
+    def degrade(f: MocapFrame) -> MocapFrame | None:
+        if rng.random() < 0.05:
+            return None
+        bodies = dict(f.bodies)
+        for name, b in f.bodies.items():
+            if rng.random() < 0.01:
+                d = rng.normal(size=3)
+                bodies[name] = replace(b, p=b.p + 0.2 * d / np.linalg.norm(d))
+        return MocapFrame(f.frame_number, f.t_capture, f.t_receive, bodies)
+
+    msgs = []
+
+    def on_tick(est, now):
+        _v, p = est.estimate(now)
+        if p.valid:
+            msgs.append((now, p.message().to_dict()))
+
+    est = _replay(demo, on_tick, degrade)
+    _check_errors(Truth(demo.dir / "sitl.mcap"), msgs, 1.5)
+    assert est.pole_resets == 0 and est.attached.rejections + est.free.rejections > 0
 
 
-def _replay(demo, on_tick):
-    """Feed the logged frames, rates and setpoints to a new estimator as the loop did."""
+def _replay(demo, on_tick, degrade=None):
+    """Feed the logged frames, rates and setpoints to a new estimator as the loop did
+    (``degrade(frame)`` may alter a frame or drop it: None)."""
     topics = demo.topics()
     bodies: dict[int, dict] = {}
     meta: dict[int, tuple[float, float]] = {}
@@ -167,7 +186,9 @@ def _replay(demo, on_tick):
             est.set_angular_rate(*att[ai])
             ai += 1
         while fi < len(mocap) and mocap[fi][0] <= now + 1e-9:
-            est.update_mocap(mocap[fi][1])
+            f = mocap[fi][1] if degrade is None else degrade(mocap[fi][1])
+            if f is not None:
+                est.update_mocap(f)
             fi += 1
         est.estimate(now)
         on_tick(est, now)
