@@ -153,6 +153,7 @@ class SitlServer:
             self.vehicles.append(mv)
             self.world.set_armed(i, False)
         self._world_armed = [False] * cfg.vehicles
+        self._last_command: list = [None] * cfg.vehicles
         self._world_held = [hover] * cfg.vehicles
         if log_path is not None:
             run = {
@@ -345,6 +346,8 @@ class SitlServer:
         for i, v in enumerate(self.vehicles):
             truth = None
             for ep in v.endpoints:
+                if not len(ep.link.up):  # the common case mid-tick: nothing queued
+                    continue
                 msgs = ep.receive(t)
                 if not msgs:
                     continue
@@ -355,8 +358,7 @@ class SitlServer:
             if truth is not None:
                 self._sync(i)
                 if v.new_setpoint and v.ap.mode_name == "OFFBOARD" and v.ap.armed:
-                    sp = v.ap.setpoint
-                    self.world.command(i, sp.rates_flu, sp.thrust)
+                    self._command(i, v.ap.setpoint)
                 v.new_setpoint = False
                 self._drain_events(v, t)
 
@@ -364,9 +366,15 @@ class SitlServer:
         for i, v in enumerate(self.vehicles):
             cmd = v.ap.update(t, self._truth(i))
             self._sync(i)
-            self.world.command(i, cmd.rates_flu, cmd.thrust)
+            self._command(i, cmd)
             v.new_setpoint = False
             self._drain_events(v, t)
+
+    def _command(self, i: int, cmd) -> None:
+        """To the world's inner loop, unless it already has this very command."""
+        if self._last_command[i] is not cmd:
+            self._last_command[i] = cmd
+            self.world.command(i, cmd.rates_flu, cmd.thrust)
 
     def _sync(self, i: int) -> None:
         ap = self.vehicles[i].ap
