@@ -12,7 +12,9 @@ Attitude: the measured quaternion, smoothed by a complementary filter that
 propagates the previous attitude with the body rate and pulls it toward each
 measurement by ``ATTITUDE_GAIN``. The body rate is the commanded one through the
 emulated rate loop (first order ``rate_tau``, acceleration limited to
-``ang_accel_max``: :func:`lag_rate`), its state reset to each telemetry rate.
+``ang_accel_max``: :func:`lag_rate`), its state reset to each telemetry rate;
+while the telemetry contradicts that model (``RATE_MISMATCH``: the autopilot is
+flying its own mode) the last telemetry rate is held instead.
 
 Ground: within ``GROUND_MARGIN`` of ``[estimator] ground``, not climbing (faster
 than 0.1 m/s) and with less than hover thrust, the vehicle stands on the ground
@@ -173,6 +175,9 @@ class _Shape:
     q: np.ndarray
     a_eff: float
     w_eff: np.ndarray
+    # False while the telemetry contradicts the commanded rates (the autopilot flies
+    # its own mode, e.g. AUTO.LAND): the rate is then held at the last telemetry.
+    commands_in_force: bool = True
 
 
 def _quat_exp(phi: np.ndarray) -> np.ndarray:
@@ -195,6 +200,7 @@ def _quat_log(q: np.ndarray) -> np.ndarray:
 class VehicleFilter:
     """Kalman filter of (p, v, k) with a complementary attitude filter (module docstring)."""
 
+    RATE_MISMATCH = 0.3  # rad/s: telemetry this far from the rate loop model disowns the commands
     ATTITUDE_GAIN = 0.2  # share of each attitude measurement: ~1/3 of its noise
 
     def __init__(self, vehicle: VehicleConfig, cfg: EstimatorConfig, inputs: InputHistory):
@@ -234,8 +240,14 @@ class VehicleFilter:
         a1 = a_cmd + (shape.a_eff - a_cmd) * ea
         a_mean = a_cmd + (shape.a_eff - a_cmd) * (tau_a / h * (1.0 - ea) if h > 0 else 1.0)
         # The rate loop's state is reset to each telemetry rate (at breakpoints).
+        in_force = shape.commands_in_force
         w0 = self.inputs.rate_at(t0)
-        w0 = shape.w_eff if w0 is None else w0
+        if w0 is None:
+            w0 = shape.w_eff
+        else:
+            in_force = float(np.max(np.abs(w0 - shape.w_eff))) <= self.RATE_MISMATCH
+        if not in_force:
+            w_cmd = w0
         w1 = lag_rate(w0, w_cmd, h, self.vehicle.rate_tau, self.vehicle.ang_accel_max)
         measured = self.inputs.rate_at(t1)
         w = 0.5 * (w0 + w1)
@@ -244,7 +256,7 @@ class VehicleFilter:
         q_mid = frames.quat_multiply(shape.q, _quat_exp(w * 0.5 * h))
         q1 = frames.quat_multiply(shape.q, _quat_exp(w * h))
         c = frames.quat_to_rotmat(q_mid)[:, 2] * a_mean
-        return _Shape(q1 / np.linalg.norm(q1), a1, w1), c
+        return _Shape(q1 / np.linalg.norm(q1), a1, w1, in_force), c
 
     def _transition(
         self, h: float, c: np.ndarray, gravity: bool = True
