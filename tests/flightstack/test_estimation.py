@@ -500,3 +500,19 @@ def test_telemetry_rate_resets_the_rate_loop(balance):
     v2, _p = est.estimate(t + 0.03)  # decays toward the zero command through the loop
     assert np.all(np.abs(v2.omega) < np.abs([0.5, -0.2, 0.1]))
     assert np.all(v2.omega * np.array([0.5, -0.2, 0.1]) > 0)
+
+
+def test_rate_held_while_telemetry_disowns_the_commands(balance):
+    """The autopilot flies its own mode (commands ignored): the telemetry rate holds."""
+    frames = mocap_frames(balance, seed=27)
+    est = PoleVehicleEstimator(VEH, POLE, EstimatorConfig())
+    w_tel = np.array([0.0, 1.0, 0.0])
+    for k, (_t, f) in enumerate(frames[:60]):
+        t = f.t_capture
+        if k % 2 == 0:
+            est.set_inputs(t, G_ACC, np.zeros(3))
+        if k % 4 == 0:
+            est.set_angular_rate(t, w_tel)
+        est.update_mocap(f)
+    v, _p = est.estimate(frames[59][1].t_capture + 0.015)
+    np.testing.assert_allclose(v.omega, w_tel, atol=1e-9)
