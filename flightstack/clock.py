@@ -100,6 +100,7 @@ class RealTimeClock:
         self._k = 0
         self.ticks = 0
         self.overruns = 0
+        self.last_deadline: float | None = None  # scheduled start of the latest tick
         self.lateness: list[float] = []  # actual start - deadline, per tick (s)
 
     @property
@@ -114,6 +115,7 @@ class RealTimeClock:
         """Wait for the next deadline; return the monotonic time the tick started."""
         if self._t0 is None:
             self._t0 = time.monotonic()
+            self.last_deadline = self._t0
             self.ticks = 1
             self._record(0.0)
             return self._t0
@@ -127,6 +129,7 @@ class RealTimeClock:
             if now >= deadline:
                 break
         late = now - deadline
+        self.last_deadline = deadline
         if late > self.period:
             skipped = int(late / self.period)
             self._k += skipped

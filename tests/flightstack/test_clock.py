@@ -105,9 +105,13 @@ def test_realtime_clock_has_no_drift():
     for _ in range(200):
         t_last = clock.next_tick()
     elapsed = t_last - t_first
-    # Absolute deadlines: never early, and sleep/compute errors do not accumulate.
-    assert elapsed >= 200 * 0.01 - 1e-9
-    assert elapsed < 2.5
+    # Absolute deadlines: the last tick was scheduled a whole number of periods after
+    # the first (200, plus any deadlines skipped after overruns); errors never add up.
+    k = (clock.last_deadline - t_first) / 0.01
+    assert k == pytest.approx(round(k), abs=1e-6)
+    assert 200 <= round(k) <= 200 + clock.overruns
+    assert t_last - clock.last_deadline == pytest.approx(clock.lateness[-1])
+    assert 2.0 - 1e-9 <= elapsed < 4.0  # never early; a generous window for a busy machine
     assert clock.ticks == 201 and len(clock.lateness) == 201
     assert all(late >= 0 for late in clock.lateness)
 
@@ -119,10 +123,13 @@ def test_realtime_clock_skips_missed_deadlines_after_an_overrun():
     time.sleep(0.055)  # a stall of 5+ periods
     clock.next_tick()
     assert clock.overruns >= 4
-    t = clock.next_tick()
-    # Still on the original grid: the next tick is a whole number of periods after t0.
-    k = (t - t0) / clock.period
-    assert k >= 7
+    skipped = clock.overruns
+    clock.next_tick()
+    # Still on the original grid: the next tick is a whole number of periods after t0,
+    # and no burst of catch-up ticks (each missed deadline was skipped).
+    k = (clock.last_deadline - t0) / clock.period
+    assert k == pytest.approx(round(k), abs=1e-6) and round(k) >= 7
+    assert round(k) == 3 + skipped
     assert clock.jitter_stats()["ticks"] == 4
 
 
