@@ -142,6 +142,7 @@ class MavsdkLink(MavlinkLink):
         link_cfg: LinkConfig | None = None,
         target_component: int = 1,
     ) -> None:
+        self._mavsdk_url = mavsdk_url(url)  # a bad URL fails before any thread starts
         self._inbox: collections.deque = collections.deque()
         self._wake = _Wakeup()
         self._loop = asyncio.new_event_loop()
@@ -157,8 +158,7 @@ class MavsdkLink(MavlinkLink):
         super().__init__(url, vehicle, target_system, link_cfg, target_component)
 
     def _open(self, url: str) -> Any:
-        self._mavsdk_url = mavsdk_url(url)
-        return None
+        return None  # MAVSDK owns the connection
 
     @property
     def local_address(self) -> tuple[str, int] | None:

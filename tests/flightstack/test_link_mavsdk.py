@@ -112,3 +112,12 @@ def test_mavsdk_request_runs_the_plugin_call_in_the_background():
         _poll_until(link, lambda: pc.done)
         assert not pc.result.ok and pc.result.result_name == "COMMAND_DENIED"
         assert not veh.armed
+
+
+def test_mavsdk_connect_without_vehicle_is_a_one_line_link_error():
+    port = _free_port()
+    with _link(port) as link:
+        with pytest.raises(LinkError, match=f"no vehicle heartbeat on udpin:127.0.0.1:{port}"):
+            link.connect(timeout_s=0.5)
+    with pytest.raises(LinkError, match="bad connection URL"):
+        MavsdkLink("pigeon:1")
