@@ -244,8 +244,9 @@ class VehicleFilter:
         w0 = self.inputs.rate_at(t0)
         if w0 is None:
             w0 = shape.w_eff
-        else:
-            in_force = float(np.max(np.abs(w0 - shape.w_eff))) <= self.RATE_MISMATCH
+        else:  # disowned: the model missed the telemetry; owned again: it matches the command
+            ref = shape.w_eff if in_force else w_cmd
+            in_force = float(np.max(np.abs(w0 - ref))) <= self.RATE_MISMATCH
         if not in_force:
             w_cmd = w0
         w1 = lag_rate(w0, w_cmd, h, self.vehicle.rate_tau, self.vehicle.ang_accel_max)
