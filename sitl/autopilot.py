@@ -10,7 +10,8 @@ What a MAVLink client sees (PX4 conventions, ../shared/DESIGN.md "Protocol facts
   thrust) is the command;
 - ``COM_OF_LOSS_T`` seconds without a setpoint in OFFBOARD is a failsafe: the vehicle
   switches to AUTO.LOITER or AUTO.LAND (``COM_OBL_ACT``) and flies it with the internal
-  position controller;
+  position controller; a hold without external vision (ODOMETRY / VISION_POSITION_ESTIMATE,
+  the position source under mocap) lands instead, as PX4 does without a position;
 - a hover start holds the vehicle (and pole) still until it is armed, in OFFBOARD and
   setpoints arrive; then :attr:`held` drops and the world lets go.
 
@@ -218,12 +219,15 @@ class Autopilot:
             loss_t = float(self.params["COM_OF_LOSS_T"])
             if self.last_setpoint_t is None or t - self.last_setpoint_t > loss_t:
                 action = (MAIN_AUTO, SUB_AUTO_LOITER)
+                why = ""
                 if int(self.params["COM_OBL_ACT"]) == 0:
                     action = (MAIN_AUTO, SUB_AUTO_LAND)
+                elif self.config.hold_needs_vision and not self.vision_ok(t):
+                    action, why = (MAIN_AUTO, SUB_AUTO_LAND), " (no position: no external vision)"
                 self.in_failsafe = True
                 self._emit(
                     t, "failsafe",
-                    f"failsafe: no offboard setpoint for {loss_t:g} s, {MODE_NAMES[action]}",
+                    f"failsafe: no offboard setpoint for {loss_t:g} s, {MODE_NAMES[action]}{why}",
                     "WARNING",
                 )  # fmt: skip
                 self._set_mode(t, action, truth, "failsafe")

@@ -95,6 +95,12 @@ class AutopilotConfig:
         doc="how long setpoints must have streamed (> 2 Hz) before OFFBOARD is accepted",
         source="DESIGN.md: PX4 wants about 1 s of stream",
     )
+    hold_needs_vision: bool = param(
+        True,
+        unit="-",
+        doc="an offboard-loss hold without external vision (no position) lands instead",
+        source="DESIGN.md / PX4: position hold; Land when there is no position",
+    )
     stream_max_gap_s: float = param(
         0.5,
         unit="s",

@@ -55,6 +55,7 @@ def test_offboard_needs_a_stream_and_times_out():
     for k in range(50, 100):
         ap.on_setpoint(k * 0.01, np.zeros(3), 0.5)
     assert ap.request_mode(0.99, MAIN_OFFBOARD, 0) == mav.MAV_RESULT_ACCEPTED
+    ap.on_vision(1.9, "ODOMETRY")  # a position: the failsafe can hold
     truth = WORLD.vehicle(0)
     ap.update(1.0, truth)
     assert ap.mode_name == "OFFBOARD"
@@ -64,6 +65,22 @@ def test_offboard_needs_a_stream_and_times_out():
     assert ap.mode == (MAIN_AUTO, SUB_AUTO_LOITER) and ap.in_failsafe
     kinds = [e.kind for e in ap.drain_events()]
     assert kinds.count("failsafe") == 1 and "mode" in kinds
+
+
+def test_failsafe_hold_without_vision_lands():
+    ap = autopilot()
+    for k in range(100):
+        ap.on_setpoint(k * 0.01, np.zeros(3), 0.5)
+    assert ap.request_mode(0.99, MAIN_OFFBOARD, 0) == mav.MAV_RESULT_ACCEPTED
+    ap.update(2.5, WORLD.vehicle(0))
+    assert ap.mode == (MAIN_AUTO, SUB_AUTO_LAND)
+    assert any("no position" in e.text for e in ap.drain_events())
+    relaxed = autopilot(AutopilotConfig(hold_needs_vision=False))
+    for k in range(100):
+        relaxed.on_setpoint(k * 0.01, np.zeros(3), 0.5)
+    relaxed.request_mode(0.99, MAIN_OFFBOARD, 0)
+    relaxed.update(2.5, WORLD.vehicle(0))
+    assert relaxed.mode == (MAIN_AUTO, SUB_AUTO_LOITER)
 
 
 def test_com_of_loss_t_and_action_are_live_parameters():

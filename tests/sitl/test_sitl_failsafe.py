@@ -25,6 +25,17 @@ def script(t, c):
         c.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6)
 
 
+def script_with_vision(t, c):
+    """As a mocap bridge does: ODOMETRY at 50 Hz, on even after the setpoints stop."""
+    script(t, c)
+    if round(t * 100) % 2 == 0:
+        nan3 = [math.nan] * 3
+        c.conn.mav.odometry_send(
+            round(t * 1e6), M.MAV_FRAME_LOCAL_FRD, M.MAV_FRAME_BODY_FRD, 0.0, 0.0, -2.0,
+            [1, 0, 0, 0], *nan3, *nan3, [math.nan] + [0.0] * 20, [math.nan] + [0.0] * 20,
+        )  # fmt: skip
+
+
 def setpoint(t):
     if t >= T_STOP:
         return None
@@ -33,7 +44,7 @@ def setpoint(t):
     return (0.0, q, 0.0), HOVER
 
 
-def run(overrides, until):
+def run(overrides, until, script=script):
     conn = client()
     with running_sitl([client_port(conn)], {**FAST_TIMEOUT, **overrides}) as srv:
         c = LockstepClient(conn)
@@ -54,7 +65,7 @@ def timeline(c):
 
 
 def test_offboard_loss_holds_position():
-    c, srv = run({}, 6.0)
+    c, srv = run({}, 6.0, script_with_vision)
     tl = timeline(c)
     modes = [(t, m.custom_mode) for t, m in tl if m.get_type() == "HEARTBEAT"]
     t_hold = next(t for t, cm in modes if cm == custom_mode(4, 3))
@@ -70,6 +81,15 @@ def test_offboard_loss_holds_position():
     assert all(math.hypot(m.vx, m.vy, m.vz) < 0.2 for m in v)
     assert srv.vehicles[0].ap.armed
     assert srv.waiter.timeouts > 50  # the sim ran on without setpoints
+
+
+def test_offboard_loss_without_vision_lands():
+    """No external vision = no position: the hold the failsafe wants becomes a landing."""
+    c, srv = run({}, T_STOP + 1.5)
+    tl = timeline(c)
+    modes = [m.custom_mode for t, m in tl if m.get_type() == "HEARTBEAT"]
+    assert custom_mode(4, 6) in modes and custom_mode(4, 3) not in modes
+    assert srv.vehicles[0].ap.mode_name == "AUTO.LAND"
 
 
 def test_offboard_loss_lands_and_disarms():

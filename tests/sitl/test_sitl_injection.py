@@ -53,10 +53,11 @@ def test_link_loss_triggers_the_failsafe(tmp_path):
     assert t_start == pytest.approx(T_OFF + 0.5, abs=0.006)  # the request acts at its tick
     assert t_fail == pytest.approx(t_start + 1.0, abs=0.02)  # COM_OF_LOSS_T after the last one
     assert t_end == pytest.approx(t_start + 1.5, abs=0.006)
-    assert any("AUTO.LOITER (failsafe)" in e for e in texts)
+    # ODOMETRY (the position source) is cut with the link: no position, so it lands
+    assert any("AUTO.LAND (no position" in e for e in texts)
     up = summary["vehicles"][0]["links"]["offboard1"]["up"]
     assert up["forced_loss"] >= 145  # 1.5 s of 100 Hz setpoints
-    assert summary["vehicles"][0]["mode"] == "AUTO.LOITER"  # no way back by itself
+    assert summary["vehicles"][0]["mode"] == "AUTO.LAND"  # no way back to OFFBOARD by itself
     assert summary["lockstep_timeouts"] == 0  # dropped setpoints still count for lockstep
 
 
