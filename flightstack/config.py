@@ -168,11 +168,12 @@ class ThrowPhaseConfig:
         doc="after the plan's T, keep u_T this long waiting for the release, then abort",
     )
     release_lead_s: float = param(
-        0.02,
+        -1.0,
         unit="s",
-        lo=0.0,
+        lo=-1.0,
         hi=0.1,
-        doc="command the release (least thrust) this long before T: the thrust lag's head start",
+        doc="command the release (least thrust) this long before T; -1: adaptive, from the "
+        "thrust lag and the state expected at T so that F_N (64) reaches 0 at T",
     )
     release_earliest_s: float = param(
         0.5, unit="s", lo=0.0, hi=20.0, doc="releases are not accepted before T minus this"

@@ -137,7 +137,7 @@ class Experiment:
             self.dt,
             self.balance,
             c.model_lag,
-            release_lead=exp.throw.release_lead_s,
+            release_lead=None if exp.throw.release_lead_s < 0 else exp.throw.release_lead_s,
         )
         self.recovery = RecoveryController(self.vehicle, c.recover)
         self.lag = InputLag(self.vehicle.rate_tau, self.vehicle.thrust_tau)
@@ -240,7 +240,10 @@ class Experiment:
             if topic:
                 self._write(topic, rec, self.now)
             if isinstance(rec, TelemetryAttitude):
-                self._delay_samples.append(self.now - rec.time_boot_ms / 1000.0)
+                # rec.t: the tick it arrived at (a blocking command may have run ticks)
+                delay = rec.t - rec.time_boot_ms / 1000.0
+                if 0.0 <= delay <= self.cfg.control.max_delay_s:
+                    self._delay_samples.append(delay)
         frames_in = self.mocap.poll()
         for f in frames_in:
             try:

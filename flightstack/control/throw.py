@@ -64,7 +64,7 @@ class ThrowController:
         dt: float,
         hover: BalanceController,
         model_lag: bool = True,
-        release_lead: float = 0.0,
+        release_lead: float | None = None,
     ) -> None:
         self.vehicle = vehicle
         self.release_lead = release_lead
@@ -146,20 +146,45 @@ class ThrowController:
         lag_a_q: float = G,
         lag_omega: np.ndarray | None = None,
     ) -> Command:
-        """Setpoint at ``t_rel`` seconds into the throw; from T - release_lead the release."""
+        """Setpoint at ``t_rel`` seconds into the throw; from T - :meth:`lead` the release."""
         lag_omega = np.zeros(3) if lag_omega is None else lag_omega
         k = self.index(t_rel)
-        if k >= self.N or t_rel >= self.T - self.release_lead - 1e-9:
+        if k >= self.N or t_rel >= self.T - self.lead(t_rel, s, lag_a_q) - 0.5 * self.dt:
             # At T the pole must go: F_N (64) is ~0 at T by design, so the least
             # thrust makes it clearly negative within a few ms instead of leaving
             # the release to the sign of small tracking errors. Starting it
-            # ``release_lead`` early lets the thrust lag bring F_N to 0 at T.
+            # early by :meth:`lead` lets the thrust lag bring F_N to 0 at T.
             a_q, omega_y = self.vehicle.a_q_min, self.u_ref[self.N][1]
         else:
             dx = self.deviation(t_rel, s, lag_a_q, lag_omega[1])
             a_q, omega_y = self.u_cmd_ref[k] - self.K[k] @ dx
         omega_x, omega_z = self._lateral(s, lag_omega)
         return saturate(a_q, np.array([omega_x, omega_y, omega_z]), self.vehicle)
+
+    def lead(self, t_rel: float, s: ControlState, lag_a_q: float) -> float:
+        """How long before T the release command must start for F_N (64) to reach 0 at T.
+
+        With ``release_lead`` None (adaptive): the state expected at T is the
+        plan's s_T plus the current deviation of (theta, alpha, alpha_dot); the
+        thrust that makes F_N = 0 there is a_rel = L alpha_dot^2 cos(d) / (1 - 3/4
+        sin^2 d), d = alpha - theta; the least thrust, through the thrust lag tau
+        from the present lagged thrust a, reaches a_rel after tau ln((a - a_min) /
+        (a_rel - a_min)). Only evaluated in the last 0.1 s.
+        """
+        if self.release_lead is not None:
+            return self.release_lead
+        tau = self.vehicle.thrust_tau
+        if t_rel < self.T - 0.1 or tau <= 0:
+            return 0.0
+        k = self.index(t_rel)
+        dev = plan_to_2d(s, self.origin, self.L) - self.s_ref[k]
+        theta, alpha, alpha_dot = self.s_ref[self.N][4:7] + dev[4:7]
+        d = alpha - theta
+        a_rel = self.L * alpha_dot**2 * math.cos(d) / (1.0 - 0.75 * math.sin(d) ** 2)
+        a_min = self.vehicle.a_q_min
+        if a_rel <= a_min or lag_a_q <= a_rel:
+            return 0.0
+        return tau * math.log((lag_a_q - a_min) / (a_rel - a_min))
 
     def _lateral(self, s: ControlState, lag_omega: np.ndarray) -> tuple[float, float]:
         """Roll and yaw rates from the hover gains on (y, vy, roll, yaw, b, b')."""
