@@ -332,7 +332,10 @@ class PoleVehicleEstimator:
         return veh, pole
 
     def _update_prediction(self, now: float, s_p: np.ndarray) -> None:
-        if self.prediction is not None and now - self.prediction.t < 1.0 / self.cfg.prediction_rate:
+        if (
+            self.prediction is not None
+            and now - self.prediction.t < 1.0 / self.cfg.prediction_rate - 1e-6
+        ):
             return
         height = self.tip_height
         if height is None and self._tip_at_release is not None:

@@ -516,3 +516,15 @@ def test_rate_held_while_telemetry_disowns_the_commands(balance):
         est.update_mocap(f)
     v, _p = est.estimate(frames[59][1].t_capture + 0.015)
     np.testing.assert_allclose(v.omega, w_tel, atol=1e-9)
+
+
+def test_prediction_recomputed_at_50_hz_in_free_flight(throw):
+    times = []
+
+    def hook(est, now):
+        if est.prediction is not None and (not times or times[-1] != est.prediction.t):
+            times.append(est.prediction.t)
+
+    run(throw, mocap_frames(throw, seed=28), hook=hook)
+    assert len(times) > 20
+    assert np.max(np.diff(times)) <= 1 / 50 + 1e-9
