@@ -392,6 +392,7 @@ class MavlinkLink:
         self._unstamped: list[Telemetry] = []
         self._unstamped_state: set[str] = set()
         self._commands: list[PendingCommand] = []
+        self._outbox: list[Any] = []  # lockstep: held until the next marker (see _send)
         self._last_seq: dict[tuple[int, int], tuple[int, bytes]] = {}
         self._last_hb_sent_sim = -math.inf
         self._last_hb_sent_wall = -math.inf
@@ -504,6 +505,9 @@ class MavlinkLink:
         self._tick_answered = False
         self._sim_time = ms / 1000.0
         self.stats.ticks += 1
+        outbox, self._outbox = self._outbox, []
+        for msg in outbox:
+            self._send_now(msg)
         return ms
 
     def _wait_readable(self, timeout_s: float) -> None:
@@ -747,6 +751,21 @@ class MavlinkLink:
     # ------------------------------------------------------------------ send
 
     def _send(self, msg: Any) -> bool:
+        # Lockstep: between our setpoint for tick k and marker k+1 the SITL is already
+        # stepping, so whether a message lands in tick k+1 or k+2 would depend on the
+        # wall clock. Everything but the setpoint waits for the next marker instead
+        # (sent while the SITL waits for that tick's setpoint: always the same tick).
+        if (
+            self._lockstep
+            and self._tick_ms is not None
+            and self._tick_answered
+            and msg.get_type() != "SET_ATTITUDE_TARGET"
+        ):
+            self._outbox.append(msg)
+            return True
+        return self._send_now(msg)
+
+    def _send_now(self, msg: Any) -> bool:
         if not self._transport.ready:
             return False  # udpin before the vehicle has spoken: nobody to send to
         try:

@@ -261,7 +261,7 @@ class MavsdkLink(MavlinkLink):
 
     # ------------------------------------------------------------------ send
 
-    def _send(self, msg: Any) -> bool:
+    def _send_now(self, msg: Any) -> bool:
         from mavsdk.plugins.mavlink_direct import MavlinkMessage
 
         if self._direct is None:

@@ -61,6 +61,7 @@ class ScriptedVehicle:
         self.custom_mode = PX4_MANUAL
         self.setpoints: list[tuple[bytes, object]] = []  # (raw datagram, decoded)
         self.commands: list[object] = []
+        self.command_arrivals: list[tuple[int, int]] = []  # (markers sent, setpoints got)
         self.odometry: list[object] = []
         self.client_heartbeats: list[object] = []
         self.markers_sent: list[int] = []
@@ -137,6 +138,7 @@ class ScriptedVehicle:
                 )
         elif mtype == "COMMAND_LONG":
             self.commands.append(msg)
+            self.command_arrivals.append((len(self.markers_sent), len(self.setpoints)))
             if self.drop_acks > 0:
                 self.drop_acks -= 1
                 self.acks_dropped += 1

@@ -136,3 +136,26 @@ def test_realtime_clock_skips_missed_deadlines_after_an_overrun():
 def test_realtime_clock_rejects_bad_rate():
     with pytest.raises(ValueError, match="rate_hz"):
         RealTimeClock(0.0)
+
+
+def test_lockstep_messages_after_the_setpoint_wait_for_the_next_marker():
+    """After tick k's setpoint the SITL steps on; a command sent then could land in tick
+    k+1 or k+2 depending on the wall clock. The link holds it until marker k+1, so the
+    vehicle always gets it while waiting for that tick's setpoint."""
+    with _link() as link, ScriptedVehicle(link.local_address[1], lockstep=True, ticks=40) as veh:
+        link.connect(timeout_s=3.0)
+        clock = LockstepClock(link)
+        pending = []
+        for k in range(30):
+            now = clock.next_tick()
+            link.poll()
+            if k == 3:
+                pending.append(link.request("arm"))  # before the setpoint: goes at once
+            link.send_rates_thrust(now, [0.0, 0.0, 0.0], 9.81)
+            if k in (10, 20):
+                pending.append(link.request("hold"))  # after it: held to the next marker
+        assert all(pc.done and pc.result.ok for pc in pending)
+        time.sleep(0.05)
+        # Each arrived while the vehicle waited for the setpoint of its latest marker.
+        assert veh.command_arrivals == [(4, 3), (12, 11), (22, 21)]
+        assert link.stats.keepalive_setpoints == 0
