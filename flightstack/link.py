@@ -13,7 +13,10 @@ HELPERS.md "Lockstep protocol"). In lockstep the link queues every marker in
 arrival order and stops decoding after a marker that the clock has not taken
 yet, so the state the loop sees at tick k is exactly what the SITL sent up to
 marker k; :meth:`MavlinkLink.wait_tick` (used by ``clock.LockstepClock``) hands
-the markers out one by one. Exactly one SET_ATTITUDE_TARGET goes out per marker.
+the markers out one by one. Exactly one SET_ATTITUDE_TARGET goes out per marker;
+telemetry is stamped with its tick's time; anything else sent after the tick's
+setpoint (commands, ODOMETRY, our heartbeat at 1 Hz of sim time) is held until the
+next marker, so the SITL sees the same traffic in the same ticks on every run.
 
 Blocking commands (:meth:`arm`, :meth:`set_offboard`, ...) keep the setpoint stream
 alive while they wait, as MAVSDK's offboard plugin does: in real time the last
