@@ -277,24 +277,33 @@ class PoleVehicleEstimator:
             self.free.set_resting(0.0)
             self.t_pole = t
             self._event(t, "INFO", "pole settled on the ground")
+        if self._validating and self._validate(t, inn_att, inn_free, att_ok):
+            return
         if self.free.consecutive_rejections >= self.cfg.reset_after:
             self._reset_pole(t, "free", p_meas, n_meas, p_q)
         self._check_resting(t)
-        if not self._validating:
-            return
+
+    def _validate(self, t, inn_att, inn_free, att_ok: bool) -> bool:
+        """Release test against the attached hypothesis; True if the release is undone."""
         if att_ok and not self.free.rejected:
             self._llr += inn_att.log_likelihood - inn_free.log_likelihood
-        if self._llr > self.cfg.release_revert_llr:
+        free_lost = (
+            self.free.consecutive_rejections >= self.cfg.reset_after
+            and self.attached.consecutive_rejections == 0
+        )
+        if self._llr > self.cfg.release_revert_llr or free_lost:
             self.mode = ATTACHED
             self._validating = False
             self.release_time = None
             self.prediction = None
             self._event(t, "WARNING", "release undone: the pole is still on the vehicle")
-        elif (
+            return True
+        if (
             t - self.release_time >= self.cfg.release_window
             or self.attached.consecutive_rejections >= self.cfg.reset_after
         ):
             self._validating = False  # the attached hypothesis is dropped
+        return False
 
     def _reset_pole(self, t, which: str, p_meas, n_meas, p_q) -> None:
         if which == "attached":

@@ -528,3 +528,14 @@ def test_prediction_recomputed_at_50_hz_in_free_flight(throw):
     run(throw, mocap_frames(throw, seed=28), hook=hook)
     assert len(times) > 20
     assert np.max(np.diff(times)) <= 1 / 50 + 1e-9
+
+
+def test_false_release_is_undone(balance):
+    """A force trigger set above hover (F_N / m_p ~ g while balancing) fires while
+    the pole sits in its cup: the likelihood test must give the release back."""
+    r = run(balance, mocap_frames(balance, seed=29), EstimatorConfig(release_force=9.9))
+    events = [e.message for e in r.est.pop_events()]
+    assert any(m.startswith("pole released") for m in events)
+    assert any(m.startswith("release undone") for m in events)
+    assert r.est.pole_resets == 0
+    assert attached_errors(balance, r) <= 0.5  # the attached filter ran on throughout
