@@ -246,12 +246,15 @@ def test_lockstep_runs_are_deterministic_through_the_link(tmp_path):
         with MavlinkLink("udpin:127.0.0.1:0", VEHICLE, link_cfg=cfg) as link:
             with sitl(
                 link.local_address[1], "--lockstep", "--duration", "3", "--seed", "11",
-                "--link-loss", "0.2", "--log", str(log),
+                "--link-loss", "0.2", "--link-delay", "0.01", "--link-jitter", "0.005",
+                "--log", str(log),
             ) as summary:  # fmt: skip
                 link.connect(timeout_s=20)
                 clock = LockstepClock(link)
                 script = {5: lambda t: link.arm(), 120: lambda t: link.set_offboard()}
                 script.update({("omega", k): [0.0, 0.4, 0.1] for k in range(150, 180)})
+                script[200] = lambda t: link.request("hold")
+                script["odometry"] = True
                 _fly(link, clock, 3.0, script)
         assert summary.get("returncode") == 0, summary.get("stderr")
         assert summary["lockstep_timeouts"] == 0
