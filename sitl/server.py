@@ -42,6 +42,7 @@ from sitl.config import SitlConfig
 from sitl.injection import Action, InjectionSchedule
 from sitl.link_faults import FaultyLink
 from sitl.mavlink_endpoint import MavlinkEndpoint, offset_url
+from sitl.mocap import default_bodies
 from sitl.natnet_server import NatNetMocap
 from sitl.params import default_params
 from sitl.vehicle import MavlinkVehicle
@@ -62,13 +63,6 @@ def pole_quaternion(n) -> np.ndarray:
     half = 0.5 * math.atan2(s, nz)
     k = math.sin(half) / s
     return np.array([math.cos(half), -ny * k, nx * k, 0.0])
-
-
-def mocap_bodies(n_vehicles: int) -> list[tuple[str, int]]:
-    """NatNet rigid bodies: ``vehicle`` 1, ``pole`` 2, then ``vehicle2`` 3, ``vehicle3`` 4..."""
-    return [("vehicle", 1), ("pole", 2)] + [
-        (f"vehicle{i + 1}", i + 2) for i in range(1, n_vehicles)
-    ]
 
 
 class SitlServer:
@@ -114,7 +108,7 @@ class SitlServer:
 
     def _open(self, urls, gcs_url, log_path, run_meta) -> None:
         cfg = self.config
-        self.mocap = NatNetMocap(cfg.mocap, mocap_bodies(cfg.vehicles), seed=cfg.seed)
+        self.mocap = NatNetMocap(cfg.mocap, default_bodies(cfg.vehicles), seed=cfg.seed)
         urls = list(urls) if urls else [cfg.mavlink.url]
         gcs_url = cfg.mavlink.gcs_url if gcs_url is None else gcs_url
         key = bytes.fromhex(cfg.mavlink.signing_key) if cfg.mavlink.signing_key else None
