@@ -206,7 +206,11 @@ class TextPrimitive(Message):
     text: str = ""
 
 
-_UNUSED_ARRAY = {"type": "array", "description": "not used by runlog (always empty)"}
+_UNUSED_ARRAY = {
+    "type": "array",
+    "items": {"type": "object", "properties": {}},
+    "description": "not used by runlog (always empty)",
+}
 
 
 @dataclass

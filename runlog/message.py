@@ -1,8 +1,8 @@
 """Typed log messages: a dataclass that owns its JSON schema and its JSON encoding.
 
 A message type is a ``@dataclass`` subclass of :class:`Message`. Its JSON schema
-(draft 2020-12) is derived from the type hints, so the schema written to the MCAP
-channel and the data written on it cannot drift apart::
+is derived from the type hints, so the schema written to the MCAP channel and the
+data written on it cannot drift apart::
 
     @dataclass
     class TruthPole(Message):
@@ -19,7 +19,17 @@ Supported field types: ``float``, ``int``, ``bool``, ``str``, ``list[X]``,
 documents it.
 
 JSON has no NaN: every non-finite float is written as ``null``, so every float
-field's schema admits ``null``.
+field's exact schema admits ``null``.
+
+One schema document serves two readers (:func:`schema_document`):
+
+- validators (``jsonschema``, draft-07) follow the root ``$ref`` to the *exact*
+  schema in ``definitions`` (draft-07 ignores the siblings of ``$ref``): nullable
+  floats as ``"type": ["number", "null"]``, required fields, no extra fields;
+- viewers read the root's ``type``/``properties``: the same fields in the plain
+  subset Foxglove's JSON-schema reader accepts (one ``type`` string per field,
+  ``oneOf`` only for numeric enums, objects always with ``properties``, arrays
+  always with typed ``items``). :func:`viewer_problems` checks that subset.
 """
 
 from __future__ import annotations
@@ -34,7 +44,7 @@ from typing import Any, ClassVar
 
 from runlog.errors import SchemaError
 
-JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
+JSON_SCHEMA_DIALECT = "http://json-schema.org/draft-07/schema#"
 
 _NUMBER = {"type": ["number", "null"]}
 
@@ -57,13 +67,17 @@ class Message:
 
     @classmethod
     def json_schema(cls) -> dict[str, Any]:
-        """The JSON schema (draft 2020-12) derived from the type hints (cached)."""
+        """The channel's schema document: exact (validators) + viewer form (cached)."""
         cached = cls.__dict__.get("_runlog_schema")
         if cached is None:
-            cached = {"$schema": JSON_SCHEMA_DIALECT, **_object_schema(cls)}
-            cached["title"] = cls.schema_name()
+            cached = schema_document(_object_schema(cls), cls.schema_name())
             type.__setattr__(cls, "_runlog_schema", cached)
         return cached
+
+    @classmethod
+    def exact_schema(cls) -> dict[str, Any]:
+        """The exact schema of the data (draft-07): nullable floats, required fields."""
+        return cls.json_schema()["definitions"]["exact"]
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict; numpy values converted, non-finite floats -> None."""
@@ -204,8 +218,8 @@ def _schema(hint: Any, where: str) -> dict[str, Any]:
             }
         return {
             "type": "array",
-            "prefixItems": [_schema(a, where) for a in args],
-            "items": False,
+            "items": [_schema(a, where) for a in args],
+            "additionalItems": False,
             "minItems": len(args),
         }
     if origin is dict:
@@ -213,6 +227,112 @@ def _schema(hint: Any, where: str) -> dict[str, Any]:
             raise SchemaError(f"{where}: dict keys must be str in JSON, got {args[0]!r}")
         return {"type": "object", "additionalProperties": _schema(args[1], where) if args else {}}
     raise SchemaError(f"{where}: type hint {hint!r} has no JSON schema mapping")
+
+
+def schema_document(exact: dict[str, Any], title: str) -> dict[str, Any]:
+    """The schema written to a channel: viewer form at the root, exact form behind ``$ref``."""
+    return {
+        "$schema": JSON_SCHEMA_DIALECT,
+        "title": title,
+        "$comment": (
+            "Validators: the root $ref is the exact schema (draft-07 ignores its siblings). "
+            "Viewers (Foxglove): the root type/properties, the same fields without nulls."
+        ),
+        "$ref": "#/definitions/exact",
+        **viewer_schema(exact),
+        "definitions": {"exact": exact},
+    }
+
+
+_VIEWER_KEYS = ("type", "properties", "items", "oneOf", "description", "title")
+_EMPTY_OBJECT = {"type": "object", "properties": {}}
+
+
+def _json_type(values: list[Any]) -> str:
+    if all(isinstance(v, bool) for v in values):
+        return "boolean"
+    if all(isinstance(v, int) and not isinstance(v, bool) for v in values):
+        return "integer"
+    if all(isinstance(v, int | float) and not isinstance(v, bool) for v in values):
+        return "number"
+    return "string"
+
+
+def viewer_schema(schema: dict[str, Any]) -> dict[str, Any]:
+    """Project a schema onto the subset Foxglove's JSON-schema reader understands.
+
+    One type string per field (nullable -> the non-null type, unions -> their first
+    non-null alternative, enums -> the type of their values), numeric ``oneOf``
+    enums kept, every object with ``properties`` and every array with typed
+    ``items`` (tuples -> their first item type; arrays of arrays and free-form
+    values become empty objects: the data is still there, only undescribed).
+    """
+    if isinstance(schema.get("oneOf"), list) and all(
+        isinstance(alt.get("const"), int | float) for alt in schema["oneOf"]
+    ):
+        return {k: schema[k] for k in ("oneOf", "description", "title") if k in schema}
+    for key in ("anyOf", "oneOf"):
+        if isinstance(schema.get(key), list):
+            options = [alt for alt in schema[key] if alt.get("type") != "null"]
+            out = viewer_schema(options[0]) if options else dict(_EMPTY_OBJECT)
+            for k in ("description", "title"):
+                if k in schema:
+                    out[k] = schema[k]
+            return out
+    out = {k: schema[k] for k in ("description", "title") if k in schema}
+    kind = schema.get("type")
+    if isinstance(kind, list):
+        kind = next((k for k in kind if k != "null"), None)
+    if kind is None and "enum" in schema:
+        kind = _json_type(list(schema["enum"]))
+    if kind == "object":
+        props = schema.get("properties", {})
+        out.update(type="object", properties={k: viewer_schema(v) for k, v in props.items()})
+    elif kind == "array":
+        items = schema.get("items")
+        if isinstance(items, list):
+            items = items[0] if items else None
+        item = viewer_schema(items) if isinstance(items, dict) else dict(_EMPTY_OBJECT)
+        if item.get("type") == "array" or "type" not in item:
+            item = {**_EMPTY_OBJECT, **{k: item[k] for k in ("description",) if k in item}}
+        out.update(type="array", items=item)
+    elif kind in ("boolean", "string", "number", "integer"):
+        out["type"] = kind
+    else:
+        out.update(_EMPTY_OBJECT)
+    return out
+
+
+def viewer_problems(schema: dict[str, Any], where: str = "") -> list[str]:
+    """Why Foxglove's JSON-schema reader would refuse ``schema`` (empty: it reads it).
+
+    Mirrors that reader's rules: the root (and every nested object) has
+    ``"type": "object"`` and ``properties``; a field is a numeric ``oneOf`` enum
+    or has one of the types boolean, string, number, integer, object, array;
+    array items have one of those types except array.
+    """
+    if schema.get("type") != "object" or not isinstance(schema.get("properties"), dict):
+        return [f"{where or 'root'}: not an object with properties"]
+    problems: list[str] = []
+    for name, field_schema in schema["properties"].items():
+        path = f"{where}.{name}" if where else name
+        if isinstance(field_schema.get("oneOf"), list):
+            if not all(isinstance(a.get("const"), int | float) for a in field_schema["oneOf"]):
+                problems.append(f"{path}: oneOf alternatives must be numeric consts")
+            continue
+        kind = field_schema.get("type")
+        if kind == "object":
+            problems += viewer_problems(field_schema, path)
+        elif kind == "array":
+            items = field_schema.get("items")
+            item_kind = items.get("type") if isinstance(items, dict) else None
+            if item_kind == "object":
+                problems += viewer_problems(items, path + "[]")
+            elif item_kind not in ("boolean", "string", "number", "integer"):
+                problems.append(f"{path}: array items of type {item_kind!r}")
+        elif kind not in ("boolean", "string", "number", "integer"):
+            problems.append(f"{path}: type {kind!r}")
+    return problems
 
 
 def _from_json(hint: Any, value: Any) -> Any:

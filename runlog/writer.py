@@ -38,7 +38,13 @@ from mcap.writer import CompressionType, Writer
 
 from runlog import foxglove
 from runlog.errors import LoggerClosedError, RunlogError, TopicError
-from runlog.message import Message, encode_json
+from runlog.message import (
+    JSON_SCHEMA_DIALECT,
+    Message,
+    encode_json,
+    schema_document,
+    viewer_problems,
+)
 
 _log = logging.getLogger(__name__)
 
@@ -258,7 +264,24 @@ class RunLogger:
     # ------------------------------------------------------------------ API
 
     def register(self, topic: str, schema_name: str, schema: dict[str, Any]) -> None:
-        """Declare a topic whose messages are plain dicts with the given JSON schema."""
+        """Declare a topic whose messages are plain dicts with the given JSON schema.
+
+        A draft-07 (or undeclared) schema that Foxglove could not read (type lists,
+        unions, free-form objects) is wrapped like Message schemas: exact behind
+        ``$ref``, a viewer projection at the root.
+        """
+        problems = viewer_problems(schema)
+        if problems:
+            if schema.get("$schema", JSON_SCHEMA_DIALECT) == JSON_SCHEMA_DIALECT:
+                exact = {k: v for k, v in schema.items() if k != "$schema"}
+                schema = schema_document(exact, schema_name)
+            else:
+                _log.warning(
+                    "schema %s of %s is not viewer-readable: %s",
+                    schema_name,
+                    topic,
+                    "; ".join(problems),
+                )
         with self._topics_lock:
             if topic in self._topics:
                 known = self._topics[topic]

@@ -15,6 +15,7 @@ import pytest
 
 import runlog
 from flightstack.analysis import analyze_run
+from runlog.message import viewer_problems
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -51,14 +52,16 @@ def demo_dir(tmp_path_factory) -> Path:
 def test_real_logs_validate_against_their_schemas(demo_dir: Path) -> None:
     for name in ("run.mcap", "sitl.mcap"):
         reader = runlog.LogReader(demo_dir / name)
-        validators: dict[str, jsonschema.Draft202012Validator] = {}
+        validators: dict[str, jsonschema.protocols.Validator] = {}
         count = 0
         for rec in reader:
             v = validators.get(rec.topic)
             if v is None:
                 schema = reader.schemas[rec.topic][1]
-                jsonschema.Draft202012Validator.check_schema(schema)
-                v = validators[rec.topic] = jsonschema.Draft202012Validator(schema)
+                cls = jsonschema.validators.validator_for(schema)
+                cls.check_schema(schema)
+                assert viewer_problems(schema) == [], (name, rec.topic, viewer_problems(schema))
+                v = validators[rec.topic] = cls(schema)
             v.validate(rec.data)
             count += 1
         assert reader.complete and count > 1000, name

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from runlog_types import Everything, Mode, TruthPole, Vec
 
 from runlog import Message, SchemaError, encode_json, foxglove
+from runlog.message import viewer_problems, viewer_schema
 
 
 def _everything(**over) -> Everything:
@@ -50,19 +51,48 @@ ALL_TYPES = [
 
 
 @pytest.mark.parametrize("cls", ALL_TYPES)
-def test_derived_schema_is_valid_json_schema(cls: type[Message]) -> None:
+def test_derived_schema_is_valid_json_schema_and_viewer_readable(cls: type[Message]) -> None:
     schema = cls.json_schema()
-    jsonschema.Draft202012Validator.check_schema(schema)
+    validator = jsonschema.validators.validator_for(schema)
+    assert validator is jsonschema.Draft7Validator
+    validator.check_schema(schema)
     assert schema["title"] == cls.schema_name()
-    assert set(schema["required"]) == set(schema["properties"])
+    exact = cls.exact_schema()
+    assert set(exact["required"]) == set(exact["properties"]) == set(schema["properties"])
+    assert viewer_problems(schema) == []
+
+
+def test_validators_use_the_exact_schema() -> None:
+    schema = TruthPole.json_schema()
+    good = {"t": None, "p": [1.0, None], "v": [], "n": [], "omega": [], "attached": True}
+    jsonschema.validate(good, schema)  # nulls pass: the exact schema, not the viewer's
+    for bad in ({**good, "t": "now"}, {**good, "extra": 1}, {k: good[k] for k in list(good)[1:]}):
+        with pytest.raises(jsonschema.ValidationError):
+            jsonschema.validate(bad, schema)
+
+
+def test_viewer_problems_catch_what_foxglove_refuses() -> None:
+    bad = {
+        "type": "object",
+        "properties": {
+            "nullable": {"type": ["number", "null"]},
+            "union": {"anyOf": [{"type": "number"}, {"type": "null"}]},
+            "free": {"type": "object"},
+            "nested_list": {"type": "array", "items": {"type": "array", "items": {}}},
+            "enum": {"oneOf": [{"const": "a"}]},
+        },
+    }
+    problems = viewer_problems(bad)
+    assert len(problems) == 5, problems
+    assert viewer_problems(viewer_schema(bad)) == []
 
 
 def test_schema_maps_each_hint() -> None:
-    props = Everything.json_schema()["properties"]
+    props = Everything.exact_schema()["properties"]
     assert props["f"]["type"] == ["number", "null"]
     assert props["i"] == {"type": "integer"}
     assert props["t3"]["minItems"] == props["t3"]["maxItems"] == 3
-    assert props["mixed"]["prefixItems"] == [{"type": "integer"}, {"type": "string"}]
+    assert props["mixed"]["items"] == [{"type": "integer"}, {"type": "string"}]
     assert props["opt_vec"]["anyOf"][1] == {"type": "null"}
     assert props["lit"] == {"enum": ["attached", "free"]}
     assert props["mode"] == {"enum": ["attached", "free"]}

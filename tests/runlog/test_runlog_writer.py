@@ -13,6 +13,7 @@ from runlog_types import Everything, Mode, TruthPole, Vec
 
 import runlog
 from runlog import LoggerClosedError, RunlogError, RunLogger, TopicError, foxglove, to_ns
+from runlog.message import viewer_problems
 
 
 def _pole(t: float, nan: bool = False) -> TruthPole:
@@ -84,7 +85,7 @@ def test_every_message_validates_against_its_channel_schema(tmp_path) -> None:
     counts: dict[str, int] = {}
     for rec in reader:
         schema_name, schema = reader.schemas[rec.topic]
-        jsonschema.Draft202012Validator(schema).validate(rec.data)
+        jsonschema.validators.validator_for(schema)(schema).validate(rec.data)
         counts[rec.topic] = counts.get(rec.topic, 0) + 1
     assert reader.complete
     assert counts == {
@@ -96,6 +97,9 @@ def test_every_message_validates_against_its_channel_schema(tmp_path) -> None:
         "/events": 2,
     }
     assert reader.schemas["/events"][0] == "foxglove.Log"
+    for topic, (_, schema) in reader.schemas.items():  # Foxglove can read every channel
+        assert viewer_problems(schema) == [], topic
+    assert reader.schemas["/telemetry/ATTITUDE"][1]["$ref"] == "#/definitions/exact"
     assert reader.schemas["/tf"][0] == "foxglove.FrameTransform"
     assert reader.schemas["/scene"][0] == "foxglove.SceneUpdate"
     assert reader.schemas["/truth/pole"][0] == "pole_acrobatics.TruthPole"
