@@ -94,7 +94,7 @@ class EstimatorConfig:
         0.0,
         unit="m/s^2",
         lo=-5.0,
-        hi=5.0,
+        hi=15.0,
         doc="release trigger: estimated normal force per pole mass (3D eq. (63)) below this",
     )
     release_gap: float = param(
