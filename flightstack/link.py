@@ -42,6 +42,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 from pymavlink.dialects.v20 import common as mavlink2
 
 from flightstack.errors import FlightstackError
@@ -783,7 +784,7 @@ class MavlinkLink:
             self.stats.send_errors += 1
         return ok
 
-    def send_rates_thrust(self, t: float, omega_flu, a_q: float) -> Setpoint:
+    def send_rates_thrust(self, t: float, omega_flu: ArrayLike, a_q: float) -> Setpoint:
         """Send SET_ATTITUDE_TARGET (type_mask 128): FLU rates -> FRD, a_q -> thrust.
 
         Rates are clipped to ``±omega_max`` and a_q to ``[a_q_min, a_q_max]`` of the
@@ -869,7 +870,9 @@ class MavlinkLink:
             self._encode_setpoint(time.monotonic(), *self._last_setpoint)
             self.stats.keepalive_setpoints += 1
 
-    def send_odometry(self, t: float, p, q, v, quality: int = 100) -> bool:
+    def send_odometry(
+        self, t: float, p: ArrayLike, q: ArrayLike, v: ArrayLike, quality: int = 100
+    ) -> bool:
         """Forward the mocap pose as ODOMETRY at about ``odometry_rate_hz``.
 
         Pose in MAV_FRAME_LOCAL_FRD (our frame flipped, heading not north-aligned),
@@ -1000,6 +1003,7 @@ class MavlinkLink:
             self._wait_readable(0.002 if not self._lockstep else 0.05)
 
     def command(self, name: str, command: int, *params: float) -> CommandResult:
+        """Send a COMMAND_LONG and wait for its result (see :meth:`wait`)."""
         return self.wait(self.send_command(name, command, *params))
 
     #: The vehicle actions: name -> (label, command, params).
