@@ -65,9 +65,14 @@ class RealtimePacer:
 class LockstepWaiter:
     """Wait, on the wall clock, for the setpoints that answer a tick marker."""
 
-    def __init__(self, timeout_s: float, heartbeat_period_s: float = 1.0) -> None:
+    def __init__(
+        self, timeout_s: float, heartbeat_period_s: float = 1.0, idle_period_s: float = 0.005
+    ) -> None:
         self.timeout_s = timeout_s
         self.heartbeat_period_s = heartbeat_period_s
+        # NatNet requests while waiting are served this often: a setpoint usually comes first
+        self.idle_period_s = idle_period_s
+        self._last_idle = 0.0
         self.timeouts = 0
         self.waits = 0
         self.wait_wall_s = 0.0
@@ -83,7 +88,7 @@ class LockstepWaiter:
         timeout_s: float | None = None,
     ) -> bool:
         """Until ``done()``; False on timeout. ``poll`` drains the sockets, ``idle`` runs
-        every pass (NatNet requests), ``heartbeat`` once per wall second.
+        at most every ``idle_period_s`` (NatNet requests), ``heartbeat`` once per wall second.
 
         ``timeout_s=None`` uses the configured timeout; ``math.inf`` waits for ever (the
         start, before any client has spoken).
@@ -100,7 +105,9 @@ class LockstepWaiter:
                 if now - self._last_heartbeat >= self.heartbeat_period_s:
                     self._last_heartbeat = now
                     heartbeat()
-                idle()
+                if now - self._last_idle >= self.idle_period_s:
+                    self._last_idle = now
+                    idle()
                 remaining = t_start + limit - now
                 if remaining <= 0:
                     self.timeouts += 1
