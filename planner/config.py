@@ -366,6 +366,14 @@ class ThrowConfig:
     max_final_error_pos: float = param(
         0.01, unit="m", lo=1e-5, hi=1.0, doc="re-integration: largest position error at T"
     )
+    start_height: float = param(
+        2.0,
+        unit="m",
+        lo=0.0,
+        hi=50.0,
+        doc="height above the floor where the throw starts (the balance hover point); "
+        "the plan is relative to it, the landing of the pole is predicted on the floor",
+    )
     max_final_error_ang: float = param(
         0.01, unit="rad", lo=1e-5, hi=1.0, doc="re-integration: largest angle error at T"
     )

@@ -60,7 +60,10 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     plan = plan_throw(vehicle, pole, throw)
     total = time.perf_counter() - t0
-    flight = predict_flight(plan_release_state(plan), pole, tip_height=args.catch_height)
+    # The plan's origin is the throw start, start_height above the floor.
+    flight = predict_flight(
+        plan_release_state(plan), pole, tip_height=args.catch_height, ground=-throw.start_height
+    )
     try:
         out = save_plan(plan, args.out)
     except OSError as exc:
@@ -117,6 +120,7 @@ def _summary(plan, flight, vehicle, throw, total: float) -> None:
     if flight.landing_time is not None:
         lp = flight.landing_position
         print(
-            f"  lands (lowest point at z = {flight.ground:g} m) at x = {lp[0]:.3f} m, "
+            f"  lands on the floor ({-flight.ground:g} m below the throw start) at "
+            f"x = {lp[0]:.3f} m, "
             f"+{flight.landing_time:.3f} s"
         )
