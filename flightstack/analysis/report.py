@@ -370,14 +370,56 @@ def render_report(s: dict[str, Any]) -> str:
     lines += [
         f"- {_fmt(e['t'], 6)} s [{e['source']}/{e['name']}] {e['message']}" for e in s["aborts"]
     ] or ["none"]
-    lines += ["", "## Events", "", "| t [s] | since throw [s] | source | level | message |"]
-    lines += ["|---|---|---|---|---|"]
-    for e in s["events"]:
+    # The timeline: phases, release, modes, warnings and errors; the rest collapsed.
+    key = [
+        e
+        for e in s["events"]
+        if e["source"] == "sitl" or e["level"] >= WARNING_LEVEL or _is_milestone(e)
+    ]
+    lines += ["", "## Timeline", ""]
+    lines += _event_table(_collapse_repeats(key)) if key else ["no events"]
+    lines += ["", f"<details><summary>all {len(s['events'])} events</summary>", ""]
+    lines += _event_table(s["events"])
+    lines += ["", "</details>"]
+    return "\n".join(lines) + "\n"
+
+
+WARNING_LEVEL = 3  # foxglove.LogLevel.WARNING
+MILESTONES = ("phase", "release", "mode", "arm", "disarm", "inject", "land", "ground")
+
+
+def _is_milestone(e: dict[str, Any]) -> bool:
+    return e["message"].lower().startswith(MILESTONES)
+
+
+def _collapse_repeats(events: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per run of identical messages from one source: "... (x12 until 11.9 s)"."""
+    out: list[dict[str, Any]] = []
+    count = 0
+    for e in events:
+        prev = out[-1] if out else None
+        same = prev is not None and (prev["source"], prev["name"], prev["base"]) == (
+            e["source"],
+            e["name"],
+            e["message"],
+        )
+        if same:
+            count += 1
+            prev["message"] = f"{prev['base']} (x{count} until {e['t']:.2f} s)"
+            continue
+        count = 1
+        out.append({**e, "base": e["message"]})
+    return out
+
+
+def _event_table(events: list[dict[str, Any]]) -> list[str]:
+    lines = ["| t [s] | since throw [s] | source | level | message |", "|---|---|---|---|---|"]
+    for e in events:
         lines.append(
             f"| {_fmt(e['t'], 6)} | {_fmt(e['t_since_throw'], 4)} | {e['source']}/{e['name']} | "
-            f"{e['level']} | {e['message']} |"
+            f"{e['level']} | {e['message'].replace('|', '/')} |"
         )
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def find_runs(directory: Path) -> list[Path]:
