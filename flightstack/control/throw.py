@@ -65,9 +65,11 @@ class ThrowController:
         hover: BalanceController,
         model_lag: bool = True,
         release_lead: float | None = None,
+        release_aim: float = 0.0,
     ) -> None:
         self.vehicle = vehicle
         self.release_lead = release_lead
+        self.release_aim = release_aim
         self.L = L
         self.dt = dt
         self.hover = hover
@@ -81,6 +83,7 @@ class ThrowController:
         self.u_cmd_ref = self._feedforward(plan)
         self.K = self._gains(weights)
         self.origin = np.zeros(3)
+        self.releasing = False
         self.y_ref = 0.0
         self.yaw_ref = 0.0
 
@@ -126,6 +129,7 @@ class ThrowController:
     def start(self, s: ControlState) -> None:
         """Begin the throw here: the plan's origin is the current position."""
         self.origin = s.p.copy()
+        self.releasing = False
         self.y_ref = float(s.p[1])
         self.yaw_ref = s.yaw
 
@@ -146,45 +150,60 @@ class ThrowController:
         lag_a_q: float = G,
         lag_omega: np.ndarray | None = None,
     ) -> Command:
-        """Setpoint at ``t_rel`` seconds into the throw; from T - :meth:`lead` the release."""
+        """Setpoint at ``t_rel`` seconds into the throw, ending in the release command."""
         lag_omega = np.zeros(3) if lag_omega is None else lag_omega
         k = self.index(t_rel)
-        if k >= self.N or t_rel >= self.T - self.lead(t_rel, s, lag_a_q) - 0.5 * self.dt:
-            # At T the pole must go: F_N (64) is ~0 at T by design, so the least
-            # thrust makes it clearly negative within a few ms instead of leaving
-            # the release to the sign of small tracking errors. Starting it
-            # early by :meth:`lead` lets the thrust lag bring F_N to 0 at T.
-            a_q, omega_y = self.vehicle.a_q_min, self.u_ref[self.N][1]
-        else:
+        omega_x, omega_z = self._lateral(s, lag_omega)
+        if k < self.N and not self.releasing:
             dx = self.deviation(t_rel, s, lag_a_q, lag_omega[1])
             a_q, omega_y = self.u_cmd_ref[k] - self.K[k] @ dx
-        omega_x, omega_z = self._lateral(s, lag_omega)
-        return saturate(a_q, np.array([omega_x, omega_y, omega_z]), self.vehicle)
+            a_kick = self.release_thrust(t_rel, s, lag_a_q)
+            if a_kick is None or a_kick >= a_q:
+                return saturate(a_q, np.array([omega_x, omega_y, omega_z]), self.vehicle)
+            self.releasing = True
+        # The release: F_N (64) is ~0 at T by design, so cutting the thrust makes it
+        # clearly negative within milliseconds instead of leaving the release to the
+        # sign of small tracking errors; :meth:`release_thrust` times the cut so that
+        # F_N reaches 0 at T - release_aim through the thrust lag.
+        a_kick = self.release_thrust(t_rel, s, lag_a_q)
+        a_q = self.vehicle.a_q_min if a_kick is None else a_kick
+        return saturate(a_q, np.array([omega_x, self.u_ref[self.N][1], omega_z]), self.vehicle)
 
-    def lead(self, t_rel: float, s: ControlState, lag_a_q: float) -> float:
-        """How long before T the release command must start for F_N (64) to reach 0 at T.
+    def release_thrust(self, t_rel: float, s: ControlState, lag_a_q: float) -> float | None:
+        """Thrust for this tick that makes F_N (64) reach 0 at T - release_aim.
 
-        With ``release_lead`` None (adaptive): the state expected at T is the
-        plan's s_T plus the current deviation of (theta, alpha, alpha_dot); the
-        thrust that makes F_N = 0 there is a_rel = L alpha_dot^2 cos(d) / (1 - 3/4
-        sin^2 d), d = alpha - theta; the least thrust, through the thrust lag tau
-        from the present lagged thrust a, reaches a_rel after tau ln((a - a_min) /
-        (a_rel - a_min)). Only evaluated in the last 0.1 s.
+        The state expected at T is the plan's s_T plus the current deviation of
+        (theta, alpha, alpha_dot); F_N = 0 there needs the (lagged) thrust a_rel
+        = L alpha_dot^2 cos(d) / (1 - 3/4 sin^2 d), d = alpha - theta. This tick's
+        command u and a_q_min afterwards, through the first-order thrust lag
+        from the present lagged thrust, reach a_rel exactly at that time: u is
+        solved in closed form. None outside the last 0.1 s (or with a fixed
+        ``release_lead``, which cuts to a_q_min at T - release_lead instead).
         """
+        v = self.vehicle
+        t_cut = self.T - self.release_aim
         if self.release_lead is not None:
-            return self.release_lead
-        tau = self.vehicle.thrust_tau
+            return v.a_q_min if t_rel >= t_cut - self.release_lead - 0.5 * self.dt else None
+        tau = v.thrust_tau
         if t_rel < self.T - 0.1 or tau <= 0:
-            return 0.0
+            return None
+        h = t_cut - t_rel
+        if h <= 0:
+            return v.a_q_min
         k = self.index(t_rel)
         dev = plan_to_2d(s, self.origin, self.L) - self.s_ref[k]
         theta, alpha, alpha_dot = self.s_ref[self.N][4:7] + dev[4:7]
         d = alpha - theta
         a_rel = self.L * alpha_dot**2 * math.cos(d) / (1.0 - 0.75 * math.sin(d) ** 2)
-        a_min = self.vehicle.a_q_min
-        if a_rel <= a_min or lag_a_q <= a_rel:
-            return 0.0
-        return tau * math.log((lag_a_q - a_min) / (a_rel - a_min))
+        a_rel = max(a_rel, v.a_q_min + 1e-3)
+        if h <= self.dt:
+            e = math.exp(-h / tau)
+            u = (a_rel - lag_a_q * e) / (1.0 - e)
+        else:
+            e1 = math.exp(-self.dt / tau)
+            a1 = v.a_q_min + (a_rel - v.a_q_min) * math.exp((h - self.dt) / tau)
+            u = (a1 - lag_a_q * e1) / (1.0 - e1)
+        return float(min(max(u, v.a_q_min), v.a_q_max))
 
     def _lateral(self, s: ControlState, lag_omega: np.ndarray) -> tuple[float, float]:
         """Roll and yaw rates from the hover gains on (y, vy, roll, yaw, b, b')."""
