@@ -206,9 +206,9 @@ class RunLogger:
         self.flush_interval_s = float(flush_interval_s)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = open(self.path, "wb")  # noqa: SIM115 (owned until close())
+            self._file = open(self.path, "wb")  # owned until close()
         except OSError as exc:
-            raise RunlogError(f"cannot open log file {self.path}: {exc.strerror}") from exc
+            raise RunlogError(f"cannot open log file {self.path}: {exc.strerror or exc}") from exc
         self._writer = Writer(
             self._file,
             chunk_size=chunk_size,
