@@ -328,7 +328,7 @@ def test_unfinished_run_log_is_analyzed(tmp_path: Path) -> None:
     assert s["setpoints"]["count"] > 0
 
 
-def test_directory_of_runs_gives_a_table(tmp_path: Path) -> None:
+def test_directory_of_runs_gives_a_table(tmp_path: Path, capsys) -> None:
     make_run(tmp_path / "campaign" / "a", dx=0.0, with_estimate=False)
     make_run(tmp_path / "campaign" / "b", dx=0.1, with_estimate=False)
     rows = analyze_directory(tmp_path / "campaign")
@@ -342,6 +342,12 @@ def test_directory_of_runs_gives_a_table(tmp_path: Path) -> None:
     lo, hi = stats["success_rate_95ci"]
     assert 0.0 < lo < 0.5 < hi < 1.0
     assert stats["deltas"]["dx_m"]["mean"] == pytest.approx(0.05, abs=0.01)
+    out = tmp_path / "table"
+    assert cli_main(["analyze", str(tmp_path / "campaign"), "--out", str(out)]) == 0
+    assert "1 of 2 throws succeeded" in capsys.readouterr().out
+    assert (out / "runs.md").is_file() and (out / "a" / "report.md").is_file()
+    args = ["analyze", str(tmp_path / "campaign"), "--out", str(out), "--require-success"]
+    assert cli_main(args) == 1
 
 
 def test_cli_analyze(tmp_path: Path, capsys) -> None:
