@@ -229,6 +229,17 @@ class VehicleFilter:
 
     # ------------------------------------------------------------------ model
 
+    def _telemetry_reset(
+        self, w_model: np.ndarray, w_cmd: np.ndarray, in_force: bool, measured
+    ) -> tuple[np.ndarray, bool]:
+        """The rate after a telemetry sample (if any) and whether the commands are in
+        force: disowned when the model misses the telemetry by ``RATE_MISMATCH``,
+        owned again when the command itself matches it."""
+        if measured is None or np.array_equal(measured, w_model):  # none, or applied already
+            return w_model, in_force
+        ref = w_model if in_force else w_cmd
+        return measured, float(np.max(np.abs(measured - ref))) <= self.RATE_MISMATCH
+
     def _advance_shape(self, shape: _Shape, t0: float, t1: float) -> tuple[_Shape, np.ndarray]:
         """Carry attitude and lags from t0 to t1 under one command; returns the
         new shape and the mean thrust vector R e_z a_eff over the interval."""
@@ -240,20 +251,14 @@ class VehicleFilter:
         a1 = a_cmd + (shape.a_eff - a_cmd) * ea
         a_mean = a_cmd + (shape.a_eff - a_cmd) * (tau_a / h * (1.0 - ea) if h > 0 else 1.0)
         # The rate loop's state is reset to each telemetry rate (at breakpoints).
-        in_force = shape.commands_in_force
-        w0 = self.inputs.rate_at(t0)
-        if w0 is None:
-            w0 = shape.w_eff
-        else:  # disowned: the model missed the telemetry; owned again: it matches the command
-            ref = shape.w_eff if in_force else w_cmd
-            in_force = float(np.max(np.abs(w0 - ref))) <= self.RATE_MISMATCH
-        if not in_force:
-            w_cmd = w0
-        w1 = lag_rate(w0, w_cmd, h, self.vehicle.rate_tau, self.vehicle.ang_accel_max)
-        measured = self.inputs.rate_at(t1)
+        w0, in_force = self._telemetry_reset(
+            shape.w_eff, w_cmd, shape.commands_in_force, self.inputs.rate_at(t0)
+        )
+        w1 = lag_rate(
+            w0, w_cmd if in_force else w0, h, self.vehicle.rate_tau, self.vehicle.ang_accel_max
+        )
         w = 0.5 * (w0 + w1)
-        if measured is not None:
-            w1 = measured
+        w1, in_force = self._telemetry_reset(w1, w_cmd, in_force, self.inputs.rate_at(t1))
         q_mid = frames.quat_multiply(shape.q, _quat_exp(w * 0.5 * h))
         q1 = frames.quat_multiply(shape.q, _quat_exp(w * h))
         c = frames.quat_to_rotmat(q_mid)[:, 2] * a_mean
