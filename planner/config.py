@@ -91,7 +91,8 @@ def _check_scalar(value: Any, ftype: Any, meta: dict, where: str) -> Any:
     raise TypeError(f"unsupported config field type {ftype!r} at {where}")
 
 
-def _build(cls: type[T], data: dict, where: str) -> T:
+def build_spec(cls: type[T], data: dict, where: str) -> T:
+    """Build spec ``cls`` from parsed TOML ``data``; ``where`` prefixes every error."""
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     for key in data:
@@ -106,7 +107,16 @@ def _build(cls: type[T], data: dict, where: str) -> T:
         if dataclasses.is_dataclass(ftype):
             if not isinstance(value, dict):
                 raise ConfigError(f"{fwhere} must be a table [{f.name}]")
-            kwargs[f.name] = _build(ftype, value, f"{where} [{f.name}]")
+            kwargs[f.name] = build_spec(ftype, value, f"{where} [{f.name}]")
+        elif typing.get_origin(ftype) is tuple and dataclasses.is_dataclass(
+            typing.get_args(ftype)[0]
+        ):  # an array of tables, [[name]]
+            etype = typing.get_args(ftype)[0]
+            if not isinstance(value, list) or not all(isinstance(e, dict) for e in value):
+                raise ConfigError(f"{fwhere} must be a list of [[{f.name}]] tables")
+            kwargs[f.name] = tuple(
+                build_spec(etype, e, f"{where} [[{f.name}]] #{i + 1}") for i, e in enumerate(value)
+            )
         elif typing.get_origin(ftype) is tuple:
             (etype, *_rest) = typing.get_args(ftype)
             default = f.default_factory()  # type: ignore[misc]
@@ -127,34 +137,37 @@ def _build(cls: type[T], data: dict, where: str) -> T:
     return obj
 
 
+def read_toml(path: Path | str) -> dict:
+    """Parse a TOML file; a missing or malformed file is a one-line ConfigError."""
+    path = Path(path)
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such config file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+
+
 def load_spec(cls: type[T], path: Path | str | None, overrides: dict | None = None) -> T:
     """Load ``path`` (TOML) into spec ``cls``; ``None`` gives the defaults.
 
     ``overrides`` (same shape as the file) are applied on top, e.g. from flags.
     """
-    data: dict = {}
-    where = "<defaults>"
-    if path is not None:
-        path = Path(path)
-        where = str(path)
-        try:
-            with path.open("rb") as fh:
-                data = tomllib.load(fh)
-        except FileNotFoundError:
-            raise ConfigError(f"{path}: no such config file") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    data = read_toml(path) if path is not None else {}
+    where = str(path) if path is not None else "<defaults>"
     if overrides:
-        data = _merge(data, overrides)
+        data = merge_tables(data, overrides)
         where += " (with command-line overrides)"
-    return _build(cls, data, where)
+    return build_spec(cls, data, where)
 
 
-def _merge(base: dict, over: dict) -> dict:
+def merge_tables(base: dict, over: dict) -> dict:
+    """``over`` laid on ``base``, table by table."""
     out = dict(base)
     for key, value in over.items():
         if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value)
+            out[key] = merge_tables(out[key], value)
         else:
             out[key] = value
     return out

@@ -7,19 +7,18 @@ physics (``[physics]``, :class:`sitl.world.PhysicsConfig`) and the motion captur
 (``[mocap]``, :class:`sitl.mocap.MocapConfig`) tables belong to their modules and
 are nested here so that one file configures the whole emulator.
 
-``[[inject]]`` entries are a list of tables, which the spec loader does not
-handle; :func:`load_sitl_config` validates each one with :class:`InjectConfig`.
+``[[inject]]`` entries are an array of tables, each an :class:`InjectConfig`;
+:func:`load_sitl_config` appends the ``--inject`` flags' entries to them.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
-from planner.config import _build, _merge, param, resolve_file, section
+from planner.config import build_spec, load_spec, param, resolve_file, section
 from planner.errors import ConfigError
 from sitl.mocap import MocapConfig
 from sitl.world import PhysicsConfig
@@ -295,38 +294,18 @@ def load_sitl_config(
     path: Path | str | None, overrides: dict | None = None, inject: list[dict] | None = None
 ) -> SitlConfig:
     """Load ``sitl.toml`` (``None``: defaults), apply ``overrides``, append ``inject`` entries."""
-    data: dict[str, Any] = {}
-    where = "<defaults>"
-    if path is not None:
-        path = Path(path)
-        where = str(path)
-        try:
-            with path.open("rb") as fh:
-                data = tomllib.load(fh)
-        except FileNotFoundError:
-            raise ConfigError(f"{path}: no such config file") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    entries = data.pop("inject", [])
-    if not isinstance(entries, list) or not all(isinstance(e, dict) for e in entries):
-        raise ConfigError(f"{where}: 'inject' must be a list of [[inject]] tables")
-    if overrides:
-        data = _merge(data, overrides)
-    cfg = _build(SitlConfig, data, where)
-    injections = [
-        _build(InjectConfig, e, f"{where} [[inject]] #{i + 1}") for i, e in enumerate(entries)
-    ]
-    injections += [
-        _build(InjectConfig, e, f"--inject #{i + 1}") for i, e in enumerate(inject or [])
-    ]
-    for inj in injections:
+    cfg = load_spec(SitlConfig, path, overrides)
+    where = str(path) if path is not None else "<defaults>"
+    extra = tuple(
+        build_spec(InjectConfig, e, f"--inject #{i + 1}") for i, e in enumerate(inject or [])
+    )
+    for inj in cfg.inject + extra:
         if inj.vehicle > cfg.vehicles:
             raise ConfigError(
                 f"{where}: inject {inj.kind} targets vehicle {inj.vehicle}, "
                 f"but there are {cfg.vehicles}"
             )
-    object.__setattr__(cfg, "inject", tuple(injections))
-    return cfg
+    return dataclasses.replace(cfg, inject=cfg.inject + extra)
 
 
 def find_sitl_config(config: Path | str | None) -> Path | None:
