@@ -494,12 +494,13 @@ def test_telemetry_rate_resets_the_rate_loop(balance):
         est.update_mocap(f)
     t = frames[39][1].t_capture
     est.set_inputs(t, G_ACC, np.zeros(3))
-    est.set_angular_rate(t + 0.01, [0.5, -0.2, 0.1])
+    # within RATE_MISMATCH of the loop's state: the commands stay in force
+    est.set_angular_rate(t + 0.01, [0.2, -0.1, 0.05])
     v, _p = est.estimate(t + 0.01)
-    np.testing.assert_allclose(v.omega, [0.5, -0.2, 0.1])
+    np.testing.assert_allclose(v.omega, [0.2, -0.1, 0.05])
     v2, _p = est.estimate(t + 0.03)  # decays toward the zero command through the loop
-    assert np.all(np.abs(v2.omega) < np.abs([0.5, -0.2, 0.1]))
-    assert np.all(v2.omega * np.array([0.5, -0.2, 0.1]) > 0)
+    assert np.all(np.abs(v2.omega) < np.abs([0.2, -0.1, 0.05]))
+    assert np.all(v2.omega * np.array([0.2, -0.1, 0.05]) > 0)
 
 
 def test_rate_held_while_telemetry_disowns_the_commands(balance):
