@@ -349,6 +349,8 @@ def render_report(s: dict[str, Any]) -> str:
             "",
         ]
     lines += ["## Plots", ""]
+    if not s.get("plots"):
+        lines += ["_not drawn (plots=False / --no-plots)_", ""]
     for name, info in s.get("plots", {}).items():
         note = "" if info["status"] == "ok" else f" — _{info['status']}_"
         lines += [f"### {info['title']}{note}", "", f"![{info['title']}]({name})", ""]
@@ -451,6 +453,7 @@ def analyze_directory(
     directory: str | os.PathLike[str],
     out: str | os.PathLike[str] | None = None,
     criteria: ThrowCriteria | None = None,
+    plots: bool = True,
 ) -> list[dict[str, Any]]:
     """Analyze every run below ``directory``; writes runs.md and runs.json."""
     directory = Path(directory)
@@ -463,7 +466,7 @@ def analyze_directory(
     for run_dir in runs:
         report_dir = out_dir / run_dir.name if out is not None else run_dir / "report"
         try:
-            summary = analyze_run(run_dir, out=report_dir, criteria=criteria)
+            summary = analyze_run(run_dir, out=report_dir, criteria=criteria, plots=plots)
             row = run_row(run_dir.name, summary)
             row["report"] = os.path.relpath(report_dir / "report.md", out_dir)
         except FlightstackError as exc:

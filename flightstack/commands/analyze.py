@@ -24,6 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--truth", type=Path, help="SITL truth log (default: RUN_DIR/sitl.mcap)")
     parser.add_argument("--plan", type=Path, help="plan file (default: RUN_DIR/plan.json)")
     parser.add_argument("--out", type=Path, help="output directory (default: RUN_DIR/report)")
+    parser.add_argument("--no-plots", action="store_true", help="summary and report only, no PNGs")
     parser.add_argument(
         "--require-success",
         action="store_true",
@@ -42,13 +43,15 @@ def run(args: argparse.Namespace) -> int:
         if args.truth or args.plan:
             raise FlightstackError("--truth/--plan apply to one run, not a directory of runs")
         print(f"analyzing the runs in {target} ...", flush=True)
-        rows = analyze_directory(target, out=args.out)
+        rows = analyze_directory(target, out=args.out, plots=not args.no_plots)
         ok = sum(1 for r in rows if r["success"])
         out = args.out or target / "report"
         print(f"{ok} of {len(rows)} throws succeeded; table: {out / 'runs.md'}")
         return 1 if args.require_success and ok < len(rows) else 0
     print(f"analyzing {target} ...", flush=True)
-    summary = analyze_run(target, truth=args.truth, plan=args.plan, out=args.out)
+    summary = analyze_run(
+        target, truth=args.truth, plan=args.plan, out=args.out, plots=not args.no_plots
+    )
     out = args.out or (target if target.is_dir() else target.parent) / "report"
     rel = summary["release"]
     if rel.get("available") is False:

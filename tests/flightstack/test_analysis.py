@@ -331,7 +331,7 @@ def test_unfinished_run_log_is_analyzed(tmp_path: Path) -> None:
 def test_directory_of_runs_gives_a_table(tmp_path: Path, capsys) -> None:
     make_run(tmp_path / "campaign" / "a", dx=0.0, with_estimate=False)
     make_run(tmp_path / "campaign" / "b", dx=0.1, with_estimate=False)
-    rows = analyze_directory(tmp_path / "campaign")
+    rows = analyze_directory(tmp_path / "campaign", plots=False)
     assert [(r["run"], r["success"]) for r in rows] == [("a", True), ("b", False)]
     table = (tmp_path / "campaign" / "report" / "runs.md").read_text()
     assert "1 of 2 succeeded" in table and "[a](" in table
@@ -343,10 +343,17 @@ def test_directory_of_runs_gives_a_table(tmp_path: Path, capsys) -> None:
     assert 0.0 < lo < 0.5 < hi < 1.0
     assert stats["deltas"]["dx_m"]["mean"] == pytest.approx(0.05, abs=0.01)
     out = tmp_path / "table"
-    assert cli_main(["analyze", str(tmp_path / "campaign"), "--out", str(out)]) == 0
+    assert cli_main(["analyze", str(tmp_path / "campaign"), "--out", str(out)]) == 0  # plots
     assert "1 of 2 throws succeeded" in capsys.readouterr().out
     assert (out / "runs.md").is_file() and (out / "a" / "report.md").is_file()
-    args = ["analyze", str(tmp_path / "campaign"), "--out", str(out), "--require-success"]
+    args = [
+        "analyze",
+        str(tmp_path / "campaign"),
+        "--out",
+        str(out),
+        "--require-success",
+        "--no-plots",
+    ]
     assert cli_main(args) == 1
 
 
