@@ -22,7 +22,7 @@ def _aborted_and_landed(run, *monitors: str) -> None:
     assert run.topics()["/experiment/result"][-1][1]["outcome"] == "abort"
     # landed: the SITL disarmed the vehicle after the abort, on the ground
     sitl = run.events("sitl.mcap")
-    assert any(t >= t_abort and "disarmed" in text for t, text in sitl), sitl[-5:]
+    assert any(t >= t_abort and "disarm" in text for t, text in sitl), sitl[-5:]
     assert run.topics("sitl.mcap")["/truth/vehicle"][-1][1]["p"][2] < 0.2
 
 

@@ -1,0 +1,134 @@
+"""Benchmark of the offboard experiment end to end (issue 4, "Done when").
+
+1. Lockstep: the demo's flight (SITL subprocess + ``flightstack fly`` loop, the same
+   code as ``flightstack demo``), real-time factor = sim seconds / wall seconds of
+   the flight itself (planning, SITL start-up and analysis excluded), and the
+   loop's own compute time per tick.
+2. Real time at 100 Hz (SITL ``--realtime``): the setpoint period jitter (the
+   intervals between consecutive setpoints sent, against 10 ms) and the
+   mocap-frame-to-setpoint latency (newest frame taken off the socket -> that
+   tick's setpoint sent), p50 / p99 / max.
+
+Usage: ``/work/venv/bin/python bench/bench_demo.py [--runs N] [--skip-realtime]``.
+Prints a Markdown table for bench/README.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the flightstack CLI does
+
+import numpy as np  # noqa: E402
+
+import runlog  # noqa: E402
+from flightstack.commands.demo import SitlProcess  # noqa: E402
+from flightstack.commands.fly import fly, make_link  # noqa: E402
+from flightstack.config import load_experiment_config  # noqa: E402
+from planner.config import load_planner_configs  # noqa: E402
+from planner.plan import save_plan  # noqa: E402
+from planner.throw import plan_throw  # noqa: E402
+
+
+def one_flight(out: Path, plan, realtime: bool, seed: int) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    save_plan(plan, out / "plan.json")
+    cfgs = load_experiment_config(None)
+    link = make_link("pymavlink", "udpin:127.0.0.1:0", cfgs, 1)
+    port = link.local_address[1]
+    argv = ["--mavlink", f"udpout:127.0.0.1:{port}", "--natnet", "127.0.0.1:0",
+            "--realtime" if realtime else "--lockstep", "--seed", str(seed),
+            "--log", str(out / "sitl.mcap")]  # fmt: skip
+    sitl = SitlProcess(argv, out / "sitl.log")
+    try:
+        natnet = sitl.wait_ready(60.0)
+        args = argparse.Namespace(
+            config=None, connect=link.url, natnet=f"{natnet[0]}:{natnet[1]}",
+            plan=str(out / "plan.json"), log=str(out / "run.mcap"), backend="pymavlink",
+            lockstep=not realtime, sysid=1, quiet=True,
+        )  # fmt: skip
+        w0 = time.monotonic()
+        outcome = fly(args, None, link=link, plan=plan)
+        wall = time.monotonic() - w0
+    finally:
+        sitl.stop()
+    res = {
+        "success": outcome.success,
+        "reason": outcome.reason,
+        "sim_s": outcome.t_end,
+        "wall_s": wall,
+        "ticks": outcome.ticks,
+        "compute_ms": np.asarray(outcome.compute_ms),
+    }
+    if realtime:
+        sp_t, comp, lat = [], {}, []
+        for topic, _t, m in runlog.read(out / "run.mcap", topics=["/setpoint", "/timing/loop"]):
+            if topic == "/setpoint" and m["sent"]:
+                sp_t.append(m["t"])
+            elif topic == "/timing/loop":
+                comp[round(m["t"], 6)] = m["compute_ms"]
+                if m["frame_to_setpoint_ms"] is not None:
+                    lat.append(m["frame_to_setpoint_ms"])
+        # send time = tick start (monotonic) + compute time of that tick
+        send = np.array([t + comp.get(round(t, 6), 0.0) / 1000.0 for t in sp_t])
+        period = np.diff(send) * 1000.0
+        res["period_ms"] = period
+        res["jitter_ms"] = np.abs(period - 1000.0 / cfgs.experiment.link.setpoint_rate_hz)
+        res["latency_ms"] = np.asarray(lat)
+        res["clock"] = outcome.clock.jitter_stats()
+    return res
+
+
+def pct(x: np.ndarray, q: float) -> float:
+    return float(np.percentile(x, q)) if len(x) else float("nan")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=3, help="lockstep runs (default 3)")
+    ap.add_argument("--skip-realtime", action="store_true")
+    args = ap.parse_args()
+    pc = load_planner_configs(None)
+    plan = plan_throw(pc.vehicle, pc.pole, pc.throw)
+    load = os.getloadavg()[0]
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python "
+          f"{platform.python_version()}, load average {load:.1f}")  # fmt: skip
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = []
+        for i in range(args.runs):
+            r = one_flight(Path(tmp) / f"lock{i}", plan, realtime=False, seed=1 + i)
+            rows.append(r)
+            c = r["compute_ms"]
+            print(f"lockstep run {i + 1}: {r['sim_s']:.1f} sim s in {r['wall_s']:.2f} wall s = "
+                  f"{r['sim_s'] / r['wall_s']:.1f}x real time; loop compute p50 "
+                  f"{pct(c, 50):.2f} ms, p99 {pct(c, 99):.2f} ms "
+                  f"({c.sum() / 1000 / r['wall_s']:.0%} of the wall time); "
+                  f"{'success' if r['success'] else 'ABORT ' + r['reason']}",
+                  flush=True)  # fmt: skip
+        rtf = [r["sim_s"] / r["wall_s"] for r in rows]
+        print("\n| lockstep demo flight | value | target |\n|---|---:|---:|")
+        print(f"| real-time factor (median of {len(rtf)}) | {np.median(rtf):.1f}x | >= 20x (aim 50x) |")
+        allc = np.concatenate([r["compute_ms"] for r in rows])
+        print(f"| loop compute per tick p50 / p99 | {pct(allc, 50):.2f} / {pct(allc, 99):.2f} ms | - |")
+        if args.skip_realtime:
+            return 0
+        r = one_flight(Path(tmp) / "rt", plan, realtime=True, seed=1)
+        j, lat, cl = r["jitter_ms"], r["latency_ms"], r["clock"]
+        print(f"\nreal time: {r['sim_s']:.1f} s flown, {len(j) + 1} setpoints, "
+              f"{'success' if r['success'] else 'ABORT ' + r['reason']}")
+        print("\n| real time, 100 Hz | p50 | p99 | max | target p99 |\n|---|---:|---:|---:|---:|")
+        print(f"| setpoint period jitter, ms | {pct(j, 50):.3f} | {pct(j, 99):.3f} | {j.max():.3f} | <= 1 |")
+        print(f"| tick start lateness, ms | {cl['p50_ms']:.3f} | {cl['p99_ms']:.3f} | {cl['max_ms']:.3f} | - |")
+        print(f"| mocap frame -> setpoint, ms | {pct(lat, 50):.3f} | {pct(lat, 99):.3f} | "
+              f"{lat.max():.3f} | <= 2 |")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
