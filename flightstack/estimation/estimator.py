@@ -189,13 +189,18 @@ class PoleVehicleEstimator:
             self._free_frame(t, segments, p_meas, n_meas, p_q, P_q)
 
     def _first_pole_frame(self, t, p_meas, n_meas, p_q) -> None:
-        """Attached if the lower tip sits on the vehicle, else free (or at rest)."""
+        """Attached if the lower tip sits on the vehicle, else (after
+        ``release_gap_frames`` such frames in a row: not one outlier) free or at rest."""
         self.t_pole = t
         gap = float(np.linalg.norm(p_meas - self.pole_cfg.L * n_meas - p_q))
         if gap <= self.cfg.release_gap:
             self.mode = ATTACHED
             self.attached.reset(t, (p_meas - p_q)[0:2], self.cfg.noise_pos * 2)
             return
+        self._gap_count += 1
+        if self._gap_count < self.cfg.release_gap_frames:
+            return
+        self._gap_count = 0
         self.mode = FREE
         self.free.reset(t, p_meas, n_meas)
         self._check_resting(t)

@@ -540,3 +540,10 @@ def test_false_release_is_undone(balance):
     assert any(m.startswith("release undone") for m in events)
     assert r.est.pole_resets == 0
     assert attached_errors(balance, r) <= 0.5  # the attached filter ran on throughout
+
+
+def test_outlier_in_the_first_frame_does_not_free_the_pole(balance):
+    frames = mocap_frames(balance, seed=33)
+    r = run(balance, _shifted(frames, 0.0, 1e-4, 0.2))  # the very first frame is an outlier
+    assert all(m == "attached" for m in r.modes)
+    assert attached_errors(balance, r) <= 0.5
