@@ -261,14 +261,27 @@ class MavlinkEndpoint:
         if self.peer is not None:
             self._sendto(self.pack(msg))
 
-    def flush(self, t: float) -> None:
-        """Put out what is due, several frames to a datagram as PX4 does (fewer syscalls)."""
+    def flush(self, t: float, marker: mavlink2.MAVLink_message | None = None) -> None:
+        """Put out what is due, several frames to a datagram as PX4 does (fewer syscalls).
+
+        ``marker`` (the lockstep tick marker) goes out last, past the faults: in the
+        same datagram as the tick's telemetry, so a lockstep client wakes once per tick,
+        not twice; in a datagram of its own if the link corrupts bytes (a client's
+        parser that loses sync on a corrupted frame must not lose the marker with it).
+        """
         batch = b""
         for data in self.link.down.pop_due(t):
             if len(batch) + len(data) > MAX_DATAGRAM:
                 self._sendto(batch)
                 batch = b""
             batch += data
+        if marker is not None and self.peer is not None:
+            frame = self.pack(marker)
+            if self.link.down.config.corrupt or len(batch) + len(frame) > MAX_DATAGRAM:
+                if batch:
+                    self._sendto(batch)
+                batch = b""
+            batch += frame
         if batch:
             self._sendto(batch)
 

@@ -287,12 +287,8 @@ class SitlServer:
         for i, v in enumerate(self.vehicles):
             v.send_telemetry(t_end, self._truth(i))
             self._drain_events(v, t_end)
-            v.flush(t_end)
-        if self.lockstep:
-            for v in self.vehicles:
-                marker = v.tick_marker(t_end)
-                for ep in v.endpoints:
-                    ep.send_now(marker)
+            # lockstep: the tick marker last, in the telemetry's datagram
+            v.flush(t_end, v.tick_marker(t_end) if self.lockstep else None)
         self._stamp_before_wait = round(t_end * 1000)
 
     def _step_to(self, k_next: int) -> None:

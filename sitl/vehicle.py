@@ -362,9 +362,10 @@ class MavlinkVehicle:
             time_unix_usec=self._now_ns(t) // 1000, time_boot_ms=_ms(t)
         )
 
-    def flush(self, t: float) -> None:
+    def flush(self, t: float, marker: mav.MAVLink_message | None = None) -> None:
+        """Put out what is due on every link; ``marker`` last (see MavlinkEndpoint.flush)."""
         for ep in self.endpoints:
-            ep.flush(t)
+            ep.flush(t, marker)
 
     def _now_ns(self, t: float) -> int:
         if self.unix_offset is None:
