@@ -22,6 +22,7 @@ from __future__ import annotations
 import collections
 import logging
 import math
+import select
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -165,7 +166,9 @@ class Experiment:
         self.compute_ms: list[float] = []
         self.estimator_errors = 0
         self._last_frame = None
-        self._last_frame_wall: float | None = None
+        self._last_frame_receive: float | None = None
+        self._early_frames: list = []
+        self.t0: float | None = None  # first tick (the loop clock's origin)
         self._veh = None
         self._pole = None
         self._state: ControlState | None = None
@@ -189,7 +192,7 @@ class Experiment:
         self.t_phase = self.now
         self._event(f"phase {phase}" + (f": {text}" if text else ""))
         if self.progress is not None:
-            self.progress(phase, self.now, text)
+            self.progress(phase, self.now - (self.t0 or 0.0), text)
 
     # ------------------------------------------------------------------ run
 
@@ -206,6 +209,7 @@ class Experiment:
             return self._abort(str(exc))
 
     def _connect(self) -> None:
+        self.now = self.t_ctl = self.clock.now()
         self._enter(CONNECT, getattr(self.link, "url", ""))
         try:
             self.mocap.connect()
@@ -213,11 +217,37 @@ class Experiment:
         except FlightstackError as exc:
             raise AbortExperiment(f"connect: {exc}") from None
 
+    def _wait_for_tick(self) -> None:
+        """Real time: take mocap frames off the socket as they arrive until the tick.
+
+        Their receive time (and so the capture time the estimator works with)
+        is then the arrival, not the next tick; at 5 m/s a frame left waiting
+        half a tick would look 2.5 cm off. Lockstep needs none of this: frames
+        are due by the tick's marker.
+        """
+        clock = self.clock
+        if getattr(clock, "lockstep", True) or clock.t0 is None:
+            return
+        fileno = getattr(self.mocap, "fileno", None)
+        if fileno is None:
+            return
+        deadline = clock.t0 + (clock.ticks + clock.overruns) * clock.period
+        while True:
+            remaining = deadline - time.monotonic() - 2 * clock.spin_s
+            if remaining <= 0:
+                return
+            ready, _, _ = select.select([fileno()], [], [], remaining)
+            if ready:
+                self._early_frames.extend(self.mocap.poll())
+
     def _tick(self) -> None:
         try:
+            self._wait_for_tick()
             self.now = self.clock.next_tick()
         except FlightstackError as exc:
             raise AbortExperiment(f"clock: {exc}") from None
+        if self.t0 is None:
+            self.t0 = self.now
         w0 = time.perf_counter()
         self.ticks += 1
         frames_n = self._receive()
@@ -245,7 +275,7 @@ class Experiment:
                 delay = rec.t - rec.time_boot_ms / 1000.0
                 if 0.0 <= delay <= self.cfg.control.max_delay_s:
                     self._delay_samples.append(delay)
-        frames_in = self.mocap.poll()
+        frames_in, self._early_frames = self._early_frames + self.mocap.poll(), []
         for f in frames_in:
             try:
                 self.est.update_mocap(f)
@@ -260,8 +290,8 @@ class Experiment:
             for topic, msg in f.log_records():
                 self._write(topic, msg, f.t_receive)
         if frames_in:
-            self._last_frame_wall = time.monotonic()
             self._last_frame = frames_in[-1]
+            self._last_frame_receive = frames_in[-1].t_receive
         for ev in self.est.pop_events():
             self._event(f"estimator: {ev.message}", ev.level)
         self._update_delay()
@@ -592,8 +622,9 @@ class Experiment:
         ms = (time.perf_counter() - w0) * 1000.0
         self.compute_ms.append(ms)
         latency = None
-        if not getattr(self.clock, "lockstep", True) and self._last_frame_wall is not None:
-            latency = (time.monotonic() - self._last_frame_wall) * 1000.0 if frames_n else None
+        if not getattr(self.clock, "lockstep", True) and frames_n and self._last_frame_receive:
+            # real time: the loop clock is time.monotonic, as the frames' receive times
+            latency = (time.monotonic() - self._last_frame_receive) * 1000.0
         self._write(
             LoopTiming.TOPIC,
             LoopTiming(
@@ -659,11 +690,28 @@ class Experiment:
         was = self.phase
         self._enter(ABORT, reason)
         landed = False
-        if was not in (CONNECT,):
+        if was in (ARM, STREAM, OFFBOARD):
+            landed = self._stand_down()
+        elif was != CONNECT:
             landed = self._land_after_abort()
         out = self._finish(False, reason, was)
         out.landed = landed
         return out
+
+    def _stand_down(self) -> bool:
+        """Abort before OFFBOARD was ours: we never flew, so disarm (or, if the
+        vehicle refuses because it is in the air, hand it AUTO.LAND without waiting)."""
+        link = self.link
+        try:
+            if not link.state.armed:
+                return True
+            if link.state.landed_state == "ON_GROUND" and link.disarm().ok:
+                return True
+            res = link.land()
+            self._event(f"abort: land command {res}", "INFO" if res.ok else "WARNING")
+        except FlightstackError as exc:
+            self._event(f"abort: stand-down not confirmed: {exc}", "WARNING")
+        return False
 
     def _land_after_abort(self) -> bool:
         """Command AUTO.LAND (again each second while refused or unanswered), keep the
@@ -696,7 +744,7 @@ class Experiment:
             success=success,
             reason=reason,
             last_phase=last_phase or self.phase,
-            t_end=self.now,
+            t_end=self.now - (self.t0 or 0.0),
             t_throw_start=self.t_throw,
             t_release=self.t_release,
             ticks=self.ticks,
