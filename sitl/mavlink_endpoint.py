@@ -20,8 +20,10 @@ from __future__ import annotations
 import contextlib
 import logging
 import socket
+import struct
 import time
 from collections import Counter
+from functools import partial
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -35,6 +37,14 @@ MAGIC_V1 = 0xFE
 _SIGNING_EPOCH = 1420070400  # 2015-01-01, MAVLink signing timestamps count 10 us from here
 MSG_ID_SET_ATTITUDE_TARGET = mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET
 MAX_DATAGRAM = 1400  # bytes of frames packed into one outgoing datagram (one Ethernet MTU)
+_HEADER = struct.Struct("<BBBBBBBHB")  # MAVLink 2: magic, len, flags x2, seq, sys, comp, msgid
+_CRC = struct.Struct("<H")
+
+
+def _crc16(data: bytes) -> int:
+    """CRC-16/MCRF4XX (MAVLink's X.25), pymavlink's C version when it has one."""
+    fast = getattr(mavlink2, "mcrf4xx", None)
+    return fast(data, 0xFFFF) if fast is not None else mavlink2.x25crc(data).crc
 
 
 def parse_url(url: str) -> tuple[str, str, int]:
@@ -246,9 +256,31 @@ class MavlinkEndpoint:
     # ------------------------------------------------------------------ send
 
     def pack(self, msg: mavlink2.MAVLink_message) -> bytes:
-        buf = bytes(msg.pack(self.mav))
+        if self.signing:
+            buf = bytes(msg.pack(self.mav))
+        else:
+            # pymavlink's own per-message payload packing, our framing: its _pack
+            # (header object, bytearray, CRC object) is most of a telemetry message's cost
+            msg._pack = partial(self._frame, msg.get_msgId())
+            buf = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
         return buf
+
+    @staticmethod
+    def _frame(
+        msgid: int, mav, crc_extra: int, payload: bytes, force_mavlink1: bool = False
+    ) -> bytes:
+        """An unsigned MAVLink 2 frame, byte for byte as ``MAVLink_message._pack`` makes it
+        (trailing zeros of the payload cut, at least one byte kept)."""
+        if force_mavlink1:
+            raise ValueError("MAVLink 1 frames are not sent")
+        body = payload.rstrip(b"\x00") or payload[:1]
+        head = _HEADER.pack(
+            MAGIC_V2, len(body), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+            msgid & 0xFFFF, msgid >> 16,
+        )  # fmt: skip
+        frame = head + body
+        return frame + _CRC.pack(_crc16(frame[1:] + bytes((crc_extra,))))
 
     def send(self, msg: mavlink2.MAVLink_message, t: float) -> None:
         """Queue on the down link (faults apply); :meth:`flush` sends what is due."""

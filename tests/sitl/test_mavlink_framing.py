@@ -1,0 +1,88 @@
+"""The endpoint's own MAVLink 2 framing (unsigned) is byte for byte pymavlink's."""
+
+from __future__ import annotations
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pymavlink.dialects.v20 import common as mav
+
+from sitl.config import LinkDirectionConfig
+from sitl.link_faults import FaultyLink
+from sitl.mavlink_endpoint import MavlinkEndpoint
+
+# everything the vehicle sends
+SENT = [
+    mav.MAVLink_heartbeat_message,
+    mav.MAVLink_system_time_message,
+    mav.MAVLink_attitude_message,
+    mav.MAVLink_attitude_quaternion_message,
+    mav.MAVLink_local_position_ned_message,
+    mav.MAVLink_odometry_message,
+    mav.MAVLink_global_position_int_message,
+    mav.MAVLink_sys_status_message,
+    mav.MAVLink_extended_sys_state_message,
+    mav.MAVLink_home_position_message,
+    mav.MAVLink_autopilot_version_message,
+    mav.MAVLink_command_ack_message,
+    mav.MAVLink_param_value_message,
+    mav.MAVLink_statustext_message,
+    mav.MAVLink_timesync_message,
+]
+
+_INTS = {
+    "uint8_t": (0, 2**8 - 1),
+    "int8_t": (-(2**7), 2**7 - 1),
+    "uint16_t": (0, 2**16 - 1),
+    "int16_t": (-(2**15), 2**15 - 1),
+    "uint32_t": (0, 2**32 - 1),
+    "int32_t": (-(2**31), 2**31 - 1),
+    "uint64_t": (0, 2**64 - 1),
+    "int64_t": (-(2**63), 2**63 - 1),
+}
+
+
+def _scalar(ftype: str) -> st.SearchStrategy:
+    if ftype in _INTS:
+        lo, hi = _INTS[ftype]
+        return st.one_of(st.just(0), st.integers(lo, hi))  # zeros: trailing-zero cuts
+    if ftype == "float":
+        return st.one_of(st.just(0.0), st.floats(width=32))
+    return st.one_of(st.just(0.0), st.floats())
+
+
+@st.composite
+def messages(draw) -> tuple[type, dict]:
+    cls = draw(st.sampled_from(SENT))
+    types = dict(zip(cls.fieldnames, cls.fieldtypes, strict=True))
+    lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
+    fields = {}
+    for name in cls.fieldnames:
+        ftype, n = types[name], lengths[name]
+        if ftype == "char":
+            fields[name] = draw(st.binary(max_size=n).map(lambda b: b.replace(b"\x00", b"a")))
+        elif n:
+            fields[name] = draw(st.lists(_scalar(ftype), min_size=n, max_size=n))
+        else:
+            fields[name] = draw(_scalar(ftype))
+    return cls, fields
+
+
+@settings(max_examples=400, deadline=None)
+@given(messages(), st.integers(0, 255), st.integers(1, 255), st.integers(0, 255))
+def test_frames_equal_pymavlink(message, seq, sysid, compid):
+    cls, fields = message
+    clean = LinkDirectionConfig()
+    ep = MavlinkEndpoint(
+        "udpout:127.0.0.1:9", sysid, compid=compid, link=FaultyLink(clean, clean, 0, (0,))
+    )
+    try:
+        ep.mav.seq = seq
+        ours = ep.pack(cls(**fields))
+    finally:
+        ep.close()
+    ref = mav.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+    ref.seq = seq
+    assert ours == bytes(cls(**fields).pack(ref))
+    assert ep.mav.seq == (seq + 1) % 256
+    decoded = mav.MAVLink(None).decode(bytearray(ours))  # and it parses, CRC and all
+    assert decoded.get_msgId() == cls.id and decoded.get_seq() == seq
