@@ -74,8 +74,15 @@ def config_dir(tmp: Path, experiment_toml: str) -> Path:
 
 @pytest.fixture(scope="session")
 def demo_run(tmp_path_factory) -> DemoRun:
-    """The lockstep demo with plots, run once per session."""
-    run = run_demo(tmp_path_factory.mktemp("demo") / "run", "--seed", "1", "--plots")
-    if run.returncode != 0:
-        pytest.fail(f"flightstack demo exited {run.returncode}: {run.stderr.strip()[-500:]}")
-    return run
+    """Exactly what the README says: ``flightstack demo``, no arguments, in a fresh
+    directory (lockstep, default seed, plots); run once per session."""
+    cwd = tmp_path_factory.mktemp("demo")
+    proc = subprocess.run(
+        [FLIGHTSTACK, "demo"], cwd=cwd, capture_output=True, text=True, timeout=DEMO_TIMEOUT_S
+    )
+    if proc.returncode != 0:
+        pytest.fail(f"flightstack demo exited {proc.returncode}: {proc.stderr.strip()[-500:]}")
+    line = next(ln for ln in proc.stdout.splitlines() if ln.startswith("run directory: "))
+    run_dir = cwd / line.split(": ", 1)[1].strip()
+    assert run_dir.parent == cwd / "runs"  # the default runs/<timestamp>
+    return DemoRun(run_dir, proc.returncode, proc.stdout, proc.stderr)
