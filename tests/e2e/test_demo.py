@@ -19,7 +19,7 @@ def test_demo_writes_the_run_directory(demo_run):
         assert (d / name).is_file(), name
     assert len(list((d / "report").glob("*.png"))) >= 6
     assert "throw SUCCESS" in demo_run.stdout
-    assert str(d) in demo_run.stdout
+    assert f"run directory: {d.relative_to(d.parent.parent)}" in demo_run.stdout
 
 
 def test_demo_throw_meets_the_success_criterion(demo_run):
