@@ -163,6 +163,24 @@ class WireBody(NamedTuple):
     tracking_valid: bool
 
 
+def _frame_struct(v4: bool, n: int) -> struct.Struct:
+    """The whole NAT_FRAMEOFDATA of ``n`` rigid bodies as one struct (cached): header,
+    frame number, the empty datasets, the bodies, the suffix, the end tag."""
+    key = (v4, n)
+    st = _FRAME_STRUCTS.get(key)
+    if st is None:
+        empty = "ii" if v4 else "i"  # a dataset's count (and, from 4.1, its byte size)
+        fmt = ["<HHi", empty, empty, "ii" if v4 else "i", "i3f4ffh" * n, empty]
+        if v4:
+            fmt.append(empty)  # assets
+        fmt += [empty, empty, empty, "IIdQQQIIh" if v4 else "IIdQQQh", "i"]
+        st = _FRAME_STRUCTS[key] = struct.Struct("".join(fmt))
+    return st
+
+
+_FRAME_STRUCTS: dict[tuple[bool, int], struct.Struct] = {}
+
+
 def pack_frame(
     version: str,
     frame_number: int,
@@ -172,37 +190,32 @@ def pack_frame(
     stamp_data_received: int,
     stamp_transmit: int,
 ) -> bytes:
-    """NAT_FRAMEOFDATA carrying rigid bodies only (other datasets empty)."""
+    """NAT_FRAMEOFDATA carrying rigid bodies only (other datasets empty).
+
+    Layout: frame number; marker sets, legacy unlabeled markers, rigid bodies,
+    skeletons, (4.1: assets), labeled markers, force plates, devices, each a count
+    (4.1: and a byte size); the suffix (timecode, sub-frame, timestamp, the three
+    high-resolution stamps, 4.1: PTP seconds and fraction, params); end-of-data tag.
+    """
     v4 = SUPPORTED_VERSIONS[version] >= (4, 1, 0, 0)
-
-    def dataset(count: int, body: bytes = b"") -> bytes:
-        return _INT.pack(count) + (_INT.pack(len(body)) if v4 else b"") + body
-
-    rigid = b"".join(
-        _RIGID_BODY.pack(
-            b.body_id, *b.position, *b.quat_xyzw, b.mean_error, 1 if b.tracking_valid else 0
-        )
-        for b in bodies
-    )
-    parts = [
-        _INT.pack(frame_number & 0x7FFFFFFF),
-        dataset(0),  # marker sets
-        dataset(0),  # legacy unlabeled markers
-        dataset(len(bodies), rigid),
-        dataset(0),  # skeletons
-    ]
+    n = len(bodies)
+    st = _frame_struct(v4, n)
+    z = (0, 0) if v4 else (0,)
+    values: list = [NAT_FRAMEOFDATA, st.size - _HEADER.size, frame_number & 0x7FFFFFFF, *z, *z]
+    values += (n, _RIGID_BODY.size * n) if v4 else (n,)
+    for b in bodies:
+        values += (b.body_id, *b.position, *b.quat_xyzw, b.mean_error, 1 if b.tracking_valid else 0)
+    values += z
     if v4:
-        parts.append(dataset(0))  # assets
-    parts += [dataset(0), dataset(0), dataset(0)]  # labeled markers, force plates, devices
-    stamps = (stamp_mid_exposure, stamp_data_received, stamp_transmit)
+        values += z  # assets
+    values += (*z, *z, *z, 0, 0, timestamp, stamp_mid_exposure, stamp_data_received)
     if v4:
         seconds = int(timestamp)
         fraction = int((timestamp - seconds) * 2**32) & 0xFFFFFFFF
-        parts.append(_SUFFIX_4.pack(0, 0, timestamp, *stamps, seconds, fraction, 0))
+        values += (stamp_transmit, seconds, fraction, 0, 0)
     else:
-        parts.append(_SUFFIX_3.pack(0, 0, timestamp, *stamps, 0))
-    parts.append(_INT.pack(0))  # end-of-data tag
-    return pack_packet(NAT_FRAMEOFDATA, b"".join(parts))
+        values += (stamp_transmit, 0, 0)
+    return st.pack(*values)
 
 
 def pack_response(code: int) -> bytes:
