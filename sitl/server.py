@@ -32,8 +32,6 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from planner.config import PoleConfig, VehicleConfig, to_dict
 from runlog import RunLogger, sanitize, to_ns, unix_ns
 from sitl.autopilot import Autopilot
@@ -51,18 +49,18 @@ from sitl.world import World
 log = logging.getLogger(__name__)
 
 
-def pole_quaternion(n) -> np.ndarray:
-    """Attitude of the pole's rigid body: body z along the axis n, no twist.
+def pole_quaternion(n) -> tuple[float, float, float, float]:
+    """Attitude (w, x, y, z) of the pole's rigid body: body z along the axis n, no twist.
 
     The shortest rotation from e_z to n: axis e_z x n = (-n_y, n_x, 0), angle acos(n_z).
     """
     nx, ny, nz = float(n[0]), float(n[1]), float(n[2])
     s = math.hypot(nx, ny)
     if s < 1e-12:
-        return np.array([1.0, 0.0, 0.0, 0.0]) if nz > 0 else np.array([0.0, 1.0, 0.0, 0.0])
+        return (1.0, 0.0, 0.0, 0.0) if nz > 0 else (0.0, 1.0, 0.0, 0.0)
     half = 0.5 * math.atan2(s, nz)
     k = math.sin(half) / s
-    return np.array([math.cos(half), -ny * k, nx * k, 0.0])
+    return (math.cos(half), -ny * k, nx * k, 0.0)
 
 
 class SitlServer:
@@ -105,6 +103,7 @@ class SitlServer:
         self.pacer = RealtimePacer()
         self._k = 0  # substeps done (mirrors world.t = k / rate)
         self._truth_cache: tuple = (None, None)
+        self._vehicle_bodies = ["vehicle"] + [f"vehicle{i + 1}" for i in range(1, config.vehicles)]
 
     def _open(self, urls, gcs_url, log_path, run_meta) -> None:
         cfg = self.config
@@ -315,13 +314,12 @@ class SitlServer:
             self._truth_cache = (key, self.world.vehicle(i))
         return self._truth_cache[1]
 
-    def _poses(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        poses = {}
-        for i in range(len(self.vehicles)):
-            tr = self._truth(i)
-            poses["vehicle" if i == 0 else f"vehicle{i + 1}"] = (tr.p, tr.q)
-        pole = self.world.pole()
-        poses["pole"] = (pole.p, pole_quaternion(pole.n))
+    def _poses(self) -> dict[str, tuple]:
+        """True poses for motion capture, plain floats (the truth objects are not needed)."""
+        world = self.world
+        poses = {name: world.vehicle_pose(i) for i, name in enumerate(self._vehicle_bodies)}
+        p, n = world.pole_position_axis()
+        poses["pole"] = (p, pole_quaternion(n))
         return poses
 
     def _log_truth(self, t: float) -> None:

@@ -532,6 +532,17 @@ class World:
             self._mode == _RESTING,
         )  # fmt: skip
 
+    def vehicle_pose(self, i: int) -> tuple[list[float], list[float]]:
+        """Vehicle i's position and attitude (w, x, y, z) as plain floats (motion capture:
+        the same values as :meth:`vehicle`, without its copies)."""
+        x = self._check_index(i).x.tolist()
+        return x[0:3], x[6:10]
+
+    def pole_position_axis(self) -> tuple[list[float], list[float]]:
+        """The pole's centre p and axis n as plain floats (the same values as :meth:`pole`)."""
+        s = (self._sp if self._mode == _ATTACHED else self._xf).tolist()
+        return s[0:3], s[6:9]
+
     def truth_messages(
         self,
     ) -> list[tuple[str, truth.TruthVehicle | truth.TruthPole | truth.TruthContact]]:
