@@ -166,9 +166,12 @@ class _Vehicle:
 _ATTACHED, _FREE, _RESTING = "attached", "free", "resting"
 
 
-def _first(mask: np.ndarray) -> int | None:
-    idx = int(np.argmax(mask))
-    return idx if mask[idx] else None
+def _first_event(flags: np.ndarray) -> int | None:
+    """Index of the first substep whose event flag is set (> 0.5), or None."""
+    for k, f in enumerate(flags.tolist()):  # a handful of floats: cheaper than numpy calls
+        if f > 0.5:
+            return k
+    return None
 
 
 class World:
@@ -269,10 +272,10 @@ class World:
     def command(self, i: int, rates_flu, thrust_norm: float) -> None:
         """Inner-loop setpoint of vehicle i: FLU body rates (rad/s), thrust in [0, 1] (clipped)."""
         veh = self._check_index(i)
-        rates = np.asarray(rates_flu, dtype=float).reshape(3)
-        if not (np.all(np.isfinite(rates)) and math.isfinite(thrust_norm)):
+        rates = np.array(rates_flu, dtype=float).reshape(3)  # a copy of its own
+        if not all(map(math.isfinite, (*rates.tolist(), thrust_norm))):  # floats: no numpy
             raise ValueError(f"non-finite setpoint for vehicle {i}: {rates}, {thrust_norm}")
-        veh.rates_cmd = rates.copy()
+        veh.rates_cmd = rates
         veh.thrust_norm = min(max(float(thrust_norm), 0.0), 1.0)
         self._update_input(i)
 
@@ -418,7 +421,7 @@ class World:
             mode[1] = 1.0 if (veh.on_ground and not veh.held) else 0.0
             st.run()
             runs.append((i, st))
-            k = _first(st.Y[dyn.Y_EV] > 0.5)
+            k = _first_event(st.Y[dyn.Y_EV])
             if k is not None and k < k_event:
                 k_event = k + 1
         if self._mode == _FREE:
@@ -426,7 +429,7 @@ class World:
             st.x0[:] = self._xf
             st.run()
             runs.append((None, st))
-            k = _first(st.Y[dyn.Y_EV] > 0.5)
+            k = _first_event(st.Y[dyn.Y_EV])
             if k is not None and k < k_event:
                 k_event = k + 1
         j = k_event - 1  # column of the last substep taken
@@ -547,11 +550,20 @@ class World:
         self,
     ) -> list[tuple[str, truth.TruthVehicle | truth.TruthPole | truth.TruthContact]]:
         """Topics ``/truth/vehicle`` (vehicle 0), ``/truth/vehicle2``, .., pole and contact."""
+        # straight from the state as plain floats: the same values as the messages made
+        # from vehicle() and pole() (truth.vehicle_message, ...), without their copies
+        t = self.t
         out = []
-        for i in range(self.n_vehicles):
+        for i, veh in enumerate(self._vehicles):
             topic = "/truth/vehicle" if i == 0 else f"/truth/vehicle{i + 1}"
-            out.append((topic, truth.vehicle_message(self.vehicle(i))))
-        pole = self.pole()
-        out.append(("/truth/pole", truth.pole_message(pole)))
-        out.append(("/truth/contact", truth.contact_message(pole)))
+            x = veh.x.tolist()
+            msg = truth.TruthVehicle(t, x[0:3], x[3:6], x[6:10], x[10:13], veh.on_ground)
+            out.append((topic, msg))
+        attached = self._mode == _ATTACHED
+        s = (self._sp if attached else self._xf).tolist()
+        out.append(("/truth/pole", truth.TruthPole(t, s[0:3], s[3:6], s[6:9], s[9:12], attached)))
+        carrier = self._carrier if attached else -1
+        F_N = float(self._F_N) if attached else 0.0
+        contact = truth.TruthContact(t, attached, F_N, carrier, self._mode == _RESTING)
+        out.append(("/truth/contact", contact))
         return out
