@@ -36,10 +36,10 @@ from planner.plan import save_plan  # noqa: E402
 from planner.throw import plan_throw  # noqa: E402
 
 
-def one_flight(out: Path, plan, realtime: bool, seed: int) -> dict:
+def one_flight(out: Path, plan, realtime: bool, seed: int, config: Path | None = None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     save_plan(plan, out / "plan.json")
-    cfgs = load_experiment_config(None)
+    cfgs = load_experiment_config(config)
     link = make_link("pymavlink", "udpin:127.0.0.1:0", cfgs, 1)
     port = link.local_address[1]
     argv = ["--mavlink", f"udpout:127.0.0.1:{port}", "--natnet", "127.0.0.1:0",
@@ -49,9 +49,10 @@ def one_flight(out: Path, plan, realtime: bool, seed: int) -> dict:
     try:
         natnet = sitl.wait_ready(60.0)
         args = argparse.Namespace(
-            config=None, connect=link.url, natnet=f"{natnet[0]}:{natnet[1]}",
-            plan=str(out / "plan.json"), log=str(out / "run.mcap"), backend="pymavlink",
-            lockstep=not realtime, sysid=1, quiet=True,
+            config=str(config) if config else None, connect=link.url,
+            natnet=f"{natnet[0]}:{natnet[1]}", plan=str(out / "plan.json"),
+            log=str(out / "run.mcap"), backend="pymavlink", lockstep=not realtime, sysid=1,
+            quiet=True,
         )  # fmt: skip
         w0 = time.monotonic()
         outcome = fly(args, None, link=link, plan=plan)
@@ -113,18 +114,30 @@ def main() -> int:
                   flush=True)  # fmt: skip
         rtf = [r["sim_s"] / r["wall_s"] for r in rows]
         print("\n| lockstep demo flight | value | target |\n|---|---:|---:|")
-        print(f"| real-time factor (median of {len(rtf)}) | {np.median(rtf):.1f}x | >= 20x (aim 50x) |")
+        print(f"| real-time factor (median of {len(rtf)}) | {np.median(rtf):.1f}x "
+              "| >= 20x (aim 50x) |")  # fmt: skip
         allc = np.concatenate([r["compute_ms"] for r in rows])
-        print(f"| loop compute per tick p50 / p99 | {pct(allc, 50):.2f} / {pct(allc, 99):.2f} ms | - |")
+        print(f"| loop compute per tick p50 / p99 | {pct(allc, 50):.2f} / "
+              f"{pct(allc, 99):.2f} ms | - |")  # fmt: skip
         if args.skip_realtime:
             return 0
-        r = one_flight(Path(tmp) / "rt", plan, realtime=True, seed=1)
+        # The timing is what is measured here: the SITL's own real-time stalls on a
+        # shared machine (50-110 ms between mocap captures) must not end the flight
+        # early through the 50 ms mocap-silence monitor.
+        cfg_dir = Path(tmp) / "config"
+        cfg_dir.mkdir()
+        (cfg_dir / "experiment.toml").write_text("[safety]\nmocap_silence_s = 0.5\n")
+        r = one_flight(Path(tmp) / "rt", plan, realtime=True, seed=1, config=cfg_dir)
         j, lat, cl = r["jitter_ms"], r["latency_ms"], r["clock"]
-        print(f"\nreal time: {r['sim_s']:.1f} s flown, {len(j) + 1} setpoints, "
-              f"{'success' if r['success'] else 'ABORT ' + r['reason']}")
+        print(
+            f"\nreal time: {r['sim_s']:.1f} s flown, {len(j) + 1} setpoints, "
+            f"{'success' if r['success'] else 'ABORT ' + r['reason']}"
+        )
         print("\n| real time, 100 Hz | p50 | p99 | max | target p99 |\n|---|---:|---:|---:|---:|")
-        print(f"| setpoint period jitter, ms | {pct(j, 50):.3f} | {pct(j, 99):.3f} | {j.max():.3f} | <= 1 |")
-        print(f"| tick start lateness, ms | {cl['p50_ms']:.3f} | {cl['p99_ms']:.3f} | {cl['max_ms']:.3f} | - |")
+        print(f"| setpoint period jitter, ms | {pct(j, 50):.3f} | {pct(j, 99):.3f} | "
+              f"{j.max():.3f} | <= 1 |")  # fmt: skip
+        print(f"| tick start lateness, ms | {cl['p50_ms']:.3f} | {cl['p99_ms']:.3f} | "
+              f"{cl['max_ms']:.3f} | - |")  # fmt: skip
         print(f"| mocap frame -> setpoint, ms | {pct(lat, 50):.3f} | {pct(lat, 99):.3f} | "
               f"{lat.max():.3f} | <= 2 |")  # fmt: skip
     return 0

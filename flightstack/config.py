@@ -114,6 +114,20 @@ class ControlConfig:
 
 
 @dataclass(frozen=True)
+class OffboardConfig:
+    """[offboard]: entering OFFBOARD."""
+
+    stream_s: float = param(
+        1.5,
+        unit="s",
+        lo=0.1,
+        hi=10.0,
+        doc="stream setpoints this long after arming before asking for OFFBOARD",
+        source="PX4 wants about 1 s of stream (COM_OF_LOSS_T docs); margin for real time",
+    )
+
+
+@dataclass(frozen=True)
 class BalanceConfig:
     """[balance]: hover with the pole until it has settled, then throw."""
 
@@ -301,6 +315,7 @@ class ExperimentConfig:
     """``experiment.toml``: the offboard experiment."""
 
     control: ControlConfig = section(ControlConfig)
+    offboard: OffboardConfig = section(OffboardConfig)
     balance: BalanceConfig = section(BalanceConfig)
     throw: ThrowPhaseConfig = section(ThrowPhaseConfig)
     recover: RecoverConfig = section(RecoverConfig)

@@ -92,7 +92,7 @@ class Experiment:
 
     ``clock.next_tick()`` paces the loop; ``logger`` is a ``runlog.RunLogger`` (or
     None); ``progress(phase, now, text)`` is called at every transition (the CLI
-    prints it). ``stream_s``: how long setpoints stream before OFFBOARD.
+    prints it).
     """
 
     def __init__(
@@ -105,7 +105,6 @@ class Experiment:
         estimator: Any,
         logger: Any = None,
         progress: Callable[[str, float, str], None] | None = None,
-        stream_s: float = 1.0,
         unix_offset: float | None = None,
     ) -> None:
         exp = cfgs.experiment
@@ -120,7 +119,7 @@ class Experiment:
         self.est = estimator
         self.logger = logger
         self.progress = progress
-        self.stream_s = stream_s
+        self.stream_s = exp.offboard.stream_s
         self.dt = 1.0 / exp.link.setpoint_rate_hz
         # log time: sim time in lockstep, Unix time in real time
         self.unix_offset = unix_offset

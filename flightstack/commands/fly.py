@@ -96,6 +96,9 @@ def fly(args: argparse.Namespace, progress=None, link=None, plan=None):
 
     cfgs = load_experiment_config(args.config)
     exp = cfgs.experiment
+    # The control loop shares the GIL with the log writer thread: hand it back
+    # within 0.5 ms instead of the default 5 ms (real-time tick jitter).
+    sys.setswitchinterval(5e-4)
     if plan is None:
         plan = load_or_plan(args.plan, args.config, getattr(args, "quiet", False))
     natnet = parse_host_port(args.natnet or exp.mocap.server, "--natnet")

@@ -15,9 +15,11 @@ body rates from the attitude error to the desired thrust direction.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
+import casadi as ca
 import numpy as np
 
 from flightstack.config import RecoverConfig, RecoverGains
@@ -68,22 +70,36 @@ class Quintic:
         return max(np.linalg.norm(self.at(t)[2]) for t in np.linspace(0, self.T, samples))
 
 
+@functools.lru_cache(maxsize=8)
+def _flight_map(L: float, mass: float, c_z: float, c_xy: float, c_rot: float, dt: float, n: int):
+    """n RK4 steps of the free flight with drag, one compiled CasADi call (mapaccum)."""
+    s = ca.SX.sym("s", 12)
+    f = ca.Function("pole_flight", [s], [pole_free_flight(s, L, mass, c_z, c_xy, c_rot)])
+    k1 = f(s)
+    k2 = f(s + 0.5 * dt * k1)
+    k3 = f(s + 0.5 * dt * k2)
+    k4 = f(s + dt * k3)
+    step = ca.Function("pole_step", [s], [s + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)])
+    return step.mapaccum("pole_steps", n)
+
+
 def predict_pole(s_p: np.ndarray, pole: PoleConfig, horizon: float, dt: float = 0.02):
-    """Free-flight pole states (23)-(25) with drag over ``horizon`` (RK4), until it lands."""
-    f = lambda x: pole_free_flight(x, pole.L, pole.mass, pole.c_z, pole.c_xy, pole.c_rot)  # noqa: E731
-    out = [np.asarray(s_p, dtype=float)]
-    x = out[0]
-    for _ in range(int(horizon / dt)):
-        k1 = f(x)
-        k2 = f(x + 0.5 * dt * k1)
-        k3 = f(x + 0.5 * dt * k2)
-        k4 = f(x + dt * k3)
-        x = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-        x[6:9] /= np.linalg.norm(x[6:9])
-        out.append(x)
-        if x[2] < -pole.L:
-            break
-    return np.arange(len(out)) * dt, np.array(out)
+    """Free-flight pole states (23)-(25) with drag over ``horizon``, until below -L.
+
+    RK4 of :func:`planner.models.pole_free_flight` compiled into one CasADi call
+    (about half a millisecond for 100 steps, so the release does not stall a
+    real-time loop; the numpy model takes ~0.25 ms per evaluation). Drag moves
+    the seed's pole by ~10 cm in a second, so it is kept.
+    """
+    n = int(round(horizon / dt))
+    fm = _flight_map(pole.L, pole.mass, pole.c_z, pole.c_xy, pole.c_rot, float(dt), n)
+    s_p = np.asarray(s_p, dtype=float)
+    states = np.vstack([s_p, np.asarray(fm(s_p)).T])
+    states[:, 6:9] /= np.linalg.norm(states[:, 6:9], axis=1, keepdims=True)
+    t = np.arange(n + 1) * dt
+    below = np.flatnonzero(states[:, 2] < -pole.L)
+    end = below[0] + 1 if below.size else len(t)
+    return t[:end], states[:end]
 
 
 def segment_distance(p: np.ndarray, c: np.ndarray, n: np.ndarray, L: float) -> float:
@@ -103,16 +119,16 @@ def clearance(
     distance after it first reached ``needed`` (>= needed: clear), or the
     distance at the first dip before that (< needed: not clear).
     """
-    d = [
-        segment_distance(traj.at(t)[0], s[0:3], s[6:9], L)
-        for t, s in zip(t_pole, s_pole, strict=True)
-    ]
+    x = np.array([traj.at(t)[0] for t in t_pole])
+    c, n = s_pole[:, 0:3], s_pole[:, 6:9]
+    s = np.clip(np.einsum("ij,ij->i", x - c, n), -L, L)
+    d = np.linalg.norm(x - (c + s[:, None] * n), axis=1)
     for i in range(1, len(d)):
         if d[i] >= needed:
-            return min(d[i:])
+            return float(d[i:].min())
         if d[i] < d[i - 1] - 1e-9:
-            return d[i]
-    return d[-1]
+            return float(d[i])
+    return float(d[-1])
 
 
 def plan_recovery(

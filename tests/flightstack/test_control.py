@@ -24,7 +24,14 @@ from flightstack.control import (
 )
 from flightstack.control.recover import predict_pole, segment_distance
 from planner.config import PoleConfig, ThrowConfig, VehicleConfig
-from planner.models import G, attached_to_free, f_qp, normal_force_3d, throw_dynamics_2d
+from planner.models import (
+    G,
+    attached_to_free,
+    f_qp,
+    normal_force_3d,
+    pole_free_flight,
+    throw_dynamics_2d,
+)
 
 DT = 0.01
 VEHICLE = VehicleConfig()
@@ -301,6 +308,20 @@ def test_recovery_keeps_clear_of_the_predicted_pole(plan, back_off):
     assert np.all(np.diff(d[: first + 1]) >= 0)  # separating from the release on
     assert min(d[first:]) >= cfg.clearance_m  # and clear ever after
     assert traj.peak_acceleration() <= 1.3 * cfg.decel_max + np.linalg.norm(acc)
+
+
+def test_compiled_pole_prediction_matches_the_numpy_model(plan):
+    """The recovery's compiled flight prediction is RK4 of the planner's own (23)-(25)."""
+    _, _, _, s_p = _release_of_plan(plan, np.array([0.0, 0.0, 1.5]))
+    t, pred = predict_pole(s_p, POLE, 0.5, dt=0.02)
+    x = np.asarray(s_p, dtype=float)
+    for k in range(1, len(t)):
+        x = rk4(lambda z: pole_free_flight(z, POLE.L, POLE.mass, POLE.c_z, POLE.c_xy, POLE.c_rot),
+                x, 0.02)  # fmt: skip
+        x[6:9] /= np.linalg.norm(x[6:9])
+        assert np.allclose(pred[k], x, atol=1e-9)
+    t_long, long = predict_pole(s_p, POLE, 5.0)
+    assert long[-1, 2] < -POLE.L and t_long[-1] < 5.0  # stops once it is down
 
 
 def test_recovery_controller_brings_the_vehicle_to_rest(plan):
