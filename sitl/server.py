@@ -98,6 +98,11 @@ class SitlServer:
         except BaseException:
             self.close()
             raise
+        # (vehicle, endpoint, is its offboard link) and the sockets, for the lockstep waits
+        self._endpoints = [
+            (v, ep, j == 0) for v in self.vehicles for j, ep in enumerate(v.endpoints)
+        ]
+        self._socket_list = self._sockets()
         self.injections = InjectionSchedule(config.inject)
         self.waiter = LockstepWaiter(config.clock.lockstep_timeout_s)
         self.pacer = RealtimePacer()
@@ -406,9 +411,8 @@ class SitlServer:
         return [ep.sock for v in self.vehicles for ep in v.endpoints]
 
     def _poll_all(self, t: float) -> None:
-        for v in self.vehicles:
-            for ep in v.endpoints:
-                ep.poll(t)
+        for _, ep, _ in self._endpoints:
+            ep.poll(t)
 
     def _heartbeats(self, t: float) -> None:
         """The wall-second HEARTBEAT of a waiting sim: sim time stands still, so it goes
@@ -439,22 +443,22 @@ class SitlServer:
     def _wait_setpoints(self) -> None:
         t = self._k / self.rate_hz
         marker_ms = self._stamp_before_wait
-        waiting = [v for v in self.vehicles if v.endpoints[0].heard_valid]
-        answered = set()
+        waiting = {v.sysid for v in self.vehicles if v.endpoints[0].heard_valid}
+        answered: set[int] = set()
+        endpoints = self._endpoints
 
         def done() -> bool:
             if self._stop.is_set():
                 return True
-            for v in self.vehicles:
-                for ep in v.endpoints:
+            for v, ep, offboard in endpoints:
+                if ep.setpoint_stamps:  # the raw setpoints' stamps since the last look
                     stamps = ep.take_setpoint_stamps()
-                    if ep is v.endpoints[0] and any(s >= marker_ms for s in stamps):
+                    if offboard and max(stamps) >= marker_ms:
                         answered.add(v.sysid)
-            answered.intersection_update(v.sysid for v in waiting)
-            return len(answered) == len(waiting)
+            return waiting <= answered
 
         ok = self.waiter.wait(
-            self._sockets(),
+            self._socket_list,
             poll=lambda: self._poll_all(t),
             done=done,
             idle=lambda: self.mocap.service(t),
