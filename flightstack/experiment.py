@@ -159,6 +159,7 @@ class Experiment:
         self._t_arrived = 0.0
         self._t_traj = 0.0
         self._descending = False
+        self._pending_land = False
         self.balance_target = np.zeros(3)
         self.traj: Quintic | None = None
         self.abort_reason: str | None = None
@@ -204,8 +205,11 @@ class Experiment:
             return self._finish(True, "throw flown, vehicle landed and disarmed")
         except AbortExperiment as exc:
             return self._abort(str(exc))
-        except Violation as exc:  # pragma: no cover - monitors return, never raise
-            return self._abort(str(exc))
+        except FlightstackError as exc:  # the link or mocap gave up mid-flight
+            return self._abort(f"{self.phase}: {exc}")
+        except KeyboardInterrupt:
+            # Ctrl-C mid-flight means "stop": land it (a second Ctrl-C ends the landing).
+            return self._abort("interrupted by the user")
 
     def _connect(self) -> None:
         self.now = self.t_ctl = self.clock.now()
@@ -639,8 +643,6 @@ class Experiment:
         )
 
     # ------------------------------------------------------------------ commands
-
-    _pending_land = False
 
     def _blocking_actions(self) -> None:
         """Transitions that need a command to the vehicle (after this tick's setpoint)."""
