@@ -64,6 +64,8 @@ class NatNetMocap:
         self._version = config.natnet_version
         self._yup = config.up_axis == "y"
         self._next_expiry_check = 0.0
+        self.request_period_s = 0.0  # see service()
+        self._next_requests = 0.0
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         try:
@@ -136,8 +138,19 @@ class NatNetMocap:
         self.model.set_offset(body_name, dp)
 
     def service(self, t_now: float) -> None:
-        """Answer pending requests and send the frames due at ``t_now``; never blocks."""
-        self._handle_requests()
+        """Answer pending requests and send the frames due at ``t_now``; never blocks.
+
+        Requests are read at most every :attr:`request_period_s` wall seconds (0: on
+        every call): a lockstep sim calls this every tick, thousands of times a wall
+        second, and nearly every look at the socket would find it empty.
+        """
+        if self.request_period_s <= 0.0:
+            self._handle_requests()
+        else:
+            now = time.monotonic()
+            if now >= self._next_requests:
+                self._next_requests = now + self.request_period_s
+                self._handle_requests()
         self._expire_clients()
         for sample in self.model.due(t_now):
             self._last_sample = sample

@@ -113,6 +113,8 @@ class SitlServer:
     def _open(self, urls, gcs_url, log_path, run_meta) -> None:
         cfg = self.config
         self.mocap = NatNetMocap(cfg.mocap, default_bodies(cfg.vehicles), seed=cfg.seed)
+        if self.lockstep:  # requests answered within 1 ms of wall time, not looked for every tick
+            self.mocap.request_period_s = 0.001
         urls = list(urls) if urls else [cfg.mavlink.url]
         gcs_url = cfg.mavlink.gcs_url if gcs_url is None else gcs_url
         key = bytes.fromhex(cfg.mavlink.signing_key) if cfg.mavlink.signing_key else None
