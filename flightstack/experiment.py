@@ -212,7 +212,7 @@ class Experiment:
             return self._abort("interrupted by the user")
 
     def _connect(self) -> None:
-        self.now = self.t_ctl = self.clock.now()
+        self.now = self.t_ctl = self.t0 = self.clock.now()
         self._enter(CONNECT, getattr(self.link, "url", ""))
         try:
             self.mocap.connect()
@@ -249,8 +249,6 @@ class Experiment:
             self.now = self.clock.next_tick()
         except FlightstackError as exc:
             raise AbortExperiment(f"clock: {exc}") from None
-        if self.t0 is None:
-            self.t0 = self.now
         w0 = time.perf_counter()
         self.ticks += 1
         frames_n = self._receive()
