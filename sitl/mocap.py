@@ -129,9 +129,8 @@ class BodyMeasurement(NamedTuple):
     tracking_valid: bool
 
 
-@dataclass(frozen=True)
-class MocapSample:
-    """One captured frame waiting for delivery."""
+class MocapSample(NamedTuple):
+    """One captured frame waiting for delivery (a NamedTuple: made at up to 1 kHz)."""
 
     frame_number: int
     t_capture: float
@@ -243,6 +242,8 @@ class MocapModel:
 
 
 def _floats(v) -> list[float]:
+    if type(v) is list or type(v) is tuple:  # the SITL's poses: floats already
+        return v
     return v.tolist() if isinstance(v, np.ndarray) else [float(c) for c in v]
 
 
