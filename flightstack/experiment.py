@@ -297,7 +297,13 @@ class Experiment:
             self._event(f"estimator: {ev.message}", ev.level)
         self._update_delay()
         self.t_ctl = self.now + self.delay
-        veh, pole = self.est.estimate(self.t_ctl)
+        try:
+            veh, pole = self.est.estimate(self.t_ctl)
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+            self.estimator_errors += 1
+            if self.estimator_errors == 1:
+                self._event(f"estimator error: {exc}", "WARNING")
+            veh = pole = None
         self._veh, self._pole = veh, pole
         self._state = self._control_state(veh, pole)
         if self._state is not None:
