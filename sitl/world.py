@@ -218,6 +218,7 @@ class World:
             physics.ground_z, pole.cup_tilt_limit,
         )  # fmt: skip
         self._steppers: dict[tuple[str, int, int], dyn.Stepper] = {}
+        self._inputs_of: dict[dyn.Stepper, tuple] = {}  # what each stepper's inputs hold
         self._sin2_limit = math.sin(pole.cup_tilt_limit) ** 2
         self._vehicles: list[_Vehicle] = []
         x0, y0, z0 = physics.start_position
@@ -415,10 +416,14 @@ class World:
                 st.x0[dyn.NV :] = self._xa
             else:
                 st.x0[:] = veh.x
-            st.inputs[0][:] = veh.u[:, None]
-            mode = st.inputs[1]
-            mode[0] = 1.0 if (veh.on_ground or veh.held) else 0.0
-            mode[1] = 1.0 if (veh.on_ground and not veh.held) else 0.0
+            frozen, resting = veh.on_ground or veh.held, veh.on_ground and not veh.held
+            key = (*veh.u.tolist(), frozen, resting)
+            if self._inputs_of.get(st) != key:  # the stepper's buffers keep them otherwise
+                self._inputs_of[st] = key
+                st.inputs[0][:] = veh.u[:, None]
+                mode = st.inputs[1]
+                mode[0] = 1.0 if frozen else 0.0
+                mode[1] = 1.0 if resting else 0.0
             st.run()
             runs.append((i, st))
             k = _first_event(st.Y[dyn.Y_EV])
