@@ -305,6 +305,8 @@ class SitlServer:
         for ev in events:
             who = "" if ev.vehicle is None else f"vehicle {ev.vehicle + 1}: "
             self._event(ev.t, f"{who}{ev.kind}: {ev.text}")
+            if ev.truth:
+                self._log_event_truth(ev.t, ev.truth)
         self._captures(t)
         if self._k % self.truth_every == 0:
             self._log_truth(t)
@@ -328,6 +330,15 @@ class SitlServer:
         p, n = world.pole_position_axis()
         poses["pole"] = (p, pole_quaternion(n))
         return poses
+
+    def _log_event_truth(self, t: float, messages) -> None:
+        """The truth at a release's substep (the exact release state of issue 4's
+        criterion), between the grid samples; a grid substep is logged anyway."""
+        if self.logger is None or round(t * self.rate_hz) % self.truth_every == 0:
+            return
+        ns = self._log_ns(t)
+        for topic, msg in messages:
+            self.logger.write(topic, msg, log_time_ns=ns)
 
     def _log_truth(self, t: float) -> None:
         if self.logger is None:

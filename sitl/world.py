@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -103,13 +103,17 @@ class WorldEvent:
     (tilt from the vertical beyond ``PoleConfig.cup_tilt_limit``), ``pole_ground``
     (the free pole's lower tip reached the ground; it rests), ``vehicle_ground``
     (touchdown; ``hard`` in the text above ``hard_landing_speed``),
-    ``vehicle_liftoff``. ``vehicle`` is the 0-based index, or None.
+    ``vehicle_liftoff``. ``vehicle`` is the 0-based index, or None. ``truth``:
+    for the pole leaving its carrier (``release``, ``fell_off``), the
+    :meth:`World.truth_messages` at that substep, so that the truth log can carry
+    the exact release state (issue 4's criterion), not the next sample's.
     """
 
     t: float
     kind: str
     vehicle: int | None
     text: str
+    truth: tuple = field(default=(), compare=False, repr=False)
 
 
 @dataclass(frozen=True)
@@ -164,6 +168,7 @@ class _Vehicle:
 
 
 _ATTACHED, _FREE, _RESTING = "attached", "free", "resting"
+_DETACH = ("release", "fell_off")  # events with the truth at their substep
 
 
 def _first_event(flags: np.ndarray) -> int | None:
@@ -400,8 +405,12 @@ class World:
             raise ValueError(f"dt = {dt} s is not a positive multiple of 1/rate_hz = {self.h} s")
         events: list[WorldEvent] = []
         while n > 0:
+            m = len(events)
             done = self._advance(min(n, dyn.MAX_CHUNK), events)
             n -= done
+            for j in range(m, len(events)):  # _advance stops at the event's substep
+                if events[j].kind in _DETACH:
+                    events[j] = replace(events[j], truth=tuple(self.truth_messages()))
         return events
 
     def _advance(self, n: int, events: list[WorldEvent]) -> int:
