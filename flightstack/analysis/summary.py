@@ -217,6 +217,7 @@ def section_release(a: Analysis) -> dict[str, Any]:
     return {
         "available": True,
         "t_release": r.t_release,
+        "source": r.release_source,
         "t_throw_start": r.t_throw_start,
         "after_throw_start_s": r.release_after_start_s,
         "plan_T": r.plan_T,

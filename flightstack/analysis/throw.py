@@ -2,9 +2,14 @@
 
 The THROW phase starts at the run log's `/events` entry ``phase throw`` (or
 ``phase throw: <details>``; else
-the first `/setpoint` whose phase is ``throw``). The release is the first truth
-sample after that with the pole no longer attached (`/truth/contact` ``attached``,
-else `/truth/pole` ``attached``). At the release the flown 2D state of the seed's
+the first `/setpoint` whose phase is ``throw``). The release is the instant the
+pole leaves its carrier, after that (:func:`find_release`): the SITL's ``release``
+(or ``fell_off``) `/events` entry, at which the SITL logs a `/truth/*` sample
+of its own (exact state); in older logs without that sample the state is
+interpolated between the two 200 Hz samples around it; without the event, the
+zero of F_N extrapolated from the last two attached samples, within that gap;
+without F_N (estimates), the first sample no longer attached (`/truth/contact`
+``attached``, else `/truth/pole` ``attached``). At the release the flown 2D state of the seed's
 xz-plane model (51)-(60), ``s = (x_q, z_q, vx_q, vz_q, theta, alpha, alpha_dot)``,
 is compared with the plan's ``s_T``, positions relative to where the throw began:
 
@@ -18,6 +23,7 @@ From truth: theta = atan2(R_13, R_33) (thrust axis (sin theta, cos theta) in xz,
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -28,6 +34,8 @@ from planner.frames import quat_to_rotmat
 
 STATE_NAMES = ("x_q", "z_q", "vx_q", "vz_q", "theta", "alpha", "alpha_dot")
 THROW_PHASE = "throw"
+# the SITL's /events text of the pole leaving vehicle i: "vehicle 1: release: F_N = ..."
+DETACH_EVENT = re.compile(r"^(?:vehicle \d+: )?(?:release|fell_off): ")
 
 
 @dataclass(frozen=True)
@@ -60,6 +68,7 @@ class ThrowResult:
     reasons: list[str]
     t_throw_start: float | None = None
     t_release: float | None = None
+    release_source: str | None = None
     release_after_start_s: float | None = None
     plan_T: float | None = None
     origin_xz: list[float] | None = None
@@ -122,14 +131,58 @@ def truth_attached(truth: RunData) -> TopicData | None:
     return None
 
 
-def release_time(truth: RunData, t_start: float) -> float | None:
-    """First truth sample at or after ``t_start`` whose pole is not attached."""
+@dataclass(frozen=True)
+class Release:
+    """When the pole left its carrier (truth clock, s) and how that was found."""
+
+    t: float
+    source: str
+
+
+def _detach_events(truth: RunData) -> list[float]:
+    return sorted(ev["t"] for ev in truth.events if DETACH_EVENT.match(ev["message"]))
+
+
+def find_release(truth: RunData, t_start: float) -> Release | None:
+    """The release after ``t_start`` at the best resolution the log allows.
+
+    Let t_b < t_a be the last attached and the first detached truth samples. A
+    SITL detach event in (t_b, t_a] gives the time (with a truth sample at it in
+    logs from SITLs that write one). Else F_N (63) of the last two attached
+    samples, extrapolated linearly to its zero and kept inside (t_b, t_a]; else t_a.
+    """
     contact = truth_attached(truth)
     if contact is None:
         return None
     attached = contact["attached"].astype(bool)
     idx = np.flatnonzero((contact.t >= t_start) & ~attached)
-    return float(contact.t[idx[0]]) if idx.size else None
+    if not idx.size:
+        return None
+    a = int(idx[0])
+    t_a = float(contact.t[a])
+    if a == 0 or not attached[a - 1] or contact.t[a - 1] < t_start:
+        return Release(t_a, "first detached truth sample")
+    t_b = float(contact.t[a - 1])
+    for t_ev in _detach_events(truth):
+        if t_b < t_ev <= t_a:
+            if t_ev == t_a:
+                return Release(t_ev, "SITL release event, truth sample at it")
+            return Release(t_ev, "SITL release event, state interpolated")
+    if "F_N" in contact and a >= 2 and attached[a - 2]:
+        f1, f2 = float(contact["F_N"][a - 2]), float(contact["F_N"][a - 1])
+        t1 = float(contact.t[a - 2])
+        if math.isfinite(f1) and math.isfinite(f2) and f2 < f1:
+            t_zero = t_b + f2 * (t_b - t1) / (f1 - f2)  # secant through the last two
+            # kept strictly after the last attached sample
+            t_rel = min(max(t_zero, math.nextafter(t_b, math.inf)), t_a)
+            return Release(t_rel, "F_N zero extrapolated between truth samples")
+    return Release(t_a, "first detached truth sample")
+
+
+def release_time(truth: RunData, t_start: float) -> float | None:
+    """Time of :func:`find_release` (truth clock, s), or None."""
+    r = find_release(truth, t_start)
+    return None if r is None else r.t
 
 
 def flown_states(truth: RunData, t: np.ndarray, origin_xz: np.ndarray) -> np.ndarray:
@@ -172,11 +225,13 @@ def evaluate_throw(
         return ThrowResult(False, reasons, t_throw_start=t_start_run)
     assert truth is not None and t_start_run is not None
     t_start = t_start_run - truth_offset_s
-    t_rel = release_time(truth, t_start)
+    release = find_release(truth, t_start)
     result = ThrowResult(False, reasons, t_throw_start=t_start, plan_T=float(plan.T))
-    if t_rel is None:
+    if release is None:
         reasons.append("the pole was never released after the throw began")
         return result
+    t_rel = release.t
+    result.release_source = release.source
     veh = truth.topics["/truth/vehicle"]
     origin = veh.interp("p", t_start)[[0, 2]]
     flown = flown_states(truth, np.array([t_rel]), origin)[0]

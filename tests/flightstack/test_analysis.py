@@ -476,3 +476,100 @@ def test_wilson_interval_known_values() -> None:
     lo, hi = wilson_interval(0, 10)
     assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
     assert wilson_interval(10, 10)[1] == pytest.approx(1.0)
+
+
+# ------------------------------------------------------------------ the release instant
+
+
+def _write_truth(path: Path, times: list[float], t_r: float, events: list[tuple[str, float]]):
+    """A 200 Hz-like truth log whose state is linear in t and whose F_N falls linearly
+    to 0 at ``t_r`` (then detached): every interpolation of it is exact."""
+    p0, v = np.array([0.3, -0.2, 1.0]), np.array([1.2, 0.1, 4.5])
+    th0, w_th, al0, w_al = -0.1, -0.6, 0.05, 2.5
+
+    def state(t: float) -> tuple[list[float], list[float], float, float]:
+        return list(p0 + v * t), list(v), th0 + w_th * t, al0 + w_al * t
+
+    with RunLogger(path, clock="sim", run={"seed": 0}) as log:
+        for t in times:
+            ns = to_ns(t)
+            p, vel, th, al = state(t)
+            attached = t < t_r
+            q = [math.cos(th / 2), 0.0, math.sin(th / 2), 0.0]
+            n = [math.sin(al), 0.0, math.cos(al)]
+            log.write("/truth/vehicle", TruthVehicle(t, p, vel, q, [0, w_th, 0], False), ns)
+            log.write("/truth/pole", TruthPole(t, p, vel, n, [0, w_al, 0], attached), ns)
+            F_N = 3.0 * (t_r - t) if attached else 0.0
+            log.write(
+                "/truth/contact", TruthContact(t, attached, F_N, 0 if attached else -1, False), ns
+            )
+        for text, t in events:
+            log.event(text, to_ns(t), name="sitl")
+    return state
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    phase=st.floats(0.0, 0.00499),
+    frac=st.floats(0.02, 0.98),
+    kind=st.sampled_from(["event_and_sample", "event_only", "no_event"]),
+)
+def test_release_instant_from_event_sample_or_interpolation(phase, frac, kind) -> None:
+    """Logs with the SITL's own sample at the release, older ones with only its event
+    (state interpolated between the 200 Hz samples), and ones without the event (F_N's
+    zero from the last two attached samples): all give the true release instant and state."""
+    import tempfile
+
+    from flightstack.analysis.throw import find_release, flown_states
+
+    grid = [1.0 + phase + k / 200 for k in range(200)]
+    k_r = 120
+    t_r = grid[k_r - 1] + frac / 200  # strictly between two samples
+    times = sorted(grid + [t_r]) if kind == "event_and_sample" else grid
+    events = [("vehicle 1: hover start: vehicle released", t_r - 0.001)]  # not a release
+    if kind != "no_event":
+        events.append(("vehicle 1: release: F_N = -0.0001 N", t_r))
+    with tempfile.TemporaryDirectory() as d:
+        state = _write_truth(Path(d) / "sitl.mcap", times, t_r, events)
+        truth = load_run(Path(d) / "sitl.mcap")
+    rel = find_release(truth, 1.1)
+    assert rel is not None
+    t_b, t_a = grid[k_r - 1], grid[k_r]
+    assert t_b < rel.t <= t_a + 1e-9
+    if kind == "no_event":
+        assert rel.source.startswith("F_N zero")
+        assert rel.t == pytest.approx(t_r, abs=1e-8)  # ns-rounded sample times
+    else:
+        assert rel.t == to_ns(t_r) * 1e-9  # exactly the event, not a grid point
+        assert ("truth sample at it" in rel.source) is (kind == "event_and_sample")
+    flown = flown_states(truth, np.array([rel.t]), np.zeros(2))[0]
+    p, v, th, al = state(rel.t)
+    assert flown == pytest.approx([p[0], p[2], v[0], v[2], th, al, 2.5], abs=1e-6)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    f=st.lists(st.floats(0.0, 5.0), min_size=1, max_size=30),
+    event_at=st.one_of(st.none(), st.floats(-0.01, 0.01)),
+)
+def test_release_instant_stays_between_the_samples(f, event_at) -> None:
+    """Whatever F_N did (noise, rising, zero) and wherever an event lies, the release is
+    after the last attached sample and at or before the first detached one; an event
+    outside that gap is not taken."""
+    from flightstack.analysis.throw import find_release
+
+    n = len(f)
+    t = [2.0 + k / 200 for k in range(n + 3)]
+    contact = _topic(
+        "/truth/contact", t, attached=[True] * n + [False] * 3, F_N=list(f) + [0.0] * 3
+    )
+    t_b, t_a = float(contact.t[n - 1]), float(contact.t[n])  # as logged (ns)
+    events = []
+    if event_at is not None:
+        events.append({"t": t_a + event_at, "level": 2, "name": "sitl", "message": "release: x"})
+    rel = find_release(_run_data({"/truth/contact": contact}, events), 1.0)
+    assert rel is not None and t_b < rel.t <= t_a
+    if event_at is not None and t_b < t_a + event_at <= t_a:
+        assert rel.t == t_a + event_at and rel.source.startswith("SITL release event")
+    else:
+        assert not rel.source.startswith("SITL")
