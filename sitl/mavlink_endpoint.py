@@ -288,6 +288,16 @@ class MavlinkEndpoint:
             return
         self.link.down.push(self.pack(msg), t)
 
+    def send_payload(self, msgid: int, crc_extra: int, payload: bytes, t: float) -> None:
+        """:meth:`send` of a message given as its packed payload (unsigned links only)."""
+        if self.peer is None:
+            return
+        if self.signing:
+            raise ValueError("send_payload on a signed link: send the message object")
+        frame = self._frame(msgid, self.mav, crc_extra, payload)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.link.down.push(frame, t)
+
     def send_now(self, msg: mavlink2.MAVLink_message) -> None:
         """Send at once, past the link faults (the lockstep tick marker)."""
         if self.peer is not None:

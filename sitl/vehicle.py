@@ -163,6 +163,7 @@ class MavlinkVehicle:
         self._motion_key: Any = None
         self._motion_cache: _Motion | None = None
         self._builders = self._make_builders()
+        self._payloads = self._make_payload_builders()
         self._announced: tuple = (autopilot.mode, autopilot.armed)
 
     def set_system_time_rate(self, hz: float) -> None:
@@ -343,6 +344,10 @@ class MavlinkVehicle:
         """Every stream message due at ``t`` on every link (faults apply)."""
         for ep in self.endpoints:
             for msgid in self._streams[id(ep)].due(t):
+                raw = None if ep.signing else self._payloads.get(msgid)
+                if raw is not None:  # the high-rate streams: payload bytes, no message object
+                    ep.send_payload(msgid, raw[0], raw[1](t, truth), t)
+                    continue
                 msg = self._build(msgid, t, truth)
                 if msg is not None:
                     ep.send(msg, t)
@@ -460,6 +465,44 @@ class MavlinkVehicle:
             self._motion_cache = _Motion(truth)
         return self._motion_cache
 
+    def _make_payload_builders(self) -> dict:
+        """msgid -> (crc_extra, payload maker) of the streams sent at tens of Hz: the same
+        values in the same order as the message classes' own pack() (a test compares)."""
+        M = mav
+
+        def attitude(t: float, truth: Any) -> bytes:
+            m = self._motion(truth)
+            return _ATTITUDE.pack(_ms(t), *m.euler, *m.w_frd)
+
+        def attitude_quaternion(t: float, truth: Any) -> bytes:
+            m = self._motion(truth)
+            return _ATTITUDE_QUATERNION.pack(_ms(t), *m.q_ned, *m.w_frd, *_ZERO4)
+
+        def local_position(t: float, truth: Any) -> bytes:
+            m = self._motion(truth)
+            return _LOCAL_POSITION_NED.pack(_ms(t), *m.p_ned, *m.v_ned)
+
+        def odometry(t: float, truth: Any) -> bytes:
+            m = self._motion(truth)
+            return _ODOMETRY.pack(
+                round(t * 1e6), *m.p_ned, *m.q_ned, *m.v_body, *m.w_frd, *_COV_UNKNOWN,
+                *_COV_UNKNOWN, M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_FRD, 0,
+                M.MAV_ESTIMATOR_TYPE_VISION, 100,
+            )  # fmt: skip
+
+        return {
+            M.MAVLINK_MSG_ID_ATTITUDE: (M.MAVLink_attitude_message.crc_extra, attitude),
+            M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: (
+                M.MAVLink_attitude_quaternion_message.crc_extra,
+                attitude_quaternion,
+            ),
+            M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: (
+                M.MAVLink_local_position_ned_message.crc_extra,
+                local_position,
+            ),
+            M.MAVLINK_MSG_ID_ODOMETRY: (M.MAVLink_odometry_message.crc_extra, odometry),
+        }
+
     def _attitude(self, t: float, truth: Any) -> mav.MAVLink_message:
         m = self._motion(truth)
         return mav.MAVLink_attitude_message(_ms(t), *m.euler, *m.w_frd)
@@ -498,6 +541,11 @@ class MavlinkVehicle:
 
 
 _ZERO4 = [0.0, 0.0, 0.0, 0.0]
+# payload layouts (MAVLink wire order) of the payload builders: pymavlink's own structs
+_ATTITUDE = mav.MAVLink_attitude_message.unpacker
+_ATTITUDE_QUATERNION = mav.MAVLink_attitude_quaternion_message.unpacker
+_LOCAL_POSITION_NED = mav.MAVLink_local_position_ned_message.unpacker
+_ODOMETRY = mav.MAVLink_odometry_message.unpacker
 _COV_UNKNOWN = [math.nan] + [0.0] * 20  # MAVLink: NaN first element = covariance unknown
 
 

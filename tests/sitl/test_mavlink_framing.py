@@ -1,14 +1,23 @@
-"""The endpoint's own MAVLink 2 framing (unsigned) is byte for byte pymavlink's."""
+"""The endpoint's own MAVLink 2 framing (unsigned) and the vehicle's stream payloads are
+byte for byte pymavlink's."""
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mav
 
-from sitl.config import LinkDirectionConfig
+from planner.config import VehicleConfig
+from sitl.autopilot import Autopilot
+from sitl.config import LinkDirectionConfig, load_sitl_config
 from sitl.link_faults import FaultyLink
 from sitl.mavlink_endpoint import MavlinkEndpoint
+from sitl.params import default_params
+from sitl.vehicle import MavlinkVehicle
+from sitl.world import VehicleTruth
 
 # everything the vehicle sends
 SENT = [
@@ -86,3 +95,51 @@ def test_frames_equal_pymavlink(message, seq, sysid, compid):
     assert ep.mav.seq == (seq + 1) % 256
     decoded = mav.MAVLink(None).decode(bytearray(ours))  # and it parses, CRC and all
     assert decoded.get_msgId() == cls.id and decoded.get_seq() == seq
+
+
+def _vehicle() -> MavlinkVehicle:
+    cfg = load_sitl_config(None, {"mocap": {"port": 0}})
+    clean = LinkDirectionConfig()
+    ep = MavlinkEndpoint("udpout:127.0.0.1:9", 1, link=FaultyLink(clean, clean, 0, (1,)))
+    vc = VehicleConfig()
+    params = default_params(
+        sysid=1,
+        com_of_loss_t=cfg.autopilot.com_of_loss_t,
+        loss_action=cfg.autopilot.offboard_loss_action,
+        hover_thrust=vc.hover_thrust,
+    )
+    ap = Autopilot(1, cfg.autopilot, vc, params, held=True)
+    return MavlinkVehicle(0, ap, params, [ep], cfg.mavlink, np.zeros(3))
+
+
+_finite = st.floats(-1e3, 1e3)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.floats(0.0, 1e4),
+    st.lists(_finite, min_size=3, max_size=3),
+    st.lists(_finite, min_size=3, max_size=3),
+    st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4).filter(
+        lambda q: sum(c * c for c in q) > 1e-3
+    ),
+    st.lists(_finite, min_size=3, max_size=3),
+)
+def test_stream_payloads_equal_message_objects(t, p, v, q, omega):
+    """The telemetry streams sent as payload bytes are the frames of the message objects."""
+    q = np.array(q) / np.linalg.norm(q)
+    z3 = np.zeros(3)
+    truth = VehicleTruth(t, np.array(p), np.array(v), q, np.array(omega), z3, False)
+    veh = _vehicle()
+    ep = veh.endpoints[0]
+    try:
+        for msgid, (crc_extra, payload) in veh._payloads.items():
+            ep.link.down.pop_due(math.inf)
+            seq = ep.mav.seq
+            ep.send_payload(msgid, crc_extra, payload(t, truth), t)
+            ep.mav.seq = seq
+            ep.send(veh._build(msgid, t, truth), t)
+            fast, ref = ep.link.down.pop_due(math.inf)
+            assert fast == ref, msgid
+    finally:
+        ep.close()
