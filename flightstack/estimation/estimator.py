@@ -262,6 +262,11 @@ class PoleVehicleEstimator:
         self._gap_count = 0
 
     def _free_frame(self, t, segments, p_meas, n_meas, p_q, P_q) -> None:
+        if self._validating and t - self.release_time > self.cfg.release_window + 1e-9:
+            # Frames stopped within the window: it is over, the attached hypothesis
+            # is dropped unscored (not carried through the gap, where its model
+            # has long lost the pole).
+            self._validating = False
         self.free.predict(t)
         inn_free = self.free.innovation(p_meas, n_meas)
         if self._validating:

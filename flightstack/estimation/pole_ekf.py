@@ -297,9 +297,14 @@ class AttachedPoleEKF(_PoleFilter):
         self.consecutive_rejections = 0
 
     def _clamp(self) -> None:
-        r = math.hypot(self.ekf.x[0], self.ekf.x[1])
+        self.ekf.x = self._clamped(self.ekf.x)
+
+    def _clamped(self, x: np.ndarray) -> np.ndarray:
+        r = math.hypot(x[0], x[1])
         if r > self._max_ab:  # zeta = 0 is the model's singularity (pole horizontal)
-            self.ekf.x[0:2] *= self._max_ab / r
+            x = x.copy()
+            x[0:2] *= self._max_ab / r
+        return x
 
     def step(self, x: np.ndarray, P: np.ndarray, h: float, acc: np.ndarray):
         """One RK4 step of (47)-(48) with white noise on (a'', b'')."""
@@ -311,18 +316,27 @@ class AttachedPoleEKF(_PoleFilter):
         Q[2, 2] = Q[3, 3] = q * h
         return xn, F @ P @ F.T + Q
 
-    def predict(self, segments: list[tuple[float, np.ndarray]], t: float) -> None:
-        x, P = self.ekf.x, self.ekf.P
+    def _propagate(self, x: np.ndarray, P: np.ndarray, segments) -> tuple[np.ndarray, np.ndarray]:
+        """RK4 through the segments, kept inside the model's domain at every step.
+
+        Over a long interval (frames lost, the vehicle flying its own manoeuvre)
+        the modelled pole can swing down to zeta = 0, where (47)-(48) are
+        singular: each step starts from a clamped deflection, and a step that
+        still leaves the domain (NaN) ends the propagation there; the pole has
+        fallen off the model, and the next frames reset or free it."""
         for h, acc in segments:
-            x, P = self.step(x, P, h, acc)
-        self.ekf.x, self.ekf.P, self.t = x, P, t
-        self._clamp()
+            xn, Pn = self.step(x, P, h, acc)
+            if not (np.all(np.isfinite(xn)) and np.all(np.isfinite(Pn))):
+                break
+            x, P = self._clamped(xn), Pn
+        return x, P
+
+    def predict(self, segments: list[tuple[float, np.ndarray]], t: float) -> None:
+        self.ekf.x, self.ekf.P = self._propagate(self.ekf.x, self.ekf.P, segments)
+        self.t = t
 
     def predicted(self, segments) -> tuple[np.ndarray, np.ndarray]:
-        x, P = self.ekf.x, self.ekf.P
-        for h, acc in segments:
-            x, P = self.step(x, P, h, acc)
-        return x, P
+        return self._propagate(self.ekf.x, self.ekf.P, segments)
 
     def axis(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n, J = self._axis(x)

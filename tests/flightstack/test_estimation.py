@@ -547,3 +547,58 @@ def test_outlier_in_the_first_frame_does_not_free_the_pole(balance):
     r = run(balance, _shifted(frames, 0.0, 1e-4, 0.2))  # the very first frame is an outlier
     assert all(m == "attached" for m in r.modes)
     assert attached_errors(balance, r) <= 0.5
+
+
+GAP = 0.6  # s without frames (the throw truth ends 0.8 s after the release)
+
+
+def test_long_gap_after_release_stays_finite(throw):
+    """Regression: the frames stop right after a force-triggered release (an abort's
+    blocking land command, link loss) while the commands swing hard; the first
+    frame ``GAP`` s later must not carry the dropped attached hypothesis through that
+    gap into the model's singularity (NaN, filter error)."""
+    frames = mocap_frames(throw, seed=41)
+    est = PoleVehicleEstimator(VEH, POLE, EstimatorConfig())
+    t_gap = None
+    fi = 0
+    for k, (_tc, a_q, omega) in enumerate(throw.commands):
+        now = k * 0.01
+        while fi < len(frames) and frames[fi][0] <= now + 1e-9:
+            tc = frames[fi][1].t_capture
+            if t_gap is None or not t_gap < tc < t_gap + GAP:
+                est.update_mocap(frames[fi][1])
+            fi += 1
+        if t_gap is None and est.mode == FREE:
+            t_gap = est.t_frame
+            assert est._validating  # the attached hypothesis is still being scored
+        if t_gap is not None and t_gap < now < t_gap + GAP:
+            a_q, omega = 2.0 * G_ACC, np.array([10.0, -10.0, 0.0])  # the autopilot's own
+        else:
+            veh, pole = est.estimate(now)
+            if pole.valid:
+                assert np.all(np.isfinite(pole.s_p)) and np.all(np.isfinite(veh.p))
+            assert np.all(np.isfinite(est.attached.x)) and np.all(np.isfinite(est.attached.P))
+        est.set_inputs(now, a_q, omega)
+    assert t_gap is not None and est.t_frame > t_gap + GAP
+    assert est.mode == FREE
+
+
+def test_attached_prediction_through_a_long_silence_stays_finite(balance):
+    """Frames stop while attached and the commands swing hard: estimate(now) carries
+    the attached model on and on; it must stay in its domain (|(a, b)| < L), finite."""
+    frames = [f for f in mocap_frames(balance, seed=43) if f[1].t_capture < 1.0]
+    est = PoleVehicleEstimator(VEH, POLE, EstimatorConfig())
+    fi = 0
+    for k, (_tc, a_q, omega) in enumerate(balance.commands):
+        now = k * 0.01
+        while fi < len(frames) and frames[fi][0] <= now + 1e-9:
+            est.update_mocap(frames[fi][1])
+            fi += 1
+        veh, pole = est.estimate(now)
+        if pole.valid:
+            assert np.all(np.isfinite(pole.s_p)) and np.all(np.isfinite(pole.cov))
+            assert pole.mode == "attached" and np.hypot(*pole.ab[0:2]) < POLE.L
+        if now > 1.05:
+            a_q, omega = 2.0 * G_ACC, np.array([10.0, -10.0, 0.0])
+        est.set_inputs(now, a_q, omega)
+    assert pole.valid and est.t_frame < 1.0
