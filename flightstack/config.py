@@ -189,14 +189,6 @@ class ThrowPhaseConfig:
         doc="command the release (least thrust) this long before T; -1: adaptive, from the "
         "thrust lag and the state expected at T so that F_N (64) reaches 0 at T",
     )
-    release_aim_s: float = param(
-        0.0025,
-        unit="s",
-        lo=0.0,
-        hi=0.05,
-        doc="aim the release this much before T: the success criterion takes the state at "
-        "the first 200 Hz truth sample after the release, on average half a sample late",
-    )
     release_earliest_s: float = param(
         0.5, unit="s", lo=0.0, hi=20.0, doc="releases are not accepted before T minus this"
     )

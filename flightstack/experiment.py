@@ -138,7 +138,6 @@ class Experiment:
             self.balance,
             c.model_lag,
             release_lead=None if exp.throw.release_lead_s < 0 else exp.throw.release_lead_s,
-            release_aim=exp.throw.release_aim_s,
         )
         self.recovery = RecoveryController(self.vehicle, c.recover)
         self.lag = InputLag(self.vehicle.rate_tau, self.vehicle.thrust_tau)

@@ -65,11 +65,9 @@ class ThrowController:
         hover: BalanceController,
         model_lag: bool = True,
         release_lead: float | None = None,
-        release_aim: float = 0.0,
     ) -> None:
         self.vehicle = vehicle
         self.release_lead = release_lead
-        self.release_aim = release_aim
         self.L = L
         self.dt = dt
         self.hover = hover
@@ -164,13 +162,13 @@ class ThrowController:
         # The release: F_N (64) is ~0 at T by design, so cutting the thrust makes it
         # clearly negative within milliseconds instead of leaving the release to the
         # sign of small tracking errors; :meth:`release_thrust` times the cut so that
-        # F_N reaches 0 at T - release_aim through the thrust lag.
+        # F_N reaches 0 at T through the thrust lag.
         a_kick = self.release_thrust(t_rel, s, lag_a_q)
         a_q = self.vehicle.a_q_min if a_kick is None else a_kick
         return saturate(a_q, np.array([omega_x, self.u_ref[self.N][1], omega_z]), self.vehicle)
 
     def release_thrust(self, t_rel: float, s: ControlState, lag_a_q: float) -> float | None:
-        """Thrust for this tick that makes F_N (64) reach 0 at T - release_aim.
+        """Thrust for this tick that makes F_N (64) reach 0 at T.
 
         The state expected at T is the plan's s_T plus the current deviation of
         (theta, alpha, alpha_dot); F_N = 0 there needs the (lagged) thrust a_rel
@@ -181,7 +179,7 @@ class ThrowController:
         ``release_lead``, which cuts to a_q_min at T - release_lead instead).
         """
         v = self.vehicle
-        t_cut = self.T - self.release_aim
+        t_cut = self.T
         if self.release_lead is not None:
             return v.a_q_min if t_rel >= t_cut - self.release_lead - 0.5 * self.dt else None
         tau = v.thrust_tau
