@@ -5,9 +5,6 @@ the one in the raw truth log, every plot is drawn, and a cut run log still analy
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import jsonschema
@@ -17,34 +14,13 @@ import runlog
 from flightstack.analysis import analyze_run
 from runlog.message import viewer_problems
 
-REPO = Path(__file__).resolve().parents[2]
-
 
 @pytest.fixture(scope="module")
-def demo_dir(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("sitl") / "demo"
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "flightstack.cli",
-            "demo",
-            "--out",
-            str(out),
-            "--seed",
-            "3",
-            "--quiet",
-            "--no-plots",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=280,
-        env=env,
-        cwd=REPO,
-    )
+def demo_dir(demo_run) -> Path:
+    """The session's one plain ``flightstack demo`` (``tests/conftest.py``)."""
+    out = demo_run.dir
     if not (out / "run.mcap").is_file() or not (out / "sitl.mcap").is_file():
-        pytest.fail(f"demo wrote no logs (exit {proc.returncode}): {proc.stderr[-2000:]}")
+        pytest.fail(f"demo wrote no logs (exit {demo_run.returncode}): {demo_run.stderr[-2000:]}")
     return out
 
 
@@ -88,6 +64,16 @@ def test_analysis_release_matches_raw_truth(demo_dir: Path, tmp_path: Path) -> N
     )
     rel = s["release"]
     assert rel["t_release"] == pytest.approx(t_release * 1e-9, abs=1e-9)
+    # the SITL's release instant (substep resolution), not the next 200 Hz sample:
+    # the SITL logs a truth sample of its own there
+    t_event = next(
+        t
+        for _, t, d in runlog.read(demo_dir / "sitl.mcap", ["/events"])
+        if t >= t_throw and d["message"].startswith("vehicle 1: release: ")
+    )
+    assert t_release == t_event
+    assert rel["t_release"] == t_event * 1e-9
+    assert rel["source"] == "SITL release event, truth sample at it"
     assert rel["after_throw_start_s"] == pytest.approx((t_release - t_throw) * 1e-9, abs=1e-9)
     x_release = [
         d["p"][0]

@@ -1,7 +1,7 @@
 """Estimator accuracy against SITL truth in lockstep (issue 5's accuracy list).
 
 One ``flightstack demo`` (lockstep, seed 1, default noise 1 mm / 0.5 deg,
-200 Hz, 30 ms latency; ``tests/e2e/conftest.py``'s ``run_demo``) gives
+200 Hz, 30 ms latency; the session's ``demo_run`` of ``tests/conftest.py``) gives
 ``run.mcap`` (what the flight logged, ``/estimate/pole`` included) and
 ``sitl.mcap`` (``/truth/pole``, ``/truth/contact``). Checks:
 
@@ -17,8 +17,6 @@ One ``flightstack demo`` (lockstep, seed 1, default noise 1 mm / 0.5 deg,
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -34,29 +32,15 @@ from planner.config import PoleConfig, VehicleConfig
 
 pytestmark = pytest.mark.slow
 
-_E2E = Path(__file__).resolve().parent.parent / "e2e" / "conftest.py"
 POLE = PoleConfig()
 RATES = ("rollspeed", "pitchspeed", "yawspeed")
 
 
-def _run_demo():
-    spec = importlib.util.spec_from_file_location("e2e_conftest_for_estimation", _E2E)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # its dataclasses look their module up
-    spec.loader.exec_module(mod)
-    return mod.run_demo
-
-
-def _demo(tmp_path_factory, *extra):
-    run = _run_demo()(tmp_path_factory.mktemp("estimation_demo") / "run", "--seed", "1", *extra)
-    if run.returncode != 0:
-        pytest.fail(f"flightstack demo exited {run.returncode}: {run.stderr.strip()[-500:]}")
-    return run
-
-
 @pytest.fixture(scope="module")
-def demo(tmp_path_factory):
-    return _demo(tmp_path_factory)
+def demo(demo_run):
+    """The session's one plain ``flightstack demo``: lockstep, its default seed 1."""
+    assert "sitl started (lockstep, seed 1)" in [text for _, text in demo_run.events("sitl.mcap")]
+    return demo_run
 
 
 class Truth:
