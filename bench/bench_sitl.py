@@ -7,6 +7,10 @@
    between the client's first and last marker. Target >= 50x.
 2. Real-time step jitter: ``--realtime`` at 500 Hz physics; lateness of each physics
    step's release against its absolute wall-clock deadline. Target p99 <= 1 ms.
+3. The lockstep tick's own CPU, without a second process: the same SITL answered by a
+   socket of this process (each marker's setpoint is sent before the wait, so the wait
+   finds it at once); thread CPU of tick + wait, median over the ticks. Less noisy than
+   (1) on a shared machine: no wake-ups, no scheduling of another process.
 
 Run: ``/work/venv/bin/python bench/bench_sitl.py [--sim-s 20] [--rt-s 5]``.
 """
@@ -120,6 +124,59 @@ def bench_lockstep(sim_s: float) -> dict:
     }
 
 
+def bench_tick_cpu(ticks: int) -> dict:
+    from pymavlink.dialects.v20 import common as mav
+
+    c = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    c.bind(("127.0.0.1", 0))
+    c.setblocking(False)
+    cfg = load_sitl_config(
+        None,
+        {"mocap": {"port": 0, "rate_hz": 200.0}, "physics": {"rate_hz": 1000.0},
+         "clock": {"tick_hz": 100.0}},
+    )  # fmt: skip
+    srv = SitlServer(
+        cfg, VehicleConfig(), PoleConfig(), mavlink_urls=[f"udpout:127.0.0.1:{c.getsockname()[1]}"]
+    )
+    natnet = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    natnet.bind(("127.0.0.1", 0))
+    natnet.setblocking(False)
+    natnet.sendto(b"\x00\x00\x00\x00", srv.natnet_address)  # NAT_CONNECT
+    packer = mav.MAVLink(None, srcSystem=245, srcComponent=191)
+    peer = srv.mavlink_addresses[0]
+    c.sendto(bytes(mav.MAVLink_heartbeat_message(18, 8, 0, 0, 0, 3).pack(packer)), peer)
+    time.sleep(0.05)
+    srv._wait_first_client()
+
+    def drain(sock: socket.socket) -> None:
+        try:
+            while True:
+                sock.recv(65536)
+        except BlockingIOError:
+            pass
+
+    cpu = []
+    try:
+        for _ in range(ticks):
+            t0 = time.thread_time_ns()
+            srv._tick()
+            t1 = time.thread_time_ns()
+            drain(c)
+            drain(natnet)
+            ms = srv._stamp_before_wait
+            sp = mav.MAVLink_set_attitude_target_message(ms, 1, 1, 128, [1, 0, 0, 0], 0, 0, 0, 0.52)
+            c.sendto(bytes(sp.pack(packer)), peer)
+            t2 = time.thread_time_ns()
+            srv._wait_setpoints()
+            cpu.append((t1 - t0 + time.thread_time_ns() - t2) / 1e3)
+    finally:
+        srv.close()
+        c.close()
+        natnet.close()
+    cpu = np.array(cpu[100:])  # skip the start
+    return {"p50_us": float(np.median(cpu)), "mean_us": float(cpu.mean())}
+
+
 def bench_realtime(wall_s: float, priority: int = 0) -> dict:
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sink.bind(("127.0.0.1", 0))
@@ -177,6 +234,11 @@ def main() -> int:
     print(
         f"CPU per tick: SITL {srv_us:.0f} us, client {cl_us:.0f} us; RTF bound with a free core "
         f"each {1e4 / max(srv_us, cl_us):.0f}x, on one shared core {1e4 / (srv_us + cl_us):.0f}x"
+    )
+    tick = bench_tick_cpu(3000)
+    print(
+        f"lockstep tick + wait CPU, no second process: p50 {tick['p50_us']:.0f} us, "
+        f"mean {tick['mean_us']:.0f} us per tick"
     )
     idle = bench_idle_pacer(args.rt_s)
     print(
