@@ -257,6 +257,7 @@ class MavlinkEndpoint:
 
     def pack(self, msg: mavlink2.MAVLink_message) -> bytes:
         if self.signing:
+            msg.__dict__.pop("_pack", None)  # pymavlink's own, signature and all
             buf = bytes(msg.pack(self.mav))
         else:
             # pymavlink's own per-message payload packing, our framing: its _pack

@@ -143,3 +143,24 @@ def test_stream_payloads_equal_message_objects(t, p, v, q, omega):
             assert fast == ref, msgid
     finally:
         ep.close()
+
+
+def test_a_message_packed_unsigned_then_signed_is_signed():
+    """One message object on an unsigned and then a signed link (as STATUSTEXT goes out
+    on every link): the signed link still signs it."""
+    clean = LinkDirectionConfig()
+    plain = MavlinkEndpoint("udpout:127.0.0.1:9", 1, link=FaultyLink(clean, clean, 0, (0,)))
+    signed = MavlinkEndpoint(
+        "udpout:127.0.0.1:9", 1, link=FaultyLink(clean, clean, 0, (1,)), signing_key=b"k" * 32
+    )
+    try:
+        msg = mav.MAVLink_statustext_message(severity=mav.MAV_SEVERITY_INFO, text=b"hello")
+        assert not plain.pack(msg)[2] & 1
+        frame = signed.pack(msg)
+    finally:
+        plain.close()
+        signed.close()
+    assert frame[2] & 1 and len(frame) == 12 + frame[1] + 13  # signed flag and signature
+    checker = mav.MAVLink(None)
+    checker.signing.secret_key = b"k" * 32
+    assert checker.decode(bytearray(frame)).get_type() == "STATUSTEXT"  # signature verifies
