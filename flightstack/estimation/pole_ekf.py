@@ -39,11 +39,16 @@ second order in the errors (well below 1e-6 rad at sub-degree errors).
 from __future__ import annotations
 
 import functools
+import hashlib
 import logging
 import math
 import os
+import shutil
+import subprocess
 import tempfile
+import threading
 from dataclasses import dataclass
+from pathlib import Path
 from typing import ClassVar
 
 import casadi as ca
@@ -101,27 +106,64 @@ class PoleFunctions:
     handover: ca.Function  # (p_q, v_q, x4) -> (s_p, d s_p / d(p_q, v_q, x4))
 
 
-# The C source goes to the temp directory (the working directory may be read-only).
-_JIT_OPTS = {
-    "jit": True,
-    "compiler": "shell",
-    "jit_cleanup": True,
-    "jit_options": {
-        "flags": ["-O1"],
-        "verbose": False,
-        "directory": tempfile.gettempdir() + os.sep,
-    },
-}
+_CFLAGS = ("-O1", "-shared", "-fPIC")
+
+
+def _cache_dir() -> Path:
+    """Where compiled steps are kept between processes (XDG cache, else the temp dir)."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    for d in (
+        Path(base) / "pole-acrobatics" / "casadi",
+        Path(tempfile.gettempdir()) / "pole-acrobatics-casadi",
+    ):
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+            if os.access(d, os.W_OK):
+                return d
+        except OSError:
+            continue
+    raise OSError("no writable cache directory for compiled CasADi functions")
+
+
+def _compiled(fn: ca.Function) -> ca.Function:
+    """``fn`` as C, compiled once into a shared library cached under the hash of its
+    source (the same code CasADi's own JIT compiles; a new process then loads it in
+    ~1 ms instead of compiling for 0.5-2 s)."""
+    cg = ca.CodeGenerator(fn.name() + ".c", {"with_header": False})
+    cg.add(fn)
+    src = cg.dump()
+    cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
+    if cc is None:
+        raise OSError("no C compiler (gcc or cc) found")
+    key = hashlib.sha256("\0".join([src, ca.__version__, *_CFLAGS]).encode()).hexdigest()[:16]
+    d = _cache_dir()
+    lib = d / f"{fn.name()}-{key}.so"
+    if not lib.exists():
+        # compile to private names, then rename: parallel processes never see half a file
+        tag = f"{os.getpid()}-{threading.get_ident()}"
+        c_file, tmp_lib = d / f"{fn.name()}-{key}-{tag}.c", d / f"{fn.name()}-{key}-{tag}.so"
+        try:
+            c_file.write_text(src)
+            subprocess.run(
+                [cc, *_CFLAGS, "-o", str(tmp_lib), str(c_file)],
+                check=True, capture_output=True, timeout=120,
+            )  # fmt: skip
+            os.replace(tmp_lib, lib)
+        finally:
+            c_file.unlink(missing_ok=True)
+            tmp_lib.unlink(missing_ok=True)
+    return ca.external(fn.name(), str(lib))
 
 
 def _function(name: str, inputs, outputs, jit: bool) -> ca.Function:
     """A CasADi Function, compiled by the C compiler if ``jit`` (VM if that fails)."""
+    fn = ca.Function(name, inputs, outputs)
     if jit:
         try:
-            return ca.Function(name, inputs, outputs, _JIT_OPTS)
-        except RuntimeError as exc:
+            return _compiled(fn)
+        except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
             log.warning("C compilation of %s failed, using CasADi's VM: %s", name, exc)
-    return ca.Function(name, inputs, outputs)
+    return fn
 
 
 @functools.lru_cache(maxsize=8)
@@ -215,6 +257,7 @@ class Innovation:
     y: np.ndarray
     S: np.ndarray
     nis: float
+    S_inv: np.ndarray | None = None
 
     @property
     def log_likelihood(self) -> float:
@@ -231,6 +274,7 @@ class _PoleFilter:
         self.cfg = cfg
         self.ekf = ExtendedKalmanFilter(dim_x=self.dim, dim_z=5)
         self.ekf.x = np.zeros(self.dim)
+        self._eye = np.eye(self.dim)
         self.t = 0.0
         self.nis: float | None = None
         self.rejected = False
@@ -256,7 +300,15 @@ class _PoleFilter:
             return False
         self.consecutive_rejections = 0
         self.updates += 1
-        self.ekf.update(inn.z, HJacobian=lambda _x: inn.H, Hx=lambda _x: inn.hx, R=inn.R)
+        # filterpy's ExtendedKalmanFilter.update written out (the same gain and
+        # Joseph form), with the S^-1 the gate used: its generic version
+        # (callbacks, deepcopy, posterior copies) costs ~30 us more per frame.
+        H, R, P = inn.H, inn.R, self.ekf.P
+        S_inv = np.linalg.inv(inn.S) if inn.S_inv is None else inn.S_inv
+        K = P @ H.T @ S_inv
+        self.ekf.x = self.ekf.x + K @ inn.y
+        I_KH = self._eye - K @ H
+        self.ekf.P = I_KH @ P @ I_KH.T + K @ R @ K.T
         self._after_update()
         return True
 
@@ -267,7 +319,8 @@ class _PoleFilter:
     def _innovation(z, hx, H, R, P) -> Innovation:
         y = z - hx
         S = H @ P @ H.T + R
-        return Innovation(z, hx, H, R, y, S, float(y @ np.linalg.solve(S, y)))
+        S_inv = np.linalg.inv(S)
+        return Innovation(z, hx, H, R, y, S, float(y @ S_inv @ y), S_inv)
 
 
 # --------------------------------------------------------------------------- attached

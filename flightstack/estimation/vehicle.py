@@ -48,6 +48,8 @@ from runlog import Message
 TOPIC_VEHICLE = "/estimate/vehicle"
 _EZ = np.array([0.0, 0.0, 1.0])
 _GVEC = np.array([0.0, 0.0, G])
+_EYE7 = np.eye(7)
+_ZERO3 = np.zeros(3)
 GROUND_MARGIN = 0.05  # m: a vehicle this close to the ground may be standing on it
 _K_BOUNDS = (0.5, 2.0)  # thrust scale factor: beyond this the thrust mapping is wrong, not off
 
@@ -132,18 +134,29 @@ class InputHistory:
         """The command in force at ``t`` (the first one if ``t`` precedes all)."""
         if not self.commands:
             return None
-        chosen = self.commands[0]
-        for c in self.commands:
-            if c[0] > t:
-                break
-            chosen = c
-        return chosen[1], chosen[2]
+        # newest first: t is nearly always within the last few commands
+        for c in reversed(self.commands):
+            if c[0] <= t:
+                return c[1], c[2]
+        c = self.commands[0]
+        return c[1], c[2]
 
     def breakpoints(self, t0: float, t1: float) -> list[float]:
         """Times in (t0, t1) where the command changes or a rate was measured, with
         t0 and t1 at the ends."""
-        inner = {c[0] for c in self.commands if t0 < c[0] < t1}
-        inner.update(r[0] for r in self.rates if t0 + 1e-9 < r[0] < t1 - 1e-9)
+        inner = set()
+        for c in reversed(self.commands):  # newest first, up to t0 (times ascend)
+            if c[0] <= t0:
+                break
+            if c[0] < t1:
+                inner.add(c[0])
+        for r in reversed(self.rates):
+            if r[0] <= t0 + 1e-9:
+                break
+            if r[0] < t1 - 1e-9:
+                inner.add(r[0])
+        if not inner:
+            return [t0, t1]
         return [t0, *sorted(inner), t1]
 
 
@@ -188,6 +201,25 @@ def _quat_exp(phi: np.ndarray) -> np.ndarray:
     return np.array([math.cos(0.5 * th), s * phi[0], s * phi[1], s * phi[2]])
 
 
+def _quat_times_exp(q: np.ndarray, w: np.ndarray, h: float) -> tuple[float, float, float, float]:
+    """q * exp(w h) (Hamilton product with the rotation by w h), as floats: the
+    attitude carried through an interval at a constant rate (no numpy calls)."""
+    px, py, pz = float(w[0]) * h, float(w[1]) * h, float(w[2]) * h
+    th = math.sqrt(px * px + py * py + pz * pz)
+    if th < 1e-12:
+        ew, ex, ey, ez = 1.0, 0.5 * px, 0.5 * py, 0.5 * pz
+    else:
+        sn = math.sin(0.5 * th) / th
+        ew, ex, ey, ez = math.cos(0.5 * th), sn * px, sn * py, sn * pz
+    w1, x1, y1, z1 = float(q[0]), float(q[1]), float(q[2]), float(q[3])
+    return (
+        w1 * ew - x1 * ex - y1 * ey - z1 * ez,
+        w1 * ex + x1 * ew + y1 * ez - z1 * ey,
+        w1 * ey - x1 * ez + y1 * ew + z1 * ex,
+        w1 * ez + x1 * ey - y1 * ex + z1 * ew,
+    )
+
+
 def _quat_log(q: np.ndarray) -> np.ndarray:
     q = q if q[0] >= 0 else -q
     v = q[1:]
@@ -222,6 +254,7 @@ class VehicleFilter:
         self.x_prior = np.zeros(7)
         self.P_prior = np.eye(7)
         self.frames_rejected = 0
+        self._q: dict[float, np.ndarray] = {}  # Q per step size
 
     @property
     def initialised(self) -> bool:
@@ -259,27 +292,44 @@ class VehicleFilter:
         )
         w = 0.5 * (w0 + w1)
         w1, in_force = self._telemetry_reset(w1, w_cmd, in_force, self.inputs.rate_at(t1))
-        q_mid = frames.quat_multiply(shape.q, _quat_exp(w * 0.5 * h))
-        q1 = frames.quat_multiply(shape.q, _quat_exp(w * h))
-        c = frames.quat_to_rotmat(q_mid)[:, 2] * a_mean
-        return _Shape(q1 / np.linalg.norm(q1), a1, w1, in_force), c
+        qw, qx, qy, qz = _quat_times_exp(shape.q, w, 0.5 * h)
+        # thrust axis R(q_mid) e_z of the normalised mid-interval attitude
+        n2 = qw * qw + qx * qx + qy * qy + qz * qz
+        k = 2.0 * a_mean / n2
+        c = np.array(
+            [k * (qx * qz + qw * qy), k * (qy * qz - qw * qx), a_mean - k * (qx * qx + qy * qy)]
+        )
+        qw, qx, qy, qz = _quat_times_exp(shape.q, w, h)
+        r = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        return _Shape(np.array([qw / r, qx / r, qy / r, qz / r]), a1, w1, in_force), c
 
     def _transition(
         self, h: float, c: np.ndarray, gravity: bool = True
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        F = np.eye(7)
-        F[0:3, 3:6] = h * np.eye(3)
+        F = _EYE7.copy()
+        F[0, 3] = F[1, 4] = F[2, 5] = h
         F[0:3, 6] = 0.5 * h * h * c
         F[3:6, 6] = h * c
-        g = _GVEC if gravity else np.zeros(3)
-        u = np.concatenate([-0.5 * h * h * g, -h * g, [0.0]])
+        u = np.zeros(7)
+        if gravity:
+            u[2], u[5] = -0.5 * h * h * G, -h * G
+        Q = self._q.get(h)
+        if Q is None:
+            Q = self._q[h] = self._noise(h)
+        return F, u, Q
+
+    def _noise(self, h: float) -> np.ndarray:
+        """Q over h: white acceleration noise on p, v; random walk of k."""
+        if len(self._q) > 64:  # step sizes: a handful in lockstep, more in real time
+            self._q.clear()
         qa = self.cfg.vehicle_accel_noise**2
         Q = np.zeros((7, 7))
         Q[0:3, 0:3] = qa * h**3 / 3 * np.eye(3)
         Q[0:3, 3:6] = Q[3:6, 0:3] = qa * h**2 / 2 * np.eye(3)
         Q[3:6, 3:6] = qa * h * np.eye(3)
         Q[6, 6] = self.cfg.vehicle_thrust_scale_noise**2 * h
-        return F, u, Q
+        Q.flags.writeable = False  # shared by every step of this size
+        return Q
 
     def propagate(
         self, x: np.ndarray, P: np.ndarray, shape: _Shape, t0: float, t1: float
@@ -350,13 +400,22 @@ class VehicleFilter:
             return False
         self.consecutive_rejections = 0
         self.frames_used += 1
-        self.kf.update(p)
-        self.kf.x[6] = min(max(self.kf.x[6], _K_BOUNDS[0]), _K_BOUNDS[1])
+        # filterpy's KalmanFilter.update written out for H = [I 0] (the same
+        # gain and Joseph form; its generic version costs ~50 us more per frame).
+        P, R = self.kf.P, self.kf.R
+        K = P[:, 0:3] @ np.linalg.inv(S)
+        x = self.kf.x + K @ y
+        x[6] = min(max(x[6], _K_BOUNDS[0]), _K_BOUNDS[1])
+        I_KH = _EYE7.copy()
+        I_KH[:, 0:3] -= K
+        self.kf.x = x
+        self.kf.P = I_KH @ P @ I_KH.T + K @ R @ K.T
         # Complementary attitude filter: propagated attitude pulled toward the measurement.
         shape = self.shape
         err = _quat_log(frames.quat_multiply(frames.quat_conjugate(shape.q), q))
-        q_new = frames.quat_multiply(shape.q, _quat_exp(self.ATTITUDE_GAIN * err))
-        shape.q = q_new / np.linalg.norm(q_new)
+        qw, qx, qy, qz = _quat_times_exp(shape.q, err, self.ATTITUDE_GAIN)
+        r = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        shape.q = np.array([qw / r, qx / r, qy / r, qz / r])
         return True
 
     def predict_to(self, now: float) -> tuple[VehicleEstimate, list[tuple[float, np.ndarray]]]:
