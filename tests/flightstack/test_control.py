@@ -349,3 +349,21 @@ def test_recovery_controller_brings_the_vehicle_to_rest(plan):
     assert np.linalg.norm(sim.x[0:3] - traj.p1) < 0.05
     assert np.linalg.norm(sim.x[3:6]) < 0.05
     assert max_err < 0.5
+
+
+_rotvec = st.lists(st.floats(-3.1, 3.1), min_size=3, max_size=3).map(np.array)
+
+
+@settings(max_examples=300, deadline=None)
+@given(_rotvec, _rotvec, st.floats(0.0, 1e-3))
+def test_rotation_error_matches_scipy(phi_ref, phi, scale):
+    """The written-out rotation vector is scipy's (every quaternion branch, tiny angles)."""
+    from scipy.spatial.transform import Rotation
+
+    from flightstack.control.state import rotation_error
+
+    R_ref = Rotation.from_rotvec(phi_ref).as_matrix()
+    for d in (phi, phi * scale):  # large and nearly-zero errors
+        R = R_ref @ Rotation.from_rotvec(d).as_matrix()
+        want = Rotation.from_matrix(R_ref.T @ R).as_rotvec()
+        np.testing.assert_allclose(rotation_error(R, R_ref), want, atol=1e-12)
