@@ -85,6 +85,39 @@ def peek_setpoint_ms(data: bytes) -> list[int]:
     return out
 
 
+_SETPOINT = mavlink2.MAVLink_set_attitude_target_message
+_SETPOINT_CRC_EXTRA = bytes((_SETPOINT.crc_extra,))
+
+
+def _decode_setpoint(frame: bytearray) -> mavlink2.MAVLink_message | None:
+    """An unsigned MAVLink 2 SET_ATTITUDE_TARGET frame decoded as ``MAVLink.decode`` does
+    (same message object and header; a test compares), or None for anything else,
+    including a bad CRC: pymavlink's decode then says what is wrong."""
+    n = len(frame)
+    if (
+        n < 12
+        or frame[0] != MAGIC_V2
+        or frame[7] | (frame[8] << 8) | (frame[9] << 16) != MSG_ID_SET_ATTITUDE_TARGET
+        or n != 12 + frame[1]
+    ):
+        return None
+    crc = frame[n - 2] | (frame[n - 1] << 8)
+    if _crc16(bytes(frame[1 : n - 2]) + _SETPOINT_CRC_EXTRA) != crc:
+        return None
+    layout = _SETPOINT.unpacker
+    payload = bytes(frame[10 : n - 2])[: layout.size].ljust(layout.size, b"\x00")
+    ms, q1, q2, q3, q4, roll, pitch, yaw, thrust, ts, tc, mask = layout.unpack(payload)
+    msg = _SETPOINT(ms, ts, tc, mask, [q1, q2, q3, q4], roll, pitch, yaw, thrust)
+    msg._signed = False
+    msg._msgbuf = frame
+    msg._payload = frame[6 : n - 2]  # sic: pymavlink's offset
+    msg._crc = crc
+    msg._header = mavlink2.MAVLink_header(
+        MSG_ID_SET_ATTITUDE_TARGET, frame[2], frame[3], frame[1], frame[4], frame[5], frame[6]
+    )
+    return msg
+
+
 class _NullFile:
     def write(self, _data: bytes) -> None:
         pass
@@ -225,6 +258,11 @@ class MavlinkEndpoint:
     def _decode_frame(self, frame: bytearray, parser=None) -> mavlink2.MAVLink_message | str:
         """The message, or the name of the counter its defect goes to."""
         signed = bool(frame[2] & 1)
+        if parser is None and not signed and not self.signing:
+            msg = _decode_setpoint(frame)  # the message of every tick, decoded by hand
+            if msg is not None:
+                self.stats["messages_in"] += 1
+                return msg
         try:
             msg = (parser or self.mav).decode(frame)
         except mavlink2.MAVError as exc:

@@ -164,3 +164,50 @@ def test_a_message_packed_unsigned_then_signed_is_signed():
     checker = mav.MAVLink(None)
     checker.signing.secret_key = b"k" * 32
     assert checker.decode(bytearray(frame)).get_type() == "STATUSTEXT"  # signature verifies
+
+
+_f32 = st.floats(width=32)
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    st.tuples(st.integers(0, 2**32 - 1), st.integers(0, 255), st.integers(0, 255)),
+    st.integers(0, 255),
+    st.lists(_f32, min_size=4, max_size=4),
+    st.lists(_f32, min_size=4, max_size=4),
+    st.tuples(st.integers(0, 255), st.integers(1, 255), st.integers(0, 255)),
+    st.one_of(st.none(), st.tuples(st.integers(2, 60), st.integers(1, 255))),
+)
+def test_setpoint_decode_equals_pymavlink(ids, mask, q, rest, header, corrupt):
+    """SET_ATTITUDE_TARGET decoded by the endpoint is pymavlink's message, field for field
+    and header for header; a corrupted frame gets the counter pymavlink's error gives."""
+    ms, ts, tc = ids
+    seq, sysid, compid = header
+    sender = mav.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+    sender.seq = seq
+    sp = mav.MAVLink_set_attitude_target_message(ms, ts, tc, mask, q, *rest)
+    frame = bytearray(sp.pack(sender))
+    if corrupt is not None:
+        i, x = corrupt
+        i = 2 + i % (len(frame) - 2)  # not the magic or the length byte
+        frame[i] ^= x
+    clean = LinkDirectionConfig()
+    ep = MavlinkEndpoint("udpout:127.0.0.1:9", 1, link=FaultyLink(clean, clean, 0, (0,)))
+    try:
+        ours = ep._decode_frame(bytearray(frame))
+    finally:
+        ep.close()
+    try:
+        ref = mav.MAVLink(None).decode(bytearray(frame))
+    except mav.MAVError as exc:
+        assert isinstance(ours, str) and ("CRC" in str(exc)) == (ours == "bad_crc")
+        return
+    if isinstance(ref, mav.MAVLink_unknown):
+        assert ours == "unknown_msgid"
+        return
+    assert not isinstance(ours, str)
+    assert ours.get_type() == ref.get_type()
+    assert str(ours.to_dict()) == str(ref.to_dict())  # str: NaN == NaN
+    assert vars(ours.get_header()) == vars(ref.get_header())
+    assert (ours._payload, ours._crc, ours._signed) == (ref._payload, ref._crc, ref._signed)
+    assert ours.get_msgbuf() == ref.get_msgbuf()
