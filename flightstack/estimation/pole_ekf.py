@@ -339,6 +339,7 @@ class AttachedPoleEKF(_PoleFilter):
         self._axis = _Fast(fns.att_axis)
         self._force = _Fast(fns.att_force)
         self._max_ab = 0.98 * pole.L
+        self._q: dict[float, np.ndarray] = {}  # process noise per step size
 
     def reset(self, t: float, ab: np.ndarray, ab_std: float) -> None:
         """Start from a measured deflection, rates unknown (1 rad/s of tilt rate)."""
@@ -362,11 +363,17 @@ class AttachedPoleEKF(_PoleFilter):
     def step(self, x: np.ndarray, P: np.ndarray, h: float, acc: np.ndarray):
         """One RK4 step of (47)-(48) with white noise on (a'', b'')."""
         xn, F = self._step(x, acc, h)
-        q = self.cfg.attached_accel_noise**2
-        Q = np.zeros((4, 4))
-        Q[0, 0] = Q[1, 1] = q * h**3 / 3
-        Q[0, 2] = Q[2, 0] = Q[1, 3] = Q[3, 1] = q * h**2 / 2
-        Q[2, 2] = Q[3, 3] = q * h
+        Q = self._q.get(h)
+        if Q is None:
+            if len(self._q) > 64:  # step sizes: a handful in lockstep, more in real time
+                self._q.clear()
+            q = self.cfg.attached_accel_noise**2
+            Q = np.zeros((4, 4))
+            Q[0, 0] = Q[1, 1] = q * h**3 / 3
+            Q[0, 2] = Q[2, 0] = Q[1, 3] = Q[3, 1] = q * h**2 / 2
+            Q[2, 2] = Q[3, 3] = q * h
+            Q.flags.writeable = False
+            self._q[h] = Q
         return xn, F @ P @ F.T + Q
 
     def _propagate(self, x: np.ndarray, P: np.ndarray, segments) -> tuple[np.ndarray, np.ndarray]:

@@ -193,14 +193,6 @@ class _Shape:
     commands_in_force: bool = True
 
 
-def _quat_exp(phi: np.ndarray) -> np.ndarray:
-    th = float(np.linalg.norm(phi))
-    if th < 1e-12:
-        return np.array([1.0, 0.5 * phi[0], 0.5 * phi[1], 0.5 * phi[2]])
-    s = math.sin(0.5 * th) / th
-    return np.array([math.cos(0.5 * th), s * phi[0], s * phi[1], s * phi[2]])
-
-
 def _quat_times_exp(q: np.ndarray, w: np.ndarray, h: float) -> tuple[float, float, float, float]:
     """q * exp(w h) (Hamilton product with the rotation by w h), as floats: the
     attitude carried through an interval at a constant rate (no numpy calls)."""
@@ -220,13 +212,21 @@ def _quat_times_exp(q: np.ndarray, w: np.ndarray, h: float) -> tuple[float, floa
     )
 
 
-def _quat_log(q: np.ndarray) -> np.ndarray:
-    q = q if q[0] >= 0 else -q
-    v = q[1:]
-    s = float(np.linalg.norm(v))
+def _attitude_error(q0: np.ndarray, q1: np.ndarray) -> tuple[float, float, float]:
+    """log(q0^-1 q1), the rotation vector from q0 to q1 (shortest way), on floats."""
+    a, b, c, d = float(q0[0]), -float(q0[1]), -float(q0[2]), -float(q0[3])
+    e, f, g, h = float(q1[0]), float(q1[1]), float(q1[2]), float(q1[3])
+    w = a * e - b * f - c * g - d * h
+    x = a * f + b * e + c * h - d * g
+    y = a * g - b * h + c * e + d * f
+    z = a * h + b * g - c * f + d * e
+    if w < 0:
+        w, x, y, z = -w, -x, -y, -z
+    s = math.sqrt(x * x + y * y + z * z)
     if s < 1e-12:
-        return 2.0 * v
-    return 2.0 * math.atan2(s, q[0]) * v / s
+        return 2.0 * x, 2.0 * y, 2.0 * z
+    k = 2.0 * math.atan2(s, w) / s
+    return k * x, k * y, k * z
 
 
 class VehicleFilter:
@@ -388,7 +388,8 @@ class VehicleFilter:
         was accepted. ``reset_after`` consecutive rejections restart the filter."""
         y = p - self.kf.x[0:3]
         S = self.kf.P[0:3, 0:3] + self.kf.R
-        self.nis = float(y @ np.linalg.solve(S, y))
+        S_inv = np.linalg.inv(S)
+        self.nis = float(y @ S_inv @ y)
         self.rejected = self.nis > self.gate
         if self.rejected:
             self.frames_rejected += 1
@@ -403,7 +404,7 @@ class VehicleFilter:
         # filterpy's KalmanFilter.update written out for H = [I 0] (the same
         # gain and Joseph form; its generic version costs ~50 us more per frame).
         P, R = self.kf.P, self.kf.R
-        K = P[:, 0:3] @ np.linalg.inv(S)
+        K = P[:, 0:3] @ S_inv
         x = self.kf.x + K @ y
         x[6] = min(max(x[6], _K_BOUNDS[0]), _K_BOUNDS[1])
         I_KH = _EYE7.copy()
@@ -412,7 +413,7 @@ class VehicleFilter:
         self.kf.P = I_KH @ P @ I_KH.T + K @ R @ K.T
         # Complementary attitude filter: propagated attitude pulled toward the measurement.
         shape = self.shape
-        err = _quat_log(frames.quat_multiply(frames.quat_conjugate(shape.q), q))
+        err = _attitude_error(shape.q, q)
         qw, qx, qy, qz = _quat_times_exp(shape.q, err, self.ATTITUDE_GAIN)
         r = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         shape.q = np.array([qw / r, qx / r, qy / r, qz / r])
