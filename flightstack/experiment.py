@@ -150,6 +150,7 @@ class Experiment:
         self.t_ctl = 0.0
         self.delay = exp.control.command_delay_s
         self._delay_samples: collections.deque[float] = collections.deque(maxlen=200)
+        self._delay_new = False  # samples since the mean was last taken
         self.ticks = 0
         self.t_throw: float | None = None
         self.t_release: float | None = None
@@ -275,6 +276,7 @@ class Experiment:
                 delay = rec.t - rec.time_boot_ms / 1000.0
                 if 0.0 <= delay <= self.cfg.control.max_delay_s:
                     self._delay_samples.append(delay)
+                    self._delay_new = True
         frames_in, self._early_frames = self._early_frames + self.mocap.poll(), []
         for f in frames_in:
             try:
@@ -326,7 +328,8 @@ class Experiment:
         c = self.cfg.control
         if not (c.measure_delay and getattr(self.clock, "lockstep", False)):
             return
-        if self._delay_samples:
+        if self._delay_new:  # the mean of 200 samples only when one came in
+            self._delay_new = False
             mean = float(np.mean(self._delay_samples))
             measured = max(0.0, mean - 0.5 * self.dt) if mean > 1e-6 else 0.0
             self.delay = min(max(c.command_delay_s, measured), c.max_delay_s)
