@@ -27,6 +27,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the flightstack CLI doe
 
 import numpy as np  # noqa: E402
 
+import flightstack.experiment as experiment_mod  # noqa: E402
 import runlog  # noqa: E402
 from flightstack.commands.demo import SitlProcess  # noqa: E402
 from flightstack.commands.fly import fly, make_link  # noqa: E402
@@ -34,6 +35,25 @@ from flightstack.config import load_experiment_config  # noqa: E402
 from planner.config import load_planner_configs  # noqa: E402
 from planner.plan import save_plan  # noqa: E402
 from planner.throw import plan_throw  # noqa: E402
+
+_marks: dict[str, float] = {}
+_connect = experiment_mod.Experiment._connect
+_finish = experiment_mod.Experiment._finish
+
+
+def _timed_connect(self) -> None:
+    """Set-up ends and the flight loop begins when the experiment has connected."""
+    _connect(self)
+    _marks["loop_wall"], _marks["loop_cpu"] = time.monotonic(), time.thread_time()
+
+
+def _timed_finish(self, *args, **kwargs):
+    _marks["end_wall"], _marks["end_cpu"] = time.monotonic(), time.thread_time()
+    return _finish(self, *args, **kwargs)
+
+
+experiment_mod.Experiment._connect = _timed_connect
+experiment_mod.Experiment._finish = _timed_finish
 
 
 def one_flight(out: Path, plan, realtime: bool, seed: int, config: Path | None = None) -> dict:
@@ -54,6 +74,7 @@ def one_flight(out: Path, plan, realtime: bool, seed: int, config: Path | None =
             log=str(out / "run.mcap"), backend="pymavlink", lockstep=not realtime, sysid=1,
             quiet=True,
         )  # fmt: skip
+        _marks.clear()
         w0 = time.monotonic()
         outcome = fly(args, None, link=link, plan=plan)
         wall = time.monotonic() - w0
@@ -66,6 +87,13 @@ def one_flight(out: Path, plan, realtime: bool, seed: int, config: Path | None =
         "wall_s": wall,
         "ticks": outcome.ticks,
         "compute_ms": np.asarray(outcome.compute_ms),
+        # fly() up to the connected experiment: configs, estimator (compiled steps),
+        # controllers' gains, run log, MAVLink/NatNet connect
+        "setup_s": _marks["loop_wall"] - w0,
+        "loop_s": _marks["end_wall"] - _marks["loop_wall"],
+        # CPU of the loop's thread over the loop, per tick (the wall time per tick
+        # also holds the SITL's share and what other processes take of the cores)
+        "loop_cpu_ms": (_marks["end_cpu"] - _marks["loop_cpu"]) * 1000.0 / max(outcome.ticks, 1),
     }
     if realtime:
         sp_t, comp, lat = [], {}, []
@@ -107,18 +135,27 @@ def main() -> int:
             rows.append(r)
             c = r["compute_ms"]
             print(f"lockstep run {i + 1}: {r['sim_s']:.1f} sim s in {r['wall_s']:.2f} wall s = "
-                  f"{r['sim_s'] / r['wall_s']:.1f}x real time; loop compute p50 "
-                  f"{pct(c, 50):.2f} ms, p99 {pct(c, 99):.2f} ms "
-                  f"({c.sum() / 1000 / r['wall_s']:.0%} of the wall time); "
+                  f"{r['sim_s'] / r['wall_s']:.1f}x real time (set-up {r['setup_s']:.2f} s, "
+                  f"loop {r['loop_s']:.2f} s = {r['sim_s'] / r['loop_s']:.1f}x); loop compute "
+                  f"p50 {pct(c, 50):.2f} ms, p99 {pct(c, 99):.2f} ms "
+                  f"({c.sum() / 1000 / r['wall_s']:.0%} of the wall time), loop thread CPU "
+                  f"{r['loop_cpu_ms']:.2f} ms per tick; "
                   f"{'success' if r['success'] else 'ABORT ' + r['reason']}",
                   flush=True)  # fmt: skip
         rtf = [r["sim_s"] / r["wall_s"] for r in rows]
+        rtf_loop = [r["sim_s"] / r["loop_s"] for r in rows]
         print("\n| lockstep demo flight | value | target |\n|---|---:|---:|")
-        print(f"| real-time factor (median of {len(rtf)}) | {np.median(rtf):.1f}x "
-              "| >= 20x (aim 50x) |")  # fmt: skip
+        print(f"| real-time factor, fly() end to end (median of {len(rtf)}) | "
+              f"{np.median(rtf):.1f}x | >= 20x (aim 50x) |")  # fmt: skip
+        print(f"| real-time factor, flight loop only (first tick to end) | "
+              f"{np.median(rtf_loop):.1f}x | - |")  # fmt: skip
+        print(f"| set-up before the first tick | "
+              f"{np.median([r['setup_s'] for r in rows]):.2f} s | - |")  # fmt: skip
         allc = np.concatenate([r["compute_ms"] for r in rows])
-        print(f"| loop compute per tick p50 / p99 | {pct(allc, 50):.2f} / "
+        print(f"| loop compute per tick (wall) p50 / p99 | {pct(allc, 50):.2f} / "
               f"{pct(allc, 99):.2f} ms | - |")  # fmt: skip
+        print(f"| loop thread CPU per tick (incl. waiting for the SITL's marker) | "
+              f"{np.median([r['loop_cpu_ms'] for r in rows]):.2f} ms | - |")  # fmt: skip
         if args.skip_realtime:
             return 0
         # The timing is what is measured here: the SITL's own real-time stalls on a
