@@ -125,19 +125,30 @@ def _cache_dir() -> Path:
     raise OSError("no writable cache directory for compiled CasADi functions")
 
 
+def _library_path(fn: ca.Function) -> tuple[str, Path]:
+    """The C source of ``fn`` and the cached library it compiles to."""
+    cg = ca.CodeGenerator(fn.name() + ".c", {"with_header": False})
+    cg.add(fn)
+    src = cg.dump()
+    key = hashlib.sha256("\0".join([src, ca.__version__, *_CFLAGS]).encode()).hexdigest()[:16]
+    return src, _cache_dir() / f"{fn.name()}-{key}.so"
+
+
 def _compiled(fn: ca.Function) -> ca.Function:
     """``fn`` as C, compiled once into a shared library cached under the hash of its
     source (the same code CasADi's own JIT compiles; a new process then loads it in
     ~1 ms instead of compiling for 0.5-2 s)."""
-    cg = ca.CodeGenerator(fn.name() + ".c", {"with_header": False})
-    cg.add(fn)
-    src = cg.dump()
+    src, lib = _library_path(fn)
+    d, key = lib.parent, lib.stem.rsplit("-", 1)[1]
     cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
     if cc is None:
         raise OSError("no C compiler (gcc or cc) found")
-    key = hashlib.sha256("\0".join([src, ca.__version__, *_CFLAGS]).encode()).hexdigest()[:16]
-    d = _cache_dir()
-    lib = d / f"{fn.name()}-{key}.so"
+    if lib.exists():
+        try:
+            return ca.external(fn.name(), str(lib))
+        except RuntimeError:  # a damaged file (disk full, killed mid-copy): build anew
+            log.warning("cached %s does not load; compiling it again", lib)
+            lib.unlink(missing_ok=True)
     if not lib.exists():
         # compile to private names, then rename: parallel processes never see half a file
         tag = f"{os.getpid()}-{threading.get_ident()}"

@@ -602,3 +602,31 @@ def test_attached_prediction_through_a_long_silence_stays_finite(balance):
             a_q, omega = 2.0 * G_ACC, np.array([10.0, -10.0, 0.0])
         est.set_inputs(now, a_q, omega)
     assert pole.valid and est.t_frame < 1.0
+
+
+def test_compiled_steps_cached_and_equal_to_the_vm(tmp_path, monkeypatch):
+    """The compiled step is CasADi's own function (same outputs as its VM), built once
+    into the cache and loaded from there; a damaged cache file is rebuilt."""
+    import casadi as ca
+
+    from flightstack.estimation import pole_ekf
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    x = ca.SX.sym("x", 4)
+    out = [ca.sin(x) * x[0], ca.jacobian(ca.exp(x) * x[1], x)]
+    vm = ca.Function("cache_probe", [x], out)
+    arg = np.array([0.3, -0.2, 1.1, 0.05])
+    want = [np.asarray(v) for v in vm(arg)]
+    for _ in range(2):
+        fn = pole_ekf._function("cache_probe", [x], out, jit=True)
+        for got, w in zip(fn(arg), want, strict=True):
+            np.testing.assert_allclose(np.asarray(got), w, rtol=1e-14, atol=1e-15)
+    cache = tmp_path / "pole-acrobatics" / "casadi"
+    assert len(list(cache.glob("cache_probe-*.so"))) == 1 and not list(cache.glob("*.c"))
+    # a damaged file where another function's library goes: compiled again, not used
+    out2 = [ca.cos(x) * x[2]]
+    lib = pole_ekf._library_path(ca.Function("cache_probe2", [x], out2))[1]
+    lib.write_bytes(b"not a shared library")
+    fn = pole_ekf._function("cache_probe2", [x], out2, jit=True)
+    np.testing.assert_allclose(np.asarray(fn(arg)).ravel(), np.cos(arg) * arg[2], rtol=1e-14)
+    assert lib.stat().st_size > 100
