@@ -195,7 +195,14 @@ class RecoveryController:
         b3 = s.R[:, 2]
         a_q = float(acc @ b3)
         # Reduced-attitude error in the body frame: rotate b3 toward b3_des.
-        err_world = np.cross(b3, b3_des)
+        # (b3 x b3_des written out: np.cross costs ~17 us per call)
+        err_world = np.array(
+            [
+                b3[1] * b3_des[2] - b3[2] * b3_des[1],
+                b3[2] * b3_des[0] - b3[0] * b3_des[2],
+                b3[0] * b3_des[1] - b3[1] * b3_des[0],
+            ]
+        )
         err_body = s.R.T @ err_world
         # Yaw: the heading error about the body z axis, small-angle.
         yaw_err = math.remainder(self.yaw_ref - s.yaw, 2 * math.pi)

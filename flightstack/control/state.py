@@ -93,12 +93,16 @@ def rotation_error(R: np.ndarray, R_ref: np.ndarray) -> np.ndarray:
 
 def saturate(cmd_a_q: float, omega: np.ndarray, vehicle: VehicleConfig) -> Command:
     """Clip to the vehicle's bounds (a_q in [a_q_min, a_q_max], |Omega_i| <= omega_max)."""
-    a = float(np.clip(cmd_a_q, vehicle.a_q_min, vehicle.a_q_max))
-    w = np.clip(np.asarray(omega, dtype=float), -vehicle.omega_max, vehicle.omega_max)
-    if not (math.isfinite(a) and np.all(np.isfinite(w))):
+    # np.clip's semantics (NaN passes through) on floats: ~3 us instead of ~10 us
+    a = min(max(float(cmd_a_q), vehicle.a_q_min), vehicle.a_q_max)
+    wm = vehicle.omega_max
+    o = np.asarray(omega, dtype=float)
+    ws = [min(max(v, -wm), wm) for v in o.ravel().tolist()]
+    if not (math.isfinite(a) and all(math.isfinite(v) for v in ws)):
         # A NaN must never reach the vehicle: level out at hover thrust instead.
         return Command(a_q=G, omega=np.zeros(3), saturated=True)
-    sat = a != cmd_a_q or bool(np.any(w != omega))
+    w = np.array(ws).reshape(o.shape)
+    sat = a != cmd_a_q or ws != o.ravel().tolist()
     return Command(a_q=a, omega=w, saturated=sat)
 
 

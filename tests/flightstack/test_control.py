@@ -367,3 +367,20 @@ def test_rotation_error_matches_scipy(phi_ref, phi, scale):
         R = R_ref @ Rotation.from_rotvec(d).as_matrix()
         want = Rotation.from_matrix(R_ref.T @ R).as_rotvec()
         np.testing.assert_allclose(rotation_error(R, R_ref), want, atol=1e-12)
+
+
+_any_float = st.floats(allow_nan=True, allow_infinity=True, width=64)
+
+
+@settings(max_examples=300, deadline=None)
+@given(_any_float, st.lists(_any_float, min_size=3, max_size=3))
+def test_saturate_is_np_clip(a_q, omega):
+    """The float version clips exactly like np.clip, flags the same, never passes NaN."""
+    cmd = saturate(a_q, np.array(omega), VEHICLE)
+    a = float(np.clip(a_q, VEHICLE.a_q_min, VEHICLE.a_q_max))
+    w = np.clip(np.array(omega), -VEHICLE.omega_max, VEHICLE.omega_max)
+    if not (math.isfinite(a) and np.all(np.isfinite(w))):
+        assert cmd.a_q == G and not np.any(cmd.omega) and cmd.saturated
+        return
+    assert cmd.a_q == a and np.array_equal(cmd.omega, w)
+    assert cmd.saturated == (a != a_q or bool(np.any(w != np.array(omega))))
