@@ -104,6 +104,8 @@ class PoleFunctions:
     att_force: ca.Function  # (x4, R row-major 9, a_q) -> F_N / m_p
     free_step: ca.Function  # (s_p, dt) -> (s_p next, A = df_p/ds_p at s_p)
     handover: ca.Function  # (p_q, v_q, x4) -> (s_p, d s_p / d(p_q, v_q, x4))
+    # (s_p, P, dt, qa, qw) -> (s_p next renormalised, F P F^T + Q): one free predict step
+    free_predict: ca.Function | None = None
 
 
 _CFLAGS = ("-O1", "-shared", "-fPIC")
@@ -181,8 +183,9 @@ def _function(name: str, inputs, outputs, jit: bool) -> ca.Function:
 def pole_functions(pole: PoleConfig, jit: bool = False) -> PoleFunctions:
     """Build the CasADi functions from ``planner.models`` for ``pole``.
 
-    ``jit`` compiles the two RK4 steps (free: ~25 us in CasADi's VM, ~3 us
-    compiled; about 2 s of compilation, once per process)."""
+    ``jit`` compiles the two RK4 steps and the free covariance step (free RK4:
+    ~25 us in CasADi's VM, ~3 us compiled; a few seconds of compilation the first
+    time, then loaded from the cache, see :func:`_compiled`)."""
     L, mass = pole.L, pole.mass
     x = ca.SX.sym("x", 4)
     acc = ca.SX.sym("acc", 3)
@@ -222,6 +225,29 @@ def pole_functions(pole: PoleConfig, jit: bool = False) -> PoleFunctions:
     A = ca.densify(ca.jacobian(j1, s))
     sn_c, A_c = ca.cse([sn, A])
     free_step = _function("free_step", [s, dt], [sn_c, A_c], jit)
+    # The whole covariance step in C as well (FreePoleEKF.step's numpy version
+    # spends ~20 us on 12x12 products and Q): Phi = I + A dt + (A dt)^2 / 2,
+    # Q of white (p'') and (Omega') noise, the state renormalised after.
+    P = ca.SX.sym("P", 12, 12)
+    qa, qw = ca.SX.sym("qa"), ca.SX.sym("qw")
+    Ah = A * dt
+    F = ca.SX.eye(12) + Ah + 0.5 * (Ah @ Ah)
+    n_s = sn[6:9]
+    Pn = ca.SX.eye(3) - n_s @ n_s.T
+    nx = models.skew(n_s)
+    i3 = ca.SX.eye(3)
+    Q = ca.blockcat(
+        [
+            [qa * dt**3 / 3 * i3, qa * dt**2 / 2 * i3, ca.SX.zeros(3, 6)],
+            [qa * dt**2 / 2 * i3, qa * dt * i3, ca.SX.zeros(3, 6)],
+            [ca.SX.zeros(3, 6), qw * dt**3 / 3 * Pn, -qw * dt**2 / 2 * nx],
+            [ca.SX.zeros(3, 6), (-qw * dt**2 / 2 * nx).T, qw * dt * Pn],
+        ]
+    )
+    n_u = n_s / ca.norm_2(n_s)
+    om = sn[9:12] - ca.dot(n_u, sn[9:12]) * n_u
+    s_next, P_next = ca.cse([ca.vertcat(sn[0:6], n_u, om), ca.densify(F @ P @ F.T + Q)])
+    free_predict = _function("free_predict", [s, P, dt, qa, qw], [s_next, P_next], jit)
 
     p_q = ca.SX.sym("p_q", 3)
     v_q = ca.SX.sym("v_q", 3)
@@ -229,7 +255,7 @@ def pole_functions(pole: PoleConfig, jit: bool = False) -> PoleFunctions:
     handover = ca.Function(
         "handover", [p_q, v_q, x], [sp, ca.densify(ca.jacobian(sp, ca.vertcat(p_q, v_q, x)))]
     )
-    return PoleFunctions(att_step, att_axis, att_force, free_step, handover)
+    return PoleFunctions(att_step, att_axis, att_force, free_step, handover, free_predict)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -487,7 +513,11 @@ class FreePoleEKF(_PoleFilter):
     def __init__(self, pole: PoleConfig, cfg: EstimatorConfig):
         super().__init__(cfg)
         self.pole = pole
-        self._step = _Fast(pole_functions(pole, cfg.jit).free_step)
+        fns = pole_functions(pole, cfg.jit)
+        self._step = _Fast(fns.free_step)
+        # compiled ~8 us per step; in the VM ~40 us, slower than numpy's ~24 us
+        self._predict = _Fast(fns.free_predict) if cfg.jit else None
+        self._qa, self._qw = cfg.free_accel_noise**2, cfg.free_ang_accel_noise**2
         self.resting = False
         self._H = np.zeros((5, 12))
         self._H[0:3, 0:3] = _EYE3
@@ -533,6 +563,8 @@ class FreePoleEKF(_PoleFilter):
             Q[0:3, 0:3] = q * np.eye(3)
             Q[6:9, 6:9] = q * (np.eye(3) - np.outer(n, n))
             return x, P + Q
+        if self._predict is not None:
+            return tuple(self._predict(x, P.ravel(order="F"), h, self._qa, self._qw))
         xn, A = self._step(x, h)
         Ah = A * h
         F = _EYE12 + Ah + 0.5 * Ah @ Ah

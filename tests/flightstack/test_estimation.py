@@ -630,3 +630,26 @@ def test_compiled_steps_cached_and_equal_to_the_vm(tmp_path, monkeypatch):
     fn = pole_ekf._function("cache_probe2", [x], out2, jit=True)
     np.testing.assert_allclose(np.asarray(fn(arg)).ravel(), np.cos(arg) * arg[2], rtol=1e-14)
     assert lib.stat().st_size > 100
+
+
+def test_compiled_free_covariance_step_equals_the_numpy_one():
+    """The free EKF's compiled predict step (state, Phi P Phi^T + Q) is the numpy one."""
+    from flightstack.estimation.pole_ekf import FreePoleEKF
+
+    f = FreePoleEKF(POLE, EstimatorConfig())
+    assert f._predict is not None
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        n = rng.normal(size=3)
+        x = np.concatenate([rng.normal(size=3), rng.normal(0, 3, 3), n / np.linalg.norm(n)])
+        x = np.concatenate([x, rng.normal(0, 5, 3)])
+        M = rng.normal(size=(12, 12))
+        P = M @ M.T * 1e-3
+        h = float(rng.uniform(1e-4, 0.01))
+        x1, P1 = f.step(x, P, h)
+        compiled, f._predict = f._predict, None
+        x2, P2 = f.step(x, P, h)
+        f._predict = compiled
+        np.testing.assert_allclose(x1, x2, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(P1, P2, rtol=1e-10, atol=1e-14)
+        assert abs(np.linalg.norm(x1[6:9]) - 1.0) < 1e-12 and abs(x1[6:9] @ x1[9:12]) < 1e-12
