@@ -21,10 +21,14 @@ Decoded: NatNet 3.0 to 4.x (Motive 2.x and 3.x), byte layout as in OptiTrack's
 NatNet SDK (PacketClient.cpp, PythonClient NatNetClient.py). Only rigid bodies
 are kept; other datasets are parsed past (or skipped by their byte size in 4.1+).
 
-Capture time (HELPERS.md, NatNet): ``t_capture = t_receive - (stamp_transmit -
-stamp_camera_mid_exposure) / clock_frequency``: Motive's own latency, measured
-on its clock, subtracted from our receive time. Exact in lockstep, where
-``t_receive`` is the tick's sim time and the SITL stamps sim time.
+Capture time (HELPERS.md, NatNet): Motive's mid-exposure stamp mapped to our
+clock by :class:`ClockSync`, the offset between the two clocks taken from the
+least-delayed frame of the last few seconds (``t_receive - stamp_transmit``).
+Per frame, ``t_receive - (stamp_transmit - stamp_camera_mid_exposure)`` would
+do the same, but a frame that waited in our socket while this process was not
+scheduled would then look that much younger, and at 5 m/s 10 ms are 5 cm.
+Exact in lockstep, where ``t_receive`` is the tick's sim time and the SITL
+stamps sim time.
 
 Frames are checked in sequence by frame number: a gap counts as dropped
 frames, a repeated number as a duplicate and an older one as out of order
@@ -50,6 +54,7 @@ import select
 import socket
 import struct
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import ClassVar
@@ -402,6 +407,34 @@ def parse_address(text: str, default_port: int = 1510) -> tuple[str, int]:
     return host, number
 
 
+class ClockSync:
+    """Our clock minus Motive's, as the running minimum of ``t_receive - t_transmit``.
+
+    Each frame's sample is the true offset plus that frame's delivery delay
+    (network, and time spent in our socket buffer), which is never negative; the
+    minimum over ``window_s`` is the offset plus the smallest delay seen, and a
+    window of seconds follows the slow drift of two crystal clocks.
+    """
+
+    def __init__(self, window_s: float = 2.0) -> None:
+        self.window_s = window_s
+        self._q: deque[tuple[float, float]] = deque()  # (t_receive, sample), samples increasing
+
+    def offset(self, t_receive: float, t_transmit: float) -> float:
+        sample = t_receive - t_transmit
+        q = self._q
+        while q and q[-1][1] >= sample:
+            q.pop()
+        q.append((t_receive, sample))
+        while q[0][0] < t_receive - self.window_s:
+            q.popleft()
+        return q[0][1]
+
+    def reset(self) -> None:
+        """Forget the offset (the server restarted its clock)."""
+        self._q.clear()
+
+
 class MocapClient:
     """Unicast NatNet client on one non-blocking UDP socket.
 
@@ -438,6 +471,7 @@ class MocapClient:
         self._names: dict[int, str] | None = None
         self._last_number: int | None = None
         self._behind = 0  # consecutive frames older than the last accepted one
+        self._sync = ClockSync()
         self._last_keepalive = time.monotonic()
         self._last_modeldef_request = -math.inf
         self._modeldef_wanted = False
@@ -653,8 +687,10 @@ class MocapClient:
                     self._stats["out_of_order"] += 1
                     return None
                 self._stats["resets"] += 1
+                self._sync.reset()
             elif step > MAX_GAP:
                 self._stats["resets"] += 1
+                self._sync.reset()
             elif step > 1:
                 self._stats["dropped"] += step - 1
         self._last_number = number
@@ -662,23 +698,23 @@ class MocapClient:
         self._stats["frames"] += 1
         if raw.models_changed:  # Motive's "tracked model list changed" flag
             self._request_modeldef()
-        t_capture = t_receive - self._latency(raw)
+        t_capture = self._capture_time(raw, t_receive)
         bodies: dict[str, RigidBodyPose] = {}
         for b in raw.bodies:
             pose = self._pose(b)
             bodies[pose.name] = pose
         return MocapFrame(number, t_capture, t_receive, bodies)
 
-    def _latency(self, raw: _RawFrame) -> float:
-        """Motive's capture-to-transmit time from its stamps (0 if unusable)."""
+    def _capture_time(self, raw: _RawFrame, t_receive: float) -> float:
+        """Motive's capture stamp on our clock (the receive time if unusable)."""
         freq = self._info.clock_frequency if self._info else 0
         if freq > 0 and raw.stamp_transmit:
             for stamp in (raw.stamp_mid_exposure, raw.stamp_data_received):
                 latency = (raw.stamp_transmit - stamp) / freq
                 if 0.0 <= latency <= MAX_LATENCY:
-                    return latency
+                    return stamp / freq + self._sync.offset(t_receive, raw.stamp_transmit / freq)
         self._stats["no_stamps"] += 1
-        return 0.0
+        return t_receive
 
     def _pose(self, b: _RawBody) -> RigidBodyPose:
         name = (self._names or {}).get(b.body_id)

@@ -578,3 +578,30 @@ def test_client_turns_a_motive_frame_into_records(rigs) -> None:
     assert v.mean_error == pytest.approx(0.0004)
     assert not frame.bodies["pole"].tracking_valid
     assert rig.client.stats["invalid"] == 1
+
+
+def test_frames_left_in_the_socket_keep_their_capture_time(rigs) -> None:
+    """A frame read late (this process not scheduled) is not taken for a younger one:
+    its capture time comes from Motive's stamp and the clock offset of the
+    least-delayed recent frame, not from its own receive time."""
+    rig = rigs(exact())
+    rng = np.random.default_rng(5)
+    read_at = {"t": 0.0}
+    rig.client._now = lambda: read_at["t"]  # the client's clock: when it reads
+    frames = []
+    for k in range(1, 301):
+        t = k * TICK
+        while (tc := rig.mocap.next_capture_time(rig.last_capture + 1e-9)) <= t + 1e-12:
+            p = truth(tc)
+            rig.mocap.capture(tc, p)
+            rig.truth[rig.mocap.stats["frames_captured"]] = (tc, p)
+            rig.last_capture = tc
+        rig.mocap.service(t)
+        late = rng.uniform(0.0, 0.04) if rng.random() < 0.3 else 0.0
+        read_at["t"] = t + late
+        frames += rig.client.poll()
+    assert len(frames) > 500
+    late_frames = [f for f in frames if f.t_receive - rig.truth[f.frame_number][0] > 0.031]
+    assert len(late_frames) > 50  # the test did delay frames
+    for f in frames:
+        assert f.t_capture == pytest.approx(rig.truth[f.frame_number][0], abs=1.5e-6)
