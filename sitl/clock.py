@@ -40,6 +40,11 @@ class RealtimePacer:
         assert self._t0 is not None, "start() first"
         return self._t0 + sim_t
 
+    def now(self) -> float:
+        """Sim time that the wall clock shows now (ahead of the sim when it runs late)."""
+        assert self._t0 is not None, "start() first"
+        return time.monotonic() - self._t0
+
     def remaining(self, sim_t: float) -> float:
         return self.wall_deadline(sim_t) - time.monotonic()
 

@@ -281,7 +281,10 @@ class SitlServer:
                 for v in self.vehicles:
                     for ep in v.endpoints:
                         ep.poll(t)
-                self.mocap.service(t)
+                # Stamp frames with the wall clock's time, as Motive does: after a
+                # stall the sim catches up late, and a frame stamped with sim time
+                # would hide that delay from the client's latency compensation.
+                self.mocap.service(max(t, self.pacer.now()))
             self._incoming(t)
             self._injections(t)
             if not self.lockstep:  # answers go out within a substep
@@ -289,7 +292,7 @@ class SitlServer:
                     v.flush(t)
         self.ticks += 1
         t_end = self._k / self.rate_hz
-        self.mocap.service(t_end)
+        self.mocap.service(t_end if self.lockstep else max(t_end, self.pacer.now()))
         for i, v in enumerate(self.vehicles):
             v.send_telemetry(t_end, self._truth(i))
             self._drain_events(v, t_end)
