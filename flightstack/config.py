@@ -46,7 +46,7 @@ class BalanceWeights:
 
 
 @dataclass(frozen=True)
-class ThrowWeights:
+class TrackingWeights:
     """TVLQR weights on the deviation from the plan, 2D state (51)-(60).
 
     Velocity and pole-rate weights are low on purpose: their estimates carry
@@ -106,7 +106,7 @@ class ControlConfig:
         0.1, unit="s", lo=0.0, hi=1.0, doc="largest delay the loop compensates"
     )
     balance: BalanceWeights = section(BalanceWeights)
-    throw: ThrowWeights = section(ThrowWeights)
+    throw: TrackingWeights = section(TrackingWeights)
     recover: RecoverGains = section(RecoverGains)
 
 
@@ -291,7 +291,7 @@ class SafetyConfig:
 
 
 @dataclass(frozen=True)
-class MocapConfig:
+class MocapClientConfig:
     """[mocap]: the NatNet server (the body names are the estimator's)."""
 
     server: str = param(
@@ -312,7 +312,7 @@ class ExperimentConfig:
     throw: ThrowPhaseConfig = section(ThrowPhaseConfig)
     recover: RecoverConfig = section(RecoverConfig)
     safety: SafetyConfig = section(SafetyConfig)
-    mocap: MocapConfig = section(MocapConfig)
+    mocap: MocapClientConfig = section(MocapClientConfig)
     link: LinkConfig = section(LinkConfig)
     estimator: EstimatorConfig = section(EstimatorConfig)
 

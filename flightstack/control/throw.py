@@ -20,7 +20,7 @@ import math
 import casadi as ca
 import numpy as np
 
-from flightstack.config import ThrowWeights
+from flightstack.config import TrackingWeights
 from flightstack.control.balance import BalanceController
 from flightstack.control.lqr import c2d, tvlqr
 from flightstack.control.state import Command, ControlState, rotation_error, saturate
@@ -60,7 +60,7 @@ class ThrowController:
         plan,
         vehicle: VehicleConfig,
         L: float,
-        weights: ThrowWeights,
+        weights: TrackingWeights,
         dt: float,
         hover: BalanceController,
         model_lag: bool = True,
@@ -97,7 +97,7 @@ class ThrowController:
         u_next = np.array([plan.input_at(tk + self.dt) for tk in self.t])
         return (u_next - e * self.u_ref) / (1.0 - e)
 
-    def _gains(self, w: ThrowWeights) -> np.ndarray:
+    def _gains(self, w: TrackingWeights) -> np.ndarray:
         s = ca.SX.sym("s", 7)
         lag = ca.SX.sym("w", 2)  # lagged (a_q, Omega_y) the vehicle actually flies
         u = ca.SX.sym("u", 2)
