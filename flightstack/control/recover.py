@@ -15,17 +15,16 @@ body rates from the attitude error to the desired thrust direction.
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass
 
-import casadi as ca
 import numpy as np
 
 from flightstack.config import RecoverConfig, RecoverGains
 from flightstack.control.state import Command, ControlState, saturate
 from planner.config import PoleConfig, VehicleConfig
-from planner.models import G, pole_free_flight
+from planner.flight import predict_flight
+from planner.models import G
 
 E_Z = np.array([0.0, 0.0, 1.0])
 
@@ -70,36 +69,17 @@ class Quintic:
         return max(np.linalg.norm(self.at(t)[2]) for t in np.linspace(0, self.T, samples))
 
 
-@functools.lru_cache(maxsize=8)
-def _flight_map(L: float, mass: float, c_z: float, c_xy: float, c_rot: float, dt: float, n: int):
-    """n RK4 steps of the free flight with drag, one compiled CasADi call (mapaccum)."""
-    s = ca.SX.sym("s", 12)
-    f = ca.Function("pole_flight", [s], [pole_free_flight(s, L, mass, c_z, c_xy, c_rot)])
-    k1 = f(s)
-    k2 = f(s + 0.5 * dt * k1)
-    k3 = f(s + 0.5 * dt * k2)
-    k4 = f(s + dt * k3)
-    step = ca.Function("pole_step", [s], [s + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)])
-    return step.mapaccum("pole_steps", n)
+def predict_pole(s_p: np.ndarray, pole: PoleConfig, horizon: float, ground: float = 0.0):
+    """Free-flight pole states (23)-(25) with drag over ``horizon``, until it lands.
 
-
-def predict_pole(s_p: np.ndarray, pole: PoleConfig, horizon: float, dt: float = 0.02):
-    """Free-flight pole states (23)-(25) with drag over ``horizon``, until below -L.
-
-    RK4 of :func:`planner.models.pole_free_flight` compiled into one CasADi call
-    (about half a millisecond for 100 steps, so the release does not stall a
-    real-time loop; the numpy model takes ~0.25 ms per evaluation). Drag moves
-    the seed's pole by ~10 cm in a second, so it is kept.
+    :func:`planner.flight.predict_flight`'s samples (every 10 ms), thinned to
+    every 20 ms: the clearance check loops over them in Python, and the vehicle
+    moves a few cm in that time. Drag moves the seed's pole by ~10 cm in a
+    second, so it is kept.
     """
-    n = int(round(horizon / dt))
-    fm = _flight_map(pole.L, pole.mass, pole.c_z, pole.c_xy, pole.c_rot, float(dt), n)
-    s_p = np.asarray(s_p, dtype=float)
-    states = np.vstack([s_p, np.asarray(fm(s_p)).T])
-    states[:, 6:9] /= np.linalg.norm(states[:, 6:9], axis=1, keepdims=True)
-    t = np.arange(n + 1) * dt
-    below = np.flatnonzero(states[:, 2] < -pole.L)
-    end = below[0] + 1 if below.size else len(t)
-    return t[:end], states[:end]
+    f = predict_flight(s_p, pole, ground=ground, max_time=horizon)
+    keep = f.t <= horizon + 1e-9
+    return f.t[keep][::2], f.states[keep][::2]
 
 
 def segment_distance(p: np.ndarray, c: np.ndarray, n: np.ndarray, L: float) -> float:

@@ -310,18 +310,21 @@ def test_recovery_keeps_clear_of_the_predicted_pole(plan, back_off):
     assert traj.peak_acceleration() <= 1.3 * cfg.decel_max + np.linalg.norm(acc)
 
 
-def test_compiled_pole_prediction_matches_the_numpy_model(plan):
-    """The recovery's compiled flight prediction is RK4 of the planner's own (23)-(25)."""
+def test_pole_prediction_is_rk4_of_the_planner_model_until_it_lands(plan):
+    """The recovery's pole prediction is the planner's (23)-(25) and ends on the floor."""
     _, _, _, s_p = _release_of_plan(plan, np.array([0.0, 0.0, 1.5]))
-    t, pred = predict_pole(s_p, POLE, 0.5, dt=0.02)
+    t, pred = predict_pole(s_p, POLE, 0.5)
+    assert np.allclose(np.diff(t), 0.02)
     x = np.asarray(s_p, dtype=float)
     for k in range(1, len(t)):
-        x = rk4(lambda z: pole_free_flight(z, POLE.L, POLE.mass, POLE.c_z, POLE.c_xy, POLE.c_rot),
-                x, 0.02)  # fmt: skip
-        x[6:9] /= np.linalg.norm(x[6:9])
-        assert np.allclose(pred[k], x, atol=1e-9)
+        for _ in range(2):
+            x = rk4(lambda z: pole_free_flight(z, POLE.L, POLE.mass, POLE.c_z, POLE.c_xy,
+                                               POLE.c_rot), x, 0.01)  # fmt: skip
+            x[6:9] /= np.linalg.norm(x[6:9])
+        assert np.allclose(pred[k], x, atol=1e-6)
     t_long, long = predict_pole(s_p, POLE, 5.0)
-    assert long[-1, 2] < -POLE.L and t_long[-1] < 5.0  # stops once it is down
+    lowest = long[:, 2] - POLE.L * np.abs(long[:, 8])
+    assert t_long[-1] < 5.0 and lowest[-1] < 0.05 and np.all(lowest[:-1] > -1e-9)
 
 
 def test_recovery_controller_brings_the_vehicle_to_rest(plan):
