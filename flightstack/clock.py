@@ -6,7 +6,9 @@ protocol"): each marker is returned exactly once, in order, ``now =
 time_boot_ms / 1000``. :class:`RealTimeClock` schedules absolute deadlines
 ``t0 + k / rate`` on ``time.monotonic`` (no drift: an overrun does not shift later
 ticks), sleeping until shortly before a deadline and spinning the rest, and keeps
-each tick's lateness for jitter statistics.
+each tick's lateness for jitter statistics. :class:`MocapPhaseLock` (real time only)
+moves that schedule's phase, slowly and boundedly, to just after the mocap frames'
+arrival, so each setpoint uses a frame that is fresh.
 
 Both return times on the link's clock base (sim seconds, or monotonic seconds), so
 ``link.heartbeat_age(now)`` and the records' ``t`` agree.
@@ -101,6 +103,8 @@ class RealTimeClock:
         self.ticks = 0
         self.overruns = 0
         self.last_deadline: float | None = None  # scheduled start of the latest tick
+        self.last_late = 0.0  # lateness of the latest tick start (s)
+        self.shifted_s = 0.0  # total schedule shift by shift() (s)
         self.lateness: list[float] = []  # actual start - deadline, per tick (s)
 
     @property
@@ -138,7 +142,14 @@ class RealTimeClock:
         self._record(late)
         return now
 
+    def shift(self, delta_s: float) -> None:
+        """Move every later deadline by ``delta_s`` (phase adjustment, see MocapPhaseLock)."""
+        if self._t0 is not None:
+            self._t0 += delta_s
+            self.shifted_s += delta_s
+
     def _record(self, late: float) -> None:
+        self.last_late = late
         if len(self.lateness) < self._keep:
             self.lateness.append(late)
 
@@ -155,3 +166,64 @@ class RealTimeClock:
             "max_ms": float(ms.max()),
             "overruns": float(self.overruns),
         }
+
+
+class MocapPhaseLock:
+    """Keep real-time ticks just after a mocap frame arrives (issue 4: frame to setpoint).
+
+    With a free-running 100 Hz schedule and 200 Hz frames, the newest frame is on
+    average a quarter period old when a tick starts, and up to half a period. This
+    phase-locked loop nudges the tick schedule (``RealTimeClock.shift``) so each tick
+    starts ``lag_s`` after a frame's arrival: the error is the time from the newest
+    frame's arrival to the tick's deadline less ``lag_s``, folded into one frame
+    period (whichever frame is nearest), and each tick corrects ``gain`` of it, by at
+    most ``max_step_s`` -- so the setpoint period changes by no more than that, and
+    the schedule stays absolute (drift-free against the mocap clock, which is the
+    one that matters in a mocap lab). It locks only when the tick period is a whole
+    number of frame periods; ticks that start late (a stall) are ignored.
+    """
+
+    def __init__(
+        self,
+        tick_period_s: float,
+        lag_s: float = 0.0007,
+        gain: float = 0.2,
+        max_step_s: float = 0.0002,
+    ) -> None:
+        self.tick_period_s = tick_period_s
+        self.lag_s = lag_s
+        self.gain = gain
+        self.max_step_s = max_step_s
+        self.frame_period_s: float | None = None
+        self._prev: tuple[int, float] | None = None  # (frame number, capture time)
+        self.error_s: float | None = None  # latest folded phase error
+
+    def frame(self, frame_number: int, t_capture: float) -> None:
+        """A received frame: refines the frame period from the capture stamps."""
+        prev, self._prev = self._prev, (frame_number, t_capture)
+        if prev is None or not 1 <= frame_number - prev[0] <= 5:
+            return
+        dt = (t_capture - prev[1]) / (frame_number - prev[0])
+        if not 1e-4 < dt < 0.1:
+            return
+        fp = self.frame_period_s
+        self.frame_period_s = dt if fp is None else fp + 0.05 * (dt - fp)
+
+    def locks(self) -> bool:
+        """True when the tick period is (within 2 %) a whole number of frame periods."""
+        fp = self.frame_period_s
+        if fp is None:
+            return False
+        ratio = self.tick_period_s / fp
+        return round(ratio) >= 1 and abs(ratio - round(ratio)) < 0.02 * ratio
+
+    def correction(self, deadline: float, last_arrival: float, late_s: float) -> float:
+        """The schedule shift (s) for this tick; 0 while unlocked or after a late start."""
+        if not self.locks() or late_s > 0.001:
+            return 0.0
+        fp = self.frame_period_s
+        assert fp is not None
+        e = deadline - last_arrival - self.lag_s
+        e = (e + 0.5 * fp) % fp - 0.5 * fp
+        self.error_s = e
+        return float(np.clip(-self.gain * e, -self.max_step_s, self.max_step_s))

@@ -300,6 +300,21 @@ class MocapClientConfig:
     up_axis: str = param(
         "z", unit="-", choices=("z", "y"), doc="Motive's up axis; 'y' is Motive's own default"
     )
+    phase_lock: bool = param(
+        True,
+        unit="-",
+        doc="real time: move the loop's tick schedule to just after a frame's arrival "
+        "(when the setpoint period is a whole number of frame periods)",
+        source="issue 4: mocap frame to setpoint <= 2 ms",
+    )
+    phase_lag_s: float = param(
+        0.0007,
+        unit="s",
+        lo=0.0,
+        hi=0.01,
+        doc="real time, phase lock: a tick starts this long after the frame's arrival "
+        "(margin for the frames' arrival jitter)",
+    )
 
 
 @dataclass(frozen=True)

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from flightstack.clock import MocapPhaseLock
 from flightstack.config import FlightConfigs
 from flightstack.control import (
     BalanceController,
@@ -168,6 +169,10 @@ class Experiment:
         self._last_frame = None
         self._last_frame_receive: float | None = None
         self._early_frames: list = []
+        self.phase_lock = (
+            MocapPhaseLock(self.dt, exp.mocap.phase_lag_s) if exp.mocap.phase_lock else None
+        )
+        self.stalls = 0  # real-time ticks that started more than a period late
         self.t0: float | None = None  # first tick (the loop clock's origin)
         self._veh = None
         self._pole = None
@@ -252,6 +257,7 @@ class Experiment:
         w0 = time.perf_counter()
         self.ticks += 1
         frames_n = self._receive()
+        self._real_time_schedule()
         s = self._state
         cmd = self._step(s)
         violation = self._check_safety(s, cmd)
@@ -263,6 +269,31 @@ class Experiment:
         self._send(cmd)
         self._after_send(w0, frames_n)
         self._blocking_actions()
+
+    def _real_time_schedule(self) -> None:
+        """Real time: note a stalled start, and keep ticks in phase with the mocap.
+
+        A tick that starts more than a period late means this process (or, with
+        the SITL on the same machine, the whole host) did not run: the mocap
+        cannot be judged silent over a time the loop was not looking, so the
+        silence monitor's window restarts here. Frames that did arrive meanwhile
+        were in the socket and already count.
+        """
+        clock = self.clock
+        if getattr(clock, "lockstep", True) or not hasattr(clock, "last_late"):
+            return
+        late = clock.last_late
+        if late > self.dt:
+            self.stalls += 1
+            self.monitors.mocap.resume(self.now)
+            self._event(
+                f"loop started {late * 1000:.0f} ms late (this process or its host stalled)",
+                "WARNING",
+            )
+        if self.phase_lock is not None and self._last_frame_receive is not None:
+            deadline = clock.last_deadline
+            if deadline is not None:
+                clock.shift(self.phase_lock.correction(deadline, self._last_frame_receive, late))
 
     # ------------------------------------------------------------------ receive
 
@@ -289,6 +320,8 @@ class Experiment:
                 if self.estimator_errors == 1:
                     self._event(f"estimator error: {exc}", "WARNING")
             self.monitors.mocap.frame(f.t_receive)
+            if self.phase_lock is not None:
+                self.phase_lock.frame(f.frame_number, f.t_capture)
             for topic, msg in f.log_records():
                 self._write(topic, msg, f.t_receive)
         if frames_in:

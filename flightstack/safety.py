@@ -157,6 +157,10 @@ class MocapSilenceMonitor:
     def frame(self, t_receive: float) -> None:
         self.last = t_receive if self.last is None else max(self.last, t_receive)
 
+    def resume(self, now: float) -> None:
+        """The loop was stalled until ``now``: silence counts again from here."""
+        self.frame(now)
+
     def check(self, now: float) -> Violation | None:
         if self.last is None:
             # Silence counts from the first check: frames take the mocap latency

@@ -490,7 +490,11 @@ def section_timing(a: Analysis) -> dict[str, Any]:
         out["ticks_without_mocap_frame"] = int(np.sum(np.asarray(loop["frames"]) == 0))
     jitter = a.run.metadata.get("clock")
     if jitter is not None and "jitter" in jitter:
-        out["realtime_clock"] = decode_metadata(jitter)["jitter"]
+        clock = decode_metadata(jitter)
+        out["realtime_clock"] = clock["jitter"]
+        for key in ("stalls", "schedule_shift_ms"):
+            if key in clock:
+                out[key] = clock[key]
     return out
 
 

@@ -137,7 +137,14 @@ def fly(args: argparse.Namespace, progress=None, link=None, plan=None):
             logger.add_metadata("link_stats", stats.to_dict())
         logger.add_metadata("mocap_stats", dict(mocap.stats))
         if not args.lockstep:
-            logger.add_metadata("clock", {"jitter": clock.jitter_stats()})
+            logger.add_metadata(
+                "clock",
+                {
+                    "jitter": clock.jitter_stats(),
+                    "stalls": experiment.stalls,
+                    "schedule_shift_ms": clock.shifted_s * 1000.0,
+                },
+            )
         outcome.clock = clock
         return outcome
     finally:

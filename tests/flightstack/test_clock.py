@@ -159,3 +159,16 @@ def test_lockstep_messages_after_the_setpoint_wait_for_the_next_marker():
         # Each arrived while the vehicle waited for the setpoint of its latest marker.
         assert veh.command_arrivals == [(4, 3), (12, 11), (22, 21)]
         assert link.stats.keepalive_setpoints == 0
+
+
+def test_realtime_clock_shift_moves_the_grid_not_the_count():
+    clock = RealTimeClock(100.0)
+    t0 = clock.next_tick()
+    clock.shift(0.0003)
+    clock.shift(-0.0001)
+    clock.next_tick()
+    clock.next_tick()
+    k = (clock.last_deadline - t0 - 0.0002) / clock.period
+    assert k == pytest.approx(round(k), abs=1e-6) and round(k) == 2 + clock.overruns
+    assert clock.shifted_s == pytest.approx(0.0002)
+    assert clock.last_late == clock.lateness[-1] >= 0.0

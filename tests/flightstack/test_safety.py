@@ -112,3 +112,15 @@ def test_monitors_from_config():
     m = Monitors.from_config(SafetyConfig(), POLE, 1.0)
     assert m.link.timeout == 1.0 and m.mocap.max_gap == 0.05
     assert m.pole.tilt_max == POLE.cup_tilt_limit
+
+
+def test_mocap_silence_restarts_after_a_stall_of_the_loop():
+    m = MocapSilenceMonitor(0.05)
+    m.frame(0.0)
+    m.resume(0.2)  # the loop did not run from 0.0 to 0.2: no verdict over that time
+    assert m.check(0.24) is None
+    v = m.check(0.26)  # 60 ms of looking without a frame is silence again
+    assert v is not None and "60 ms" in v.reason
+    m.frame(0.27)
+    m.resume(0.1)  # a resume never moves the window back
+    assert m.check(0.31) is None and m.check(0.33) is not None

@@ -1,0 +1,84 @@
+"""The real-time loop's phase lock to the mocap frames (flightstack.clock.MocapPhaseLock).
+
+Simulated schedule: frames arrive every frame period (with jitter), the loop's tick
+deadlines follow the lock's corrections. Properties: it converges to ``lag_s`` after
+an arrival from any starting phase, never moves a deadline by more than
+``max_step_s`` per tick, and does nothing when the rates do not divide.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from flightstack.clock import MocapPhaseLock
+
+
+def _run(lock, tick_period, frame_period, phase0, ticks, jitter=0.0, seed=0):
+    """Deadlines of ``ticks`` ticks; returns (deadline - newest arrival, shifts) per tick."""
+    rng = np.random.default_rng(seed)
+    t0 = phase0
+    shifts, ages = [], []
+    frame_k = 0
+    for k in range(ticks):
+        deadline = t0 + k * tick_period
+        # frames up to the deadline (arrival = capture + jitter; the lock sees captures)
+        last_arrival = None
+        while True:
+            arrival = frame_k * frame_period + abs(rng.normal(0.0, jitter))
+            if arrival > deadline:
+                break
+            lock.frame(frame_k, frame_k * frame_period)
+            last_arrival = arrival
+            frame_k += 1
+        if last_arrival is None:
+            continue
+        ages.append(deadline - last_arrival)
+        d = lock.correction(deadline, last_arrival, late_s=0.0)
+        shifts.append(d)
+        t0 += d
+    return np.array(ages), np.array(shifts)
+
+
+@settings(max_examples=40, deadline=None)
+@given(phase0=st.floats(0.0, 0.02), ratio=st.sampled_from([1, 2, 4]))
+def test_lock_converges_to_the_lag_from_any_phase(phase0, ratio):
+    tick = 0.01
+    lock = MocapPhaseLock(tick, lag_s=0.0007, gain=0.2, max_step_s=0.0002)
+    ages, shifts = _run(lock, tick, tick / ratio, phase0 + 0.05, ticks=400)
+    assert np.all(np.abs(shifts) <= 0.0002 + 1e-12)
+    # the longest way round is half a frame period at 0.2 ms per tick: < 40 ticks
+    assert np.allclose(ages[-50:], 0.0007, atol=2e-5)
+
+
+def test_lock_with_arrival_jitter_keeps_frames_fresh_and_the_period_steady():
+    tick = 0.01
+    lock = MocapPhaseLock(tick, lag_s=0.0007)
+    ages, shifts = _run(lock, tick, 0.005, 0.0431, ticks=2000, jitter=0.0001, seed=3)
+    settled = ages[100:]
+    assert np.percentile(settled, 99) < 0.0012  # against up to 5 ms unlocked
+    assert np.percentile(np.abs(shifts[100:]), 99) < 1e-4  # period barely moves
+
+
+def test_no_lock_when_the_tick_is_not_a_whole_number_of_frames():
+    tick = 0.01
+    lock = MocapPhaseLock(tick)
+    ages, shifts = _run(lock, tick, 0.0043, 0.0, ticks=200)
+    assert not lock.locks() and np.all(shifts == 0.0)
+    # unlocked, the phase wanders over the whole frame period
+    assert ages.max() - ages.min() > 0.003
+
+
+def test_late_ticks_and_unknown_frame_rate_change_nothing():
+    lock = MocapPhaseLock(0.01)
+    assert lock.correction(1.0, 0.996, late_s=0.0) == 0.0  # no frames seen yet
+    lock.frame(0, 0.0)
+    lock.frame(1, 0.005)
+    assert lock.locks() and math.isclose(lock.frame_period_s, 0.005)
+    assert lock.correction(1.0, 0.996, late_s=0.0) != 0.0
+    assert lock.correction(1.0, 0.996, late_s=0.02) == 0.0  # a stalled start
+    lock.frame(50, 0.9)  # a jump in frame numbers does not corrupt the period
+    assert math.isclose(lock.frame_period_s, 0.005)
