@@ -125,7 +125,8 @@ def vehicle_rhs(x, u, ground, P):
     """Vehicle derivative with the emulated inner loop; returns ``(x_dot, acc, R)``.
 
     Body rates follow ``Omega_cmd`` with a first-order lag, each axis clipped to
-    the angular-acceleration limit; a_q follows ``a_cmd`` with its own lag. A
+    the angular-acceleration limit; a_q follows ``a_cmd`` with its own lag (``a_cmd``
+    comes saturated to the motors' limits, ``sitl.world.real_thrust_accel``). A
     lag below the step length is treated as one step (RK4 stays stable).
     """
     v, q, omega, a_q = x[3:6], x[6:10], x[10:13], x[13]

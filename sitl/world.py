@@ -3,7 +3,8 @@
 Physics (issue 3, equation numbers of the seed): each vehicle is a rigid body
 ``p'' = R e_z a_q - g e_z``, ``R' = R [Omega]x`` (quaternion state), driven by
 an emulated inner loop (rate and thrust lags, angular-acceleration limit,
-thrust mapping with a mismatch factor), resting on a flat ground. The pole is
+thrust mapping with a mismatch factor, thrust saturated to the vehicle config's
+[a_q_min, a_q_max]: :func:`real_thrust_accel`), resting on a flat ground. The pole is
 either on a vehicle ((26)-(29), (47)-(48), normal force (63) in 3D), free
 ((16), (22), (25) with drag (10)-(15)) or resting on the ground. Fixed-step RK4
 at ``rate_hz``; the step functions live in :mod:`sitl.dynamics`.
@@ -50,7 +51,8 @@ class PhysicsConfig:
         unit="-",
         lo=0.5,
         hi=1.5,
-        doc="real a_q / a_q of the vehicle config's thrust mapping (a thrust curve is never exact)",
+        doc="real a_q / a_q of the vehicle config's thrust mapping (a thrust curve is never "
+        "exact); the real a_q is then saturated to the vehicle's [a_q_min, a_q_max]",
     )
     drag_mismatch: float = param(
         1.0, unit="-", lo=0.0, hi=3.0, doc="real pole drag / the pole config's drag (0: no drag)"
@@ -167,6 +169,32 @@ class _Vehicle:
     acc: np.ndarray = field(default_factory=lambda: np.zeros(3))  # p'' at the last substep
 
 
+def real_thrust_accel(
+    vehicle: VehicleConfig, thrust_norm: float, mismatch: float = 1.0, scale: float = 1.0
+) -> float:
+    """The mass-normalised thrust a_q (m/s^2) an armed vehicle's motors settle at for the
+    normalised thrust command ``thrust_norm`` (the target of the thrust lag).
+
+    Three effects, in the order they act on a real vehicle:
+
+    1. the thrust curve: ``mismatch * VehicleConfig.thrust_to_accel(u)``; ``mismatch``
+       (``physics.thrust_mismatch``) is how far the real curve is off the one the
+       flight stack encodes with (a real thrust curve is never exactly known);
+    2. the motors' physical limits: saturation to [``a_q_min``, ``a_q_max``] of the
+       vehicle config (issue 3). The bounds are of the *real* acceleration, not of the
+       command: an armed quad idles at ``a_q_min`` (PX4 keeps armed motors spinning) and
+       cannot exceed ``a_q_max`` whatever it is told. A mismatch below 1 can leave part
+       of the range out of reach (u = 1 gives less than ``a_q_max``); it never widens it;
+    3. an injected ``thrust_loss`` (``scale``): a physical fault (a failing motor or
+       battery), so it scales the saturated thrust, the limits included (scale 0: no
+       thrust at all, not ``a_q_min``).
+
+    Disarmed motors give no thrust (the world sets 0, not this).
+    """
+    a = mismatch * vehicle.thrust_to_accel(thrust_norm)
+    return scale * min(max(a, vehicle.a_q_min), vehicle.a_q_max)
+
+
 _ATTACHED, _FREE, _RESTING = "attached", "free", "resting"
 _DETACH = ("release", "fell_off")  # events with the truth at their substep
 
@@ -187,8 +215,9 @@ class World:
 
     - ``command(i, rates_flu, thrust_norm)`` holds until the next command (zero-
       order hold over the substeps); thrust is clipped to [0, 1] and mapped by
-      ``VehicleConfig.thrust_to_accel`` times ``thrust_mismatch`` and the fault
-      scale; non-finite values raise ValueError (drop them before).
+      :func:`real_thrust_accel` (``VehicleConfig.thrust_to_accel`` times
+      ``thrust_mismatch``, saturated to [a_q_min, a_q_max], times the fault scale);
+      non-finite values raise ValueError (drop them before).
     - ``set_armed(i, False)``: motors off, the thrust decays with ``thrust_tau``.
     - Start ``hover``: every vehicle at its start point with a_q = g, armed and
       held (``set_held(i, False)`` lets go, with zero velocity and rates); the
@@ -267,10 +296,11 @@ class World:
 
     def _update_input(self, i: int) -> None:
         veh = self._vehicles[i]
-        mm = self.physics.thrust_mismatch
         if veh.armed:
-            a = mm * veh.thrust_scale * self.vehicle_config.thrust_to_accel(veh.thrust_norm)
-            veh.u[0] = min(max(a, 0.0), self.vehicle_config.thrust_full * mm)
+            veh.u[0] = real_thrust_accel(
+                self.vehicle_config, veh.thrust_norm, self.physics.thrust_mismatch,
+                veh.thrust_scale,
+            )  # fmt: skip
             veh.u[1:4] = veh.rates_cmd
         else:
             veh.u[:] = 0.0  # motors off: no thrust, no rate control

@@ -14,7 +14,7 @@ from planner import frames, models
 from planner.config import PoleConfig, VehicleConfig, load_spec
 from planner.errors import ConfigError
 from sitl import dynamics as dyn
-from sitl.world import PhysicsConfig, World
+from sitl.world import PhysicsConfig, World, real_thrust_accel
 
 VEH = VehicleConfig()
 POLE = PoleConfig()
@@ -90,7 +90,9 @@ def test_angular_acceleration_limit():
     assert w.vehicle(0).omega[2] == pytest.approx(VEH.ang_accel_max * 0.01, rel=1e-6)
 
 
-@given(mismatch=st.floats(0.6, 1.4), u=st.floats(0.6, 0.9))
+# u <= 0.7: mismatch * thrust_to_accel(u) <= 1.4 * 14.0 stays inside [a_q_min, a_q_max],
+# so the saturation (next tests) does not act
+@given(mismatch=st.floats(0.6, 1.4), u=st.floats(0.55, 0.7))
 @settings(max_examples=10, deadline=None)
 def test_thrust_mismatch_scales_vertical_acceleration(mismatch, u):
     accs = []
@@ -101,6 +103,67 @@ def test_thrust_mismatch_scales_vertical_acceleration(mismatch, u):
         accs.append(w.vehicle(0).acc[2] + G)
     assert accs[1] / accs[0] == pytest.approx(mismatch, rel=1e-5)
     assert accs[0] == pytest.approx(VEH.thrust_to_accel(u), rel=1e-5)
+
+
+def _settled_thrust(u: float, mismatch: float = 1.0, scale: float = 1.0) -> tuple[float, float]:
+    """(truth a_q, truth vertical acceleration + g) after 30 thrust time constants at
+    thrust command u, level and high above the ground."""
+    w = make_world(thrust_mismatch=mismatch, start_position=(0.0, 0.0, 50.0))
+    w.set_held(0, False)
+    w.set_thrust_scale(0, scale)
+    w.command(0, (0.0, 0.0, 0.0), u)
+    w.step(30 * VEH.thrust_tau)
+    veh = w.vehicle(0)
+    assert not veh.on_ground
+    return veh.a_q, veh.acc[2] + G
+
+
+@pytest.mark.parametrize("mismatch", [1.0, 1.3, 1.5])
+def test_thrust_beyond_a_q_max_saturates_at_a_q_max(mismatch):
+    """Full thrust asks for thrust_full * mismatch = 22-33 m/s^2; the motors give a_q_max."""
+    assert mismatch * VEH.thrust_to_accel(1.0) > VEH.a_q_max
+    a_q, acc = _settled_thrust(1.0, mismatch)
+    assert a_q == pytest.approx(VEH.a_q_max, rel=1e-9)
+    assert acc == pytest.approx(VEH.a_q_max, rel=1e-9)
+
+
+@pytest.mark.parametrize("mismatch", [0.5, 1.0, 1.5])
+def test_thrust_below_a_q_min_saturates_at_a_q_min(mismatch):
+    """Zero thrust while armed: the motors idle at a_q_min (not 0, not free fall)."""
+    u = 0.02  # thrust_to_accel(0.02) = 0.31 m/s^2, below a_q_min = 1 even at mismatch 1.5
+    assert mismatch * VEH.thrust_to_accel(u) < VEH.a_q_min
+    for cmd in (0.0, u):
+        a_q, acc = _settled_thrust(cmd, mismatch)
+        assert a_q == pytest.approx(VEH.a_q_min, rel=1e-9)
+        assert acc == pytest.approx(VEH.a_q_min, rel=1e-9)
+
+
+def test_weak_thrust_curve_cannot_reach_a_q_max():
+    """A mismatch below 1 narrows the range: u = 1 gives thrust_full * 0.6 < a_q_max."""
+    a_q, _ = _settled_thrust(1.0, 0.6)
+    assert a_q == pytest.approx(0.6 * VEH.thrust_full, rel=1e-9)
+    assert a_q < VEH.a_q_max
+
+
+def test_thrust_loss_scales_the_saturated_thrust():
+    """An injected thrust loss is physical: it scales the limits too (0.5 a_q_max at u = 1)."""
+    a_q, _ = _settled_thrust(1.0, 1.3, scale=0.5)
+    assert a_q == pytest.approx(0.5 * VEH.a_q_max, rel=1e-9)
+    a_q, _ = _settled_thrust(0.0, 1.0, scale=0.0)
+    assert abs(a_q) < 1e-9
+
+
+@given(u=st.floats(0.0, 1.0), mismatch=st.floats(0.5, 1.5), scale=st.floats(0.0, 1.0))
+@settings(max_examples=200, deadline=None)
+def test_real_thrust_stays_in_the_scaled_bounds_and_follows_the_curve_inside(u, mismatch, scale):
+    a = real_thrust_accel(VEH, u, mismatch, scale)
+    lo, hi = scale * VEH.a_q_min, scale * VEH.a_q_max
+    assert lo - 1e-12 <= a <= hi + 1e-12
+    wanted = mismatch * VEH.thrust_to_accel(u)
+    if VEH.a_q_min <= wanted <= VEH.a_q_max:
+        assert a == pytest.approx(scale * wanted, rel=1e-12, abs=1e-12)
+    # monotone in the command
+    assert real_thrust_accel(VEH, min(u + 0.01, 1.0), mismatch, scale) >= a - 1e-12
 
 
 def test_thrust_scale_fault_and_disarm():
