@@ -186,7 +186,10 @@ class ThrowController:
         if t_rel < self.T - 0.1 or tau <= 0:
             return None
         h = t_cut - t_rel
-        if h <= 0:
+        if h < 0.5 * self.dt:
+            # This tick is T's (real-time ticks jitter around it): a command acting
+            # for h -> 0 cannot shape the thrust at T, and solving for one divides
+            # by 1 - exp(-h / tau) -> 0. Cut now.
             return v.a_q_min
         k = self.index(t_rel)
         dev = plan_to_2d(s, self.origin, self.L) - self.s_ref[k]

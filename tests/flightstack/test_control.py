@@ -387,3 +387,20 @@ def test_saturate_is_np_clip(a_q, omega):
         return
     assert cmd.a_q == a and np.array_equal(cmd.omega, w)
     assert cmd.saturated == (a != a_q or bool(np.any(w != np.array(omega))))
+
+
+@settings(max_examples=60, deadline=None)
+@given(jitter=st.floats(-0.5 * DT, 0.5 * DT, exclude_max=True), lag_a_q=st.floats(1.0, 15.0))
+def test_release_tick_near_T_cuts_the_thrust_whatever_its_jitter(plan, balance, jitter, lag_a_q):
+    """Real-time ticks land anywhere near T; the one nearest T must cut to a_q_min.
+
+    (Solving for a command that acts only h -> 0 before T divided by ~0 and once
+    sent 6.5 m/s^2 instead of a_q_min, holding the pole on 20 ms too long.)
+    """
+    ctl = ThrowController(plan, VEHICLE, POLE.L, CONTROL.throw, DT, balance)
+    origin = np.zeros(3)
+    ctl.start(ControlState(0.0, origin, np.zeros(3), np.eye(3)))
+    s = QuadPoleSim(hover_state(origin)).state()
+    assert ctl.release_thrust(plan.T + jitter, s, lag_a_q) == VEHICLE.a_q_min
+    u = ctl.release_thrust(plan.T - DT + jitter, s, lag_a_q)  # the tick before: solved
+    assert u is not None and VEHICLE.a_q_min <= u <= VEHICLE.a_q_max and math.isfinite(u)
