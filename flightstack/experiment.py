@@ -513,7 +513,7 @@ class Experiment:
             )
         cmd = self.throw.compute(t_rel, s, self.lag.a_q, self.lag.omega)
         k = self.throw.index(t_rel)
-        ref = self.throw.s_ref[min(k, self.throw.N)]
+        ref = self.throw.reference(t_rel)
         flown = plan_to_2d(s, self.throw.origin, self.pole.L) if s.pole_attached else ref * np.nan
         self._write(
             ThrowTracking.TOPIC,

@@ -132,11 +132,24 @@ class ThrowController:
         self.yaw_ref = s.yaw
 
     def index(self, t_rel: float) -> int:
-        return int(min(max(math.floor(t_rel / self.dt + 1e-6), 0), self.N))
+        """The control tick nearest ``t_rel``.
+
+        Nearest, not floor: real-time ticks jitter around the grid, and a tick
+        0.1 ms early must not take the previous tick's reference (at 5.5 m/s
+        that is 5 cm of z).
+        """
+        return int(min(max(round(t_rel / self.dt), 0), self.N))
+
+    def reference(self, t_rel: float) -> np.ndarray:
+        """The plan's state at ``t_rel`` (linear between control ticks)."""
+        x = min(max(t_rel / self.dt, 0.0), float(self.N))
+        k = min(int(x), self.N - 1)
+        f = x - k
+        return self.s_ref[k] + f * (self.s_ref[k + 1] - self.s_ref[k])
 
     def deviation(self, t_rel: float, s: ControlState, lag_a_q: float, lag_omega_y: float):
         k = self.index(t_rel)
-        x = plan_to_2d(s, self.origin, self.L) - self.s_ref[k]
+        x = plan_to_2d(s, self.origin, self.L) - self.reference(t_rel)
         if self.lagged:
             x = np.concatenate([x, [lag_a_q, lag_omega_y] - self.u_ref[k]])
         return x
@@ -191,8 +204,7 @@ class ThrowController:
             # for h -> 0 cannot shape the thrust at T, and solving for one divides
             # by 1 - exp(-h / tau) -> 0. Cut now.
             return v.a_q_min
-        k = self.index(t_rel)
-        dev = plan_to_2d(s, self.origin, self.L) - self.s_ref[k]
+        dev = plan_to_2d(s, self.origin, self.L) - self.reference(t_rel)
         theta, alpha, alpha_dot = self.s_ref[self.N][4:7] + dev[4:7]
         d = alpha - theta
         a_rel = self.L * alpha_dot**2 * math.cos(d) / (1.0 - 0.75 * math.sin(d) ** 2)

@@ -404,3 +404,19 @@ def test_release_tick_near_T_cuts_the_thrust_whatever_its_jitter(plan, balance, 
     assert ctl.release_thrust(plan.T + jitter, s, lag_a_q) == VEHICLE.a_q_min
     u = ctl.release_thrust(plan.T - DT + jitter, s, lag_a_q)  # the tick before: solved
     assert u is not None and VEHICLE.a_q_min <= u <= VEHICLE.a_q_max and math.isfinite(u)
+
+
+@settings(max_examples=60, deadline=None)
+@given(k=st.integers(1, 240), jitter=st.floats(-0.49 * DT, 0.49 * DT))
+def test_throw_reference_follows_time_not_the_tick_count(plan, balance, k, jitter):
+    """A real-time tick k lands at k dt + jitter: it reads tick k's plan, moved by jitter.
+
+    (Taking the floor made a tick 0.1 ms early read tick k - 1, 5 cm of z at 5.5 m/s.)
+    """
+    ctl = ThrowController(plan, VEHICLE, POLE.L, CONTROL.throw, DT, balance)
+    t = k * DT + jitter
+    assert ctl.index(t) == k
+    ref = ctl.reference(t)
+    side = ctl.s_ref[k + 1] if jitter > 0 else ctl.s_ref[k - 1]
+    assert np.allclose(ref, ctl.s_ref[k] + abs(jitter) / DT * (side - ctl.s_ref[k]), atol=1e-12)
+    assert np.allclose(ctl.reference(k * DT), ctl.s_ref[k], atol=1e-12)
