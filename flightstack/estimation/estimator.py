@@ -166,10 +166,12 @@ class PoleVehicleEstimator:
             v_accepted = True
         else:
             self.t_frame = t
-            segments = self.vehicle.advance(t)
-            v_accepted = v_ok and self.vehicle.correct(
-                np.asarray(vb.p, dtype=float), np.asarray(vb.q, dtype=float)
-            )
+            if v_ok:
+                segments, v_accepted = self.vehicle.frame(
+                    t, np.asarray(vb.p, dtype=float), np.asarray(vb.q, dtype=float)
+                )
+            else:
+                segments, v_accepted = self.vehicle.advance(t), False
         if not p_ok:
             self.frames_without_pole += 1
             self._predict_pole(segments, t)

@@ -94,6 +94,13 @@ class _Fast:
             out.append(r.copy() if n == 1 else r.reshape((m, n), order="F").copy())
         return out
 
+    def flat(self, *args) -> list[np.ndarray]:
+        """Like calling it, but each output as a flat (column-major) copy."""
+        for dst, src in zip(self.args, args, strict=True):
+            dst[:] = src
+        self._run()
+        return [r.copy() for r in self.res]
+
 
 @dataclass(frozen=True)
 class PoleFunctions:

@@ -30,16 +30,19 @@ dropped and counted).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import deque
 from dataclasses import dataclass, field
 from typing import ClassVar
 
+import casadi as ca
 import numpy as np
 from filterpy.kalman import KalmanFilter
 from scipy.stats import chi2
 
 from flightstack.estimation.config import EstimatorConfig
+from flightstack.estimation.pole_ekf import _Fast, _function
 from planner import frames
 from planner.config import VehicleConfig
 from planner.models import G
@@ -229,6 +232,22 @@ def _attitude_error(q0: np.ndarray, q1: np.ndarray) -> tuple[float, float, float
     return k * x, k * y, k * z
 
 
+class Segments:
+    """The (h, acceleration) steps of one propagation, what the attached pole
+    model is driven with; iterates as (h, acc (3,)) pairs."""
+
+    __slots__ = ("acc", "h")
+
+    def __init__(self, h: np.ndarray, acc: np.ndarray):
+        self.h, self.acc = h, acc
+
+    def __iter__(self):
+        return zip(self.h, self.acc, strict=True)
+
+    def __len__(self) -> int:
+        return len(self.h)
+
+
 class VehicleFilter:
     """Kalman filter of (p, v, k) with a complementary attitude filter (module docstring)."""
 
@@ -255,6 +274,12 @@ class VehicleFilter:
         self.P_prior = np.eye(7)
         self.frames_rejected = 0
         self._q: dict[float, np.ndarray] = {}  # Q per step size
+        # The compiled path (module end); its packed state, None when stale.
+        self._fast = cfg.jit
+        if self._fast:
+            frame_fn, predict_fn = vehicle_functions(vehicle, cfg)
+            self._frame_fn, self._predict_fn = _Fast(frame_fn), _Fast(predict_fn)
+        self._s: np.ndarray | None = None
 
     @property
     def initialised(self) -> bool:
@@ -374,10 +399,17 @@ class VehicleFilter:
         self.shape = self._initial_shape(t, q)
         self.consecutive_rejections = 0
         self.x_prior, self.P_prior = self.kf.x.copy(), self.kf.P.copy()
+        self._s = None
 
     def advance(self, t: float) -> list[tuple[float, np.ndarray]]:
         """Predict the filter to capture time ``t`` (keeping the prior for the pole's
         release test); returns the (h, acceleration) segments of the interval."""
+        if self._fast:
+            (s, _acc, _acc_end), segments = self._run(self.t, t, self._predict_fn)
+            self.t = t
+            self._set_state(s)
+            self.x_prior, self.P_prior = self.kf.x, self.kf.P
+            return segments
         x, P, shape, segments = self.propagate(self.kf.x, self.kf.P, self.shape, self.t, t)
         self.kf.x, self.kf.P, self.shape, self.t = x, P, shape, t
         self.x_prior, self.P_prior = x.copy(), P.copy()
@@ -389,18 +421,8 @@ class VehicleFilter:
         y = p - self.kf.x[0:3]
         S = self.kf.P[0:3, 0:3] + self.kf.R
         S_inv = np.linalg.inv(S)
-        self.nis = float(y @ S_inv @ y)
-        self.rejected = self.nis > self.gate
-        if self.rejected:
-            self.frames_rejected += 1
-            self.consecutive_rejections += 1
-            if self.consecutive_rejections >= self.cfg.reset_after:
-                self.resets += 1
-                self.last_reset_t = self.t
-                self.reset(self.t, p, q)
+        if not self._gate(float(y @ S_inv @ y), p, q):
             return False
-        self.consecutive_rejections = 0
-        self.frames_used += 1
         # filterpy's KalmanFilter.update written out for H = [I 0] (the same
         # gain and Joseph form; its generic version costs ~50 us more per frame).
         P, R = self.kf.P, self.kf.R
@@ -419,6 +441,95 @@ class VehicleFilter:
         shape.q = np.array([qw / r, qx / r, qy / r, qz / r])
         return True
 
+    def _gate(self, nis: float, p: np.ndarray, q: np.ndarray) -> bool:
+        """Whether a pose of this NIS is accepted (counting, and resetting after
+        ``reset_after`` rejections in a row)."""
+        self.nis = nis
+        self.rejected = nis > self.gate
+        if self.rejected:
+            self.frames_rejected += 1
+            self.consecutive_rejections += 1
+            if self.consecutive_rejections >= self.cfg.reset_after:
+                self.resets += 1
+                self.last_reset_t = self.t
+                self.reset(self.t, p, q)
+            return False
+        self.consecutive_rejections = 0
+        self.frames_used += 1
+        return True
+
+    def frame(self, t: float, p: np.ndarray, q: np.ndarray) -> tuple[Segments, bool]:
+        """:meth:`advance` to ``t``, then :meth:`correct` with the pose (p, q): the
+        segments and whether the pose was accepted (compiled: one call)."""
+        if not self._fast:
+            segments = self.advance(t)
+            return segments, self.correct(p, q)
+        (s_prior, _acc, s_post, nis), segments = self._run(self.t, t, self._frame_fn, p, q)
+        self.t = t
+        self._set_state(s_prior)
+        self.x_prior, self.P_prior = self.kf.x, self.kf.P
+        if self._gate(float(nis[0]), p, q):
+            self._set_state(s_post)
+            return segments, True
+        return segments, False
+
+    # ------------------------------------------------------------------ compiled path
+
+    def _state(self) -> np.ndarray:
+        """The packed state (see ``_NS``) of kf.x, kf.P and the shape."""
+        if self._s is None:
+            sh = self.shape
+            self._s = np.concatenate(
+                [self.kf.x, self.kf.P.ravel(order="F"), sh.q, [sh.a_eff], sh.w_eff,
+                 [1.0 if sh.commands_in_force else 0.0]]
+            )  # fmt: skip
+        return self._s
+
+    def _set_state(self, s: np.ndarray) -> None:
+        """kf.x, kf.P and the shape as views of a packed state that nothing else holds."""
+        self._s = s
+        self.kf.x, self.kf.P = s[0:7], s[7:56].reshape((7, 7), order="F")
+        self.shape = _Shape(s[56:60], float(s[60]), s[61:64], bool(s[64]))
+
+    def _rows(self, t0: float, t1: float) -> list[float]:
+        """The steps :meth:`propagate` takes from t0 to t1, as flat segment rows."""
+        inputs, max_step = self.inputs, self.cfg.max_step
+        has_cmd = 1.0 if inputs.commands else 0.0
+        rows: list[float] = []
+        ts = inputs.breakpoints(t0, t1)
+        for ta, tb in zip(ts[:-1], ts[1:], strict=True):
+            rest = tb - ta
+            while rest > 1e-9:
+                h = min(rest, max_step)
+                s0 = tb - rest
+                cmd = inputs.command_at(s0)
+                a, w = (0.0, _ZERO3) if cmd is None else cmd
+                rows += (h, a, w[0], w[1], w[2], has_cmd)
+                for r in (inputs.rate_at(s0), inputs.rate_at(s0 + h)):
+                    rows += (0.0, 0.0, 0.0, 0.0) if r is None else (1.0, r[0], r[1], r[2])
+                rows.append(1.0)
+                rest -= h
+        return rows
+
+    def _run(self, t0: float, t1: float, last: _Fast, *args) -> tuple[list[np.ndarray], Segments]:
+        """Propagate the packed state from t0 to t1, ``SEGMENTS`` rows per call, the
+        last call through ``last`` (with ``args``); its outputs and the segments."""
+        rows = self._rows(t0, t1)
+        n = len(rows) // _NROW
+        width = _NROW * SEGMENTS
+        s = self._state()
+        hs, accs = [], []
+        while len(rows) > width:
+            chunk, rows = rows[:width], rows[width:]
+            s, acc, _ = self._predict_fn.flat(s, chunk)
+            hs += chunk[0::_NROW]
+            accs.append(acc)
+        out = last.flat(s, rows + [0.0] * (width - len(rows)), *args)
+        hs += rows[0::_NROW]
+        accs.append(out[1])
+        acc = (accs[0] if len(accs) == 1 else np.concatenate(accs)).reshape(-1, 3)[:n]
+        return out, Segments(np.array(hs), acc)
+
     def predict_to(self, now: float) -> tuple[VehicleEstimate, list[tuple[float, np.ndarray]]]:
         """The estimate carried forward from the newest frame to ``now``, and the
         acceleration segments of that interval."""
@@ -428,6 +539,12 @@ class VehicleFilter:
             return VehicleEstimate(
                 now, nan3, nan3, np.array([1.0, 0, 0, 0]), np.zeros(3), nan3, 1.0,
                 np.full((7, 7), np.nan), valid=False,
+            ), segments  # fmt: skip
+        if now > self.t and self._fast:
+            (s, _acc, acc), segments = self._run(self.t, now, self._predict_fn)
+            return VehicleEstimate(
+                t=now, p=s[0:3], v=s[3:6], q=s[56:60], omega=s[61:64], acc=acc,
+                thrust_scale=float(s[6]), cov=s[7:56].reshape((7, 7), order="F"),
             ), segments  # fmt: skip
         if now > self.t:
             x, P, shape, segments = self.propagate(self.kf.x, self.kf.P, self.shape, self.t, now)
@@ -443,3 +560,180 @@ class VehicleFilter:
     def thrust_now(self) -> tuple[np.ndarray, float]:
         """Rotation and effective mass-normalised thrust k a_eff at the filter time."""
         return frames.quat_to_rotmat(self.shape.q), float(self.kf.x[6]) * self.shape.a_eff
+
+
+# --------------------------------------------------------------------------- compiled path
+#
+# With ``[estimator] jit`` the filter's arithmetic runs in two compiled CasADi
+# functions (one call per frame, one per estimate) instead of ~40 small numpy and
+# float operations per command segment: the same equations as the methods above,
+# written once more on SX symbols (branches as if_else), tested equal to them.
+#
+# Packed state ``s`` (65): x (7), P (49, column-major), attitude q (4), lagged
+# thrust a_eff, rate w_eff (3), commands_in_force (1 or 0).
+# One segment row (15): h, commanded a_q, commanded rate (3), has_command,
+# telemetry rate at the start (flag, 3), at the end (flag, 3), active (0: padding).
+_NS = 65
+_NROW = 15
+SEGMENTS = 8  # segments per compiled call; longer intervals take several calls
+
+
+def _sx_quat_times_exp(q, w, h):
+    """:func:`_quat_times_exp` on SX."""
+    p = w * h
+    th = ca.sqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2])
+    small = th < 1e-12
+    sn = ca.if_else(small, 0.5, ca.sin(0.5 * th) / th)
+    ew = ca.if_else(small, 1.0, ca.cos(0.5 * th))
+    ex, ey, ez = sn * p[0], sn * p[1], sn * p[2]
+    w1, x1, y1, z1 = q[0], q[1], q[2], q[3]
+    return ca.vertcat(
+        w1 * ew - x1 * ex - y1 * ey - z1 * ez,
+        w1 * ex + x1 * ew + y1 * ez - z1 * ey,
+        w1 * ey - x1 * ez + y1 * ew + z1 * ex,
+        w1 * ez + x1 * ey - y1 * ex + z1 * ew,
+    )
+
+
+def _sx_unit(q):
+    return q / ca.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+
+
+def _sx_attitude_error(q0, q1):
+    """:func:`_attitude_error` on SX."""
+    a, b, c, d = q0[0], -q0[1], -q0[2], -q0[3]
+    e, f, g, h = q1[0], q1[1], q1[2], q1[3]
+    w = a * e - b * f - c * g - d * h
+    v = ca.vertcat(a * f + b * e + c * h - d * g, a * g - b * h + c * e + d * f,
+                   a * h + b * g - c * f + d * e)  # fmt: skip
+    flip = w < 0
+    w = ca.if_else(flip, -w, w)
+    v = ca.if_else(flip, -v, v)
+    s = ca.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    return ca.if_else(s < 1e-12, 2.0, 2.0 * ca.atan2(s, w) / s) * v
+
+
+def _sx_lag_rate(w, w_cmd, h, tau: float, amax: float):
+    """:func:`lag_rate` on SX."""
+    e = w_cmd - w
+    sign = ca.if_else(e >= 0, 1.0, -1.0)
+    if tau <= 0:
+        return w + sign * ca.fmin(ca.fabs(e), amax * h)
+    t_lin = (ca.fabs(e) - amax * tau) / amax
+    return ca.if_else(
+        t_lin >= h,
+        w + sign * amax * h,
+        ca.if_else(
+            t_lin > 0,
+            w_cmd - sign * amax * tau * ca.exp(-(h - t_lin) / tau),
+            w_cmd - e * ca.exp(-h / tau),
+        ),
+    )
+
+
+def _sx_telemetry_reset(w_model, w_cmd, in_force, flag, measured):
+    """:meth:`VehicleFilter._telemetry_reset` on SX (``flag``: a sample exists)."""
+    differs = (
+        (measured[0] != w_model[0]) + (measured[1] != w_model[1]) + (measured[2] != w_model[2])
+    )
+    applies = ca.logic_and(flag > 0, differs > 0)
+    ref = ca.if_else(in_force > 0, w_model, w_cmd)
+    d = ca.fabs(measured - ref)
+    ok = ca.fmax(ca.fmax(d[0], d[1]), d[2]) <= VehicleFilter.RATE_MISMATCH
+    return ca.if_else(applies, measured, w_model), ca.if_else(applies, ok, in_force)
+
+
+def _sx_segment(s, row, vehicle: VehicleConfig, cfg: EstimatorConfig):
+    """One step of :meth:`VehicleFilter.propagate` (``_advance_shape`` + the KF
+    predict, ground included) on the packed state; an inactive row keeps ``s``."""
+    x, P = s[0:7], ca.reshape(s[7:56], 7, 7)
+    q, a_eff, w_eff, in_force = s[56:60], s[60], s[61:64], s[64]
+    h, has_cmd = row[0], row[5] > 0
+    a_cmd = ca.if_else(has_cmd, row[1], a_eff)
+    w_cmd = ca.if_else(has_cmd, row[2:5], w_eff)
+    tau_a = vehicle.thrust_tau
+    ea = ca.exp(-h / tau_a) if tau_a > 0 else 0.0
+    a1 = a_cmd + (a_eff - a_cmd) * ea
+    a_mean = a_cmd + (a_eff - a_cmd) * ca.if_else(h > 0, tau_a / h * (1.0 - ea), 1.0)
+    w0, in_force = _sx_telemetry_reset(w_eff, w_cmd, in_force, row[6], row[7:10])
+    target = ca.if_else(in_force > 0, w_cmd, w0)
+    w1 = ca.vertcat(*[
+        _sx_lag_rate(w0[i], target[i], h, vehicle.rate_tau, vehicle.ang_accel_max)
+        for i in range(3)
+    ])  # fmt: skip
+    w = 0.5 * (w0 + w1)
+    w1, in_force = _sx_telemetry_reset(w1, w_cmd, in_force, row[10], row[11:14])
+    qm = _sx_quat_times_exp(q, w, 0.5 * h)
+    qw, qx, qy, qz = qm[0], qm[1], qm[2], qm[3]
+    k = 2.0 * a_mean / (qw * qw + qx * qx + qy * qy + qz * qz)
+    c = ca.vertcat(k * (qx * qz + qw * qy), k * (qy * qz - qw * qx),
+                   a_mean - k * (qx * qx + qy * qy))  # fmt: skip
+    q1 = _sx_unit(_sx_quat_times_exp(q, w, h))
+    acc = x[6] * c - ca.DM(_GVEC)
+    on_ground = ca.logic_and(
+        ca.logic_and(x[2] <= cfg.ground + GROUND_MARGIN, acc[2] < 0), x[5] <= 0.1
+    )
+    c = ca.if_else(on_ground, ca.SX.zeros(3), c)
+    x = ca.if_else(on_ground, ca.vertcat(x[0:3], ca.SX.zeros(3), x[6]), x)
+    acc = ca.if_else(on_ground, ca.SX.zeros(3), acc)
+    F = ca.SX.eye(7)
+    for i in range(3):
+        F[i, 3 + i] = h
+        F[i, 6] = 0.5 * h * h * c[i]
+        F[3 + i, 6] = h * c[i]
+    g = ca.if_else(on_ground, 0.0, G)
+    u = ca.vertcat(0, 0, -0.5 * h * h * g, 0, 0, -h * g, 0)
+    qa = cfg.vehicle_accel_noise**2
+    i3 = ca.SX.eye(3)
+    Q = ca.SX.zeros(7, 7)
+    Q[0:3, 0:3] = qa * h**3 / 3 * i3
+    Q[0:3, 3:6] = qa * h**2 / 2 * i3
+    Q[3:6, 0:3] = qa * h**2 / 2 * i3
+    Q[3:6, 3:6] = qa * h * i3
+    Q[6, 6] = cfg.vehicle_thrust_scale_noise**2 * h
+    s_new = ca.vertcat(F @ x + u, ca.vec(F @ P @ F.T + Q), q1, a1, w1, in_force)
+    active = row[14] > 0
+    return ca.if_else(active, s_new, s), ca.if_else(active, acc, ca.SX.zeros(3))
+
+
+def _sx_correct(s, p, q_meas, cfg: EstimatorConfig):
+    """:meth:`VehicleFilter.correct`'s update (not its gate) on SX: (s after, NIS)."""
+    x, P = s[0:7], ca.reshape(s[7:56], 7, 7)
+    R = cfg.noise_pos**2 * ca.SX.eye(3)
+    y = p - x[0:3]
+    S_inv = ca.inv_minor(P[0:3, 0:3] + R)
+    nis = ca.bilin(S_inv, y, y)
+    K = P[:, 0:3] @ S_inv
+    xn = x + K @ y
+    xn[6] = ca.fmin(ca.fmax(xn[6], _K_BOUNDS[0]), _K_BOUNDS[1])
+    I_KH = ca.SX.eye(7)
+    I_KH[:, 0:3] -= K
+    Pn = I_KH @ P @ I_KH.T + K @ R @ K.T
+    q = s[56:60]
+    q1 = _sx_unit(_sx_quat_times_exp(q, _sx_attitude_error(q, q_meas), VehicleFilter.ATTITUDE_GAIN))
+    return ca.vertcat(xn, ca.vec(Pn), q1, s[60:65]), nis
+
+
+@functools.lru_cache(maxsize=8)
+def vehicle_functions(
+    vehicle: VehicleConfig, cfg: EstimatorConfig
+) -> tuple[ca.Function, ca.Function]:
+    """The compiled filter: ``frame(s, rows, p, q) -> (s prior, acc, s after, NIS)``
+    (propagate through up to ``SEGMENTS`` rows, then the correction, whose gate
+    the caller applies) and ``predict(s, rows) -> (s, acc, acc at the end)``."""
+    s = ca.SX.sym("s", _NS)
+    row = ca.SX.sym("row", _NROW)
+    seg = ca.Function("veh_segment", [s, row], list(_sx_segment(s, row, vehicle, cfg)))
+    prop = seg.mapaccum("veh_segments", SEGMENTS)
+    rows = ca.SX.sym("rows", _NROW, SEGMENTS)
+    p, q = ca.SX.sym("p", 3), ca.SX.sym("q", 4)
+    s_all, acc = prop(s, rows)
+    s_prior = s_all[:, SEGMENTS - 1]
+    s_post, nis = _sx_correct(s_prior, p, q, cfg)
+    frame = _function("veh_frame", [s, rows, p, q], [s_prior, acc, s_post, nis], cfg.jit)
+    qe = _sx_unit(s_prior[56:60])
+    axis = ca.vertcat(2 * (qe[1] * qe[3] + qe[0] * qe[2]), 2 * (qe[2] * qe[3] - qe[0] * qe[1]),
+                      1 - 2 * (qe[1] * qe[1] + qe[2] * qe[2]))  # fmt: skip
+    acc_end = s_prior[6] * axis * s_prior[60] - ca.DM(_GVEC)
+    predict = _function("veh_predict", [s, rows], [s_prior, acc, acc_end], cfg.jit)
+    return frame, predict

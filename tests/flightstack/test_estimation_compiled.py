@@ -1,0 +1,84 @@
+"""The estimator's compiled path (``[estimator] jit``) against its Python/numpy path.
+
+Both run the same synthetic flight (balance, throw, release, free flight and the
+pole's landing; 200 Hz mocap with drops and outliers, telemetry body rates, the
+autopilot disowning the commands for a while): every estimate, every NIS and every
+event must agree to rounding, so the compiled functions are the methods they
+replace, not an approximation of them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_estimation_sim import mocap_frames, simulate
+
+from flightstack.estimation import EstimatorConfig, PoleVehicleEstimator
+from planner.config import PoleConfig, VehicleConfig
+
+VEH, POLE = VehicleConfig(), PoleConfig()
+
+
+def _fly(truth, frames, cfg: EstimatorConfig):
+    est = PoleVehicleEstimator(VEH, POLE, cfg)
+    out = []
+    fi = 0
+    for k, (_tc, a_q, omega) in enumerate(truth.commands):
+        now = k * 0.01
+        while fi < len(frames) and frames[fi][0] <= now + 1e-9:
+            est.update_mocap(frames[fi][1])
+            fi += 1
+            f = est.free if est.mode == "free" else est.attached
+            out.append(("nis", est.mode, f.nis, f.rejected, est.vehicle.nis))
+        if k % 3 == 0:  # telemetry: the command, a little off (resets the rate loop)
+            w = np.asarray(omega) + 0.05 * np.sin(k)
+            if 80 <= k < 100:  # the autopilot flies its own rates: commands disowned
+                w = w + 1.0
+            est.set_angular_rate(now - 0.004, w)
+        v, p = est.estimate(now)
+        out.append(("est", v, p))
+        est.set_inputs(now, a_q, omega)
+    return est, out
+
+
+@pytest.fixture(scope="module")
+def flights():
+    truth = simulate(VEH, POLE, 3.3, throw_at=2.0, seed=4)
+    frames = mocap_frames(truth, drop=0.05, outliers=0.01, seed=51)
+    ref = _fly(truth, frames, EstimatorConfig(jit=False))
+    fast = _fly(truth, frames, EstimatorConfig(jit=True))
+    return ref, fast
+
+
+def test_compiled_path_is_the_python_path(flights):
+    (est_ref, ref), (est_fast, fast) = flights
+    assert est_fast.vehicle._fast and not est_ref.vehicle._fast
+    assert len(ref) == len(fast)
+    modes = set()
+    for a, b in zip(ref, fast, strict=True):
+        assert a[0] == b[0]
+        if a[0] == "nis":
+            assert a[1:2] == b[1:2] and a[3] == b[3]
+            for x, y in ((a[2], b[2]), (a[4], b[4])):
+                assert (x is None) == (y is None)
+                if x is not None:
+                    assert abs(x - y) <= 1e-7 * max(1.0, abs(x))
+            continue
+        (va, pa), (vb, pb) = a[1:], b[1:]
+        assert va.valid == vb.valid and pa.valid == pb.valid and pa.mode == pb.mode
+        if not va.valid:
+            continue
+        for f in ("p", "v", "q", "omega", "acc"):
+            np.testing.assert_allclose(getattr(vb, f), getattr(va, f), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(vb.cov, va.cov, rtol=1e-7, atol=1e-15)
+        assert abs(vb.thrust_scale - va.thrust_scale) < 1e-9
+        if pa.valid:
+            modes.add(pa.mode)
+            np.testing.assert_allclose(pb.s_p, pa.s_p, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(pb.cov, pa.cov, rtol=1e-6, atol=1e-15)
+            assert (pa.ab is None) == (pb.ab is None)
+    assert modes == {"attached", "free"}
+    assert est_ref.release_time == est_fast.release_time is not None
+    assert [e.message for e in est_ref.pop_events()] == [e.message for e in est_fast.pop_events()]
+    assert est_ref.vehicle.frames_rejected == est_fast.vehicle.frames_rejected > 0
+    assert est_ref.free.resting == est_fast.free.resting
