@@ -169,6 +169,7 @@ class Experiment:
         self._last_frame = None
         self._last_frame_receive: float | None = None
         self._early_frames: list = []
+        self._frames_to_log: list = []
         self.phase_lock = (
             MocapPhaseLock(self.dt, exp.mocap.phase_lag_s) if exp.mocap.phase_lock else None
         )
@@ -260,13 +261,15 @@ class Experiment:
         self._real_time_schedule()
         s = self._state
         cmd = self._step(s)
-        violation = self._check_safety(s, cmd)
-        if violation is not None:
-            # The setpoint of this tick still goes out (lockstep needs one per
-            # marker); the abort follows at once.
-            self._send(cmd)
-            raise AbortExperiment(str(violation))
+        # The setpoint goes out first, then the monitors judge this tick (the
+        # setpoint of a violating tick goes out too: lockstep needs one per marker,
+        # and the abort follows at once). In lockstep the SITL steps while the
+        # rest of the tick -- monitors, input records -- runs here.
         self._send(cmd)
+        violation = self._check_safety(s, cmd)
+        self._log_inputs()
+        if violation is not None:
+            raise AbortExperiment(str(violation))
         self._after_send(w0, frames_n)
         self._blocking_actions()
 
@@ -322,8 +325,7 @@ class Experiment:
             self.monitors.mocap.frame(f.t_receive)
             if self.phase_lock is not None:
                 self.phase_lock.frame(f.frame_number, f.t_capture)
-            for topic, msg in f.log_records():
-                self._write(topic, msg, f.t_receive)
+        self._frames_to_log = frames_in
         if frames_in:
             self._last_frame = frames_in[-1]
             self._last_frame_receive = frames_in[-1].t_receive
@@ -340,13 +342,21 @@ class Experiment:
             veh = pole = None
         self._veh, self._pole = veh, pole
         self._state = self._control_state(veh, pole)
+        return len(frames_in)
+
+    def _log_inputs(self) -> None:
+        """This tick's mocap frames and estimates to the log (after the setpoint)."""
+        for f in self._frames_to_log:
+            for topic, msg in f.log_records():
+                self._write(topic, msg, f.t_receive)
+        self._frames_to_log = []
         if self._state is not None:
+            veh, pole = self._veh, self._pole
             self._write("/estimate/vehicle", veh.message(), self.now)
             if getattr(pole, "valid", False):
                 self._write("/estimate/pole", pole.message(), self.now)
             if self.ticks % 4 == 0:
                 self._log_scene(veh, pole)
-        return len(frames_in)
 
     def _update_delay(self) -> None:
         """The uplink delay the loop compensates: configured, or measured in lockstep.
@@ -726,6 +736,7 @@ class Experiment:
 
     def _abort(self, reason: str) -> Outcome:
         self.abort_reason = reason
+        self._log_inputs()  # the aborted tick's frames and estimates
         self._event(f"abort: {reason}", "ERROR")
         was = self.phase
         self._enter(ABORT, reason)
