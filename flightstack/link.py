@@ -45,6 +45,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from pymavlink.dialects.v20 import common as mavlink2
 
+from flightstack import mavcodec
 from flightstack.errors import FlightstackError
 from flightstack.telemetry import (
     LANDED_STATES,
@@ -381,6 +382,9 @@ class MavlinkLink:
             _Sink(), srcSystem=self.cfg.sysid, srcComponent=self.cfg.compid
         )
         self._mav.robust_parsing = True
+        # A backend that sends message objects its own way (MAVSDK) overrides _send_now
+        # and gets pymavlink messages; ours sends the per-tick ones hand-packed (mavcodec).
+        self._hand_packed = type(self)._send_now is MavlinkLink._send_now
         self._transport = self._open(url)
         self._boot = time.monotonic()
         self._lockstep = False
@@ -401,7 +405,7 @@ class MavlinkLink:
         self._last_hb_sent_sim = -math.inf
         self._last_hb_sent_wall = -math.inf
         self._last_odom_time = -math.inf
-        self._last_setpoint: tuple[np.ndarray, float] | None = None
+        self._last_setpoint: tuple[list[float], float] | None = None
         self._last_setpoint_wall = -math.inf
         self._closed = False
 
@@ -530,6 +534,11 @@ class MavlinkLink:
         data, addr = got
         if not data:
             return True
+        if self._transport.datagram and self._mav.buf_len() == 0:
+            fast = mavcodec.decode_datagram(data)
+            if fast is not None:
+                self._decoded.extend([(m, addr) for m in fast])
+                return True
         try:
             msgs = self._mav.parse_buffer(data) or []
         except Exception:  # pymavlink raises assorted errors on hostile bytes
@@ -612,9 +621,10 @@ class MavlinkLink:
             st.last_heartbeat_time = t
             self._unstamped_state.add("last_heartbeat_time")
         elif mtype == "ATTITUDE":
-            rates = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=float)
+            # Plain floats here and below: this runs for every telemetry message.
+            rates = (float(msg.rollspeed), float(msg.pitchspeed), float(msg.yawspeed))
             angles = (msg.roll, msg.pitch, msg.yaw)
-            if not (np.all(np.isfinite(rates)) and all(map(math.isfinite, angles))):
+            if not all(map(math.isfinite, rates + angles)):
                 self.stats.invalid_values += 1
                 return
             rec = TelemetryAttitude(t, sysid, compid, seq, msg.time_boot_ms, *angles, *rates)
@@ -626,23 +636,21 @@ class MavlinkLink:
             self._unstamped_state.add("attitude_time")
             self._stamp(msg.time_boot_ms)
         elif mtype == "ATTITUDE_QUATERNION":
-            q = np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=float)
-            rates = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=float)
-            norm = float(np.linalg.norm(q))
-            if not (np.all(np.isfinite(q)) and np.all(np.isfinite(rates))) or abs(norm - 1) > 0.1:
+            q = [float(msg.q1), float(msg.q2), float(msg.q3), float(msg.q4)]
+            rates = (float(msg.rollspeed), float(msg.pitchspeed), float(msg.yawspeed))
+            norm = math.sqrt(sum(x * x for x in q))
+            if not all(map(math.isfinite, rates)) or not abs(norm - 1) <= 0.1:  # NaN too
                 self.stats.invalid_values += 1
                 return
-            rec = TelemetryAttitudeQuaternion(
-                t, sysid, compid, seq, msg.time_boot_ms, q.tolist(), *rates
-            )
-            st.attitude = frames.quat_from_ned_frd(q / norm)
+            rec = TelemetryAttitudeQuaternion(t, sysid, compid, seq, msg.time_boot_ms, q, *rates)
+            st.attitude = frames.quat_from_ned_frd([x / norm for x in q])
             st.omega = frames.rates_frd_to_flu(rates)
             st.attitude_time = t
             self._unstamped_state.add("attitude_time")
             self._stamp(msg.time_boot_ms)
         elif mtype == "LOCAL_POSITION_NED":
-            pv = np.array([msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz], dtype=float)
-            if not np.all(np.isfinite(pv)):
+            pv = [float(x) for x in (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)]
+            if not all(map(math.isfinite, pv)):
                 self.stats.invalid_values += 1
                 return
             rec = TelemetryLocalPositionNed(t, sysid, compid, seq, msg.time_boot_ms, *pv)
@@ -793,26 +801,29 @@ class MavlinkLink:
         tick marker; a second one in the same tick is held (``sent = False``).
         """
         v = self.vehicle
-        omega = np.asarray(omega_flu, dtype=float).reshape(3)
+        # Plain floats: numpy on three numbers costs more than the arithmetic (np.clip's
+        # result for finite input).
+        omega = np.asarray(omega_flu, dtype=float).reshape(3).tolist()
         a_req = float(a_q)
-        if not (np.all(np.isfinite(omega)) and math.isfinite(a_req)):
+        if not (all(map(math.isfinite, omega)) and math.isfinite(a_req)):
             self.stats.setpoints_nonfinite += 1
             log.warning("non-finite setpoint %s, %s replaced by level hover", omega, a_req)
-            omega_sent = np.zeros(3)
+            omega_sent = [0.0, 0.0, 0.0]
             a_sent = G
             saturated = True
         else:
-            omega_sent = np.clip(omega, -v.omega_max, v.omega_max)
+            lim = float(v.omega_max)
+            omega_sent = [min(max(w, -lim), lim) for w in omega]
             a_sent = min(max(a_req, v.a_q_min), v.a_q_max)
-            saturated = bool(np.any(omega_sent != omega) or a_sent != a_req)
+            saturated = omega_sent != omega or a_sent != a_req
         self._last_setpoint = (omega_sent, a_sent)
         sp = self._encode_setpoint(t, omega_sent, a_sent)
         return Setpoint(
             t=float(t),
             time_boot_ms=sp[0],
-            omega=omega.tolist(),
+            omega=omega,
             a_q=a_req,
-            omega_sent=omega_sent.tolist(),
+            omega_sent=omega_sent,
             a_q_sent=a_sent,
             thrust=sp[1],
             rates_frd=sp[2],
@@ -821,29 +832,31 @@ class MavlinkLink:
         )
 
     def _encode_setpoint(
-        self, t: float, omega_flu: np.ndarray, a_q: float
+        self, t: float, omega_flu: ArrayLike, a_q: float
     ) -> tuple[int, float, list[float], bool]:
-        rates = frames.rates_flu_to_frd(omega_flu)
+        rates = frames.rates_flu_to_frd(omega_flu).tolist()
         thrust = float(min(1.0, max(0.0, self.vehicle.accel_to_thrust(a_q))))
         ms = self._time_boot_ms(t)
         if self._lockstep and self._tick_answered:
             self.stats.setpoints_suppressed += 1
-            return ms, thrust, rates.tolist(), False
-        msg = mavlink2.MAVLink_set_attitude_target_message(
+            return ms, thrust, rates, False
+        args = (
             ms & 0xFFFFFFFF,
             self.target_system,
             self.target_component,
             TYPE_MASK_RATES_THRUST,
-            [1.0, 0.0, 0.0, 0.0],
-            float(rates[0]),
-            float(rates[1]),
-            float(rates[2]),
-            thrust,
+            (1.0, 0.0, 0.0, 0.0),
         )
+        if self._hand_packed:
+            msg = mavcodec.pack_set_attitude_target(*args, rates, thrust)
+        else:
+            msg = mavlink2.MAVLink_set_attitude_target_message(
+                *args[:4], list(args[4]), *rates, thrust
+            )
         self._send(msg)
         self._tick_answered = True
         self._last_setpoint_wall = time.monotonic()
-        return ms, thrust, rates.tolist(), True
+        return ms, thrust, rates, True
 
     def _keepalive(self, done: Callable[[], bool]) -> None:
         """Keep the stream alive during a blocking wait (re-send the last setpoint).
@@ -902,6 +915,18 @@ class MavlinkLink:
     def _send_odometry(
         self, time_usec: int, p_frd: np.ndarray, q_frd: np.ndarray, v_body: np.ndarray, quality: int
     ) -> bool:
+        if self._hand_packed:
+            msg = mavcodec.pack_odometry(
+                time_usec,
+                mavlink2.MAV_FRAME_LOCAL_FRD,
+                mavlink2.MAV_FRAME_BODY_FRD,
+                p_frd.tolist(),
+                q_frd.tolist(),
+                v_body.tolist(),
+                mavlink2.MAV_ESTIMATOR_TYPE_MOCAP,
+                quality,
+            )
+            return self._send(msg)
         nan21 = [math.nan] * 21
         msg = mavlink2.MAVLink_odometry_message(
             time_usec,
