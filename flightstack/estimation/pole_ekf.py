@@ -38,6 +38,7 @@ second order in the errors (well below 1e-6 rad at sub-degree errors).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import logging
@@ -177,7 +178,12 @@ def _compiled(fn: ca.Function) -> ca.Function:
 
 def _function(name: str, inputs, outputs, jit: bool) -> ca.Function:
     """A CasADi Function, compiled by the C compiler if ``jit`` (VM if that fails)."""
-    fn = ca.Function(name, inputs, outputs)
+    return _function_of(ca.Function(name, inputs, outputs), jit)
+
+
+def _function_of(fn: ca.Function, jit: bool) -> ca.Function:
+    """``fn`` compiled by the C compiler if ``jit`` (itself, in CasADi's VM, if that fails)."""
+    name = fn.name()
     if jit:
         try:
             return _compiled(fn)
@@ -193,6 +199,20 @@ def pole_functions(pole: PoleConfig, jit: bool = False) -> PoleFunctions:
     ``jit`` compiles the two RK4 steps and the free covariance step (free RK4:
     ~25 us in CasADi's VM, ~3 us compiled; a few seconds of compilation the first
     time, then loaded from the cache, see :func:`_compiled`)."""
+    fns = _sx_pole_functions(pole)
+    if not jit:
+        return fns
+    return dataclasses.replace(
+        fns,
+        att_step=_function_of(fns.att_step, jit),
+        free_step=_function_of(fns.free_step, jit),
+        free_predict=_function_of(fns.free_predict, jit),
+    )
+
+
+@functools.lru_cache(maxsize=8)
+def _sx_pole_functions(pole: PoleConfig) -> PoleFunctions:
+    """:func:`pole_functions` as SX functions (what the compiled filters are built of)."""
     L, mass = pole.L, pole.mass
     x = ca.SX.sym("x", 4)
     acc = ca.SX.sym("acc", 3)
@@ -207,7 +227,7 @@ def pole_functions(pole: PoleConfig, jit: bool = False) -> PoleFunctions:
     k3 = f_att(x + dt / 2 * k2)
     k4 = f_att(x + dt * k3)
     xn = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    att_step = _function("att_step", [x, acc, dt], [xn, ca.densify(ca.jacobian(xn, x))], jit)
+    att_step = ca.Function("att_step", [x, acc, dt], [xn, ca.densify(ca.jacobian(xn, x))])
 
     n = models.pole_axis(x[0], x[1], L)  # (27)
     att_axis = ca.Function("att_axis", [x], [n, ca.densify(ca.jacobian(n, x))])
@@ -231,7 +251,7 @@ def pole_functions(pole: PoleConfig, jit: bool = False) -> PoleFunctions:
     sn = s + dt / 6 * (j1 + 2 * j2 + 2 * j3 + j4)
     A = ca.densify(ca.jacobian(j1, s))
     sn_c, A_c = ca.cse([sn, A])
-    free_step = _function("free_step", [s, dt], [sn_c, A_c], jit)
+    free_step = ca.Function("free_step", [s, dt], [sn_c, A_c])
     # The whole covariance step in C as well (FreePoleEKF.step's numpy version
     # spends ~20 us on 12x12 products and Q): Phi = I + A dt + (A dt)^2 / 2,
     # Q of white (p'') and (Omega') noise, the state renormalised after.
@@ -254,7 +274,7 @@ def pole_functions(pole: PoleConfig, jit: bool = False) -> PoleFunctions:
     n_u = n_s / ca.norm_2(n_s)
     om = sn[9:12] - ca.dot(n_u, sn[9:12]) * n_u
     s_next, P_next = ca.cse([ca.vertcat(sn[0:6], n_u, om), ca.densify(F @ P @ F.T + Q)])
-    free_predict = _function("free_predict", [s, P, dt, qa, qw], [s_next, P_next], jit)
+    free_predict = ca.Function("free_predict", [s, P, dt, qa, qw], [s_next, P_next])
 
     p_q = ca.SX.sym("p_q", 3)
     v_q = ca.SX.sym("v_q", 3)
@@ -263,6 +283,153 @@ def pole_functions(pole: PoleConfig, jit: bool = False) -> PoleFunctions:
         "handover", [p_q, v_q, x], [sp, ca.densify(ca.jacobian(sp, ca.vertcat(p_q, v_q, x)))]
     )
     return PoleFunctions(att_step, att_axis, att_force, free_step, handover, free_predict)
+
+
+# --------------------------------------------------------------------------- compiled filters
+#
+# With ``[estimator] jit`` each filter's predict (through all its steps) and its
+# update (innovation, gain, Joseph form, unit-norm projection) are one compiled
+# call each: the methods below, written once more on SX symbols (branches as
+# if_else), with the configuration's noise baked in; tests compare both paths.
+
+ATT_SEGMENTS = 8  # attached steps per compiled call (the vehicle's segments)
+FREE_STEPS = 4  # free steps per compiled call (estimate: ~35 ms ahead at 10 ms)
+
+
+def _sx_tangent_basis(n):
+    """:func:`tangent_basis` on SX."""
+    x, y, z = n[0], n[1], n[2]
+    e1 = ca.if_else(ca.fabs(x) < 0.8, ca.vertcat(0.0, z, -y), ca.vertcat(-z, 0.0, x))
+    e1 = e1 / ca.sqrt(e1[0] * e1[0] + e1[1] * e1[1] + e1[2] * e1[2])
+    a, b, c = e1[0], e1[1], e1[2]
+    return ca.horzcat(e1, ca.vertcat(y * c - z * b, z * a - x * c, x * b - y * a))
+
+
+def _sx_update(x, P, y, H, R):
+    """The EKF update of :meth:`_PoleFilter.apply` (gain, Joseph form): (x, P, NIS, S)."""
+    S = H @ P @ H.T + R
+    S_inv = ca.inv(S)
+    K = P @ H.T @ S_inv
+    I_KH = ca.SX.eye(x.numel()) - K @ H
+    return x + K @ y, I_KH @ P @ I_KH.T + K @ R @ K.T, ca.bilin(S_inv, y, y), S
+
+
+def _sx_project_unit_axis(x, P):
+    """:func:`project_unit_axis` on SX."""
+    n_raw, om = x[6:9], x[9:12]
+    n = n_raw / ca.norm_2(n_raw)
+    Pn = ca.SX.eye(3) - n @ n.T
+    dn = Pn / ca.norm_2(n_raw)
+    no = ca.dot(n, om)
+    J = ca.SX.eye(12)
+    J[6:9, 6:9] = dn
+    J[9:12, 9:12] = Pn
+    J[9:12, 6:9] = -(n @ om.T + no * ca.SX.eye(3)) @ dn
+    M = J @ P @ J.T
+    return ca.vertcat(x[0:6], n, om - no * n), 0.5 * (M + M.T)
+
+
+def _finite(*exprs):
+    """1 if every element is finite (NaN compares false)."""
+    ok = 1
+    for e in exprs:
+        for i in range(e.numel()):
+            ok = ca.logic_and(ok, ca.fabs(e[i]) < ca.inf)
+    return ok
+
+
+@dataclass(frozen=True)
+class FilterFunctions:
+    """The compiled predict and update of both pole filters (:func:`filter_functions`)."""
+
+    # (x4, P, h (ATT_SEGMENTS), acc (3 x ATT_SEGMENTS)) -> (x, P, alive): AttachedPoleEKF._propagate
+    att_predict: ca.Function
+    # (x4, P, d, n_meas, R_d) -> (x, P, NIS): AttachedPoleEKF.innovation + apply
+    att_update: ca.Function
+    # (s_p, P, p_meas, n_meas) -> (s_p, P, NIS, log-likelihood): FreePoleEKF.innovation + apply
+    free_update: ca.Function
+    # (s_p, P, h (FREE_STEPS)) -> (s_p, P, both projected): FreePoleEKF.step in flight / at rest
+    free_ahead: ca.Function
+    rest_ahead: ca.Function
+
+
+@functools.lru_cache(maxsize=8)
+def filter_functions(pole: PoleConfig, cfg: EstimatorConfig) -> FilterFunctions:
+    """Compile the pole filters' steps for ``pole`` with ``cfg``'s noise (cached on
+    disk like :func:`pole_functions`; a zero step size marks an unused slot)."""
+    fns = _sx_pole_functions(pole)
+    L, ang = pole.L, cfg.noise_ang**2
+
+    x, P = ca.SX.sym("x", 4), ca.SX.sym("P", 4, 4)
+    hs, accs = ca.SX.sym("h", ATT_SEGMENTS), ca.SX.sym("acc", 3, ATT_SEGMENTS)
+    qn = cfg.attached_accel_noise**2
+    xk, Pk, alive = x, P, 1
+    max_ab = 0.98 * L
+    for k in range(ATT_SEGMENTS):
+        h = hs[k]
+        xn, F = fns.att_step(xk, accs[:, k], h)
+        Q = ca.SX.zeros(4, 4)
+        Q[0, 0] = Q[1, 1] = qn * h**3 / 3
+        Q[0, 2] = Q[2, 0] = Q[1, 3] = Q[3, 1] = qn * h**2 / 2
+        Q[2, 2] = Q[3, 3] = qn * h
+        Pn = F @ Pk @ F.T + Q
+        fin = _finite(xn, Pn)
+        use = ca.logic_and(ca.logic_and(alive, h > 0), fin)
+        r = ca.sqrt(xn[0] * xn[0] + xn[1] * xn[1])
+        scale = ca.if_else(r > max_ab, max_ab / r, 1.0)  # AttachedPoleEKF._clamped
+        xk = ca.if_else(use, ca.vertcat(xn[0:2] * scale, xn[2:4]), xk)
+        Pk = ca.if_else(use, Pn, Pk)
+        alive = ca.logic_and(alive, ca.logic_or(h <= 0, fin))
+    att_predict = ca.Function("att_predict", [x, P, hs, accs], [xk, Pk, alive])
+
+    d, n_meas, R_d = ca.SX.sym("d", 3), ca.SX.sym("n_meas", 3), ca.SX.sym("R_d", 3, 3)
+    n, J = fns.att_axis(x)
+    B = _sx_tangent_basis(n)
+    R = ca.diagcat(R_d, ang * ca.SX.eye(2))
+    y = ca.vertcat(d - L * n, B.T @ n_meas)
+    xu, Pu, nis, _S = _sx_update(x, P, y, ca.vertcat(L * J, B.T @ J), R)
+    att_update = ca.Function("att_update", [x, P, d, n_meas, R_d], [xu, Pu, nis])
+
+    s, Ps = ca.SX.sym("s_p", 12), ca.SX.sym("P", 12, 12)
+    p_meas = ca.SX.sym("p_meas", 3)
+    B = _sx_tangent_basis(s[6:9])
+    H = ca.SX.zeros(5, 12)
+    H[0:3, 0:3] = ca.SX.eye(3)
+    H[3:5, 6:9] = B.T
+    R = ca.diag(ca.vertcat(*[cfg.noise_pos**2] * 3, ang, ang))
+    y = ca.vertcat(p_meas - s[0:3], B.T @ n_meas)
+    su, Pu, nis, S = _sx_update(s, Ps, y, H, R)
+    su, Pu = _sx_project_unit_axis(su, Pu)
+    loglik = -0.5 * (nis + ca.log(ca.det(S)) + 5 * math.log(2 * math.pi))
+    free_update = ca.Function("free_update", [s, Ps, p_meas, n_meas], [su, Pu, nis, loglik])
+
+    hf = ca.SX.sym("h", FREE_STEPS)
+    qa, qw, qr = cfg.free_accel_noise**2, cfg.free_ang_accel_noise**2, cfg.rest_noise**2
+    ahead = []
+    for resting in (False, True):
+        sk, Pk = s, Ps
+        for k in range(FREE_STEPS):
+            h = hf[k]
+            if resting:  # FreePoleEKF.step at rest: p and n a random walk
+                nk = sk[6:9]
+                Q = ca.SX.zeros(12, 12)
+                Q[0:3, 0:3] = qr * h * ca.SX.eye(3)
+                Q[6:9, 6:9] = qr * h * (ca.SX.eye(3) - nk @ nk.T)
+                sn, Pn = sk, Pk + Q
+            else:
+                sn, Pn = fns.free_predict(sk, Pk, h, qa, qw)
+            sk, Pk = ca.if_else(h > 0, sn, sk), ca.if_else(h > 0, Pn, Pk)
+        name = "rest_ahead" if resting else "free_ahead"
+        outs = [sk, Pk, *_sx_project_unit_axis(sk, Pk)]
+        ahead.append(ca.Function(name, [s, Ps, hf], [ca.densify(o) for o in outs]))
+
+    def compiled(fn):
+        return _function_of(fn, cfg.jit)
+
+    return FilterFunctions(
+        compiled(att_predict), compiled(att_update), compiled(free_update),
+        compiled(ahead[0]), compiled(ahead[1]),
+    )  # fmt: skip
 
 
 # --------------------------------------------------------------------------- helpers
@@ -304,9 +471,25 @@ class Innovation:
     S_inv: np.ndarray | None = None
 
     @property
+    def dof(self) -> int:
+        return len(self.y)
+
+    @property
     def log_likelihood(self) -> float:
         sign, logdet = np.linalg.slogdet(self.S)
         return -0.5 * (self.nis + logdet + len(self.y) * math.log(2 * math.pi))
+
+
+@dataclass
+class CompiledInnovation:
+    """An innovation from a compiled update (:class:`FilterFunctions`): its NIS and
+    log-likelihood, and the posterior (unit axis projected) applying it gives."""
+
+    nis: float
+    dof: int
+    x: np.ndarray
+    P: np.ndarray
+    log_likelihood: float = math.nan
 
 
 class _PoleFilter:
@@ -334,16 +517,19 @@ class _PoleFilter:
     def P(self) -> np.ndarray:
         return self.ekf.P
 
-    def apply(self, inn: Innovation) -> bool:
+    def apply(self, inn: Innovation | CompiledInnovation) -> bool:
         """Gate and, if accepted, update; returns whether it was accepted."""
         self.nis = inn.nis
-        self.rejected = inn.nis > gate_threshold(self.cfg.gate_probability, len(inn.y))
+        self.rejected = inn.nis > gate_threshold(self.cfg.gate_probability, inn.dof)
         if self.rejected:
             self.rejections += 1
             self.consecutive_rejections += 1
             return False
         self.consecutive_rejections = 0
         self.updates += 1
+        if isinstance(inn, CompiledInnovation):
+            self.ekf.x, self.ekf.P = inn.x, inn.P
+            return True
         # filterpy's ExtendedKalmanFilter.update written out (the same gain and
         # Joseph form), with the S^-1 the gate used: its generic version
         # (callbacks, deepcopy, posterior copies) costs ~30 us more per frame.
@@ -384,6 +570,10 @@ class AttachedPoleEKF(_PoleFilter):
         self._force = _Fast(fns.att_force)
         self._max_ab = 0.98 * pole.L
         self._q: dict[float, np.ndarray] = {}  # process noise per step size
+        self._fast = cfg.jit
+        if self._fast:
+            ff = filter_functions(pole, cfg)
+            self._c_predict, self._c_update = _Fast(ff.att_predict), _Fast(ff.att_update)
 
     def reset(self, t: float, ab: np.ndarray, ab_std: float) -> None:
         """Start from a measured deflection, rates unknown (1 rad/s of tilt rate)."""
@@ -428,11 +618,30 @@ class AttachedPoleEKF(_PoleFilter):
         singular: each step starts from a clamped deflection, and a step that
         still leaves the domain (NaN) ends the propagation there; the pole has
         fallen off the model, and the next frames reset or free it."""
+        if self._fast:
+            return self._propagate_compiled(x, P, segments)
         for h, acc in segments:
             xn, Pn = self.step(x, P, h, acc)
             if not (np.all(np.isfinite(xn)) and np.all(np.isfinite(Pn))):
                 break
             x, P = self._clamped(xn), Pn
+        return x, P
+
+    def _propagate_compiled(self, x: np.ndarray, P: np.ndarray, segments):
+        """:meth:`_propagate`, ``ATT_SEGMENTS`` steps per compiled call."""
+        if isinstance(segments, list):
+            segments = list(zip(*segments, strict=True)) or [(), ()]
+            h, acc = np.array(segments[0], dtype=float), np.array(segments[1], dtype=float)
+        else:
+            h, acc = segments.h, segments.acc
+        K = ATT_SEGMENTS
+        for i in range(0, len(h), K):
+            hk, ak = np.zeros(K), np.zeros((K, 3))
+            hk[: len(h) - i], ak[: len(h) - i] = h[i : i + K], acc[i : i + K]
+            x, P, alive = self._c_predict.flat(x, P.ravel(order="F"), hk, ak.ravel())
+            P = P.reshape((4, 4), order="F")
+            if not alive[0]:
+                break
         return x, P
 
     def predict(self, segments: list[tuple[float, np.ndarray]], t: float) -> None:
@@ -451,6 +660,11 @@ class AttachedPoleEKF(_PoleFilter):
     ) -> Innovation:
         """Against the pole's offset from the vehicle d = p_p - p_q (if given, with
         covariance R_d) and its axis; h = (L n(a, b), B^T n(a, b)), (26)-(27)."""
+        if self._fast and d is not None:
+            x, P, nis = self._c_update.flat(
+                self.ekf.x, self.ekf.P.ravel(order="F"), d, n_meas, R_d.ravel(order="F")
+            )
+            return CompiledInnovation(float(nis[0]), 5, x, P.reshape((4, 4), order="F"))
         n, J = self.axis(self.ekf.x)
         B = tangent_basis(n)
         ang = self.cfg.noise_ang**2
@@ -524,6 +738,11 @@ class FreePoleEKF(_PoleFilter):
         self._step = _Fast(fns.free_step)
         # compiled ~8 us per step; in the VM ~40 us, slower than numpy's ~24 us
         self._predict = _Fast(fns.free_predict) if cfg.jit else None
+        self._fast = cfg.jit
+        if self._fast:
+            ff = filter_functions(pole, cfg)
+            self._c_update = _Fast(ff.free_update)
+            self._c_ahead, self._c_rest = _Fast(ff.free_ahead), _Fast(ff.rest_ahead)
         self._qa, self._qw = cfg.free_accel_noise**2, cfg.free_ang_accel_noise**2
         self.resting = False
         self._H = np.zeros((5, 12))
@@ -600,26 +819,50 @@ class FreePoleEKF(_PoleFilter):
         Q[3:6, 3:6] = qa * h * _EYE3
         return Q
 
-    def predicted(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        x, P = self.ekf.x, self.ekf.P
-        rest = t - self.t
+    def _steps(self, t: float) -> list[float]:
+        """The step sizes from the filter time to ``t``."""
+        hs, rest = [], t - self.t
         while rest > 1e-9:
             h = min(rest, self.cfg.max_step)
-            x, P = self.step(x, P, h)
+            hs.append(h)
             rest -= h
+        return hs
+
+    def _ahead(self, hs: list[float], project: bool) -> tuple[np.ndarray, np.ndarray]:
+        """The steps ``hs`` from the filter state, ``FREE_STEPS`` per compiled call."""
+        fn, K = self._c_rest if self.resting else self._c_ahead, FREE_STEPS
+        x, P = self.ekf.x, self.ekf.P
+        for i in range(0, max(len(hs), 1), K):
+            chunk = hs[i : i + K]
+            out = fn.flat(x, P.ravel(order="F"), chunk + [0.0] * (K - len(chunk)))
+            x, P = out[0], out[1].reshape((12, 12), order="F")
+        return (out[2], out[3].reshape((12, 12), order="F")) if project else (x, P)
+
+    def predicted(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        if self._fast:
+            return self._ahead(self._steps(t), project=True)
+        x, P = self.ekf.x, self.ekf.P
+        for h in self._steps(t):
+            x, P = self.step(x, P, h)
         return project_unit_axis(x, P)
 
     def predict(self, t: float) -> None:
         x, P = self.ekf.x, self.ekf.P
-        rest = t - self.t
-        while rest > 1e-9:
-            h = min(rest, self.cfg.max_step)
-            x, P = self.step(x, P, h)
-            rest -= h
+        if self._fast and self.resting:
+            x, P = self._ahead(self._steps(t), project=False)
+        else:
+            for h in self._steps(t):
+                x, P = self.step(x, P, h)
         self.ekf.x, self.ekf.P, self.t = x, P, t  # projected at the update
 
     def innovation(self, p_meas: np.ndarray, n_meas: np.ndarray) -> Innovation:
         """h = (p, B^T n), linear in s_p for the basis B of the predicted axis."""
+        if self._fast:
+            x, P, nis, ll = self._c_update.flat(
+                self.ekf.x, self.ekf.P.ravel(order="F"), p_meas, n_meas
+            )
+            P = P.reshape((12, 12), order="F")
+            return CompiledInnovation(float(nis[0]), 5, x, P, float(ll[0]))
         x = self.ekf.x
         B = tangent_basis(x[6:9])
         H = self._H.copy()

@@ -82,3 +82,38 @@ def test_compiled_path_is_the_python_path(flights):
     assert [e.message for e in est_ref.pop_events()] == [e.message for e in est_fast.pop_events()]
     assert est_ref.vehicle.frames_rejected == est_fast.vehicle.frames_rejected > 0
     assert est_ref.free.resting == est_fast.free.resting
+
+
+@pytest.mark.parametrize("flat", [False, True])
+def test_compiled_path_is_the_python_path_through_landing_and_rest(flat):
+    """A pole thrown from a hovering vehicle falls, lands (and is laid flat), rests."""
+    from test_estimation import _static_frames
+
+    p0, v0 = np.array([0.0, 0.0, 1.2]), np.array([0.3, 0.0, 1.0])
+    frames, _t_land = _static_frames(p0, v0, np.array([2.0, 0.0, 0.0]), 2.0, seed=31, flat=flat)
+    runs = []
+    for jit in (False, True):
+        est = PoleVehicleEstimator(VEH, POLE, EstimatorConfig(jit=jit))
+        out = []
+        for f in frames:
+            est.update_mocap(f)
+            _v, p = est.estimate(f.t_capture + 0.035)
+            out.append((p.valid, p.mode, est.free.resting, est.free.nis, p.s_p, p.cov))
+        runs.append((est, out))
+    (ref, a), (fast, b) = runs
+    assert fast.free._fast and not ref.free._fast
+    for ra, rb in zip(a, b, strict=True):
+        assert ra[0:3] == rb[0:3]
+        assert (ra[3] is None) == (rb[3] is None)
+        if ra[3] is not None:
+            assert abs(ra[3] - rb[3]) <= 1e-7 * max(1.0, ra[3])
+        if not ra[0]:
+            continue
+        # This pole starts from a reset (Omega = 0 exactly, a spin-free throw), where
+        # the drag's Jacobian is not smooth: rounding in the state (1e-15) moves the
+        # covariance by ~1e-5 of its norm and the (zero) spin by ~1e-8 rad/s.
+        np.testing.assert_allclose(rb[4], ra[4], rtol=0, atol=1e-6)
+        assert np.linalg.norm(rb[5] - ra[5]) <= 1e-4 * np.linalg.norm(ra[5])
+    assert fast.free.resting and [e.message for e in ref.pop_events()] == [
+        e.message for e in fast.pop_events()
+    ]
