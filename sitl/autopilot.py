@@ -81,6 +81,18 @@ class Command:
     thrust: float
 
 
+def _motors_off() -> Command:
+    c = Command(np.zeros(3), 0.0)
+    c.rates_flu.flags.writeable = False  # shared by every caller: must stay zero
+    return c
+
+
+#: The command of a disarmed or landed vehicle. One shared object, so that the server,
+#: which passes a command to the world only when it is a new object, does not redo it
+#: every tick while the vehicle sits disarmed.
+MOTORS_OFF = _motors_off()
+
+
 class Autopilot:
     """One vehicle's commander and internal position controller."""
 
@@ -235,7 +247,7 @@ class Autopilot:
             self.held = False
             self._emit(t, "released", "hover start: vehicle released")
         if not self.armed:
-            return Command(np.zeros(3), 0.0)
+            return MOTORS_OFF
         if self.mode == (MAIN_OFFBOARD, 0) and self.setpoint is not None:
             return self.setpoint
         return self._internal(t, dt, truth)
@@ -252,13 +264,13 @@ class Autopilot:
                     self._ground_since = t
                 if t - self._ground_since >= self.config.auto_disarm_s:
                     self._disarm(t, "landed: auto-disarm")
-                return Command(np.zeros(3), 0.0)
+                return MOTORS_OFF
             self._ground_since = None
             target = np.array([self._target_p[0], self._target_p[1], p[2]])
             return self._track(truth, target, np.array([0.0, 0.0, -self.config.land_speed]), 0.0)
         if self.mode in _IDLE_LIKE:
             if truth.on_ground:
-                return Command(np.zeros(3), 0.0)
+                return MOTORS_OFF
             # centred sticks: level, hover thrust (no position loop)
             a = np.array([0.0, 0.0, G])
             return self._attitude(truth, a)

@@ -71,6 +71,20 @@ class InjectionSchedule:
     def __len__(self) -> int:
         return len(self._items)
 
+    def any_due(self, t: float, t_offboard: float | None) -> bool:
+        """Whether :meth:`due` at ``t`` would return anything (no side effects); the
+        schedule is monotone, so False also means nothing is due before ``t``."""
+        if t_offboard is None:
+            return False
+        rel = t - t_offboard + 1e-9
+        for k, inj in enumerate(self._items):
+            if not self._started[k]:
+                if rel >= inj.t:
+                    return True
+            elif not self._ended[k] and rel >= inj.t + inj.dur:
+                return True
+        return False
+
     def due(self, t: float, t_offboard: float | None) -> list[Action]:
         """Actions due at sim time ``t``; nothing before the first OFFBOARD entry."""
         if t_offboard is None:

@@ -333,19 +333,26 @@ class MavlinkEndpoint:
             return
         if self.signing:
             raise ValueError("send_payload on a signed link: send the message object")
+        self.link.down.push(self._frame_payload(msgid, crc_extra, payload), t)
+
+    def _frame_payload(self, msgid: int, crc_extra: int, payload: bytes) -> bytes:
         frame = self._frame(msgid, self.mav, crc_extra, payload)
         self.mav.seq = (self.mav.seq + 1) % 256
-        self.link.down.push(frame, t)
+        return frame
 
     def send_now(self, msg: mavlink2.MAVLink_message) -> None:
         """Send at once, past the link faults (the lockstep tick marker)."""
         if self.peer is not None:
             self._sendto(self.pack(msg))
 
-    def flush(self, t: float, marker: mavlink2.MAVLink_message | None = None) -> None:
+    def flush(
+        self, t: float, marker: mavlink2.MAVLink_message | tuple[int, int, bytes] | None = None
+    ) -> None:
         """Put out what is due, several frames to a datagram as PX4 does (fewer syscalls).
 
-        ``marker`` (the lockstep tick marker) goes out last, past the faults: in the
+        ``marker`` (the lockstep tick marker; a message, or on an unsigned link
+        ``(msgid, crc_extra, payload)`` as :meth:`send_payload` takes them) goes out
+        last, past the faults: in the
         same datagram as the tick's telemetry, so a lockstep client wakes once per tick,
         not twice; in a datagram of its own if the link corrupts bytes (a client's
         parser that loses sync on a corrupted frame must not lose the marker with it).
@@ -357,7 +364,7 @@ class MavlinkEndpoint:
                 batch = b""
             batch += data
         if marker is not None and self.peer is not None:
-            frame = self.pack(marker)
+            frame = self._frame_payload(*marker) if type(marker) is tuple else self.pack(marker)
             if self.link.down.config.corrupt or len(batch) + len(frame) > MAX_DATAGRAM:
                 if batch:
                     self._sendto(batch)

@@ -164,11 +164,21 @@ class MocapModel:
 
     # ------------------------------------------------------------------ timing
 
-    def next_capture_time(self, t: float) -> float:
-        """The first capture instant k / rate_hz >= t not yet captured."""
+    def next_capture_time(self, t: float, next_index: int | None = None) -> float:
+        """The first capture instant k / rate_hz >= t not yet captured (or, with
+        ``next_index``, with that as the index of the next capture: for planning ahead)."""
         rate = self.config.rate_hz
-        k = max(self._k_next, math.ceil(t * rate - 1e-9))
+        k = max(self._k_next if next_index is None else next_index, math.ceil(t * rate - 1e-9))
         return k / rate
+
+    @property
+    def next_index(self) -> int:
+        """Index k of the capture instant k / rate_hz that comes next (none before it)."""
+        return self._k_next
+
+    def index_after(self, t: float) -> int:
+        """:attr:`next_index` once the capture at ``t`` is taken."""
+        return math.floor(t * self.config.rate_hz + 1e-9) + 1
 
     def capture(self, t: float, poses: dict[str, Pose]) -> None:
         """Take one frame of the truth at sim time ``t``.
@@ -176,7 +186,7 @@ class MocapModel:
         A body missing from ``poses`` is reported as not tracked (Motive streams
         such a body with the tracking-valid flag cleared and a zero pose).
         """
-        self._k_next = math.floor(t * self.config.rate_hz + 1e-9) + 1
+        self._k_next = self.index_after(t)
         self._frame_number += 1
         self.stats["frames_captured"] += 1
         cfg = self.config

@@ -266,6 +266,8 @@ class SitlServer:
         if self._k == 0:
             self._captures(t0)
             self._log_truth(t0)
+        if self.lockstep and self._quiet_until(k_end / self.rate_hz):
+            self._step_tick(k_end)
         while self._k < k_end:
             k_next = k_end
             if self.lockstep:
@@ -297,7 +299,7 @@ class SitlServer:
             v.send_telemetry(t_end, self._truth(i))
             self._drain_events(v, t_end)
             # lockstep: the tick marker last, in the telemetry's datagram
-            v.flush(t_end, v.tick_marker(t_end) if self.lockstep else None)
+            v.flush(t_end, marker=self.lockstep)
         self._stamp_before_wait = round(t_end * 1000)
 
     def _step_to(self, k_next: int) -> None:
@@ -306,18 +308,69 @@ class SitlServer:
         self._k = k_next
         t = self._k / self.rate_hz
         for ev in events:
-            who = "" if ev.vehicle is None else f"vehicle {ev.vehicle + 1}: "
-            self._event(ev.t, f"{who}{ev.kind}: {ev.text}")
-            if ev.truth:
-                self._log_event_truth(ev.t, ev.truth)
+            self._world_event(ev)
         self._captures(t)
         if self._k % self.truth_every == 0:
             self._log_truth(t)
 
-    def _captures(self, t: float) -> None:
-        """Every motion-capture instant up to ``t`` (the substeps end on them)."""
+    def _quiet_until(self, t_end: float) -> bool:
+        """Lockstep: nothing can take effect inside the tick up to ``t_end`` (no
+        link-delayed message and no injection due), so the tick's splits need no stop."""
+        for _, ep, _ in self._endpoints:
+            up = ep.link.up
+            if len(up) and up.next_due() <= t_end + 1e-12:  # pop_due's tolerance
+                return False
+        starts = [v.ap.ever_offboard_t for v in self.vehicles if v.ap.ever_offboard_t is not None]
+        return not self.injections.any_due(t_end, min(starts) if starts else None)
+
+    def _split_points(self, k_end: int) -> list[int]:
+        """The substeps up to ``k_end`` at which the tick's loop stops (capture and truth
+        instants, and ``k_end``), computed as that loop computes them (no side effects)."""
+        model, rate, every = self.mocap.model, self.rate_hz, self.truth_every
+        m = model.next_index
+        k, out = self._k, []
+        while k < k_end:
+            tc = model.next_capture_time(k / rate, m)
+            k = min(k_end, max(k + 1, math.ceil(tc * rate - 1e-6)), (k // every + 1) * every)
+            while (tc := model.next_capture_time(0.0, m)) <= k / rate + 1e-9:  # _captures
+                m = model.index_after(tc)
+            out.append(k)
+        return out
+
+    def _step_tick(self, k_end: int) -> None:
+        """Lockstep, nothing due inside the tick: the loop's splits in one physics call.
+
+        The world steps to every split point at once and hands back its state at each
+        (any split gives bit-identical states); captures, truth records and events then
+        follow in the order the loop below makes them, so the logs and the mocap stream
+        are the same. The compiled call and the Python around it are the tick's largest
+        single cost after the syscalls: one call instead of one per split."""
+        points = self._split_points(k_end)
+        events, samples = self.world.step_to(points)
+        e = 0
+        for k, sample in zip(points, samples, strict=True):
+            while e < len(events) and round(events[e].t * self.rate_hz) <= k:
+                self._world_event(events[e])
+                e += 1
+            self._k = k
+            t = k / self.rate_hz
+            self._captures(t, sample)
+            if k % self.truth_every == 0:
+                self._log_truth(t, sample)
+        for ev in events[e:]:  # none: every event lies at or before k_end, the last point
+            self._world_event(ev)
+
+    def _world_event(self, ev) -> None:
+        who = "" if ev.vehicle is None else f"vehicle {ev.vehicle + 1}: "
+        self._event(ev.t, f"{who}{ev.kind}: {ev.text}")
+        if ev.truth:
+            self._log_event_truth(ev.t, ev.truth)
+
+    def _captures(self, t: float, sample=None) -> None:
+        """Every motion-capture instant up to ``t`` (the substeps end on them), of the
+        world now or of ``sample`` (a :class:`sitl.world.WorldSample` at ``t``)."""
         while (tc := self.mocap.next_capture_time(0.0)) <= t + 1e-9:
-            self.mocap.capture(tc, self._poses())
+            self.mocap.capture(tc, self._poses(sample))
 
     def _truth(self, i: int):
         """Vehicle i's truth now, computed once per substep count."""
@@ -326,8 +379,14 @@ class SitlServer:
             self._truth_cache = (key, self.world.vehicle(i))
         return self._truth_cache[1]
 
-    def _poses(self) -> dict[str, tuple]:
+    def _poses(self, sample=None) -> dict[str, tuple]:
         """True poses for motion capture, plain floats (the truth objects are not needed)."""
+        if sample is not None:  # the same floats as vehicle_pose() and pole_position_axis()
+            bodies = zip(self._vehicle_bodies, sample.x, strict=True)
+            poses = {name: (x[0:3], x[6:10]) for name, x in bodies}
+            s = sample.s_p
+            poses["pole"] = (s[0:3], pole_quaternion(s[6:9]))
+            return poses
         world = self.world
         poses = {name: world.vehicle_pose(i) for i, name in enumerate(self._vehicle_bodies)}
         p, n = world.pole_position_axis()
@@ -343,11 +402,11 @@ class SitlServer:
         for topic, msg in messages:
             self.logger.write(topic, msg, log_time_ns=ns)
 
-    def _log_truth(self, t: float) -> None:
+    def _log_truth(self, t: float, sample=None) -> None:
         if self.logger is None:
             return
         ns = self._log_ns(t)
-        for topic, msg in self.world.truth_messages():
+        for topic, msg in self.world.truth_messages(sample):
             self.logger.write(topic, msg, log_time_ns=ns)
 
     def _incoming(self, t: float) -> None:

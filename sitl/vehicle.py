@@ -367,10 +367,27 @@ class MavlinkVehicle:
             time_unix_usec=self._now_ns(t) // 1000, time_boot_ms=_ms(t)
         )
 
-    def flush(self, t: float, marker: mav.MAVLink_message | None = None) -> None:
-        """Put out what is due on every link; ``marker`` last (see MavlinkEndpoint.flush)."""
+    def flush(self, t: float, marker: bool = False) -> None:
+        """Put out what is due on every link; with ``marker`` the lockstep tick marker
+        (SYSTEM_TIME of ``t``) last (see MavlinkEndpoint.flush)."""
+        payload = None
         for ep in self.endpoints:
-            ep.flush(t, marker)
+            if not marker:
+                ep.flush(t)
+            elif ep.signing:
+                ep.flush(t, self.tick_marker(t))
+            else:  # the payload bytes once per tick, framed per link (no message object)
+                if payload is None:
+                    payload = (
+                        mav.MAVLINK_MSG_ID_SYSTEM_TIME,
+                        _SYSTEM_TIME_CRC,
+                        self._system_time(t),
+                    )
+                ep.flush(t, payload)
+
+    def _system_time(self, t: float) -> bytes:
+        """SYSTEM_TIME's payload, the fields in wire order as the message's own pack()."""
+        return _SYSTEM_TIME.pack(self._now_ns(t) // 1000, _ms(t))
 
     def _now_ns(self, t: float) -> int:
         if self.unix_offset is None:
@@ -501,6 +518,7 @@ class MavlinkVehicle:
                 local_position,
             ),
             M.MAVLINK_MSG_ID_ODOMETRY: (M.MAVLink_odometry_message.crc_extra, odometry),
+            M.MAVLINK_MSG_ID_SYSTEM_TIME: (_SYSTEM_TIME_CRC, lambda t, truth: self._system_time(t)),
         }
 
     def _attitude(self, t: float, truth: Any) -> mav.MAVLink_message:
@@ -546,6 +564,8 @@ _ATTITUDE = mav.MAVLink_attitude_message.unpacker
 _ATTITUDE_QUATERNION = mav.MAVLink_attitude_quaternion_message.unpacker
 _LOCAL_POSITION_NED = mav.MAVLink_local_position_ned_message.unpacker
 _ODOMETRY = mav.MAVLink_odometry_message.unpacker
+_SYSTEM_TIME = mav.MAVLink_system_time_message.unpacker
+_SYSTEM_TIME_CRC = mav.MAVLink_system_time_message.crc_extra
 _COV_UNKNOWN = [math.nan] + [0.0] * 20  # MAVLink: NaN first element = covariance unknown
 
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
 import numpy as np
 
@@ -154,6 +155,19 @@ class PoleTruth:
     a_dot: float
     b_dot: float
     resting: bool
+
+
+class WorldSample(NamedTuple):
+    """The world at one substep as plain floats: what motion capture and the truth log read
+    (:meth:`World.sample`, :meth:`World.step_to`). A NamedTuple: made at the mocap rate."""
+
+    t: float
+    x: tuple[list[float], ...]  #: each vehicle's state, dynamics layout (p, v, q, Omega, a_q)
+    on_ground: tuple[bool, ...]
+    s_p: list[float]  #: the pole's state (24); attached: its free-flight form (the truth)
+    mode: str  #: "attached", "free" or "resting"
+    carrier: int | None
+    F_N: float  #: normal force (63), 0 unless attached
 
 
 @dataclass
@@ -433,18 +447,35 @@ class World:
         n = round(n_float)
         if n < 1 or abs(n - n_float) > 1e-6 * max(1.0, n_float):
             raise ValueError(f"dt = {dt} s is not a positive multiple of 1/rate_hz = {self.h} s")
+        return self._run(n, (), [])
+
+    def step_to(self, points: list[int]) -> tuple[list[WorldEvent], list[WorldSample]]:
+        """Advance to substep ``points[-1]`` (substeps counted from t = 0), with a
+        :meth:`sample` at each of the increasing ``points``, as if stepped from point to
+        point (bit-identical: any split gives the same states), but in as few compiled
+        calls as the events allow. Returns the events and the samples (one per point)."""
+        if not points or points[0] <= self._k or sorted(set(points)) != list(points):
+            raise ValueError(f"points {points} must increase from beyond substep {self._k}")
+        samples: list[WorldSample] = []
+        events = self._run(points[-1] - self._k, points, samples)
+        return events, samples
+
+    def _run(self, n: int, points, samples: list[WorldSample]) -> list[WorldEvent]:
         events: list[WorldEvent] = []
         while n > 0:
             m = len(events)
-            done = self._advance(min(n, dyn.MAX_CHUNK), events)
+            done = self._advance(min(n, dyn.MAX_CHUNK), events, points, samples)
             n -= done
             for j in range(m, len(events)):  # _advance stops at the event's substep
                 if events[j].kind in _DETACH:
                     events[j] = replace(events[j], truth=tuple(self.truth_messages()))
         return events
 
-    def _advance(self, n: int, events: list[WorldEvent]) -> int:
-        """Run up to n substeps, stopping after the first with an event; returns the count."""
+    def _advance(self, n: int, events: list[WorldEvent], points=(), samples=None) -> int:
+        """Run up to n substeps, stopping after the first with an event; returns the count.
+        A sample for each of ``points`` (absolute substeps) inside the run goes to
+        ``samples``: from the steppers' columns before the run's last substep, from the
+        state (with the event's transition applied) at it."""
         runs = []  # (vehicle index or None for the free pole, stepper)
         k_event = n
         for i, veh in enumerate(self._vehicles):
@@ -477,6 +508,10 @@ class World:
             if k is not None and k < k_event:
                 k_event = k + 1
         j = k_event - 1  # column of the last substep taken
+        k0 = self._k
+        for p in points:
+            if k0 < p < k0 + k_event:  # no event before the run's last substep: mode as now
+                samples.append(self._column_sample(runs, p - k0 - 1, p / self.rate_hz))
         self._k += k_event
         t = self.t
         for i, st in runs:
@@ -508,7 +543,27 @@ class World:
                 elif y[dyn.Y_TILT] > self._sin2_limit:
                     tilt = math.degrees(math.asin(math.sqrt(min(y[dyn.Y_TILT], 1.0))))
                     self._leave(i, t, "fell_off", f"tilt {tilt:.1f} deg from vertical", events)
+        if self._k in points:
+            samples.append(self.sample())
         return k_event
+
+    def _column_sample(self, runs: list, j: int, t: float) -> WorldSample:
+        """:meth:`sample` after substep column j of the steppers just run (the same floats
+        that the state holds after a step to there)."""
+        xs = []
+        s_p, F_N = None, 0.0
+        for i, st in runs:
+            if i is None:  # the free pole
+                s_p = st.X[:, j].tolist()
+                continue
+            xs.append(st.X[: dyn.NV, j].tolist())
+            if self._mode == _ATTACHED and self._carrier == i:
+                s_p = st.Y[dyn.Y_SP, j].tolist()
+                F_N = float(st.Y[dyn.Y_FN, j])
+        if s_p is None:  # resting: no stepper moves it
+            s_p = self._xf.tolist()
+        ground = tuple(veh.on_ground for veh in self._vehicles)
+        return WorldSample(t, tuple(xs), ground, s_p, self._mode, self._carrier, F_N)
 
     def _touchdown(self, i: int, t: float, events: list[WorldEvent]) -> None:
         veh = self._vehicles[i]
@@ -590,24 +645,37 @@ class World:
         s = (self._sp if self._mode == _ATTACHED else self._xf).tolist()
         return s[0:3], s[6:9]
 
+    def sample(self) -> WorldSample:
+        """The world now as plain floats (see :class:`WorldSample`)."""
+        attached = self._mode == _ATTACHED
+        return WorldSample(
+            self.t,
+            tuple(veh.x.tolist() for veh in self._vehicles),
+            tuple(veh.on_ground for veh in self._vehicles),
+            (self._sp if attached else self._xf).tolist(),
+            self._mode,
+            self._carrier,
+            float(self._F_N) if attached else 0.0,
+        )
+
     def truth_messages(
-        self,
+        self, sample: WorldSample | None = None
     ) -> list[tuple[str, truth.TruthVehicle | truth.TruthPole | truth.TruthContact]]:
-        """Topics ``/truth/vehicle`` (vehicle 0), ``/truth/vehicle2``, .., pole and contact."""
+        """Topics ``/truth/vehicle`` (vehicle 0), ``/truth/vehicle2``, .., pole and contact,
+        of the world now or of ``sample``."""
         # straight from the state as plain floats: the same values as the messages made
         # from vehicle() and pole() (truth.vehicle_message, ...), without their copies
-        t = self.t
+        w = self.sample() if sample is None else sample
+        t = w.t
         out = []
-        for i, veh in enumerate(self._vehicles):
+        for i, x in enumerate(w.x):
             topic = "/truth/vehicle" if i == 0 else f"/truth/vehicle{i + 1}"
-            x = veh.x.tolist()
-            msg = truth.TruthVehicle(t, x[0:3], x[3:6], x[6:10], x[10:13], veh.on_ground)
+            msg = truth.TruthVehicle(t, x[0:3], x[3:6], x[6:10], x[10:13], w.on_ground[i])
             out.append((topic, msg))
-        attached = self._mode == _ATTACHED
-        s = (self._sp if attached else self._xf).tolist()
+        attached = w.mode == _ATTACHED
+        s = w.s_p
         out.append(("/truth/pole", truth.TruthPole(t, s[0:3], s[3:6], s[6:9], s[9:12], attached)))
-        carrier = self._carrier if attached else -1
-        F_N = float(self._F_N) if attached else 0.0
-        contact = truth.TruthContact(t, attached, F_N, carrier, self._mode == _RESTING)
+        carrier = w.carrier if attached else -1
+        contact = truth.TruthContact(t, attached, w.F_N, carrier, w.mode == _RESTING)
         out.append(("/truth/contact", contact))
         return out
