@@ -57,7 +57,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import numpy as np
 
@@ -149,8 +149,8 @@ class MocapBody(Message):
             frame_number=frame.frame_number,
             t_capture=frame.t_capture,
             t_receive=frame.t_receive,
-            p=[float(x) for x in pose.p],
-            q=[float(x) for x in pose.q],
+            p=pose.p.tolist(),
+            q=pose.q.tolist(),
             tracking_valid=pose.tracking_valid,
             mean_error=pose.mean_error,
         )
@@ -310,8 +310,7 @@ def _skip_description(r: _Reader, kind: int, v: tuple[int, ...]) -> bool:
     return True
 
 
-@dataclass(frozen=True)
-class _RawBody:
+class _RawBody(NamedTuple):
     body_id: int
     position: tuple[float, float, float]
     quat_xyzw: tuple[float, float, float, float]
@@ -319,8 +318,7 @@ class _RawBody:
     tracking_valid: bool
 
 
-@dataclass(frozen=True)
-class _RawFrame:
+class _RawFrame(NamedTuple):
     frame_number: int
     bodies: list[_RawBody]
     timestamp: float
@@ -330,63 +328,97 @@ class _RawFrame:
     models_changed: bool = False
 
 
+# decode_frame runs for every frame (200 Hz and more): plain offsets into the payload
+# and these helpers instead of a _Reader, whose method calls were most of its cost.
+
+
+def _count(data: bytes, pos: int, limit: int = 100_000) -> int:
+    if pos + 4 > len(data):
+        raise _Malformed(f"truncated at byte {pos}")
+    (n,) = _I32.unpack_from(data, pos)
+    if not 0 <= n <= limit:
+        raise _Malformed(f"count {n} at byte {pos}")
+    return n
+
+
+def _skip(data: bytes, pos: int, n: int) -> int:
+    if n < 0 or pos + n > len(data):
+        raise _Malformed(f"cannot skip {n} bytes at byte {pos}")
+    return pos + n
+
+
+def _dataset(data: bytes, pos: int, sized: bool) -> tuple[int, int, int | None]:
+    """A dataset's count, the position after its header and, when sized (NatNet 4.1+),
+    its end: ``(n, pos, end)``."""
+    n = _count(data, pos)
+    if not sized:
+        return n, pos + 4, None
+    nbytes = _count(data, pos + 4, len(data))
+    pos += 8
+    if pos + nbytes > len(data):
+        raise _Malformed("dataset overruns the packet")
+    return n, pos, pos + nbytes
+
+
+def _skip_channels(data: bytes, pos: int, n: int) -> int:
+    """Force plates or devices without a byte size: id, channels of frames of floats."""
+    for _ in range(n):
+        pos = _skip(data, pos, 4)
+        channels = _count(data, pos)
+        pos += 4
+        for _ in range(channels):
+            pos = _skip(data, pos + 4, 4 * _count(data, pos))
+    return pos
+
+
 def decode_frame(payload: bytes, version: tuple[int, ...]) -> _RawFrame:
     """NAT_FRAMEOFDATA payload (NatNet >= 3.0), rigid bodies and timestamps."""
     v = version[:2]
     sized = v >= (4, 1)
-    r = _Reader(payload)
-    frame_number = r.i32()
-
-    def dataset() -> tuple[int, int | None]:
-        n = r.count()
-        if not sized:
-            return n, None
-        size = r.count(len(payload))
-        if r.pos + size > len(payload):
-            raise _Malformed("dataset overruns the packet")
-        return n, r.pos + size
-
-    def skip_to(end: int | None, nbytes: int = 0) -> bool:
-        """Jump to a sized dataset's end, or past ``nbytes``; True if it jumped."""
-        if end is not None:
-            r.pos = end
-            return True
-        r.skip(nbytes)
-        return False
-
-    n, end = dataset()  # marker sets: name, positions
-    if not skip_to(end):
+    if len(payload) < 4:
+        raise _Malformed("truncated at byte 0")
+    (frame_number,) = _I32.unpack_from(payload, 0)
+    n, pos, end = _dataset(payload, 4, sized)  # marker sets: name, positions
+    if end is not None:
+        pos = end
+    else:
         for _ in range(n):
-            r.string()
-            r.skip(12 * r.count())
-    n, end = dataset()  # legacy unlabeled markers
-    skip_to(end, 12 * n)
-    n, end = dataset()  # rigid bodies
-    bodies = []
-    for _ in range(n):
-        bid, x, y, z, qx, qy, qz, qw, err, params = r.take(_RB)
-        bodies.append(_RawBody(bid, (x, y, z), (qx, qy, qz, qw), err, bool(params & 0x01)))
-    skip_to(end)
-    n, end = dataset()  # skeletons: id, rigid bodies
-    if not skip_to(end):
+            pos = payload.find(b"\0", pos) + 1
+            if pos == 0:
+                raise _Malformed("unterminated string")
+            pos = _skip(payload, pos + 4, 12 * _count(payload, pos))
+    n, pos, end = _dataset(payload, pos, sized)  # legacy unlabeled markers
+    pos = end if end is not None else _skip(payload, pos, 12 * n)
+    n, pos, end = _dataset(payload, pos, sized)  # rigid bodies
+    stop = _skip(payload, pos, n * _RB.size)
+    bodies = [
+        _RawBody(bid, (x, y, z), (qx, qy, qz, qw), err, bool(params & 0x01))
+        for bid, x, y, z, qx, qy, qz, qw, err, params in _RB.iter_unpack(payload[pos:stop])
+    ]
+    pos = end if end is not None else stop
+    n, pos, end = _dataset(payload, pos, sized)  # skeletons: id, rigid bodies
+    if end is not None:
+        pos = end
+    else:
         for _ in range(n):
-            r.skip(4)
-            r.skip(_RB.size * r.count())
+            pos = _skip(payload, pos, 4)
+            pos = _skip(payload, pos + 4, _RB.size * _count(payload, pos))
     if sized:  # assets (4.1+)
-        skip_to(dataset()[1])
-    n, end = dataset()  # labeled markers: id, position, size, params, residual
-    skip_to(end, 26 * n)
-    for _ in range(2):  # force plates, devices: id, channels of frames of floats
-        n, end = dataset()
-        if not skip_to(end):
-            for _ in range(n):
-                r.skip(4)
-                for _ in range(r.count()):
-                    r.skip(4 * r.count())
-    _tc, _tcs, timestamp, mid, received, transmit = r.take(_SUFFIX_TIMES)
+        pos = _dataset(payload, pos, sized)[2]
+    n, pos, end = _dataset(payload, pos, sized)  # labeled markers: id, pos, size, params, res.
+    pos = end if end is not None else _skip(payload, pos, 26 * n)
+    for _ in range(2):  # force plates, devices
+        n, pos, end = _dataset(payload, pos, sized)
+        pos = end if end is not None else _skip_channels(payload, pos, n)
+    if pos + _SUFFIX_TIMES.size > len(payload):
+        raise _Malformed(f"truncated at byte {pos}")
+    _tc, _tcs, timestamp, mid, received, transmit = _SUFFIX_TIMES.unpack_from(payload, pos)
+    pos += _SUFFIX_TIMES.size
     if v >= (4, 0):
-        r.skip(8)  # precision timestamp (s, fraction)
-    (params,) = r.take(_PARAMS)
+        pos = _skip(payload, pos, 8)  # precision timestamp (s, fraction)
+    if pos + _PARAMS.size > len(payload):
+        raise _Malformed(f"truncated at byte {pos}")
+    (params,) = _PARAMS.unpack_from(payload, pos)
     return _RawFrame(frame_number, bodies, timestamp, mid, received, transmit, bool(params & 0x02))
 
 

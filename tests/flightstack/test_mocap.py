@@ -605,3 +605,102 @@ def test_frames_left_in_the_socket_keep_their_capture_time(rigs) -> None:
     assert len(late_frames) > 50  # the test did delay frames
     for f in frames:
         assert f.t_capture == pytest.approx(rig.truth[f.frame_number][0], abs=1.5e-6)
+
+
+# --------------------------------------------------------------------------- decoder oracle
+
+
+def _reference_decode_frame(payload: bytes, version: tuple[int, ...]) -> tuple:
+    """The frame layout read field by field with a bounds-checked cursor (the decoder's
+    first version, kept as the oracle of the offset-arithmetic one)."""
+    from flightstack.mocap import _Reader
+
+    i32, rb = struct.Struct("<i"), struct.Struct("<i3f4ffh")
+    v = version[:2]
+    sized = v >= (4, 1)
+    r = _Reader(payload)
+    number = r.take(i32)[0]
+
+    def dataset():
+        n = r.count()
+        if not sized:
+            return n, None
+        size = r.count(len(payload))
+        if r.pos + size > len(payload):
+            raise ValueError("overrun")
+        return n, r.pos + size
+
+    def skip_to(end, nbytes=0):
+        if end is not None:
+            r.pos = end
+            return True
+        r.skip(nbytes)
+        return False
+
+    n, end = dataset()
+    if not skip_to(end):
+        for _ in range(n):
+            r.string()
+            r.skip(12 * r.count())
+    n, end = dataset()
+    skip_to(end, 12 * n)
+    n, end = dataset()
+    bodies = [r.take(rb) for _ in range(n)]
+    skip_to(end)
+    n, end = dataset()
+    if not skip_to(end):
+        for _ in range(n):
+            r.skip(4)
+            r.skip(rb.size * r.count())
+    if sized:
+        skip_to(dataset()[1])
+    n, end = dataset()
+    skip_to(end, 26 * n)
+    for _ in range(2):
+        n, end = dataset()
+        if not skip_to(end):
+            for _ in range(n):
+                r.skip(4)
+                for _ in range(r.count()):
+                    r.skip(4 * r.count())
+    times = r.take(struct.Struct("<IIdQQQ"))[2:]
+    if v >= (4, 0):
+        r.skip(8)
+    (params,) = r.take(struct.Struct("<h"))
+    return number, bodies, times, bool(params & 0x02)
+
+
+def _decoded(payload: bytes, version) -> tuple:
+    raw = decode_frame(payload, version)
+    bodies = [
+        (b.body_id, *b.position, *b.quat_xyzw, b.mean_error, b.tracking_valid) for b in raw.bodies
+    ]
+    times = (raw.timestamp, raw.stamp_mid_exposure, raw.stamp_data_received, raw.stamp_transmit)
+    return raw.frame_number, bodies, times, raw.models_changed
+
+
+def _outcome(decode, payload, version):
+    try:
+        return decode(payload, version)
+    except ValueError:
+        return "malformed"
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    version=st.sampled_from([(3, 0), (3, 1), (4, 0), (4, 1)]),
+    edits=st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 255)), max_size=4),
+    cut=st.integers(0, 10**6),
+)
+def test_decoder_agrees_with_the_reference_on_damaged_motive_frames(version, edits, cut):
+    payload = bytearray(motive_frame(version)[4:])
+    for pos, value in edits:
+        payload[pos % len(payload)] = value
+    if cut % 3 == 0:
+        payload = payload[: cut % (len(payload) + 1)]
+    data = bytes(payload)
+    ours = _outcome(_decoded, data, version)
+    ref = _outcome(_reference_decode_frame, data, version)
+    if ref != "malformed":
+        ref = (ref[0], [(b[0], *b[1:9], bool(b[9] & 1)) for b in ref[1]], *ref[2:])
+    assert repr(ours) == repr(ref)  # repr: NaN equals NaN
