@@ -43,8 +43,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from flightstack.estimation.config import EstimatorConfig
+from flightstack.estimation.frame_step import frame_functions
 from flightstack.estimation.pole_ekf import (
     AttachedPoleEKF,
+    CompiledInnovation,
     FreePoleEKF,
     PoleEstimate,
     _Fast,
@@ -102,6 +104,14 @@ class PoleVehicleEstimator:
         self.attached = AttachedPoleEKF(pole, cfg)
         self.free = FreePoleEKF(pole, cfg)
         self._handover = _Fast(pole_functions(pole, cfg.jit).handover)
+        # One compiled call per frame and per estimate in the common cases (frame_step.py).
+        self._fused: dict[str, _Fast] | None = None
+        if cfg.jit:
+            ff = frame_functions(vehicle, pole, cfg)
+            self._fused = {
+                ATTACHED: _Fast(ff.attached), FREE: _Fast(ff.free), "rest": _Fast(ff.rest),
+                "estimate": _Fast(ff.attached_estimate),
+            }  # fmt: skip
         self.mode: str | None = None  # None until the first pole frame
         self.t_frame: float | None = None
         self.t_pole: float | None = None  # newest accepted pole measurement
@@ -119,7 +129,9 @@ class PoleVehicleEstimator:
         self._now = -math.inf  # latest estimate() time
         self.frames_out_of_order = 0
         self.frames_without_pole = 0
-        self.prediction: PolePrediction | None = None
+        self._prediction: PolePrediction | None = None
+        self._prediction_from: tuple | None = None  # (t, s_p, tip height) not yet computed
+        self._prediction_t: float | None = None
         self.tip_height: float | None = None  # None: the rule of cfg.tip_height_offset
         self._tip_at_release: float | None = None
         self._events: list[EstimatorEvent] = []
@@ -157,6 +169,8 @@ class PoleVehicleEstimator:
         pb = frame.bodies.get(self.cfg.pole_body)
         v_ok = vb is not None and vb.tracking_valid
         p_ok = pb is not None and pb.tracking_valid
+        if self.vehicle.initialised and self._fused_frame(t, vb, pb, v_ok, p_ok):
+            return
         if not self.vehicle.initialised:
             if not v_ok:
                 return
@@ -189,6 +203,49 @@ class PoleVehicleEstimator:
             self._attached_frame(t, segments, p_meas, n_meas, p_q, P_q)
         else:
             self._free_frame(t, segments, p_meas, n_meas, p_q, P_q)
+
+    def _fused_frame(self, t: float, vb, pb, v_ok: bool, p_ok: bool) -> bool:
+        """The common frame (both bodies seen, attached or free without the release
+        test, at most one free step) in one compiled call (``frame_step.py``), the
+        same numbers as the per-filter path; False, with nothing changed, if not."""
+        if self._fused is None or not (v_ok and p_ok) or self.mode is None or self._validating:
+            return False
+        if self.mode == ATTACHED:
+            fn, pole_args = self._fused[ATTACHED], (self.attached.x, self.attached.P.ravel("F"))
+        else:
+            rest = t - self.free.t
+            if rest > self.cfg.max_step:
+                return False
+            fn = self._fused["rest" if self.free.resting else FREE]
+            pole_args = (self.free.x, self.free.P.ravel("F"), rest if rest > 1e-9 else 0.0)
+        rows = self.vehicle.rows_to(t)
+        if rows is None:
+            return False
+        p_v, q_v = np.asarray(vb.p, dtype=float), np.asarray(vb.q, dtype=float)
+        p_meas, q_p = np.asarray(pb.p, dtype=float), np.asarray(pb.q, dtype=float)
+        out = fn.flat(self.vehicle._state(), rows, p_v, q_v, *pole_args, p_meas, q_p)
+        s_prior, acc, s_post, nis_v, n_meas, x_pred, P_pred, x_post, P_post, nis = out[0:10]
+        self.t_frame = t
+        segments = self.vehicle.segments_of(rows, acc)
+        v_accepted = self.vehicle.take_frame(t, s_prior, s_post, float(nis_v[0]), p_v, q_v)
+        if v_accepted:
+            p_q, P_q = p_v, self.cfg.noise_pos**2 * np.eye(3)
+        else:
+            p_q, P_q = self.vehicle.x_prior[0:3], self.vehicle.P_prior[0:3, 0:3]
+        m = len(x_pred)
+        inn = CompiledInnovation(
+            float(nis[0]), 5, x_post, P_post.reshape((m, m), order="F"),
+            float(out[10][0]) if self.mode == FREE else math.nan,
+        )  # fmt: skip
+        prior = (x_pred, P_pred.reshape((m, m), order="F"))
+        if self.mode == FREE:
+            self._free_frame(t, segments, p_meas, n_meas, p_q, P_q, fused=(prior, inn))
+        elif self.vehicle.last_reset_t == t:  # the pole's update needs the reset vehicle
+            self._attached_frame(t, segments, p_meas, n_meas, p_q, P_q)
+        else:
+            gap_force = float(out[10][0]), float(out[11][0])
+            self._attached_frame(t, segments, p_meas, n_meas, p_q, P_q, (prior, inn, gap_force))
+        return True
 
     def _first_pole_frame(self, t, p_meas, n_meas, p_q) -> None:
         """Attached if the lower tip sits on the vehicle, else (after
@@ -226,17 +283,27 @@ class PoleVehicleEstimator:
         R_d = self.cfg.noise_pos**2 * np.eye(3) + P_q
         return self.attached.apply(self.attached.innovation(p_meas - p_q, n_meas, R_d))
 
-    def _attached_frame(self, t, segments, p_meas, n_meas, p_q, P_q) -> None:
-        self.attached.predict(segments, t)
-        if self._attached_update(p_meas, n_meas, p_q, P_q):
+    def _attached_frame(self, t, segments, p_meas, n_meas, p_q, P_q, fused=None) -> None:
+        """``fused``: the compiled frame's (prior, innovation, (gap, F_N / m_p))."""
+        if fused is None:
+            self.attached.predict(segments, t)
+            accepted = self._attached_update(p_meas, n_meas, p_q, P_q)
+        else:
+            (self.attached.ekf.x, self.attached.ekf.P), inn, (gap, force) = fused
+            self.attached.t = t
+            accepted = self.attached.apply(inn)
+        if accepted:
             self.t_pole = t
         if self.attached.consecutive_rejections >= self.cfg.reset_after:
             self._reset_pole(t, "attached", p_meas, n_meas, p_q)
-        L = self.pole_cfg.L
-        self.last_gap = float(np.linalg.norm(p_meas - L * n_meas - p_q))
+            fused = None  # the force of the new state
+        if fused is None:
+            gap = float(np.linalg.norm(p_meas - self.pole_cfg.L * n_meas - p_q))
+            R, a_q = self.vehicle.thrust_now()
+            force = self.attached.normal_force(R, a_q)
+        self.last_gap = gap
         self._gap_count = self._gap_count + 1 if self.last_gap > self.cfg.release_gap else 0
-        R, a_q = self.vehicle.thrust_now()
-        self.last_normal_force = self.attached.normal_force(R, a_q)
+        self.last_normal_force = force
         if self._gap_count >= self.cfg.release_gap_frames:
             self._release(t, validate=False)
             self.free.reset(t, p_meas, n_meas)
@@ -263,14 +330,19 @@ class PoleVehicleEstimator:
         self._llr = 0.0
         self._gap_count = 0
 
-    def _free_frame(self, t, segments, p_meas, n_meas, p_q, P_q) -> None:
+    def _free_frame(self, t, segments, p_meas, n_meas, p_q, P_q, fused=None) -> None:
+        """``fused``: the compiled frame's (prior, innovation)."""
         if self._validating and t - self.release_time > self.cfg.release_window + 1e-9:
             # Frames stopped within the window: it is over, the attached hypothesis
             # is dropped unscored (not carried through the gap, where its model
             # has long lost the pole).
             self._validating = False
-        self.free.predict(t)
-        inn_free = self.free.innovation(p_meas, n_meas)
+        if fused is None:
+            self.free.predict(t)
+            inn_free = self.free.innovation(p_meas, n_meas)
+        else:
+            (self.free.ekf.x, self.free.ekf.P), inn_free = fused
+            self.free.t = t
         if self._validating:
             self.attached.predict(segments, t)
             inn_att = self.attached.absolute_innovation(
@@ -333,6 +405,17 @@ class PoleVehicleEstimator:
     def estimate(self, now: float) -> tuple[VehicleEstimate, PoleEstimate]:
         """Vehicle and pole predicted to ``now`` (same clock as the frames' capture times)."""
         self._now = max(self._now, now)
+        if self._fused is not None and self.mode == ATTACHED and now > self.vehicle.t:
+            rows = self.vehicle.rows_to(now)
+            if rows is not None:  # vehicle and pole in one compiled call
+                x, P = self.attached.x, self.attached.P.ravel("F")
+                s, _acc, acc, x, P, s_p = self._fused["estimate"].flat(
+                    self.vehicle._state(), rows, x, P
+                )
+                f = self.attached
+                P = P.reshape((4, 4), order="F")
+                pole = PoleEstimate(now, ATTACHED, s_p, x, P, f.nis, f.rejected)
+                return self.vehicle.estimate_of(now, s, acc), pole
         veh, segments = self.vehicle.predict_to(now)
         if self.mode is None or not veh.valid:
             return veh, PoleEstimate(
@@ -354,16 +437,32 @@ class PoleVehicleEstimator:
 
     def _update_prediction(self, now: float, s_p: np.ndarray) -> None:
         if (
-            self.prediction is not None
-            and now - self.prediction.t < 1.0 / self.cfg.prediction_rate - 1e-6
+            self._prediction_t is not None
+            and now - self._prediction_t < 1.0 / self.cfg.prediction_rate - 1e-6
         ):
             return
         height = self.tip_height
         if height is None and self._tip_at_release is not None:
             height = self._tip_at_release + self.cfg.tip_height_offset
-        self.prediction = predict_pole(
-            now, s_p, self.pole_cfg, height, self.cfg.ground, self.cfg.prediction_horizon
-        )
+        self._prediction, self._prediction_from = None, (now, s_p.copy(), height)
+        self._prediction_t = now
+
+    @property
+    def prediction(self) -> PolePrediction | None:
+        """The flight predicted from the estimate at ``prediction_rate`` in free
+        flight, computed when first read: ~1-2 ms that a loop which does not read
+        it (the throw's) does not spend; the same result whenever it is read."""
+        if self._prediction is None and self._prediction_from is not None:
+            t, s_p, height = self._prediction_from
+            self._prediction = predict_pole(
+                t, s_p, self.pole_cfg, height, self.cfg.ground, self.cfg.prediction_horizon
+            )
+        return self._prediction
+
+    @prediction.setter
+    def prediction(self, value: PolePrediction | None) -> None:
+        self._prediction, self._prediction_from = value, None
+        self._prediction_t = None if value is None else value.t
 
     @property
     def diverged(self) -> Divergence:

@@ -354,9 +354,9 @@ class FilterFunctions:
 
 
 @functools.lru_cache(maxsize=8)
-def filter_functions(pole: PoleConfig, cfg: EstimatorConfig) -> FilterFunctions:
-    """Compile the pole filters' steps for ``pole`` with ``cfg``'s noise (cached on
-    disk like :func:`pole_functions`; a zero step size marks an unused slot)."""
+def filter_functions_sx(pole: PoleConfig, cfg: EstimatorConfig) -> FilterFunctions:
+    """The pole filters' steps for ``pole`` with ``cfg``'s noise, as SX functions
+    (a zero step size marks an unused slot)."""
     fns = _sx_pole_functions(pole)
     L, ang = pole.L, cfg.noise_ang**2
 
@@ -404,32 +404,43 @@ def filter_functions(pole: PoleConfig, cfg: EstimatorConfig) -> FilterFunctions:
     free_update = ca.Function("free_update", [s, Ps, p_meas, n_meas], [su, Pu, nis, loglik])
 
     hf = ca.SX.sym("h", FREE_STEPS)
-    qa, qw, qr = cfg.free_accel_noise**2, cfg.free_ang_accel_noise**2, cfg.rest_noise**2
     ahead = []
     for resting in (False, True):
+        step = free_step_sx(pole, cfg, resting)
         sk, Pk = s, Ps
         for k in range(FREE_STEPS):
-            h = hf[k]
-            if resting:  # FreePoleEKF.step at rest: p and n a random walk
-                nk = sk[6:9]
-                Q = ca.SX.zeros(12, 12)
-                Q[0:3, 0:3] = qr * h * ca.SX.eye(3)
-                Q[6:9, 6:9] = qr * h * (ca.SX.eye(3) - nk @ nk.T)
-                sn, Pn = sk, Pk + Q
-            else:
-                sn, Pn = fns.free_predict(sk, Pk, h, qa, qw)
-            sk, Pk = ca.if_else(h > 0, sn, sk), ca.if_else(h > 0, Pn, Pk)
+            sk, Pk = step(sk, Pk, hf[k])
         name = "rest_ahead" if resting else "free_ahead"
         outs = [sk, Pk, *_sx_project_unit_axis(sk, Pk)]
         ahead.append(ca.Function(name, [s, Ps, hf], [ca.densify(o) for o in outs]))
+    return FilterFunctions(att_predict, att_update, free_update, ahead[0], ahead[1])
 
-    def compiled(fn):
-        return _function_of(fn, cfg.jit)
 
+@functools.lru_cache(maxsize=16)
+def free_step_sx(pole: PoleConfig, cfg: EstimatorConfig, resting: bool) -> ca.Function:
+    """:meth:`FreePoleEKF.step` on SX, ``(s_p, P, h) -> (s_p, P)``; h = 0 changes nothing."""
+    s, P, h = ca.SX.sym("s_p", 12), ca.SX.sym("P", 12, 12), ca.SX.sym("h")
+    if resting:  # p and n a random walk
+        qr = cfg.rest_noise**2
+        n = s[6:9]
+        Q = ca.SX.zeros(12, 12)
+        Q[0:3, 0:3] = qr * h * ca.SX.eye(3)
+        Q[6:9, 6:9] = qr * h * (ca.SX.eye(3) - n @ n.T)
+        sn, Pn = s, P + Q
+    else:
+        qa, qw = cfg.free_accel_noise**2, cfg.free_ang_accel_noise**2
+        sn, Pn = _sx_pole_functions(pole).free_predict(s, P, h, qa, qw)
+    outs = [ca.if_else(h > 0, sn, s), ca.if_else(h > 0, Pn, P)]
+    return ca.Function("rest_step" if resting else "free_step1", [s, P, h], outs)
+
+
+@functools.lru_cache(maxsize=8)
+def filter_functions(pole: PoleConfig, cfg: EstimatorConfig) -> FilterFunctions:
+    """:func:`filter_functions_sx`, compiled (cached on disk like :func:`pole_functions`)."""
+    fns = filter_functions_sx(pole, cfg)
     return FilterFunctions(
-        compiled(att_predict), compiled(att_update), compiled(free_update),
-        compiled(ahead[0]), compiled(ahead[1]),
-    )  # fmt: skip
+        *[_function_of(getattr(fns, f.name), cfg.jit) for f in dataclasses.fields(fns)]
+    )
 
 
 # --------------------------------------------------------------------------- helpers

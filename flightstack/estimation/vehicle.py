@@ -42,7 +42,7 @@ from filterpy.kalman import KalmanFilter
 from scipy.stats import chi2
 
 from flightstack.estimation.config import EstimatorConfig
-from flightstack.estimation.pole_ekf import _Fast, _function
+from flightstack.estimation.pole_ekf import _Fast, _function_of
 from planner import frames
 from planner.config import VehicleConfig
 from planner.models import G
@@ -465,13 +465,20 @@ class VehicleFilter:
             segments = self.advance(t)
             return segments, self.correct(p, q)
         (s_prior, _acc, s_post, nis), segments = self._run(self.t, t, self._frame_fn, p, q)
+        return segments, self.take_frame(t, s_prior, s_post, float(nis[0]), p, q)
+
+    def take_frame(
+        self, t: float, s_prior: np.ndarray, s_post: np.ndarray, nis: float, p, q
+    ) -> bool:
+        """A compiled frame's outputs (packed prior and posterior at ``t``, the
+        pose's NIS) gated and taken as :meth:`frame` does; whether it was accepted."""
         self.t = t
         self._set_state(s_prior)
         self.x_prior, self.P_prior = self.kf.x, self.kf.P
-        if self._gate(float(nis[0]), p, q):
+        if self._gate(nis, p, q):
             self._set_state(s_post)
-            return segments, True
-        return segments, False
+            return True
+        return False
 
     # ------------------------------------------------------------------ compiled path
 
@@ -511,6 +518,28 @@ class VehicleFilter:
                 rest -= h
         return rows
 
+    def rows_to(self, t1: float) -> list[float] | None:
+        """The segment rows from the filter time to ``t1`` padded for one compiled
+        call of ``SEGMENTS`` rows (as ``frame_step`` takes them), or None if more."""
+        rows = self._rows(self.t, t1)
+        if not self._fast or len(rows) > _NROW * SEGMENTS:
+            return None
+        return rows + [0.0] * (_NROW * SEGMENTS - len(rows))
+
+    @staticmethod
+    def segments_of(rows: list[float], acc: np.ndarray) -> Segments:
+        """The segments of one compiled call's (padded) rows and its 3 x SEGMENTS acc."""
+        h = np.array(rows[0::_NROW])
+        n = int(np.count_nonzero(rows[_NROW - 1 :: _NROW]))
+        return Segments(h[:n], acc.reshape(-1, 3)[:n])
+
+    def estimate_of(self, now: float, s: np.ndarray, acc: np.ndarray) -> VehicleEstimate:
+        """The estimate at ``now`` of a packed state that nothing else holds."""
+        return VehicleEstimate(
+            t=now, p=s[0:3], v=s[3:6], q=s[56:60], omega=s[61:64], acc=acc,
+            thrust_scale=float(s[6]), cov=s[7:56].reshape((7, 7), order="F"),
+        )  # fmt: skip
+
     def _run(self, t0: float, t1: float, last: _Fast, *args) -> tuple[list[np.ndarray], Segments]:
         """Propagate the packed state from t0 to t1, ``SEGMENTS`` rows per call, the
         last call through ``last`` (with ``args``); its outputs and the segments."""
@@ -542,10 +571,7 @@ class VehicleFilter:
             ), segments  # fmt: skip
         if now > self.t and self._fast:
             (s, _acc, acc), segments = self._run(self.t, now, self._predict_fn)
-            return VehicleEstimate(
-                t=now, p=s[0:3], v=s[3:6], q=s[56:60], omega=s[61:64], acc=acc,
-                thrust_scale=float(s[6]), cov=s[7:56].reshape((7, 7), order="F"),
-            ), segments  # fmt: skip
+            return self.estimate_of(now, s, acc), segments
         if now > self.t:
             x, P, shape, segments = self.propagate(self.kf.x, self.kf.P, self.shape, self.t, now)
         else:
@@ -715,10 +741,10 @@ def _sx_correct(s, p, q_meas, cfg: EstimatorConfig):
 
 
 @functools.lru_cache(maxsize=8)
-def vehicle_functions(
+def vehicle_functions_sx(
     vehicle: VehicleConfig, cfg: EstimatorConfig
 ) -> tuple[ca.Function, ca.Function]:
-    """The compiled filter: ``frame(s, rows, p, q) -> (s prior, acc, s after, NIS)``
+    """The filter on SX: ``frame(s, rows, p, q) -> (s prior, acc, s after, NIS)``
     (propagate through up to ``SEGMENTS`` rows, then the correction, whose gate
     the caller applies) and ``predict(s, rows) -> (s, acc, acc at the end)``."""
     s = ca.SX.sym("s", _NS)
@@ -730,10 +756,19 @@ def vehicle_functions(
     s_all, acc = prop(s, rows)
     s_prior = s_all[:, SEGMENTS - 1]
     s_post, nis = _sx_correct(s_prior, p, q, cfg)
-    frame = _function("veh_frame", [s, rows, p, q], [s_prior, acc, s_post, nis], cfg.jit)
+    frame = ca.Function("veh_frame", [s, rows, p, q], [s_prior, acc, s_post, nis])
     qe = _sx_unit(s_prior[56:60])
     axis = ca.vertcat(2 * (qe[1] * qe[3] + qe[0] * qe[2]), 2 * (qe[2] * qe[3] - qe[0] * qe[1]),
                       1 - 2 * (qe[1] * qe[1] + qe[2] * qe[2]))  # fmt: skip
     acc_end = s_prior[6] * axis * s_prior[60] - ca.DM(_GVEC)
-    predict = _function("veh_predict", [s, rows], [s_prior, acc, acc_end], cfg.jit)
+    predict = ca.Function("veh_predict", [s, rows], [s_prior, acc, acc_end])
     return frame, predict
+
+
+@functools.lru_cache(maxsize=8)
+def vehicle_functions(
+    vehicle: VehicleConfig, cfg: EstimatorConfig
+) -> tuple[ca.Function, ca.Function]:
+    """:func:`vehicle_functions_sx`, compiled (cached on disk, see ``pole_ekf``)."""
+    frame, predict = vehicle_functions_sx(vehicle, cfg)
+    return _function_of(frame, cfg.jit), _function_of(predict, cfg.jit)

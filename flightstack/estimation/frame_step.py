@@ -1,0 +1,134 @@
+"""One compiled call per mocap frame and per estimate (``[estimator] jit``).
+
+The vehicle filter's frame (``vehicle.py``: propagate through the command
+segments, correct with the vehicle body) and the current pole filter's predict +
+update (``pole_ekf.py``), composed from the same SX functions into one CasADi
+function per case, so the offboard loop makes one call per frame instead of five
+(each ~2-4 us of Python around ~1 us of arithmetic). The gates are evaluated
+inside exactly as :class:`~flightstack.estimation.estimator.PoleVehicleEstimator`
+applies them (the attached update uses the measured vehicle position if the
+vehicle's pose passed its gate, else the vehicle prior); the estimator repeats
+each decision on the returned NIS and keeps all bookkeeping (counters, resets,
+release, ground) in Python. Cases the functions do not cover (a reset in the
+same frame, the release test, a gap of several steps, a missing body) take the
+per-filter path, which computes the same numbers in more calls.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, fields
+
+import casadi as ca
+
+from flightstack.estimation.config import EstimatorConfig
+from flightstack.estimation.pole_ekf import (
+    _function_of,
+    _sx_pole_functions,
+    filter_functions_sx,
+    free_step_sx,
+    gate_threshold,
+)
+from flightstack.estimation.vehicle import _NROW, _NS, SEGMENTS, vehicle_functions_sx
+from planner.config import PoleConfig, VehicleConfig
+
+
+@dataclass(frozen=True)
+class FrameFunctions:
+    """The compiled frame and estimate steps (:func:`frame_functions`).
+
+    ``attached(s, rows, p_v, q_v, x, P, p_p, q_p)`` and ``free`` / ``rest(s, rows,
+    p_v, q_v, x, P, h, p_p, q_p)`` -> ``(s prior, acc, s after, NIS vehicle, n_meas,
+    x predicted, P predicted, x updated, P updated, NIS pole, ...)``, then ``gap,
+    F_N / m_p`` (attached) or the log-likelihood (free). ``attached_estimate(s,
+    rows, x, P)`` -> ``(s, acc, acc at the end, x, P, s_p)``.
+    """
+
+    attached: ca.Function
+    free: ca.Function
+    rest: ca.Function
+    attached_estimate: ca.Function
+
+
+def _axis_of(q):
+    """:func:`~flightstack.estimation.pole_ekf.axis_of` on SX."""
+    q = q / ca.norm_2(q)
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return ca.vertcat(2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y))
+
+
+def _rotation_row_major(q):
+    """``planner.frames.quat_to_rotmat(q).ravel()`` on SX."""
+    q = q / ca.norm_2(q)
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return ca.vertcat(
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    )  # fmt: skip
+
+
+@functools.lru_cache(maxsize=8)
+def frame_functions_sx(
+    vehicle: VehicleConfig, pole: PoleConfig, cfg: EstimatorConfig
+) -> FrameFunctions:
+    """:class:`FrameFunctions` as SX functions."""
+    veh_frame, veh_predict = vehicle_functions_sx(vehicle, cfg)
+    fns, pf = filter_functions_sx(pole, cfg), _sx_pole_functions(pole)
+    s, rows = ca.SX.sym("s", _NS), ca.SX.sym("rows", _NROW, SEGMENTS)
+    p_v, q_v, p_p, q_p = (
+        ca.SX.sym(n, k) for n, k in (("p_v", 3), ("q_v", 4), ("p_p", 3), ("q_p", 4))
+    )
+    s_prior, acc, s_post, nis_v = veh_frame(s, rows, p_v, q_v)
+    n_meas = _axis_of(q_p)
+    hs = rows[0, :].T
+    # the vehicle's position as PoleVehicleEstimator.update_mocap takes it
+    v_ok = ca.logic_not(nis_v > gate_threshold(cfg.gate_probability, 3))
+    p_q = ca.if_else(v_ok, p_v, s_prior[0:3])
+    P_prior = ca.reshape(s_prior[7:56], 7, 7)
+    P_q = ca.if_else(v_ok, cfg.noise_pos**2 * ca.SX.eye(3), P_prior[0:3, 0:3])
+    head = [s_prior, acc, s_post, nis_v, n_meas]
+
+    xa, Pa = ca.SX.sym("x", 4), ca.SX.sym("P", 4, 4)
+    xa_pred, Pa_pred, _alive = fns.att_predict(xa, Pa, hs, acc)
+    R_d = cfg.noise_pos**2 * ca.SX.eye(3) + P_q
+    xa_post, Pa_post, nis_a = fns.att_update(xa_pred, Pa_pred, p_p - p_q, n_meas, R_d)
+    gap = ca.norm_2(p_p - pole.L * n_meas - p_q)
+    # F_N with the states the estimator has after both gates (thrust_now, normal_force)
+    s_v = ca.if_else(v_ok, s_post, s_prior)
+    a_ok = ca.logic_not(nis_a > gate_threshold(cfg.gate_probability, 5))
+    x_a = ca.if_else(a_ok, xa_post, xa_pred)
+    force = pf.att_force(x_a, _rotation_row_major(s_v[56:60]), s_v[6] * s_v[60])
+    attached = ca.Function(
+        "frame_attached", [s, rows, p_v, q_v, xa, Pa, p_p, q_p],
+        [*head, xa_pred, Pa_pred, xa_post, Pa_post, nis_a, gap, force],
+    )  # fmt: skip
+
+    xf, Pf, h = ca.SX.sym("x", 12), ca.SX.sym("P", 12, 12), ca.SX.sym("h")
+    free = []
+    for resting in (False, True):
+        xf_pred, Pf_pred = free_step_sx(pole, cfg, resting)(xf, Pf, h)
+        xf_post, Pf_post, nis_f, loglik = fns.free_update(xf_pred, Pf_pred, p_p, n_meas)
+        free.append(
+            ca.Function(
+                "frame_rest" if resting else "frame_free", [s, rows, p_v, q_v, xf, Pf, h, p_p, q_p],
+                [*head, xf_pred, Pf_pred, xf_post, Pf_post, nis_f, loglik],
+            )
+        )  # fmt: skip
+
+    s_end, acc, acc_end = veh_predict(s, rows)
+    xa_end, Pa_end, _alive = fns.att_predict(xa, Pa, hs, acc)
+    s_p = pf.handover(s_end[0:3], s_end[3:6], xa_end)[0]
+    estimate = ca.Function(
+        "estimate_attached", [s, rows, xa, Pa], [s_end, acc, acc_end, xa_end, Pa_end, s_p]
+    )
+    return FrameFunctions(attached, free[0], free[1], estimate)
+
+
+@functools.lru_cache(maxsize=8)
+def frame_functions(
+    vehicle: VehicleConfig, pole: PoleConfig, cfg: EstimatorConfig
+) -> FrameFunctions:
+    """:func:`frame_functions_sx`, compiled (cached on disk, see ``pole_ekf``)."""
+    fns = frame_functions_sx(vehicle, pole, cfg)
+    return FrameFunctions(*[_function_of(getattr(fns, f.name), cfg.jit) for f in fields(fns)])
