@@ -96,7 +96,13 @@ class Message:
 def _json_default(obj: Any) -> Any:
     """json.dumps hook: nested messages, numpy arrays/scalars, enums."""
     if isinstance(obj, Message):
-        return {f.name: getattr(obj, f.name) for f in _fields(type(obj))}
+        fields = _fields(type(obj))
+        d = getattr(obj, "__dict__", None)
+        # A dataclass's __init__ sets exactly its fields, in order: the instance dict
+        # is the field dict (without building one) unless something else was added.
+        if d is not None and len(d) == len(fields):
+            return d
+        return {f.name: getattr(obj, f.name) for f in fields}
     if isinstance(obj, enum.Enum):
         return obj.value
     tolist = getattr(obj, "tolist", None)  # numpy arrays and numpy scalars
@@ -107,6 +113,38 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"cannot log a value of type {type(obj).__name__}: {obj!r:.60}")
 
 
+_c_make_encoder = getattr(json.encoder, "c_make_encoder", None)
+#: json.dumps makes a JSONEncoder and a C encoder for every call (~2 us of a message's
+#: ~10 us); this C encoder is made once with the settings ``_dumps`` documents, so it
+#: writes the same bytes. No circular-reference bookkeeping: a cycle ends in
+#: RecursionError, reported as json's ValueError.
+_C_ENCODER = (
+    _c_make_encoder(
+        None,  # markers: no cycle check
+        _json_default,
+        json.encoder.encode_basestring_ascii,  # ensure_ascii, as json.dumps
+        None,  # indent
+        ":",
+        ",",
+        False,  # sort_keys
+        False,  # skipkeys
+        False,  # allow_nan
+    )
+    if _c_make_encoder is not None
+    else None
+)
+
+
+def _dumps(obj: Any) -> str:
+    """``json.dumps(obj, allow_nan=False, default=_json_default, separators=(",", ":"))``."""
+    if _C_ENCODER is None:
+        return json.dumps(obj, allow_nan=False, default=_json_default, separators=(",", ":"))
+    try:
+        return "".join(_C_ENCODER(obj, 0))
+    except RecursionError:
+        raise ValueError("Circular reference detected") from None
+
+
 def encode_json(obj: Any) -> bytes:
     """Encode a message (or dict) as compact JSON, non-finite floats as null.
 
@@ -114,9 +152,9 @@ def encode_json(obj: Any) -> bytes:
     so the common all-finite message is encoded in one pass.
     """
     try:
-        text = json.dumps(obj, allow_nan=False, default=_json_default, separators=(",", ":"))
+        text = _dumps(obj)
     except ValueError:
-        text = json.dumps(sanitize(obj), allow_nan=False, separators=(",", ":"))
+        text = _dumps(sanitize(obj))
     return text.encode()
 
 

@@ -25,6 +25,7 @@ import logging
 import operator
 import os
 import platform
+import struct
 import subprocess
 import sys
 import threading
@@ -33,6 +34,8 @@ import weakref
 from pathlib import Path
 from typing import Any
 
+from mcap.opcode import Opcode
+from mcap.records import MessageIndex
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
@@ -155,6 +158,69 @@ def _package_version() -> str:
         return "unknown"
 
 
+#: a Message record's head: opcode, record length, channel id, sequence, log, publish time
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
+
+
+class _McapWriter(Writer):
+    """mcap's Writer with a cheaper :meth:`add_message` for chunked files.
+
+    mcap 1.x's ``add_message`` builds a record object and packs it field by field,
+    about half of the writer thread's time per message. This packs the same Message
+    record in one go and keeps the same statistics and chunk index, in the Writer's
+    own state; if that state is not as expected (another mcap version), the
+    library's method is used.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        builder = getattr(self, "_Writer__chunk_builder", None)
+        record_writer = getattr(builder, "record_writer", None)
+        self._fast = (
+            builder is not None
+            and hasattr(self, "_Writer__statistics")
+            and hasattr(self, "_Writer__finalize_chunk")
+            and hasattr(self, "_Writer__chunk_size")
+            and hasattr(builder, "message_indices")
+            and hasattr(record_writer, "_buffer")
+        )
+
+    def add_message(
+        self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0
+    ) -> None:
+        if not self._fast:
+            super().add_message(channel_id, log_time, data, publish_time, sequence)
+            return
+        # Writer.add_message's statistics ...
+        stats = self._Writer__statistics
+        if stats.message_count == 0 or log_time < stats.message_start_time:
+            stats.message_start_time = log_time
+        if log_time > stats.message_end_time:
+            stats.message_end_time = log_time
+        stats.channel_message_counts[channel_id] += 1
+        stats.message_count += 1
+        # ... ChunkBuilder.add_message's chunk times and message index ...
+        chunk = self._Writer__chunk_builder
+        if chunk.num_messages == 0 or log_time < chunk.message_start_time:
+            chunk.message_start_time = log_time
+        if log_time > chunk.message_end_time:
+            chunk.message_end_time = log_time
+        index = chunk.message_indices.get(channel_id)
+        if index is None:
+            index = chunk.message_indices[channel_id] = MessageIndex(channel_id, [])
+        buf = chunk.record_writer._buffer
+        index.records.append((log_time, buf.tell()))
+        chunk.num_messages += 1
+        # ... and Message.write's bytes
+        head = _MESSAGE_HEAD.pack(
+            Opcode.MESSAGE, 22 + len(data), channel_id, sequence, log_time, publish_time
+        )
+        buf.write(head)
+        buf.write(data)
+        if buf.tell() > self._Writer__chunk_size:  # Writer.__maybe_finalize_chunk
+            self._Writer__finalize_chunk()
+
+
 _open_loggers: weakref.WeakSet[RunLogger] = weakref.WeakSet()
 
 
@@ -209,7 +275,7 @@ class RunLogger:
             self._file = open(self.path, "wb")  # owned until close()
         except OSError as exc:
             raise RunlogError(f"cannot open log file {self.path}: {exc.strerror or exc}") from exc
-        self._writer = Writer(
+        self._writer = _McapWriter(
             self._file,
             chunk_size=chunk_size,
             compression=comp[compression],

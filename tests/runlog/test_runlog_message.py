@@ -168,3 +168,47 @@ def test_any_float_encodes_to_valid_json(values: list[float], t: float) -> None:
 def test_log_level_enum_matches_foxglove() -> None:
     names = [o["title"] for o in foxglove.Log.json_schema()["properties"]["level"]["oneOf"]]
     assert names == ["UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL"]
+
+
+json_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**70), 2**70) | st.floats() | st.text(max_size=8),
+    lambda inner: (
+        st.lists(inner, max_size=4)
+        | st.tuples(inner, inner)
+        | st.dictionaries(st.text(max_size=5), inner, max_size=4)
+    ),
+    max_leaves=20,
+)
+
+
+@given(json_values)
+def test_encoding_is_json_dumps_of_the_sanitized_value(value) -> None:
+    # what the writer's one-time C encoder must write: json.dumps' own bytes
+    from runlog.message import sanitize
+
+    ref = json.dumps(sanitize(value), allow_nan=False, separators=(",", ":")).encode()
+    assert encode_json(value) == ref
+    assert (
+        encode_json(_everything(d={"v": 1.0}, lf=[1.0, math.nan]))
+        == json.dumps(
+            sanitize(_everything(d={"v": 1.0}, lf=[1.0, math.nan])),
+            allow_nan=False,
+            separators=(",", ":"),
+        ).encode()
+    )
+
+
+def test_an_attribute_that_is_no_field_is_not_encoded() -> None:
+    v = Vec(1.0, 2.0)
+    plain = encode_json(v)
+    v.note = "scratch"  # not a field: the instance dict is no longer the field dict
+    assert encode_json(v) == plain == b'{"x":1.0,"y":2.0}'
+    v.y = math.inf  # a field set again keeps its place
+    assert encode_json(v) == b'{"x":1.0,"y":null}'
+
+
+def test_a_circular_value_is_a_value_error_not_a_crash() -> None:
+    loop: list = []
+    loop.append(loop)
+    with pytest.raises((ValueError, RecursionError)):
+        encode_json(loop)

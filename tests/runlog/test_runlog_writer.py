@@ -3,17 +3,23 @@ metadata, events, drop counting, bad input."""
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import threading
 
 import jsonschema
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
 from runlog_types import Everything, Mode, TruthPole, Vec
 
 import runlog
 from runlog import LoggerClosedError, RunlogError, RunLogger, TopicError, foxglove, to_ns
 from runlog.message import viewer_problems
+from runlog.writer import _McapWriter
 
 
 def _pole(t: float, nan: bool = False) -> TruthPole:
@@ -234,3 +240,37 @@ def test_concurrent_writers_lose_nothing(tmp_path) -> None:
     assert log.dropped == 0
     topics = [topic for topic, _, _ in runlog.read(path)]
     assert sorted(set(topics)) == ["/w0", "/w1", "/w2", "/w3"] and len(topics) == 2000
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(
+        st.tuples(st.integers(0, 2), st.integers(0, 2**40), st.binary(max_size=300)),
+        max_size=80,
+    ),
+    st.sampled_from([CompressionType.NONE, CompressionType.ZSTD]),
+)
+def test_fast_message_records_are_the_mcap_librarys_bytes(messages, compression) -> None:
+    """_McapWriter.add_message writes exactly what mcap's own Writer.add_message writes:
+    records, chunk boundaries (small chunks), message indexes and statistics."""
+    files = []
+    for cls in (_McapWriter, Writer):
+        out = io.BytesIO()
+        w = cls(out, chunk_size=512, compression=compression)
+        assert cls is Writer or w._fast
+        w.start(profile="", library="test")
+        sid = w.register_schema(name="s", encoding="jsonschema", data=b"{}")
+        channels = [w.register_channel(f"/c{i}", "json", sid) for i in range(3)]
+        for seq, (c, t, data) in enumerate(messages):
+            w.add_message(channels[c], t, data, t, seq)
+            if seq % 17 == 16:
+                w.add_metadata("m", {"k": str(seq)})
+        w.finish()
+        files.append(out.getvalue())
+    assert files[0] == files[1]
+    if messages:
+        read = [
+            (m.log_time, m.data)
+            for _, _, m in make_reader(io.BytesIO(files[0])).iter_messages(log_time_order=False)
+        ]
+        assert read == [(t, data) for _, t, data in messages]
