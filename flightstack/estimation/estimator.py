@@ -226,25 +226,24 @@ class PoleVehicleEstimator:
         out = fn.flat(self.vehicle._state(), rows, p_v, q_v, *pole_args, p_meas, q_p)
         s_prior, acc, s_post, nis_v, n_meas, x_pred, P_pred, x_post, P_post, nis = out[0:10]
         self.t_frame = t
-        segments = self.vehicle.segments_of(rows, acc)
         v_accepted = self.vehicle.take_frame(t, s_prior, s_post, float(nis_v[0]), p_v, q_v)
-        if v_accepted:
-            p_q, P_q = p_v, self.cfg.noise_pos**2 * np.eye(3)
-        else:
-            p_q, P_q = self.vehicle.x_prior[0:3], self.vehicle.P_prior[0:3, 0:3]
+        p_q = p_v if v_accepted else self.vehicle.x_prior[0:3]
         m = len(x_pred)
         inn = CompiledInnovation(
             float(nis[0]), 5, x_post, P_post.reshape((m, m), order="F"),
             float(out[10][0]) if self.mode == FREE else math.nan,
         )  # fmt: skip
         prior = (x_pred, P_pred.reshape((m, m), order="F"))
+        # (segments and the vehicle's covariance only matter to the per-filter path)
         if self.mode == FREE:
-            self._free_frame(t, segments, p_meas, n_meas, p_q, P_q, fused=(prior, inn))
+            self._free_frame(t, None, p_meas, n_meas, p_q, None, fused=(prior, inn))
         elif self.vehicle.last_reset_t == t:  # the pole's update needs the reset vehicle
+            P_q = self.vehicle.P_prior[0:3, 0:3]
+            segments = self.vehicle.segments_of(rows, acc)
             self._attached_frame(t, segments, p_meas, n_meas, p_q, P_q)
         else:
             gap_force = float(out[10][0]), float(out[11][0])
-            self._attached_frame(t, segments, p_meas, n_meas, p_q, P_q, (prior, inn, gap_force))
+            self._attached_frame(t, None, p_meas, n_meas, p_q, None, (prior, inn, gap_force))
         return True
 
     def _first_pole_frame(self, t, p_meas, n_meas, p_q) -> None:

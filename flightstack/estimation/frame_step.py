@@ -25,11 +25,11 @@ from flightstack.estimation.config import EstimatorConfig
 from flightstack.estimation.pole_ekf import (
     _function_of,
     _sx_pole_functions,
-    filter_functions_sx,
-    free_step_sx,
+    filter_functions_symbolic,
+    free_step_symbolic,
     gate_threshold,
 )
-from flightstack.estimation.vehicle import _NROW, _NS, SEGMENTS, vehicle_functions_sx
+from flightstack.estimation.vehicle import _NROW, _NS, SEGMENTS, vehicle_functions_symbolic
 from planner.config import PoleConfig, VehicleConfig
 
 
@@ -69,15 +69,16 @@ def _rotation_row_major(q):
 
 
 @functools.lru_cache(maxsize=8)
-def frame_functions_sx(
+def frame_functions_symbolic(
     vehicle: VehicleConfig, pole: PoleConfig, cfg: EstimatorConfig
 ) -> FrameFunctions:
-    """:class:`FrameFunctions` as SX functions."""
-    veh_frame, veh_predict = vehicle_functions_sx(vehicle, cfg)
-    fns, pf = filter_functions_sx(pole, cfg), _sx_pole_functions(pole)
-    s, rows = ca.SX.sym("s", _NS), ca.SX.sym("rows", _NROW, SEGMENTS)
+    """:class:`FrameFunctions`, not compiled: MX functions calling the filters' own
+    (each filter's code once in the compiled library)."""
+    veh_frame, veh_predict = vehicle_functions_symbolic(vehicle, cfg)
+    fns, pf = filter_functions_symbolic(pole, cfg), _sx_pole_functions(pole)
+    s, rows = ca.MX.sym("s", _NS), ca.MX.sym("rows", _NROW, SEGMENTS)
     p_v, q_v, p_p, q_p = (
-        ca.SX.sym(n, k) for n, k in (("p_v", 3), ("q_v", 4), ("p_p", 3), ("q_p", 4))
+        ca.MX.sym(n, k) for n, k in (("p_v", 3), ("q_v", 4), ("p_p", 3), ("q_p", 4))
     )
     s_prior, acc, s_post, nis_v = veh_frame(s, rows, p_v, q_v)
     n_meas = _axis_of(q_p)
@@ -86,12 +87,12 @@ def frame_functions_sx(
     v_ok = ca.logic_not(nis_v > gate_threshold(cfg.gate_probability, 3))
     p_q = ca.if_else(v_ok, p_v, s_prior[0:3])
     P_prior = ca.reshape(s_prior[7:56], 7, 7)
-    P_q = ca.if_else(v_ok, cfg.noise_pos**2 * ca.SX.eye(3), P_prior[0:3, 0:3])
+    P_q = ca.if_else(v_ok, cfg.noise_pos**2 * ca.DM.eye(3), P_prior[0:3, 0:3])
     head = [s_prior, acc, s_post, nis_v, n_meas]
 
-    xa, Pa = ca.SX.sym("x", 4), ca.SX.sym("P", 4, 4)
+    xa, Pa = ca.MX.sym("x", 4), ca.MX.sym("P", 4, 4)
     xa_pred, Pa_pred, _alive = fns.att_predict(xa, Pa, hs, acc)
-    R_d = cfg.noise_pos**2 * ca.SX.eye(3) + P_q
+    R_d = cfg.noise_pos**2 * ca.DM.eye(3) + P_q
     xa_post, Pa_post, nis_a = fns.att_update(xa_pred, Pa_pred, p_p - p_q, n_meas, R_d)
     gap = ca.norm_2(p_p - pole.L * n_meas - p_q)
     # F_N with the states the estimator has after both gates (thrust_now, normal_force)
@@ -104,10 +105,10 @@ def frame_functions_sx(
         [*head, xa_pred, Pa_pred, xa_post, Pa_post, nis_a, gap, force],
     )  # fmt: skip
 
-    xf, Pf, h = ca.SX.sym("x", 12), ca.SX.sym("P", 12, 12), ca.SX.sym("h")
+    xf, Pf, h = ca.MX.sym("x", 12), ca.MX.sym("P", 12, 12), ca.MX.sym("h")
     free = []
     for resting in (False, True):
-        xf_pred, Pf_pred = free_step_sx(pole, cfg, resting)(xf, Pf, h)
+        xf_pred, Pf_pred = free_step_symbolic(pole, cfg, resting)(xf, Pf, h)
         xf_post, Pf_post, nis_f, loglik = fns.free_update(xf_pred, Pf_pred, p_p, n_meas)
         free.append(
             ca.Function(
@@ -129,6 +130,6 @@ def frame_functions_sx(
 def frame_functions(
     vehicle: VehicleConfig, pole: PoleConfig, cfg: EstimatorConfig
 ) -> FrameFunctions:
-    """:func:`frame_functions_sx`, compiled (cached on disk, see ``pole_ekf``)."""
-    fns = frame_functions_sx(vehicle, pole, cfg)
+    """:func:`frame_functions_symbolic`, compiled (cached on disk, see ``pole_ekf``)."""
+    fns = frame_functions_symbolic(vehicle, pole, cfg)
     return FrameFunctions(*[_function_of(getattr(fns, f.name), cfg.jit) for f in fields(fns)])

@@ -314,8 +314,8 @@ def _sx_update(x, P, y, H, R):
     return x + K @ y, I_KH @ P @ I_KH.T + K @ R @ K.T, ca.bilin(S_inv, y, y), S
 
 
-def _sx_project_unit_axis(x, P):
-    """:func:`project_unit_axis` on SX."""
+def _sx_projection(x):
+    """:func:`project_unit_axis`'s map of the state and its Jacobian J, on SX."""
     n_raw, om = x[6:9], x[9:12]
     n = n_raw / ca.norm_2(n_raw)
     Pn = ca.SX.eye(3) - n @ n.T
@@ -325,8 +325,7 @@ def _sx_project_unit_axis(x, P):
     J[6:9, 6:9] = dn
     J[9:12, 9:12] = Pn
     J[9:12, 6:9] = -(n @ om.T + no * ca.SX.eye(3)) @ dn
-    M = J @ P @ J.T
-    return ca.vertcat(x[0:6], n, om - no * n), 0.5 * (M + M.T)
+    return ca.vertcat(x[0:6], n, om - no * n), J
 
 
 def _finite(*exprs):
@@ -354,33 +353,43 @@ class FilterFunctions:
 
 
 @functools.lru_cache(maxsize=8)
-def filter_functions_sx(pole: PoleConfig, cfg: EstimatorConfig) -> FilterFunctions:
+def filter_functions_symbolic(pole: PoleConfig, cfg: EstimatorConfig) -> FilterFunctions:
     """The pole filters' steps for ``pole`` with ``cfg``'s noise, as SX functions
     (a zero step size marks an unused slot)."""
     fns = _sx_pole_functions(pole)
     L, ang = pole.L, cfg.noise_ang**2
 
-    x, P = ca.SX.sym("x", 4), ca.SX.sym("P", 4, 4)
-    hs, accs = ca.SX.sym("h", ATT_SEGMENTS), ca.SX.sym("acc", 3, ATT_SEGMENTS)
+    # One attached step on z = (x, P, alive), u = (h, acc), looped by mapaccum: the
+    # compiled code holds the step once (code size, not arithmetic, is what a cold
+    # cache pays for in the flight loop).
+    z, u = ca.SX.sym("z", 21), ca.SX.sym("u", 4)
+    x, P, alive, h = z[0:4], ca.reshape(z[4:20], 4, 4), z[20], u[0]
     qn = cfg.attached_accel_noise**2
-    xk, Pk, alive = x, P, 1
+    xn, F = fns.att_step(x, u[1:4], h)
+    Q = ca.SX.zeros(4, 4)
+    Q[0, 0] = Q[1, 1] = qn * h**3 / 3
+    Q[0, 2] = Q[2, 0] = Q[1, 3] = Q[3, 1] = qn * h**2 / 2
+    Q[2, 2] = Q[3, 3] = qn * h
+    Pn = F @ P @ F.T + Q
+    fin = _finite(xn, Pn)
+    use = ca.logic_and(ca.logic_and(alive, h > 0), fin)
+    r = ca.sqrt(xn[0] * xn[0] + xn[1] * xn[1])
     max_ab = 0.98 * L
-    for k in range(ATT_SEGMENTS):
-        h = hs[k]
-        xn, F = fns.att_step(xk, accs[:, k], h)
-        Q = ca.SX.zeros(4, 4)
-        Q[0, 0] = Q[1, 1] = qn * h**3 / 3
-        Q[0, 2] = Q[2, 0] = Q[1, 3] = Q[3, 1] = qn * h**2 / 2
-        Q[2, 2] = Q[3, 3] = qn * h
-        Pn = F @ Pk @ F.T + Q
-        fin = _finite(xn, Pn)
-        use = ca.logic_and(ca.logic_and(alive, h > 0), fin)
-        r = ca.sqrt(xn[0] * xn[0] + xn[1] * xn[1])
-        scale = ca.if_else(r > max_ab, max_ab / r, 1.0)  # AttachedPoleEKF._clamped
-        xk = ca.if_else(use, ca.vertcat(xn[0:2] * scale, xn[2:4]), xk)
-        Pk = ca.if_else(use, Pn, Pk)
-        alive = ca.logic_and(alive, ca.logic_or(h <= 0, fin))
-    att_predict = ca.Function("att_predict", [x, P, hs, accs], [xk, Pk, alive])
+    scale = ca.if_else(r > max_ab, max_ab / r, 1.0)  # AttachedPoleEKF._clamped
+    z_next = ca.vertcat(
+        ca.if_else(use, ca.vertcat(xn[0:2] * scale, xn[2:4]), x),
+        ca.vec(ca.if_else(use, Pn, P)),
+        ca.logic_and(alive, ca.logic_or(h <= 0, fin)),
+    )
+    loop = ca.Function("att_seg", [z, u], [z_next]).mapaccum("att_segs", ATT_SEGMENTS)
+    xm, Pm = ca.MX.sym("x", 4), ca.MX.sym("P", 4, 4)
+    hs, accs = ca.MX.sym("h", ATT_SEGMENTS), ca.MX.sym("acc", 3, ATT_SEGMENTS)
+    z_end = loop(ca.vertcat(xm, ca.vec(Pm), 1), ca.vertcat(hs.T, accs))[:, ATT_SEGMENTS - 1]
+    att_predict = ca.Function(
+        "att_predict", [xm, Pm, hs, accs], [z_end[0:4], ca.reshape(z_end[4:20], 4, 4), z_end[20]]
+    )
+
+    x, P = ca.SX.sym("x", 4), ca.SX.sym("P", 4, 4)
 
     d, n_meas, R_d = ca.SX.sym("d", 3), ca.SX.sym("n_meas", 3), ca.SX.sym("R_d", 3, 3)
     n, J = fns.att_axis(x)
@@ -399,25 +408,34 @@ def filter_functions_sx(pole: PoleConfig, cfg: EstimatorConfig) -> FilterFunctio
     R = ca.diag(ca.vertcat(*[cfg.noise_pos**2] * 3, ang, ang))
     y = ca.vertcat(p_meas - s[0:3], B.T @ n_meas)
     su, Pu, nis, S = _sx_update(s, Ps, y, H, R)
-    su, Pu = _sx_project_unit_axis(su, Pu)
+    su, J = _sx_projection(su)
+    M = J @ Pu @ J.T
     loglik = -0.5 * (nis + ca.log(ca.det(S)) + 5 * math.log(2 * math.pi))
-    free_update = ca.Function("free_update", [s, Ps, p_meas, n_meas], [su, Pu, nis, loglik])
+    free_update = ca.Function(
+        "free_update", [s, Ps, p_meas, n_meas], [su, 0.5 * (M + M.T), nis, loglik]
+    )
 
-    hf = ca.SX.sym("h", FREE_STEPS)
+    # the steps looped by mapaccum (see att_seg), the projection at the end
+    z, h = ca.SX.sym("z", 156), ca.SX.sym("h")
+    sm, Pm, hf = ca.MX.sym("s_p", 12), ca.MX.sym("P", 12, 12), ca.MX.sym("h", FREE_STEPS)
+    xs, Ps = ca.SX.sym("x", 12), ca.SX.sym("P", 12, 12)
+    x_p, J = _sx_projection(xs)
+    M = J @ Ps @ J.T
+    project = ca.Function("project", [xs, Ps], [x_p, 0.5 * (M + M.T)])
     ahead = []
     for resting in (False, True):
-        step = free_step_sx(pole, cfg, resting)
-        sk, Pk = s, Ps
-        for k in range(FREE_STEPS):
-            sk, Pk = step(sk, Pk, hf[k])
+        s1, P1 = free_step_symbolic(pole, cfg, resting)(z[0:12], ca.reshape(z[12:156], 12, 12), h)
+        step = ca.Function("free_seg", [z, h], [ca.vertcat(s1, ca.vec(P1))])
+        z_end = step.mapaccum(FREE_STEPS)(ca.vertcat(sm, ca.vec(Pm)), hf.T)[:, FREE_STEPS - 1]
+        sk, Pk = z_end[0:12], ca.reshape(z_end[12:156], 12, 12)
         name = "rest_ahead" if resting else "free_ahead"
-        outs = [sk, Pk, *_sx_project_unit_axis(sk, Pk)]
-        ahead.append(ca.Function(name, [s, Ps, hf], [ca.densify(o) for o in outs]))
+        outs = [sk, Pk, *project(sk, Pk)]
+        ahead.append(ca.Function(name, [sm, Pm, hf], [ca.densify(o) for o in outs]))
     return FilterFunctions(att_predict, att_update, free_update, ahead[0], ahead[1])
 
 
 @functools.lru_cache(maxsize=16)
-def free_step_sx(pole: PoleConfig, cfg: EstimatorConfig, resting: bool) -> ca.Function:
+def free_step_symbolic(pole: PoleConfig, cfg: EstimatorConfig, resting: bool) -> ca.Function:
     """:meth:`FreePoleEKF.step` on SX, ``(s_p, P, h) -> (s_p, P)``; h = 0 changes nothing."""
     s, P, h = ca.SX.sym("s_p", 12), ca.SX.sym("P", 12, 12), ca.SX.sym("h")
     if resting:  # p and n a random walk
@@ -436,8 +454,8 @@ def free_step_sx(pole: PoleConfig, cfg: EstimatorConfig, resting: bool) -> ca.Fu
 
 @functools.lru_cache(maxsize=8)
 def filter_functions(pole: PoleConfig, cfg: EstimatorConfig) -> FilterFunctions:
-    """:func:`filter_functions_sx`, compiled (cached on disk like :func:`pole_functions`)."""
-    fns = filter_functions_sx(pole, cfg)
+    """:func:`filter_functions_symbolic`, compiled (cached on disk like :func:`pole_functions`)."""
+    fns = filter_functions_symbolic(pole, cfg)
     return FilterFunctions(
         *[_function_of(getattr(fns, f.name), cfg.jit) for f in dataclasses.fields(fns)]
     )

@@ -741,27 +741,33 @@ def _sx_correct(s, p, q_meas, cfg: EstimatorConfig):
 
 
 @functools.lru_cache(maxsize=8)
-def vehicle_functions_sx(
+def vehicle_functions_symbolic(
     vehicle: VehicleConfig, cfg: EstimatorConfig
 ) -> tuple[ca.Function, ca.Function]:
-    """The filter on SX: ``frame(s, rows, p, q) -> (s prior, acc, s after, NIS)``
+    """The filter: ``frame(s, rows, p, q) -> (s prior, acc, s after, NIS)``
     (propagate through up to ``SEGMENTS`` rows, then the correction, whose gate
-    the caller applies) and ``predict(s, rows) -> (s, acc, acc at the end)``."""
-    s = ca.SX.sym("s", _NS)
-    row = ca.SX.sym("row", _NROW)
+    the caller applies) and ``predict(s, rows) -> (s, acc, acc at the end)``.
+
+    The segment is one SX function looped by ``mapaccum`` in an MX function, so
+    compiled code holds it once: in the flight loop the caches are cold at every
+    call, and code size, not arithmetic, is what that costs."""
+    s, row = ca.SX.sym("s", _NS), ca.SX.sym("row", _NROW)
     seg = ca.Function("veh_segment", [s, row], list(_sx_segment(s, row, vehicle, cfg)))
-    prop = seg.mapaccum("veh_segments", SEGMENTS)
-    rows = ca.SX.sym("rows", _NROW, SEGMENTS)
     p, q = ca.SX.sym("p", 3), ca.SX.sym("q", 4)
-    s_all, acc = prop(s, rows)
-    s_prior = s_all[:, SEGMENTS - 1]
-    s_post, nis = _sx_correct(s_prior, p, q, cfg)
-    frame = ca.Function("veh_frame", [s, rows, p, q], [s_prior, acc, s_post, nis])
-    qe = _sx_unit(s_prior[56:60])
+    correct = ca.Function("veh_correct", [s, p, q], list(_sx_correct(s, p, q, cfg)))
+    qe = _sx_unit(s[56:60])
     axis = ca.vertcat(2 * (qe[1] * qe[3] + qe[0] * qe[2]), 2 * (qe[2] * qe[3] - qe[0] * qe[1]),
                       1 - 2 * (qe[1] * qe[1] + qe[2] * qe[2]))  # fmt: skip
-    acc_end = s_prior[6] * axis * s_prior[60] - ca.DM(_GVEC)
-    predict = ca.Function("veh_predict", [s, rows], [s_prior, acc, acc_end])
+    acc_of = ca.Function("veh_acc", [s], [s[6] * axis * s[60] - ca.DM(_GVEC)])
+
+    prop = seg.mapaccum("veh_segments", SEGMENTS)
+    sm, rows = ca.MX.sym("s", _NS), ca.MX.sym("rows", _NROW, SEGMENTS)
+    pm, qm = ca.MX.sym("p", 3), ca.MX.sym("q", 4)
+    s_all, acc = prop(sm, rows)
+    s_end = s_all[:, SEGMENTS - 1]
+    s_post, nis = correct(s_end, pm, qm)
+    frame = ca.Function("veh_frame", [sm, rows, pm, qm], [s_end, acc, s_post, nis])
+    predict = ca.Function("veh_predict", [sm, rows], [s_end, acc, acc_of(s_end)])
     return frame, predict
 
 
@@ -769,6 +775,6 @@ def vehicle_functions_sx(
 def vehicle_functions(
     vehicle: VehicleConfig, cfg: EstimatorConfig
 ) -> tuple[ca.Function, ca.Function]:
-    """:func:`vehicle_functions_sx`, compiled (cached on disk, see ``pole_ekf``)."""
-    frame, predict = vehicle_functions_sx(vehicle, cfg)
+    """:func:`vehicle_functions_symbolic`, compiled (cached on disk, see ``pole_ekf``)."""
+    frame, predict = vehicle_functions_symbolic(vehicle, cfg)
     return _function_of(frame, cfg.jit), _function_of(predict, cfg.jit)
