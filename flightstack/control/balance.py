@@ -12,6 +12,8 @@ states alone.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from flightstack.config import BalanceWeights
@@ -73,6 +75,7 @@ class BalanceController:
         self.p_ref = np.zeros(3)
         self.v_ref = np.zeros(3)
         self.yaw_ref = 0.0
+        self._yaw_rot = (math.nan, np.eye(3))  # (yaw, its rotation) last used
 
     def set_reference(
         self, p_ref: np.ndarray, yaw_ref: float = 0.0, v_ref: np.ndarray | None = None
@@ -86,14 +89,17 @@ class BalanceController:
         self, s: ControlState, lag_a_q: float = G, lag_omega: np.ndarray | None = None
     ) -> np.ndarray:
         """The LQR state: deviation from hover at the reference (with pole if attached)."""
-        phi = rotation_error(s.R, yaw_rotation(self.yaw_ref))
-        x = [s.p - self.p_ref, s.v - self.v_ref, phi]
+        if self._yaw_rot[0] != self.yaw_ref:  # yaw_ref is a plain attribute: set any time
+            self._yaw_rot = (self.yaw_ref, yaw_rotation(self.yaw_ref))
+        phi = rotation_error(s.R, self._yaw_rot[1])
+        # One array from floats (the same differences as the numpy expressions)
+        x = [*(s.p - self.p_ref).tolist(), *(s.v - self.v_ref).tolist(), *phi.tolist()]
         if s.pole_attached:
-            x.append([s.a, s.b, s.a_dot, s.b_dot])
+            x += (s.a, s.b, s.a_dot, s.b_dot)
         if self.lagged:
-            w = np.zeros(3) if lag_omega is None else lag_omega
-            x.append([lag_a_q - G, *w])
-        return np.concatenate([np.asarray(v, dtype=float).ravel() for v in x])
+            w = (0.0, 0.0, 0.0) if lag_omega is None else lag_omega
+            x += (lag_a_q - G, *w)
+        return np.array(x, dtype=float)
 
     def compute(
         self, s: ControlState, lag_a_q: float = G, lag_omega: np.ndarray | None = None

@@ -27,6 +27,11 @@ from planner.flight import predict_flight
 from planner.models import G
 
 E_Z = np.array([0.0, 0.0, 1.0])
+_G_EZ = G * E_Z
+# Quintic.at, every tick of the recovery: exponents and derivative factors made once
+_POWERS = np.arange(6)
+_D1 = np.arange(1, 6)
+_D2 = np.arange(2, 6) * np.arange(1, 5)
 
 
 @dataclass
@@ -59,10 +64,10 @@ class Quintic:
             return self.p1.copy(), np.zeros(3), np.zeros(3)
         t = max(t, 0.0)
         c = self.coeffs
-        pw = t ** np.arange(6)
+        pw = t**_POWERS  # t^0 .. t^5; its head is t ** arange(5), t ** arange(4)
         p = c @ pw
-        v = c[:, 1:] @ (np.arange(1, 6) * t ** np.arange(5))
-        a = c[:, 2:] @ (np.arange(2, 6) * np.arange(1, 5) * t ** np.arange(4))
+        v = c[:, 1:] @ (_D1 * pw[:5])
+        a = c[:, 2:] @ (_D2 * pw[:4])
         return p, v, a
 
     def peak_acceleration(self, samples: int = 50) -> float:
@@ -160,33 +165,31 @@ class RecoveryController:
         self.kd = 2.0 * gains.pos_zeta * gains.pos_wn
         self.k_att = gains.att_gain
         self.max_tilt = gains.max_tilt
+        self._tan_max_tilt = math.tan(gains.max_tilt)
         self.yaw_ref = 0.0
 
     def compute(
         self, s: ControlState, p_ref: np.ndarray, v_ref: np.ndarray, a_ref: np.ndarray
     ) -> Command:
-        acc = a_ref + self.kp * (p_ref - s.p) + self.kd * (v_ref - s.v) + G * E_Z
-        acc[2] = max(acc[2], 0.2 * G)  # never ask to be pushed down
-        horiz = math.hypot(acc[0], acc[1])
-        lim = acc[2] * math.tan(self.max_tilt)
+        acc = a_ref + self.kp * (p_ref - s.p) + self.kd * (v_ref - s.v) + _G_EZ
+        ax, ay, az = acc.tolist()  # floats from here: the same arithmetic, no numpy scalars
+        az = max(az, 0.2 * G)  # never ask to be pushed down
+        horiz = math.hypot(ax, ay)
+        lim = az * self._tan_max_tilt
         if horiz > lim:
-            acc[:2] *= lim / horiz
-        b3_des = acc / np.linalg.norm(acc)
+            ax, ay = ax * (lim / horiz), ay * (lim / horiz)
+        acc = np.array([ax, ay, az])
+        b3_des = (acc / np.linalg.norm(acc)).tolist()
         b3 = s.R[:, 2]
         a_q = float(acc @ b3)
         # Reduced-attitude error in the body frame: rotate b3 toward b3_des.
         # (b3 x b3_des written out: np.cross costs ~17 us per call)
-        err_world = np.array(
-            [
-                b3[1] * b3_des[2] - b3[2] * b3_des[1],
-                b3[2] * b3_des[0] - b3[0] * b3_des[2],
-                b3[0] * b3_des[1] - b3[1] * b3_des[0],
-            ]
-        )
+        b1, b2, b3z = b3.tolist()
+        d1, d2, d3 = b3_des
+        err_world = np.array([b2 * d3 - b3z * d2, b3z * d1 - b1 * d3, b1 * d2 - b2 * d1])
         err_body = s.R.T @ err_world
         # Yaw: the heading error about the body z axis, small-angle.
         yaw_err = math.remainder(self.yaw_ref - s.yaw, 2 * math.pi)
-        omega = np.array(
-            [self.k_att * err_body[0], self.k_att * err_body[1], self.k_att * yaw_err * b3[2]]
-        )
+        e0, e1, _ = err_body.tolist()
+        omega = np.array([self.k_att * e0, self.k_att * e1, self.k_att * yaw_err * b3z])
         return saturate(a_q, omega, self.vehicle)
