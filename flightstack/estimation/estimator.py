@@ -43,8 +43,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from flightstack.estimation.config import EstimatorConfig
-from flightstack.estimation.frame_step import frame_functions
+from flightstack.estimation.frame_step import frame_calls
 from flightstack.estimation.pole_ekf import (
+    FREE_STEPS,
     AttachedPoleEKF,
     CompiledInnovation,
     FreePoleEKF,
@@ -105,13 +106,7 @@ class PoleVehicleEstimator:
         self.free = FreePoleEKF(pole, cfg)
         self._handover = _Fast(pole_functions(pole, cfg.jit).handover)
         # One compiled call per frame and per estimate in the common cases (frame_step.py).
-        self._fused: dict[str, _Fast] | None = None
-        if cfg.jit:
-            ff = frame_functions(vehicle, pole, cfg)
-            self._fused = {
-                ATTACHED: _Fast(ff.attached), FREE: _Fast(ff.free), "rest": _Fast(ff.rest),
-                "estimate": _Fast(ff.attached_estimate),
-            }  # fmt: skip
+        self._fused = frame_calls(vehicle, pole, cfg) if cfg.jit else None
         self.mode: str | None = None  # None until the first pole frame
         self.t_frame: float | None = None
         self.t_pole: float | None = None  # newest accepted pole measurement
@@ -211,19 +206,19 @@ class PoleVehicleEstimator:
         if self._fused is None or not (v_ok and p_ok) or self.mode is None or self._validating:
             return False
         if self.mode == ATTACHED:
-            fn, pole_args = self._fused[ATTACHED], (self.attached.x, self.attached.P.ravel("F"))
+            fn, pole_args = self._fused["attached"], (self.attached.x, self.attached.P.ravel("F"))
         else:
             rest = t - self.free.t
             if rest > self.cfg.max_step:
                 return False
-            fn = self._fused["rest" if self.free.resting else FREE]
-            pole_args = (self.free.x, self.free.P.ravel("F"), rest if rest > 1e-9 else 0.0)
+            fn = self._fused["rest" if self.free.resting else "free"]
+            pole_args = (self.free.x, self.free.P.ravel("F"), (rest if rest > 1e-9 else 0.0,))
         rows = self.vehicle.rows_to(t)
         if rows is None:
             return False
         p_v, q_v = np.asarray(vb.p, dtype=float), np.asarray(vb.q, dtype=float)
         p_meas, q_p = np.asarray(pb.p, dtype=float), np.asarray(pb.q, dtype=float)
-        out = fn.flat(self.vehicle._state(), rows, p_v, q_v, *pole_args, p_meas, q_p)
+        out = fn(self.vehicle._state(), rows, p_v, q_v, *pole_args, p_meas, q_p)
         s_prior, acc, s_post, nis_v, n_meas, x_pred, P_pred, x_post, P_post, nis = out[0:10]
         self.t_frame = t
         v_accepted = self.vehicle.take_frame(t, s_prior, s_post, float(nis_v[0]), p_v, q_v)
@@ -404,17 +399,9 @@ class PoleVehicleEstimator:
     def estimate(self, now: float) -> tuple[VehicleEstimate, PoleEstimate]:
         """Vehicle and pole predicted to ``now`` (same clock as the frames' capture times)."""
         self._now = max(self._now, now)
-        if self._fused is not None and self.mode == ATTACHED and now > self.vehicle.t:
-            rows = self.vehicle.rows_to(now)
-            if rows is not None:  # vehicle and pole in one compiled call
-                x, P = self.attached.x, self.attached.P.ravel("F")
-                s, _acc, acc, x, P, s_p = self._fused["estimate"].flat(
-                    self.vehicle._state(), rows, x, P
-                )
-                f = self.attached
-                P = P.reshape((4, 4), order="F")
-                pole = PoleEstimate(now, ATTACHED, s_p, x, P, f.nis, f.rejected)
-                return self.vehicle.estimate_of(now, s, acc), pole
+        fused = self._fused_estimate(now)
+        if fused is not None:
+            return fused
         veh, segments = self.vehicle.predict_to(now)
         if self.mode is None or not veh.valid:
             return veh, PoleEstimate(
@@ -433,6 +420,35 @@ class PoleVehicleEstimator:
             if not f.resting:
                 self._update_prediction(now, s_p)
         return veh, pole
+
+    def _fused_estimate(self, now: float) -> tuple[VehicleEstimate, PoleEstimate] | None:
+        """:meth:`estimate`, vehicle and pole in one compiled call (``frame_step.py``),
+        when the interval fits one call; None if not."""
+        if self._fused is None or self.mode is None or not now > self.vehicle.t:
+            return None
+        rows = self.vehicle.rows_to(now)
+        if rows is None:
+            return None
+        if self.mode == ATTACHED:
+            f = self.attached
+            s, _acc, acc, x, P, s_p = self._fused["attached_estimate"](
+                self.vehicle._state(), rows, f.x, f.P.ravel("F")
+            )
+            P = P.reshape((4, 4), order="F")
+            pole = PoleEstimate(now, ATTACHED, s_p, x, P, f.nis, f.rejected)
+            return self.vehicle.estimate_of(now, s, acc), pole
+        f = self.free
+        hs = f._steps(max(now, f.t))
+        if len(hs) > FREE_STEPS:
+            return None
+        fn = self._fused["rest_estimate" if f.resting else "free_estimate"]
+        s, _acc, acc, s_p, P = fn(
+            self.vehicle._state(), rows, f.x, f.P.ravel("F"), hs, [0.0] * (FREE_STEPS - len(hs))
+        )
+        pole = PoleEstimate(now, FREE, s_p, None, P.reshape((12, 12), order="F"), f.nis, f.rejected)
+        if not f.resting:
+            self._update_prediction(now, s_p)
+        return self.vehicle.estimate_of(now, s, acc), pole
 
     def _update_prediction(self, now: float, s_p: np.ndarray) -> None:
         if (

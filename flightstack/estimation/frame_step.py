@@ -20,9 +20,12 @@ import functools
 from dataclasses import dataclass, fields
 
 import casadi as ca
+import numpy as np
 
 from flightstack.estimation.config import EstimatorConfig
 from flightstack.estimation.pole_ekf import (
+    FREE_STEPS,
+    _Fast,
     _function_of,
     _sx_pole_functions,
     filter_functions_symbolic,
@@ -48,6 +51,9 @@ class FrameFunctions:
     free: ca.Function
     rest: ca.Function
     attached_estimate: ca.Function
+    # (s, rows, x, P, h (FREE_STEPS)) -> (s, acc, acc at the end, x, P projected)
+    free_estimate: ca.Function
+    rest_estimate: ca.Function
 
 
 def _axis_of(q):
@@ -123,13 +129,62 @@ def frame_functions_symbolic(
     estimate = ca.Function(
         "estimate_attached", [s, rows, xa, Pa], [s_end, acc, acc_end, xa_end, Pa_end, s_p]
     )
-    return FrameFunctions(attached, free[0], free[1], estimate)
+    hf = ca.MX.sym("h", FREE_STEPS)
+    ahead = []
+    for fn in (fns.free_ahead, fns.rest_ahead):
+        _s, _P, x_end, P_end = fn(xf, Pf, hf)
+        ahead.append(
+            ca.Function(
+                fn.name().replace("ahead", "estimate"), [s, rows, xf, Pf, hf],
+                [s_end, acc, acc_end, x_end, P_end],
+            )
+        )  # fmt: skip
+    return FrameFunctions(attached, free[0], free[1], estimate, *ahead)
+
+
+def _packed(fn: ca.Function) -> ca.Function:
+    """``fn`` with one input vector (its inputs' elements in order, column-major) and
+    one output vector: the call's Python side then copies two buffers, not twenty."""
+    x = ca.MX.sym("in", sum(fn.numel_in(i) for i in range(fn.n_in())))
+    args, k = [], 0
+    for i in range(fn.n_in()):
+        n = fn.numel_in(i)
+        args.append(ca.reshape(x[k : k + n], fn.size1_in(i), fn.size2_in(i)))
+        k += n
+    out = ca.vertcat(*[ca.vec(ca.densify(o)) for o in fn(*args)])
+    return ca.Function(fn.name(), [x], [out])
+
+
+class PackedCall:
+    """A compiled :func:`_packed` function called with the original inputs (arrays,
+    lists or 1-element sequences); returns flat views of a copy of its outputs."""
+
+    def __init__(self, fn: ca.Function, packed: ca.Function):
+        self._fast = _Fast(packed)
+        self._in = self._fast.args[0]
+        ends = np.cumsum([fn.numel_out(i) for i in range(fn.n_out())])
+        self._slices = [slice(a, b) for a, b in zip([0, *ends[:-1]], ends, strict=True)]
+
+    def __call__(self, *args) -> list[np.ndarray]:
+        np.concatenate(args, out=self._in)
+        self._fast._run()
+        block = self._fast.res[0].copy()
+        return [block[s] for s in self._slices]
 
 
 @functools.lru_cache(maxsize=8)
 def frame_functions(
     vehicle: VehicleConfig, pole: PoleConfig, cfg: EstimatorConfig
 ) -> FrameFunctions:
-    """:func:`frame_functions_symbolic`, compiled (cached on disk, see ``pole_ekf``)."""
+    """:func:`frame_functions_symbolic`, packed (one input and one output vector,
+    see :class:`PackedCall`) and compiled (cached on disk, see ``pole_ekf``)."""
     fns = frame_functions_symbolic(vehicle, pole, cfg)
-    return FrameFunctions(*[_function_of(getattr(fns, f.name), cfg.jit) for f in fields(fns)])
+    return FrameFunctions(
+        *[_function_of(_packed(getattr(fns, f.name)), cfg.jit) for f in fields(fns)]
+    )
+
+
+def frame_calls(vehicle: VehicleConfig, pole: PoleConfig, cfg: EstimatorConfig) -> dict:
+    """The :class:`FrameFunctions` as :class:`PackedCall` by field name."""
+    fns, packed = frame_functions_symbolic(vehicle, pole, cfg), frame_functions(vehicle, pole, cfg)
+    return {f.name: PackedCall(getattr(fns, f.name), getattr(packed, f.name)) for f in fields(fns)}
