@@ -158,6 +158,10 @@ def _package_version() -> str:
         return "unknown"
 
 
+#: The writer thread encodes for at most this long (s) before it lets other threads run.
+_SLICE_S = 0.0005
+_YIELD_S = 0.00002
+
 #: a Message record's head: opcode, record length, channel id, sequence, log, publish time
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")
 
@@ -550,16 +554,24 @@ class RunLogger:
         while True:
             stopping = self._stop.wait(self._poll_s)
             try:
+                slice_end = time.monotonic() + _SLICE_S
                 while buf or priority:
                     while priority:
                         self._write_one(priority.popleft())
                     if buf:
                         self._write_one(buf.popleft())
                     dirty = True
-                    if time.monotonic() - last_flush >= self.flush_interval_s:
+                    now = time.monotonic()
+                    if now - last_flush >= self.flush_interval_s:
                         self._writer.flush()
-                        last_flush = time.monotonic()
+                        last_flush = now = time.monotonic()
                         dirty = False
+                    if now >= slice_end:
+                        # A thread waiting for the GIL (the control loop, woken by its
+                        # socket) gets it from CPython only after the 5 ms switch
+                        # interval; a short real sleep hands it over at once.
+                        time.sleep(_YIELD_S)
+                        slice_end = time.monotonic() + _SLICE_S
                 self._report_drops()
                 now = time.monotonic()
                 if dirty and (stopping or now - last_flush >= self.flush_interval_s):
