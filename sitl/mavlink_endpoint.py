@@ -85,37 +85,66 @@ def peek_setpoint_ms(data: bytes) -> list[int]:
     return out
 
 
-_SETPOINT = mavlink2.MAVLink_set_attitude_target_message
-_SETPOINT_CRC_EXTRA = bytes((_SETPOINT.crc_extra,))
+class _FastDecoder:
+    """Decodes one message type as ``MAVLink.decode`` does, from pymavlink's own tables
+    (payload struct, wire order, array lengths): the same message object and header, at
+    a third of the cost. For the messages a client streams every tick or two; types with
+    char fields (strings, which pymavlink trims) are not taken."""
+
+    def __init__(self, cls: type) -> None:
+        if "char" in cls.fieldtypes:
+            raise ValueError(f"{cls.__name__} has char fields")
+        self.cls = cls
+        self.unpacker = cls.unpacker
+        self.crc_extra = bytes((cls.crc_extra,))
+        # constructor argument i: unpacked values [tip, tip + L), a list when L > 1 (as
+        # pymavlink's decode: wire order by field size, orders = constructor -> wire)
+        lengths = cls.lengths
+        self.args = [(sum(lengths[:order]), lengths[order]) for order in cls.orders]
+
+    def decode(self, frame: bytearray) -> mavlink2.MAVLink_message | None:
+        """An unsigned frame of this type (checked by the caller), or None on a bad CRC."""
+        n = len(frame)
+        crc = frame[n - 2] | (frame[n - 1] << 8)
+        if _crc16(bytes(frame[1 : n - 2]) + self.crc_extra) != crc:
+            return None  # pymavlink's decode then names the defect
+        size = self.unpacker.size
+        values = self.unpacker.unpack(bytes(frame[10 : n - 2])[:size].ljust(size, b"\x00"))
+        msg = self.cls(
+            *[values[tip] if L == 1 else list(values[tip : tip + L]) for tip, L in self.args]
+        )
+        msg._signed = False
+        msg._msgbuf = frame
+        msg._payload = frame[6 : n - 2]  # sic: pymavlink's offset
+        msg._crc = crc
+        msg._header = mavlink2.MAVLink_header(
+            msg.id, frame[2], frame[3], frame[1], frame[4], frame[5], frame[6]
+        )
+        return msg
 
 
-def _decode_setpoint(frame: bytearray) -> mavlink2.MAVLink_message | None:
-    """An unsigned MAVLink 2 SET_ATTITUDE_TARGET frame decoded as ``MAVLink.decode`` does
-    (same message object and header; a test compares), or None for anything else,
-    including a bad CRC: pymavlink's decode then says what is wrong."""
-    n = len(frame)
-    if (
-        n < 12
-        or frame[0] != MAGIC_V2
-        or frame[7] | (frame[8] << 8) | (frame[9] << 16) != MSG_ID_SET_ATTITUDE_TARGET
-        or n != 12 + frame[1]
-    ):
-        return None
-    crc = frame[n - 2] | (frame[n - 1] << 8)
-    if _crc16(bytes(frame[1 : n - 2]) + _SETPOINT_CRC_EXTRA) != crc:
-        return None
-    layout = _SETPOINT.unpacker
-    payload = bytes(frame[10 : n - 2])[: layout.size].ljust(layout.size, b"\x00")
-    ms, q1, q2, q3, q4, roll, pitch, yaw, thrust, ts, tc, mask = layout.unpack(payload)
-    msg = _SETPOINT(ms, ts, tc, mask, [q1, q2, q3, q4], roll, pitch, yaw, thrust)
-    msg._signed = False
-    msg._msgbuf = frame
-    msg._payload = frame[6 : n - 2]  # sic: pymavlink's offset
-    msg._crc = crc
-    msg._header = mavlink2.MAVLink_header(
-        MSG_ID_SET_ATTITUDE_TARGET, frame[2], frame[3], frame[1], frame[4], frame[5], frame[6]
+#: Message ids decoded by hand: the per-tick setpoint and what a client under motion
+#: capture streams at tens of Hz (external vision) and its heartbeat.
+_FAST = {
+    cls.id: _FastDecoder(cls)
+    for cls in (
+        mavlink2.MAVLink_set_attitude_target_message,
+        mavlink2.MAVLink_odometry_message,
+        mavlink2.MAVLink_vision_position_estimate_message,
+        mavlink2.MAVLink_heartbeat_message,
     )
-    return msg
+}
+
+
+def _decode_fast(frame: bytearray) -> mavlink2.MAVLink_message | None:
+    """An unsigned MAVLink 2 frame of one of the ``_FAST`` types decoded as
+    ``MAVLink.decode`` does (same message object and header; a test compares), or None
+    for anything else, including a bad CRC: pymavlink's decode then says what is wrong."""
+    n = len(frame)
+    if n < 12 or frame[0] != MAGIC_V2 or n != 12 + frame[1]:
+        return None
+    decoder = _FAST.get(frame[7] | (frame[8] << 8) | (frame[9] << 16))
+    return None if decoder is None else decoder.decode(frame)
 
 
 class _NullFile:
@@ -259,7 +288,7 @@ class MavlinkEndpoint:
         """The message, or the name of the counter its defect goes to."""
         signed = bool(frame[2] & 1)
         if parser is None and not signed and not self.signing:
-            msg = _decode_setpoint(frame)  # the message of every tick, decoded by hand
+            msg = _decode_fast(frame)  # the messages of every tick or two, decoded by hand
             if msg is not None:
                 self.stats["messages_in"] += 1
                 return msg

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mav
 
 from planner.config import VehicleConfig
+from sitl import mavlink_endpoint as sitl_endpoint
 from sitl.autopilot import Autopilot
 from sitl.config import LinkDirectionConfig, load_sitl_config
 from sitl.link_faults import FaultyLink
@@ -60,8 +61,8 @@ def _scalar(ftype: str) -> st.SearchStrategy:
 
 
 @st.composite
-def messages(draw) -> tuple[type, dict]:
-    cls = draw(st.sampled_from(SENT))
+def messages_of(draw, cls: type) -> tuple[type, dict]:
+    """Random field values of message class ``cls``."""
     types = dict(zip(cls.fieldnames, cls.fieldtypes, strict=True))
     lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
     fields = {}
@@ -74,6 +75,10 @@ def messages(draw) -> tuple[type, dict]:
         else:
             fields[name] = draw(_scalar(ftype))
     return cls, fields
+
+
+def messages() -> st.SearchStrategy:
+    return st.sampled_from(SENT).flatmap(messages_of)
 
 
 @settings(max_examples=400, deadline=None)
@@ -208,6 +213,58 @@ def test_setpoint_decode_equals_pymavlink(ids, mask, q, rest, header, corrupt):
     assert not isinstance(ours, str)
     assert ours.get_type() == ref.get_type()
     assert str(ours.to_dict()) == str(ref.to_dict())  # str: NaN == NaN
+    assert vars(ours.get_header()) == vars(ref.get_header())
+    assert (ours._payload, ours._crc, ours._signed) == (ref._payload, ref._crc, ref._signed)
+    assert ours.get_msgbuf() == ref.get_msgbuf()
+
+
+# what a client streams and the endpoint decodes by hand (sitl.mavlink_endpoint._FAST)
+FAST = [
+    mav.MAVLink_set_attitude_target_message,
+    mav.MAVLink_odometry_message,
+    mav.MAVLink_vision_position_estimate_message,
+    mav.MAVLink_heartbeat_message,
+]
+
+
+@settings(max_examples=600, deadline=None)
+@given(
+    st.sampled_from(FAST).flatmap(messages_of),
+    st.tuples(st.integers(0, 255), st.integers(1, 255), st.integers(0, 255)),
+    st.one_of(st.none(), st.tuples(st.integers(2, 400), st.integers(1, 255))),
+)
+def test_fast_decode_equals_pymavlink(message, header, corrupt):
+    """Every hand-decoded type, random field values (zeros: cut payloads; extensions),
+    is pymavlink's message; a corrupted frame gets the counter pymavlink's error gives."""
+    cls, fields = message
+    assert cls.id in sitl_endpoint._FAST
+    seq, sysid, compid = header
+    sender = mav.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+    sender.seq = seq
+    frame = bytearray(cls(**fields).pack(sender))
+    if corrupt is not None:
+        i, x = corrupt
+        i = 2 + i % (len(frame) - 2)  # not the magic or the length byte
+        frame[i] ^= x
+    clean = LinkDirectionConfig()
+    ep = MavlinkEndpoint("udpout:127.0.0.1:9", 1, link=FaultyLink(clean, clean, 0, (0,)))
+    try:
+        ours = ep._decode_frame(bytearray(frame))
+    finally:
+        ep.close()
+    try:
+        ref = mav.MAVLink(None).decode(bytearray(frame))
+    except mav.MAVError as exc:
+        assert isinstance(ours, str) and ("CRC" in str(exc)) == (ours == "bad_crc")
+        return
+    if isinstance(ref, mav.MAVLink_unknown):
+        assert ours == "unknown_msgid"
+        return
+    assert not isinstance(ours, str)
+    assert type(ours) is type(ref)
+    assert str(ours.to_dict()) == str(ref.to_dict())  # str: NaN == NaN
+    for name in ref.get_fieldnames():  # lists stay lists, ints stay ints
+        assert type(getattr(ours, name)) is type(getattr(ref, name)), name
     assert vars(ours.get_header()) == vars(ref.get_header())
     assert (ours._payload, ours._crc, ours._signed) == (ref._payload, ref._crc, ref._signed)
     assert ours.get_msgbuf() == ref.get_msgbuf()
