@@ -81,6 +81,19 @@ class Command:
     thrust: float
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of two 3-vectors, bit for bit (the same products and differences,
+    a test compares) without its ~15 us of axis handling."""
+    a0, a1, a2 = a.tolist()
+    b0, b1, b2 = b.tolist()
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    """``np.clip`` of one number (NaN stays NaN), without numpy's call overhead."""
+    return min(max(x, lo), hi)
+
+
 def _motors_off() -> Command:
     c = Command(np.zeros(3), 0.0)
     c.rates_flu.flags.writeable = False  # shared by every caller: must stay zero
@@ -277,7 +290,7 @@ class Autopilot:
         if truth.on_ground and p[2] >= self._target_p[2] - 0.05:
             self._z_integral = 0.0
         self._z_integral = float(
-            np.clip(self._z_integral + (self._target_p[2] - p[2]) * dt, -2.0, 2.0)
+            _clip(self._z_integral + (self._target_p[2] - p[2]) * dt, -2.0, 2.0)
         )
         return self._track(truth, self._target_p, np.zeros(3), self._z_integral)
 
@@ -302,12 +315,13 @@ class Autopilot:
         R = frames.quat_to_rotmat(truth.q)
         z_b = R[:, 2]
         z_des = a_des / np.linalg.norm(a_des)
-        w = self.config.att_gain * (R.T @ np.cross(z_b, z_des))
+        w = self.config.att_gain * (R.T @ cross(z_b, z_des))
         _, _, yaw = frames.euler_zyx_from_rotmat(R)
         yaw_err = (self._target_yaw - yaw + math.pi) % (2 * math.pi) - math.pi
         w[2] += 0.5 * self.config.att_gain * yaw_err
-        w = np.clip(w, -self.vehicle.omega_max, self.vehicle.omega_max)
-        a_q = float(np.clip(a_des @ z_b, self.vehicle.a_q_min, self.vehicle.a_q_max))
+        m = self.vehicle.omega_max
+        w = np.array([_clip(c, -m, m) for c in w.tolist()])
+        a_q = float(_clip(a_des @ z_b, self.vehicle.a_q_min, self.vehicle.a_q_max))
         return Command(w, float(self.vehicle.accel_to_thrust(a_q)))
 
     def _capture_target(self, truth: Any) -> None:

@@ -12,7 +12,15 @@ from pymavlink.dialects.v20 import common as mav
 
 from planner import frames
 from planner.config import PoleConfig, VehicleConfig
-from sitl.autopilot import MAIN_AUTO, MAIN_OFFBOARD, SUB_AUTO_LAND, SUB_AUTO_LOITER, Autopilot
+from sitl.autopilot import (
+    MAIN_AUTO,
+    MAIN_OFFBOARD,
+    SUB_AUTO_LAND,
+    SUB_AUTO_LOITER,
+    Autopilot,
+    _clip,
+    cross,
+)
 from sitl.config import AutopilotConfig, load_sitl_config
 from sitl.params import default_params, encode_int
 from sitl.world import World
@@ -176,3 +184,21 @@ def test_hold_absorbs_a_thrust_mismatch(mismatch):
         world.command(0, cmd.rates_flu, cmd.thrust)
         world.step(0.01)
     assert abs(world.vehicle(0).p[2] - 2.0) < 0.05  # the height integral took it out
+
+
+_f = st.floats(allow_nan=False, allow_infinity=False, min_value=-1e6, max_value=1e6)
+
+
+@given(st.lists(_f, min_size=3, max_size=3), st.lists(_f, min_size=3, max_size=3))
+@settings(max_examples=300, deadline=None)
+def test_cross_is_numpy_cross_bit_for_bit(a, b):
+    a, b = np.array(a), np.array(b)
+    assert np.array_equal(cross(a, b), np.cross(a, b))
+
+
+@given(st.floats(allow_nan=True), _f, _f)
+@settings(max_examples=300, deadline=None)
+def test_clip_is_numpy_clip(x, lo, hi):
+    lo, hi = min(lo, hi), max(lo, hi)
+    ours, ref = _clip(x, lo, hi), float(np.clip(x, lo, hi))
+    assert ours == ref or (math.isnan(ours) and math.isnan(ref))
