@@ -1,6 +1,7 @@
-"""Quick check that a SITL change keeps its behaviour: four scripted lockstep runs (seeded
+"""Quick check that a SITL change keeps its behaviour: five scripted lockstep runs (seeded
 link faults + injections, a clean link, a release and pole-on-the-ground run with two
-vehicles, Y-up mocap with outliers and drops); records the truth log, the /events texts,
+vehicles, Y-up mocap with outliers and drops, an offboard-loss failsafe flown by the
+internal controller); records the truth log, the /events texts,
 every MAVLink message the client got and the NatNet datagrams; compares two record sets.
 
     PYTHONPATH=<old tree> python bench/sitl_same_behaviour.py save /tmp/before
@@ -63,7 +64,22 @@ KEEP = (
 )
 
 
-def fly(d, name, overrides, inject, dur=2.5, vehicles=1):
+def setpoint_then_silence(t):
+    """Setpoints until 1.6 s, then none the autopilot takes (see script_then_refused):
+    the offboard-loss failsafe lands the vehicle with its internal controller (no
+    external vision: AUTO.LAND)."""
+    return setpoint(t) if t < 1.6 else None
+
+
+def script_then_refused(t, c):
+    """``script``, and from 1.6 s an attitude setpoint (type_mask 0) per tick: refused by
+    the autopilot, but an answer to the tick marker, so the lockstep sim does not wait."""
+    script(t, c)
+    if t >= 1.6:
+        c.conn.mav.set_attitude_target_send(round(t * 1000), 1, 1, 0, [1, 0, 0, 0], 0, 0, 0, 0.5)
+
+
+def fly(d, name, overrides, inject, dur=2.5, vehicles=1, sp=setpoint, sc=script):
     conn = client()
     extra = [client() for _ in range(vehicles - 1)]
     path = Path(d) / f"{name}.mcap"
@@ -92,7 +108,7 @@ def fly(d, name, overrides, inject, dur=2.5, vehicles=1):
         th.start()
         time.sleep(0.3)
         lc = LockstepClient(conn)
-        lc.run(dur, setpoint, script, keep=KEEP)
+        lc.run(dur, sp, sc, keep=KEEP)
         time.sleep(0.3)
         stop.set()
         th.join()
@@ -126,6 +142,9 @@ def scenarios(d):
             },
             None,
             2.0,
+        ),
+        "failsafe": fly(
+            d, "failsafe", {"seed": 2}, None, 4.0, sp=setpoint_then_silence, sc=script_then_refused
         ),
     }
 

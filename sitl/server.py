@@ -108,6 +108,7 @@ class SitlServer:
         self.pacer = RealtimePacer()
         self._k = 0  # substeps done (mirrors world.t = k / rate)
         self._truth_cache: tuple = (None, None)
+        self._after_marker: list = []  # (substep, WorldSample, capture instants) of _step_tick
         self._vehicle_bodies = ["vehicle"] + [f"vehicle{i + 1}" for i in range(1, config.vehicles)]
 
     def _open(self, urls, gcs_url, log_path, run_meta) -> None:
@@ -301,6 +302,8 @@ class SitlServer:
             # lockstep: the tick marker last, in the telemetry's datagram
             v.flush(t_end, marker=self.lockstep)
         self._stamp_before_wait = round(t_end * 1000)
+        if self._after_marker:
+            self._finish_tick()
 
     def _step_to(self, k_next: int) -> None:
         n = k_next - self._k
@@ -323,19 +326,23 @@ class SitlServer:
         starts = [v.ap.ever_offboard_t for v in self.vehicles if v.ap.ever_offboard_t is not None]
         return not self.injections.any_due(t_end, min(starts) if starts else None)
 
-    def _split_points(self, k_end: int) -> list[int]:
+    def _split_points(self, k_end: int) -> tuple[list[int], list[list[float]]]:
         """The substeps up to ``k_end`` at which the tick's loop stops (capture and truth
-        instants, and ``k_end``), computed as that loop computes them (no side effects)."""
+        instants, and ``k_end``) and the capture instants its ``_captures`` takes at each,
+        computed as that loop computes them (no side effects)."""
         model, rate, every = self.mocap.model, self.rate_hz, self.truth_every
         m = model.next_index
-        k, out = self._k, []
+        k, points, captures = self._k, [], []
         while k < k_end:
             tc = model.next_capture_time(k / rate, m)
             k = min(k_end, max(k + 1, math.ceil(tc * rate - 1e-6)), (k // every + 1) * every)
+            taken = []
             while (tc := model.next_capture_time(0.0, m)) <= k / rate + 1e-9:  # _captures
+                taken.append(tc)
                 m = model.index_after(tc)
-            out.append(k)
-        return out
+            points.append(k)
+            captures.append(taken)
+        return points, captures
 
     def _step_tick(self, k_end: int) -> None:
         """Lockstep, nothing due inside the tick: the loop's splits in one physics call.
@@ -345,20 +352,42 @@ class SitlServer:
         follow in the order the loop below makes them, so the logs and the mocap stream
         are the same. The compiled call and the Python around it are the tick's largest
         single cost after the syscalls: one call instead of one per split."""
-        points = self._split_points(k_end)
+        points, captures = self._split_points(k_end)
         events, samples = self.world.step_to(points)
+        self._k = k_end
+        work = list(zip(points, samples, captures, strict=True))
+        # What no output of this tick waits for goes after the tick marker, done while the
+        # client computes its answer: the captures (when none of their frames is due at
+        # this tick's end) and the truth records. The wire and the log get the same bytes
+        # in the same order (truth records stay in order among themselves; with a world
+        # event in the tick, whose truth goes between them, nothing is put off).
+        first = min((tc for *_, taken in work for tc in taken), default=math.inf)
+        if not events and first + self.config.mocap.latency > k_end / self.rate_hz + 1e-9:
+            self._after_marker = work  # MocapModel.due's test: t_capture + latency <= t + 1e-9
+            return
         e = 0
-        for k, sample in zip(points, samples, strict=True):
+        for k, sample, taken in work:
             while e < len(events) and round(events[e].t * self.rate_hz) <= k:
                 self._world_event(events[e])
                 e += 1
-            self._k = k
-            t = k / self.rate_hz
-            self._captures(t, sample)
-            if k % self.truth_every == 0:
-                self._log_truth(t, sample)
+            self._record(k, sample, taken)
         for ev in events[e:]:  # none: every event lies at or before k_end, the last point
             self._world_event(ev)
+
+    def _record(self, k: int, sample, taken: list[float]) -> None:
+        """Motion capture at the instants ``taken`` and the truth record of substep k."""
+        if taken:
+            poses = self._poses(sample)
+            for tc in taken:
+                self.mocap.capture(tc, poses)
+        if k % self.truth_every == 0:
+            self._log_truth(k / self.rate_hz, sample)
+
+    def _finish_tick(self) -> None:
+        """The tick's work put off until its marker is out (see _step_tick)."""
+        work, self._after_marker = self._after_marker, []
+        for k, sample, taken in work:
+            self._record(k, sample, taken)
 
     def _world_event(self, ev) -> None:
         who = "" if ev.vehicle is None else f"vehicle {ev.vehicle + 1}: "
