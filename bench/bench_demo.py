@@ -4,10 +4,12 @@
    code as ``flightstack demo``), real-time factor = sim seconds / wall seconds of
    the flight itself (planning, SITL start-up and analysis excluded), and the
    loop's own compute time per tick.
-2. Real time at 100 Hz (SITL ``--realtime``): the setpoint period jitter (the
-   intervals between consecutive setpoints sent, against 10 ms) and the
-   mocap-frame-to-setpoint latency (newest frame taken off the socket -> that
-   tick's setpoint sent), p50 / p99 / max.
+2. Real time at 100 Hz (SITL ``--realtime``, default configs): how many flights
+   end in success, the setpoint period jitter (the intervals between consecutive
+   setpoints sent, against 10 ms) and the mocap-frame-to-setpoint latency (newest
+   frame taken off the socket -> that tick's setpoint sent), p50 / p99 / max, over
+   all ticks and over the ticks that started on time (< 1 ms late: what the loop
+   does when the machine lets it run).
 
 Usage: ``/work/venv/bin/python bench/bench_demo.py [--runs N] [--skip-realtime]``.
 Prints a Markdown table for bench/README.md.
@@ -111,7 +113,27 @@ def one_flight(out: Path, plan, realtime: bool, seed: int, config: Path | None =
         res["jitter_ms"] = np.abs(period - 1000.0 / cfgs.experiment.link.setpoint_rate_hz)
         res["latency_ms"] = np.asarray(lat)
         res["clock"] = outcome.clock.jitter_stats()
+        # per tick: did it start on time (< 1 ms late)? Separates the loop's own
+        # timing from the machine's stalls (tens of ms on this VM).
+        late = np.asarray(outcome.clock.lateness) * 1000.0
+        lat_on_time, n = [], min(len(late), len(lat_by_tick := _latency_by_tick(out)))
+        for k in range(n):
+            if late[k] < 1.0 and lat_by_tick[k] is not None:
+                lat_on_time.append(lat_by_tick[k])
+        res["latency_on_time_ms"] = np.asarray(lat_on_time)
+        m = min(len(late), len(period) + 1)
+        ok = (late[1:m] < 1.0) & (late[: m - 1] < 1.0)
+        res["jitter_on_time_ms"] = res["jitter_ms"][: m - 1][ok]
+        res["late_ticks"] = int(np.sum(late >= 1.0))
+        res["clock_lateness_ms"] = late
     return res
+
+
+def _latency_by_tick(out: Path) -> list:
+    return [
+        m["frame_to_setpoint_ms"]
+        for _topic, _t, m in runlog.read(out / "run.mcap", topics=["/timing/loop"])
+    ]
 
 
 def pct(x: np.ndarray, q: float) -> float:
@@ -122,6 +144,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3, help="lockstep runs (default 3)")
     ap.add_argument("--skip-realtime", action="store_true")
+    ap.add_argument("--realtime-runs", type=int, default=3, help="real-time runs (default 3)")
     args = ap.parse_args()
     pc = load_planner_configs(None)
     plan = plan_throw(pc.vehicle, pc.pole, pc.throw)
@@ -158,25 +181,32 @@ def main() -> int:
               f"{np.median([r['loop_cpu_ms'] for r in rows]):.2f} ms | - |")  # fmt: skip
         if args.skip_realtime:
             return 0
-        # The timing is what is measured here: the SITL's own real-time stalls on a
-        # shared machine (50-110 ms between mocap captures) must not end the flight
-        # early through the 50 ms mocap-silence monitor.
-        cfg_dir = Path(tmp) / "config"
-        cfg_dir.mkdir()
-        (cfg_dir / "experiment.toml").write_text("[safety]\nmocap_silence_s = 0.5\n")
-        r = one_flight(Path(tmp) / "rt", plan, realtime=True, seed=1, config=cfg_dir)
-        j, lat, cl = r["jitter_ms"], r["latency_ms"], r["clock"]
-        print(
-            f"\nreal time: {r['sim_s']:.1f} s flown, {len(j) + 1} setpoints, "
-            f"{'success' if r['success'] else 'ABORT ' + r['reason']}"
-        )
+        rt = [
+            one_flight(Path(tmp) / f"rt{i}", plan, realtime=True, seed=1 + i)
+            for i in range(args.realtime_runs)
+        ]
+        ok = sum(r["success"] for r in rt)
+        print(f"\nreal time, default configs: {ok} of {len(rt)} flights ended in success")
+        for i, r in enumerate(rt):
+            verdict = "success" if r["success"] else "ABORT " + r["reason"]
+            print(f"  run {i + 1}: {r['sim_s']:.1f} s flown, {r['late_ticks']} ticks started "
+                  f">= 1 ms late, {verdict}")  # fmt: skip
+        j = np.concatenate([r["jitter_ms"] for r in rt])
+        lat = np.concatenate([r["latency_ms"] for r in rt])
+        j_ok = np.concatenate([r["jitter_on_time_ms"] for r in rt])
+        lat_ok = np.concatenate([r["latency_on_time_ms"] for r in rt])
+        late = np.concatenate([np.asarray(r["clock_lateness_ms"]) for r in rt])
         print("\n| real time, 100 Hz | p50 | p99 | max | target p99 |\n|---|---:|---:|---:|---:|")
         print(f"| setpoint period jitter, ms | {pct(j, 50):.3f} | {pct(j, 99):.3f} | "
               f"{j.max():.3f} | <= 1 |")  # fmt: skip
-        print(f"| tick start lateness, ms | {cl['p50_ms']:.3f} | {cl['p99_ms']:.3f} | "
-              f"{cl['max_ms']:.3f} | - |")  # fmt: skip
+        print(f"| - between ticks that started on time | {pct(j_ok, 50):.3f} | "
+              f"{pct(j_ok, 99):.3f} | {j_ok.max():.3f} | - |")  # fmt: skip
+        print(f"| tick start lateness, ms | {pct(late, 50):.3f} | {pct(late, 99):.3f} | "
+              f"{late.max():.3f} | - |")  # fmt: skip
         print(f"| mocap frame -> setpoint, ms | {pct(lat, 50):.3f} | {pct(lat, 99):.3f} | "
               f"{lat.max():.3f} | <= 2 |")  # fmt: skip
+        print(f"| - ticks that started on time | {pct(lat_ok, 50):.3f} | "
+              f"{pct(lat_ok, 99):.3f} | {lat_ok.max():.3f} | - |")  # fmt: skip
     return 0
 
 
