@@ -8,6 +8,11 @@
    writer thread's CPU time (time.thread_time inside the thread) over the wall
    time. Target < 5 % of one core. The producer's own cost per write() is
    reported too (process CPU minus writer CPU, per message).
+3. Lockstep loop stall: a loop shaped like the lockstep flight loop (300 us of
+   Python per tick, the messages of one 10 ms tick written, a datagram to a
+   "SITL" process that works 250 us and answers, wait for the answer) run without
+   and with a logger; wall time per tick (median of 3): what the writer thread's
+   competition for the GIL costs the loop.
 
 Usage: python bench/bench_runlog.py [--seconds 5] [--append bench/README.md]
 """
@@ -16,8 +21,11 @@ from __future__ import annotations
 
 import argparse
 import math
+import multiprocessing as mp
 import os
 import platform
+import select
+import socket
 import subprocess
 import sys
 import tempfile
@@ -162,6 +170,57 @@ def demo_rate_cpu(path: Path, seconds: float) -> dict[str, float]:
     }
 
 
+def _busy(seconds: float) -> None:
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        pass
+
+
+def _sitl_stand_in(port_queue, work_s: float) -> None:
+    """Answer each datagram after ``work_s`` of CPU (a lockstep SITL's tick); b"" ends."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        port_queue.put(sock.getsockname()[1])
+        while True:
+            data, addr = sock.recvfrom(64)
+            if not data:
+                return
+            _busy(work_s)
+            sock.sendto(b"m", addr)
+
+
+def lockstep_loop(path: Path, ticks: int, mode: str) -> float:
+    """Wall seconds per tick of the lockstep-shaped loop; mode none | thread."""
+    ctx = mp.get_context("spawn")
+    ports = ctx.Queue()
+    sitl = ctx.Process(target=_sitl_stand_in, args=(ports, 250e-6), daemon=True)
+    sitl.start()
+    addr = ("127.0.0.1", ports.get(timeout=30))
+    log = None if mode == "none" else RunLogger(path)
+    if log is not None:
+        _register(log)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        start = time.perf_counter()
+        for k in range(ticks):
+            _busy(300e-6)
+            if log is not None:
+                for j in range(4):
+                    for topic, msg in _messages(4 * k + j, (4 * k + j) / 400.0):
+                        log.write(topic, msg, to_ns((4 * k + j) / 400.0))
+            sock.sendto(b"s", addr)
+            select.select([sock], [], [], 1.0)
+            sock.recvfrom(64)
+        per_tick = (time.perf_counter() - start) / ticks
+    finally:
+        sock.sendto(b"", addr)
+        sock.close()
+        sitl.join(5)
+        if log is not None:
+            log.close()
+    return per_tick
+
+
 def machine() -> str:
     try:
         model = next(
@@ -185,6 +244,9 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=5.0, help="duration of the demo-rate run")
     parser.add_argument("--ticks", type=int, default=20_000, help="400 Hz ticks in the rate run")
     parser.add_argument(
+        "--loop-ticks", type=int, default=2000, help="ticks of the lockstep-shaped loop"
+    )
+    parser.add_argument(
         "--append", type=Path, help="append a results section to this Markdown file"
     )
     args = parser.parse_args()
@@ -193,6 +255,11 @@ def main() -> int:
         rate = sustained_rate(Path(tmp) / "rate.mcap", args.ticks)
         # The VM is shared: repeat and report the median and the range.
         demos = [demo_rate_cpu(Path(tmp) / f"demo{i}.mcap", args.seconds) for i in range(3)]
+        loops = {m: [] for m in ("none", "thread")}
+        for i in range(3):
+            for m in loops:
+                loops[m].append(lockstep_loop(Path(tmp) / f"loop{i}{m}.mcap", args.loop_ticks, m))
+        loop = {m: float(np.median(v)) * 1e6 for m, v in loops.items()}
     shares = sorted(d["writer_cpu_share"] for d in demos)
     demo = sorted(demos, key=lambda d: d["writer_cpu_share"])[1]
     lines = [
@@ -210,6 +277,9 @@ def main() -> int:
         f"write() on the control loop's side p50 {demo['write_p50_us']:.1f} us, "
         f"p99 {demo['write_p99_us']:.1f} us, max {demo['write_max_us']:.0f} us "
         "(the tail is likely GIL waits while the writer thread runs)",
+        f"- lockstep loop stall ({args.loop_ticks} ticks, median of 3): "
+        f"{loop['none']:.0f} us per tick without a logger, {loop['thread']:.0f} us with the "
+        f"writer thread (+{loop['thread'] - loop['none']:.0f})",
     ]
     print("\n".join(lines))
     if args.append:

@@ -159,7 +159,7 @@ def _package_version() -> str:
 
 
 #: The writer thread encodes for at most this long (s) before it lets other threads run.
-_SLICE_S = 0.0005
+_SLICE_S = 0.0001
 _YIELD_S = 0.00002
 
 #: a Message record's head: opcode, record length, channel id, sequence, log, publish time
