@@ -43,7 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flightstack.estimation.config import EstimatorConfig
-from flightstack.estimation.frame_step import frame_calls
+from flightstack.estimation.frame_step import ESTIMATE_SEGMENTS, FRAME_SEGMENTS, frame_calls
 from flightstack.estimation.pole_ekf import (
     FREE_STEPS,
     AttachedPoleEKF,
@@ -213,7 +213,7 @@ class PoleVehicleEstimator:
                 return False
             fn = self._fused["rest" if self.free.resting else "free"]
             pole_args = (self.free.x, self.free.P.ravel("F"), (rest if rest > 1e-9 else 0.0,))
-        rows = self.vehicle.rows_to(t)
+        rows = self.vehicle.rows_to(t, FRAME_SEGMENTS)
         if rows is None:
             return False
         p_v, q_v = np.asarray(vb.p, dtype=float), np.asarray(vb.q, dtype=float)
@@ -426,7 +426,7 @@ class PoleVehicleEstimator:
         when the interval fits one call; None if not."""
         if self._fused is None or self.mode is None or not now > self.vehicle.t:
             return None
-        rows = self.vehicle.rows_to(now)
+        rows = self.vehicle.rows_to(now, ESTIMATE_SEGMENTS)
         if rows is None:
             return None
         if self.mode == ATTACHED:

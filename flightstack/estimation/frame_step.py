@@ -28,12 +28,19 @@ from flightstack.estimation.pole_ekf import (
     _Fast,
     _function_of,
     _sx_pole_functions,
+    attached_predict_symbolic,
     filter_functions_symbolic,
     free_step_symbolic,
     gate_threshold,
 )
-from flightstack.estimation.vehicle import _NROW, _NS, SEGMENTS, vehicle_functions_symbolic
+from flightstack.estimation.vehicle import _NROW, _NS, vehicle_functions_symbolic
 from planner.config import PoleConfig, VehicleConfig
+
+# Vehicle segments per fused call: a 5 ms frame spans 1-2 (a command change inside),
+# an estimate 30-40 ms ahead up to 5; unused slots still run, so they are few.
+# More take the per-filter path.
+FRAME_SEGMENTS = 3
+ESTIMATE_SEGMENTS = 6
 
 
 @dataclass(frozen=True)
@@ -80,9 +87,10 @@ def frame_functions_symbolic(
 ) -> FrameFunctions:
     """:class:`FrameFunctions`, not compiled: MX functions calling the filters' own
     (each filter's code once in the compiled library)."""
-    veh_frame, veh_predict = vehicle_functions_symbolic(vehicle, cfg)
+    veh_frame, _ = vehicle_functions_symbolic(vehicle, cfg, FRAME_SEGMENTS)
+    _, veh_predict = vehicle_functions_symbolic(vehicle, cfg, ESTIMATE_SEGMENTS)
     fns, pf = filter_functions_symbolic(pole, cfg), _sx_pole_functions(pole)
-    s, rows = ca.MX.sym("s", _NS), ca.MX.sym("rows", _NROW, SEGMENTS)
+    s, rows = ca.MX.sym("s", _NS), ca.MX.sym("rows", _NROW, FRAME_SEGMENTS)
     p_v, q_v, p_p, q_p = (
         ca.MX.sym(n, k) for n, k in (("p_v", 3), ("q_v", 4), ("p_p", 3), ("q_p", 4))
     )
@@ -97,7 +105,7 @@ def frame_functions_symbolic(
     head = [s_prior, acc, s_post, nis_v, n_meas]
 
     xa, Pa = ca.MX.sym("x", 4), ca.MX.sym("P", 4, 4)
-    xa_pred, Pa_pred, _alive = fns.att_predict(xa, Pa, hs, acc)
+    xa_pred, Pa_pred, _alive = attached_predict_symbolic(pole, cfg, FRAME_SEGMENTS)(xa, Pa, hs, acc)
     R_d = cfg.noise_pos**2 * ca.DM.eye(3) + P_q
     xa_post, Pa_post, nis_a = fns.att_update(xa_pred, Pa_pred, p_p - p_q, n_meas, R_d)
     gap = ca.norm_2(p_p - pole.L * n_meas - p_q)
@@ -123,8 +131,12 @@ def frame_functions_symbolic(
             )
         )  # fmt: skip
 
+    rows = ca.MX.sym("rows", _NROW, ESTIMATE_SEGMENTS)
+    hs = rows[0, :].T
     s_end, acc, acc_end = veh_predict(s, rows)
-    xa_end, Pa_end, _alive = fns.att_predict(xa, Pa, hs, acc)
+    xa_end, Pa_end, _alive = attached_predict_symbolic(pole, cfg, ESTIMATE_SEGMENTS)(
+        xa, Pa, hs, acc
+    )
     s_p = pf.handover(s_end[0:3], s_end[3:6], xa_end)[0]
     estimate = ca.Function(
         "estimate_attached", [s, rows, xa, Pa], [s_end, acc, acc_end, xa_end, Pa_end, s_p]

@@ -359,35 +359,7 @@ def filter_functions_symbolic(pole: PoleConfig, cfg: EstimatorConfig) -> FilterF
     fns = _sx_pole_functions(pole)
     L, ang = pole.L, cfg.noise_ang**2
 
-    # One attached step on z = (x, P, alive), u = (h, acc), looped by mapaccum: the
-    # compiled code holds the step once (code size, not arithmetic, is what a cold
-    # cache pays for in the flight loop).
-    z, u = ca.SX.sym("z", 21), ca.SX.sym("u", 4)
-    x, P, alive, h = z[0:4], ca.reshape(z[4:20], 4, 4), z[20], u[0]
-    qn = cfg.attached_accel_noise**2
-    xn, F = fns.att_step(x, u[1:4], h)
-    Q = ca.SX.zeros(4, 4)
-    Q[0, 0] = Q[1, 1] = qn * h**3 / 3
-    Q[0, 2] = Q[2, 0] = Q[1, 3] = Q[3, 1] = qn * h**2 / 2
-    Q[2, 2] = Q[3, 3] = qn * h
-    Pn = F @ P @ F.T + Q
-    fin = _finite(xn, Pn)
-    use = ca.logic_and(ca.logic_and(alive, h > 0), fin)
-    r = ca.sqrt(xn[0] * xn[0] + xn[1] * xn[1])
-    max_ab = 0.98 * L
-    scale = ca.if_else(r > max_ab, max_ab / r, 1.0)  # AttachedPoleEKF._clamped
-    z_next = ca.vertcat(
-        ca.if_else(use, ca.vertcat(xn[0:2] * scale, xn[2:4]), x),
-        ca.vec(ca.if_else(use, Pn, P)),
-        ca.logic_and(alive, ca.logic_or(h <= 0, fin)),
-    )
-    loop = ca.Function("att_seg", [z, u], [z_next]).mapaccum("att_segs", ATT_SEGMENTS)
-    xm, Pm = ca.MX.sym("x", 4), ca.MX.sym("P", 4, 4)
-    hs, accs = ca.MX.sym("h", ATT_SEGMENTS), ca.MX.sym("acc", 3, ATT_SEGMENTS)
-    z_end = loop(ca.vertcat(xm, ca.vec(Pm), 1), ca.vertcat(hs.T, accs))[:, ATT_SEGMENTS - 1]
-    att_predict = ca.Function(
-        "att_predict", [xm, Pm, hs, accs], [z_end[0:4], ca.reshape(z_end[4:20], 4, 4), z_end[20]]
-    )
+    att_predict = attached_predict_symbolic(pole, cfg, ATT_SEGMENTS)
 
     x, P = ca.SX.sym("x", 4), ca.SX.sym("P", 4, 4)
 
@@ -432,6 +404,44 @@ def filter_functions_symbolic(pole: PoleConfig, cfg: EstimatorConfig) -> FilterF
         outs = [sk, Pk, *project(sk, Pk)]
         ahead.append(ca.Function(name, [sm, Pm, hf], [ca.densify(o) for o in outs]))
     return FilterFunctions(att_predict, att_update, free_update, ahead[0], ahead[1])
+
+
+@functools.lru_cache(maxsize=16)
+def attached_predict_symbolic(pole: PoleConfig, cfg: EstimatorConfig, segments: int) -> ca.Function:
+    """:meth:`AttachedPoleEKF._propagate` through up to ``segments`` steps,
+    ``(x, P, h (segments), acc (3 x segments)) -> (x, P, alive)``."""
+    fns, L = _sx_pole_functions(pole), pole.L
+    # One attached step on z = (x, P, alive), u = (h, acc), looped by mapaccum: the
+    # compiled code holds the step once (code size, not arithmetic, is what a cold
+    # cache pays for in the flight loop).
+    z, u = ca.SX.sym("z", 21), ca.SX.sym("u", 4)
+    x, P, alive, h = z[0:4], ca.reshape(z[4:20], 4, 4), z[20], u[0]
+    qn = cfg.attached_accel_noise**2
+    xn, F = fns.att_step(x, u[1:4], h)
+    Q = ca.SX.zeros(4, 4)
+    Q[0, 0] = Q[1, 1] = qn * h**3 / 3
+    Q[0, 2] = Q[2, 0] = Q[1, 3] = Q[3, 1] = qn * h**2 / 2
+    Q[2, 2] = Q[3, 3] = qn * h
+    Pn = F @ P @ F.T + Q
+    fin = _finite(xn, Pn)
+    use = ca.logic_and(ca.logic_and(alive, h > 0), fin)
+    r = ca.sqrt(xn[0] * xn[0] + xn[1] * xn[1])
+    max_ab = 0.98 * L
+    scale = ca.if_else(r > max_ab, max_ab / r, 1.0)  # AttachedPoleEKF._clamped
+    z_next = ca.vertcat(
+        ca.if_else(use, ca.vertcat(xn[0:2] * scale, xn[2:4]), x),
+        ca.vec(ca.if_else(use, Pn, P)),
+        ca.logic_and(alive, ca.logic_or(h <= 0, fin)),
+    )
+    loop = ca.Function("att_seg", [z, u], [z_next]).mapaccum("att_segs", segments)
+    xm, Pm = ca.MX.sym("x", 4), ca.MX.sym("P", 4, 4)
+    hs, accs = ca.MX.sym("h", segments), ca.MX.sym("acc", 3, segments)
+    z_end = loop(ca.vertcat(xm, ca.vec(Pm), 1), ca.vertcat(hs.T, accs))[:, segments - 1]
+    att_predict = ca.Function(
+        "att_predict", [xm, Pm, hs, accs], [z_end[0:4], ca.reshape(z_end[4:20], 4, 4), z_end[20]]
+    )
+
+    return att_predict
 
 
 @functools.lru_cache(maxsize=16)

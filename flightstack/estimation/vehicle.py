@@ -56,6 +56,19 @@ _ZERO3 = np.zeros(3)
 GROUND_MARGIN = 0.05  # m: a vehicle this close to the ground may be standing on it
 _K_BOUNDS = (0.5, 2.0)  # thrust scale factor: beyond this the thrust mapping is wrong, not off
 
+# With ``[estimator] jit`` the filter's arithmetic runs in two compiled CasADi
+# functions (one call per frame, one per estimate) instead of ~40 small numpy and
+# float operations per command segment: the same equations as VehicleFilter's,
+# written once more on SX symbols (branches as if_else, module end), tested equal.
+#
+# Packed state ``s`` (65): x (7), P (49, column-major), attitude q (4), lagged
+# thrust a_eff, rate w_eff (3), commands_in_force (1 or 0).
+# One segment row (15): h, commanded a_q, commanded rate (3), has_command,
+# telemetry rate at the start (flag, 3), at the end (flag, 3), active (0: padding).
+_NS = 65
+_NROW = 15
+SEGMENTS = 8  # segments per compiled call; longer intervals take several calls
+
 
 @dataclass
 class VehicleEstimateMsg(Message):
@@ -518,17 +531,17 @@ class VehicleFilter:
                 rest -= h
         return rows
 
-    def rows_to(self, t1: float) -> list[float] | None:
+    def rows_to(self, t1: float, segments: int = SEGMENTS) -> list[float] | None:
         """The segment rows from the filter time to ``t1`` padded for one compiled
-        call of ``SEGMENTS`` rows (as ``frame_step`` takes them), or None if more."""
+        call of ``segments`` rows (as ``frame_step`` takes them), or None if more."""
         rows = self._rows(self.t, t1)
-        if not self._fast or len(rows) > _NROW * SEGMENTS:
+        if not self._fast or len(rows) > _NROW * segments:
             return None
-        return rows + [0.0] * (_NROW * SEGMENTS - len(rows))
+        return rows + [0.0] * (_NROW * segments - len(rows))
 
     @staticmethod
     def segments_of(rows: list[float], acc: np.ndarray) -> Segments:
-        """The segments of one compiled call's (padded) rows and its 3 x SEGMENTS acc."""
+        """The segments of one compiled call's (padded) rows and its 3 x n acc."""
         h = np.array(rows[0::_NROW])
         n = int(np.count_nonzero(rows[_NROW - 1 :: _NROW]))
         return Segments(h[:n], acc.reshape(-1, 3)[:n])
@@ -589,19 +602,6 @@ class VehicleFilter:
 
 
 # --------------------------------------------------------------------------- compiled path
-#
-# With ``[estimator] jit`` the filter's arithmetic runs in two compiled CasADi
-# functions (one call per frame, one per estimate) instead of ~40 small numpy and
-# float operations per command segment: the same equations as the methods above,
-# written once more on SX symbols (branches as if_else), tested equal to them.
-#
-# Packed state ``s`` (65): x (7), P (49, column-major), attitude q (4), lagged
-# thrust a_eff, rate w_eff (3), commands_in_force (1 or 0).
-# One segment row (15): h, commanded a_q, commanded rate (3), has_command,
-# telemetry rate at the start (flag, 3), at the end (flag, 3), active (0: padding).
-_NS = 65
-_NROW = 15
-SEGMENTS = 8  # segments per compiled call; longer intervals take several calls
 
 
 def _sx_quat_times_exp(q, w, h):
@@ -742,10 +742,10 @@ def _sx_correct(s, p, q_meas, cfg: EstimatorConfig):
 
 @functools.lru_cache(maxsize=8)
 def vehicle_functions_symbolic(
-    vehicle: VehicleConfig, cfg: EstimatorConfig
+    vehicle: VehicleConfig, cfg: EstimatorConfig, segments: int = SEGMENTS
 ) -> tuple[ca.Function, ca.Function]:
     """The filter: ``frame(s, rows, p, q) -> (s prior, acc, s after, NIS)``
-    (propagate through up to ``SEGMENTS`` rows, then the correction, whose gate
+    (propagate through up to ``segments`` rows, then the correction, whose gate
     the caller applies) and ``predict(s, rows) -> (s, acc, acc at the end)``.
 
     The segment is one SX function looped by ``mapaccum`` in an MX function, so
@@ -760,11 +760,11 @@ def vehicle_functions_symbolic(
                       1 - 2 * (qe[1] * qe[1] + qe[2] * qe[2]))  # fmt: skip
     acc_of = ca.Function("veh_acc", [s], [s[6] * axis * s[60] - ca.DM(_GVEC)])
 
-    prop = seg.mapaccum("veh_segments", SEGMENTS)
-    sm, rows = ca.MX.sym("s", _NS), ca.MX.sym("rows", _NROW, SEGMENTS)
+    prop = seg.mapaccum("veh_segments", segments)
+    sm, rows = ca.MX.sym("s", _NS), ca.MX.sym("rows", _NROW, segments)
     pm, qm = ca.MX.sym("p", 3), ca.MX.sym("q", 4)
     s_all, acc = prop(sm, rows)
-    s_end = s_all[:, SEGMENTS - 1]
+    s_end = s_all[:, segments - 1]
     s_post, nis = correct(s_end, pm, qm)
     frame = ca.Function("veh_frame", [sm, rows, pm, qm], [s_end, acc, s_post, nis])
     predict = ca.Function("veh_predict", [sm, rows], [s_end, acc, acc_of(s_end)])
