@@ -10,7 +10,9 @@
 3. The lockstep tick's own CPU, without a second process: the same SITL answered by a
    socket of this process (each marker's setpoint is sent before the wait, so the wait
    finds it at once); thread CPU of tick + wait, median over the ticks. Less noisy than
-   (1) on a shared machine: no wake-ups, no scheduling of another process.
+   (1) on a shared machine: no wake-ups, no scheduling of another process. Once with
+   the bench's load, once with the lockstep demo's (truth log, ODOMETRY, OFFBOARD), split
+   into the part before the tick marker (what the client waits for) and after it.
 
 Run: ``/work/venv/bin/python bench/bench_sitl.py [--sim-s 20] [--rt-s 5]``.
 """
@@ -124,7 +126,19 @@ def bench_lockstep(sim_s: float) -> dict:
     }
 
 
-def bench_tick_cpu(ticks: int) -> dict:
+def bench_tick_cpu(ticks: int, demo: bool = False) -> dict:
+    """Tick + wait thread CPU of the lockstep SITL answered by a socket of this process.
+
+    ``demo``: the lockstep demo's load on the SITL instead of the bare bench's: truth
+    log on (``--log``), the vehicle armed (tick 10) and in OFFBOARD (tick 130) with a
+    setpoint that changes every tick, ODOMETRY every other tick (the flight stack's
+    50 Hz external vision) and a HEARTBEAT every second. Also reports the part of the
+    tick after its marker (work the client does not wait for) and the process CPU per
+    tick of runlog's writer thread.
+    """
+    import math
+    import tempfile
+
     from pymavlink.dialects.v20 import common as mav
 
     c = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -135,18 +149,32 @@ def bench_tick_cpu(ticks: int) -> dict:
         {"mocap": {"port": 0, "rate_hz": 200.0}, "physics": {"rate_hz": 1000.0},
          "clock": {"tick_hz": 100.0}},
     )  # fmt: skip
+    tmp = tempfile.TemporaryDirectory()
     srv = SitlServer(
-        cfg, VehicleConfig(), PoleConfig(), mavlink_urls=[f"udpout:127.0.0.1:{c.getsockname()[1]}"]
-    )
+        cfg, VehicleConfig(), PoleConfig(), mavlink_urls=[f"udpout:127.0.0.1:{c.getsockname()[1]}"],
+        log_path=f"{tmp.name}/sitl.mcap" if demo else None,
+    )  # fmt: skip
     natnet = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     natnet.bind(("127.0.0.1", 0))
     natnet.setblocking(False)
     natnet.sendto(b"\x00\x00\x00\x00", srv.natnet_address)  # NAT_CONNECT
     packer = mav.MAVLink(None, srcSystem=245, srcComponent=191)
     peer = srv.mavlink_addresses[0]
-    c.sendto(bytes(mav.MAVLink_heartbeat_message(18, 8, 0, 0, 0, 3).pack(packer)), peer)
+    heartbeat = bytes(mav.MAVLink_heartbeat_message(18, 8, 0, 0, 0, 3).pack(packer))
+    c.sendto(heartbeat, peer)
     time.sleep(0.05)
     srv._wait_first_client()
+    hover = VehicleConfig().hover_thrust
+    after_ns = [0]
+    finish = getattr(srv, "_finish_tick", None)  # None: a tree from before it existed
+
+    def timed_finish() -> None:  # the part of the tick after its marker
+        t = time.thread_time_ns()
+        finish()
+        after_ns[0] += time.thread_time_ns() - t
+
+    if finish is not None:
+        srv._finish_tick = timed_finish
 
     def drain(sock: socket.socket) -> None:
         try:
@@ -155,26 +183,66 @@ def bench_tick_cpu(ticks: int) -> dict:
         except BlockingIOError:
             pass
 
-    cpu = []
+    # runlog's writer thread (truth records are encoded there, off the tick)
+    writer = srv.logger._thread if srv.logger is not None else None
+    writer_clock = time.pthread_getcpuclockid(writer.ident) if writer is not None else None
+    cpu, after = [], []
+    w0 = 0.0
     try:
-        for _ in range(ticks):
+        for k in range(ticks):
+            if k == 100 and writer_clock is not None:
+                w0 = time.clock_gettime(writer_clock)
+            after_ns[0] = 0
             t0 = time.thread_time_ns()
             srv._tick()
             t1 = time.thread_time_ns()
             drain(c)
             drain(natnet)
             ms = srv._stamp_before_wait
-            sp = mav.MAVLink_set_attitude_target_message(ms, 1, 1, 128, [1, 0, 0, 0], 0, 0, 0, 0.52)
+            thrust = hover + 0.03 * math.sin(3e-3 * ms) if demo else 0.52
+            sp = mav.MAVLink_set_attitude_target_message(
+                ms, 1, 1, 128, [1, 0, 0, 0], 0, 0, 0, thrust
+            )
             c.sendto(bytes(sp.pack(packer)), peer)
+            if demo:
+                if k == 10:  # arm, then OFFBOARD after more than 1 s of setpoints
+                    cmd = mav.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+                    c.sendto(bytes(cmd.pack(packer)), peer)
+                if k == 130:
+                    cmd = mav.MAVLink_command_long_message(1, 1, 176, 0, 1, 6, 0, 0, 0, 0, 0)
+                    c.sendto(bytes(cmd.pack(packer)), peer)
+                if k % 2 == 0:
+                    nan21 = [math.nan] * 21
+                    odom = mav.MAVLink_odometry_message(
+                        ms * 1000, 20, 12, 0.0, 0.0, -2.0, [1, 0, 0, 0], 0, 0, 0,
+                        math.nan, math.nan, math.nan, nan21, nan21, 0, 3, 100,
+                    )  # fmt: skip
+                    c.sendto(bytes(odom.pack(packer)), peer)
+                if k % 100 == 0:
+                    c.sendto(heartbeat, peer)
             t2 = time.thread_time_ns()
             srv._wait_setpoints()
             cpu.append((t1 - t0 + time.thread_time_ns() - t2) / 1e3)
+            after.append(after_ns[0] / 1e3)
+        writer_us = 0.0
+        if writer_clock is not None:
+            writer_us = (time.clock_gettime(writer_clock) - w0) / (ticks - 100) * 1e6
+        mode = srv.vehicles[0].ap.mode_name
     finally:
         srv.close()
         c.close()
         natnet.close()
-    cpu = np.array(cpu[100:])  # skip the start
-    return {"p50_us": float(np.median(cpu)), "mean_us": float(cpu.mean())}
+        tmp.cleanup()
+    if demo and mode != "OFFBOARD":
+        raise RuntimeError(f"demo tick bench: vehicle in {mode}, not OFFBOARD")
+    cpu_a, after_a = np.array(cpu[100:]), np.array(after[100:])  # skip the start
+    return {
+        "p50_us": float(np.median(cpu_a)),
+        "mean_us": float(cpu_a.mean()),
+        "before_marker_p50_us": float(np.median(cpu_a - after_a)),
+        "after_marker_p50_us": float(np.median(after_a)),
+        "writer_us": writer_us,
+    }
 
 
 def bench_realtime(wall_s: float, priority: int = 0) -> dict:
@@ -235,11 +303,15 @@ def main() -> int:
         f"CPU per tick: SITL {srv_us:.0f} us, client {cl_us:.0f} us; RTF bound with a free core "
         f"each {1e4 / max(srv_us, cl_us):.0f}x, on one shared core {1e4 / (srv_us + cl_us):.0f}x"
     )
-    tick = bench_tick_cpu(3000)
-    print(
-        f"lockstep tick + wait CPU, no second process: p50 {tick['p50_us']:.0f} us, "
-        f"mean {tick['mean_us']:.0f} us per tick"
-    )
+    for demo in (False, True):
+        tick = bench_tick_cpu(3000, demo)
+        what = "demo load (truth log, ODOMETRY, OFFBOARD)" if demo else "bench load"
+        print(
+            f"lockstep tick + wait CPU, no second process, {what}: p50 {tick['p50_us']:.0f} us "
+            f"(before the marker {tick['before_marker_p50_us']:.0f} us, after it "
+            f"{tick['after_marker_p50_us']:.0f} us), mean {tick['mean_us']:.0f} us per tick"
+            + (f"; runlog writer thread {tick['writer_us']:.0f} us per tick" if demo else "")
+        )
     idle = bench_idle_pacer(args.rt_s)
     print(
         f"machine floor, pacer alone at 500 Hz: p50 {idle['p50_ms']:.3f} ms, "
