@@ -68,6 +68,7 @@ _K_BOUNDS = (0.5, 2.0)  # thrust scale factor: beyond this the thrust mapping is
 _NS = 65
 _NROW = 15
 SEGMENTS = 8  # segments per compiled call; longer intervals take several calls
+_NO_RATES = (0.0,) * 8 + (1.0,)  # a row's end: no telemetry rate at either end, active
 
 
 @dataclass
@@ -486,11 +487,12 @@ class VehicleFilter:
         """A compiled frame's outputs (packed prior and posterior at ``t``, the
         pose's NIS) gated and taken as :meth:`frame` does; whether it was accepted."""
         self.t = t
-        self._set_state(s_prior)
-        self.x_prior, self.P_prior = self.kf.x, self.kf.P
+        self.x_prior, self.P_prior = s_prior[0:7], s_prior[7:56].reshape((7, 7), order="F")
         if self._gate(nis, p, q):
             self._set_state(s_post)
             return True
+        if self.last_reset_t != t:  # (a reset has set its own state)
+            self._set_state(s_prior)
         return False
 
     # ------------------------------------------------------------------ compiled path
@@ -515,6 +517,7 @@ class VehicleFilter:
         """The steps :meth:`propagate` takes from t0 to t1, as flat segment rows."""
         inputs, max_step = self.inputs, self.cfg.max_step
         has_cmd = 1.0 if inputs.commands else 0.0
+        rates = bool(inputs.rates)  # the offboard loop sends none
         rows: list[float] = []
         ts = inputs.breakpoints(t0, t1)
         for ta, tb in zip(ts[:-1], ts[1:], strict=True):
@@ -524,10 +527,13 @@ class VehicleFilter:
                 s0 = tb - rest
                 cmd = inputs.command_at(s0)
                 a, w = (0.0, _ZERO3) if cmd is None else cmd
-                rows += (h, a, w[0], w[1], w[2], has_cmd)
-                for r in (inputs.rate_at(s0), inputs.rate_at(s0 + h)):
-                    rows += (0.0, 0.0, 0.0, 0.0) if r is None else (1.0, r[0], r[1], r[2])
-                rows.append(1.0)
+                rows += (h, a, *w.tolist(), has_cmd)
+                if rates:
+                    for r in (inputs.rate_at(s0), inputs.rate_at(s0 + h)):
+                        rows += (0.0, 0.0, 0.0, 0.0) if r is None else (1.0, r[0], r[1], r[2])
+                    rows.append(1.0)
+                else:
+                    rows += _NO_RATES
                 rest -= h
         return rows
 
