@@ -628,10 +628,10 @@ class MavlinkLink:
                 self.stats.invalid_values += 1
                 return
             rec = TelemetryAttitude(t, sysid, compid, seq, msg.time_boot_ms, *angles, *rates)
-            st.omega = frames.rates_frd_to_flu(rates)
+            st.rates_frd = rates
             if "ATTITUDE_QUATERNION" not in self.stats.received:
                 q_ned = frames.rotmat_to_quat(frames.rotmat_from_euler_zyx(*angles))
-                st.attitude = frames.quat_from_ned_frd(q_ned)
+                st.q_ned_frd = tuple(q_ned.tolist())
             st.attitude_time = t
             self._unstamped_state.add("attitude_time")
             self._stamp(msg.time_boot_ms)
@@ -643,8 +643,8 @@ class MavlinkLink:
                 self.stats.invalid_values += 1
                 return
             rec = TelemetryAttitudeQuaternion(t, sysid, compid, seq, msg.time_boot_ms, q, *rates)
-            st.attitude = frames.quat_from_ned_frd([x / norm for x in q])
-            st.omega = frames.rates_frd_to_flu(rates)
+            st.q_ned_frd = (q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm)
+            st.rates_frd = rates
             st.attitude_time = t
             self._unstamped_state.add("attitude_time")
             self._stamp(msg.time_boot_ms)
@@ -654,8 +654,8 @@ class MavlinkLink:
                 self.stats.invalid_values += 1
                 return
             rec = TelemetryLocalPositionNed(t, sysid, compid, seq, msg.time_boot_ms, *pv)
-            st.position = frames.vec_from_ned(pv[:3])
-            st.velocity = frames.vec_from_ned(pv[3:])
+            st.position_ned = (pv[0], pv[1], pv[2])
+            st.velocity_ned = (pv[3], pv[4], pv[5])
             st.position_time = t
             self._unstamped_state.add("position_time")
             self._stamp(msg.time_boot_ms)

@@ -21,6 +21,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from planner import frames
 from runlog import Message
 
 # --------------------------------------------------------------------------- PX4 modes
@@ -350,7 +351,11 @@ class VehicleLinkState:
     """What the link knows of the vehicle, in our frames (I: x fwd, y left, z up; FLU).
 
     Times are on the link's clock (sim s in lockstep, monotonic s in real time),
-    except ``time_boot_s``, the vehicle's own latest stamp.
+    except ``time_boot_s``, the vehicle's own latest stamp. Attitude, rates,
+    position and velocity are kept as MAVLink sent them (``*_ned``, ``*_frd``) and
+    converted when read (:attr:`attitude`, :attr:`omega`, :attr:`position`,
+    :attr:`velocity`): the link stores them for every telemetry message, while
+    the loop reads them seldom.
     """
 
     connected: bool = False
@@ -360,13 +365,36 @@ class VehicleLinkState:
     custom_mode: int = 0
     system_status: int = 0
     last_heartbeat_time: float = -math.inf
-    attitude: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
-    omega: np.ndarray = field(default_factory=_nan3)
-    position: np.ndarray = field(default_factory=_nan3)
-    velocity: np.ndarray = field(default_factory=_nan3)
+    #: unit quaternion (w, x, y, z) of FRD body in NED; None before the first attitude
+    q_ned_frd: tuple[float, float, float, float] | None = None
+    rates_frd: tuple[float, float, float] | None = None
+    position_ned: tuple[float, float, float] | None = None
+    velocity_ned: tuple[float, float, float] | None = None
     attitude_time: float = -math.inf
     position_time: float = -math.inf
     landed_state: str = "UNDEFINED"
     #: SYS_STATUS says the vehicle's estimator gets our external vision (ODOMETRY).
     vision_ok: bool = False
     time_boot_s: float = 0.0
+
+    @property
+    def attitude(self) -> np.ndarray:
+        """FLU body in our frame, (w, x, y, z); identity before the first attitude."""
+        if self.q_ned_frd is None:
+            return np.array([1.0, 0.0, 0.0, 0.0])
+        return frames.quat_from_ned_frd(self.q_ned_frd)
+
+    @property
+    def omega(self) -> np.ndarray:
+        """FLU body rates (rad/s); NaN before the first attitude."""
+        return _nan3() if self.rates_frd is None else frames.rates_frd_to_flu(self.rates_frd)
+
+    @property
+    def position(self) -> np.ndarray:
+        """Position in our frame (m); NaN before the first LOCAL_POSITION_NED."""
+        return _nan3() if self.position_ned is None else frames.vec_from_ned(self.position_ned)
+
+    @property
+    def velocity(self) -> np.ndarray:
+        """Velocity in our frame (m/s); NaN before the first LOCAL_POSITION_NED."""
+        return _nan3() if self.velocity_ned is None else frames.vec_from_ned(self.velocity_ned)
