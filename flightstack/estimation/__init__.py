@@ -5,6 +5,8 @@
 - :mod:`~flightstack.estimation.pole_ekf`: the pole EKF (attached / free), ``/estimate/pole``.
 - :mod:`~flightstack.estimation.prediction`: the pole's flight from the estimate.
 - :mod:`~flightstack.estimation.estimator`: ``PoleVehicleEstimator``, what the loop uses.
+- :mod:`~flightstack.estimation.frame_step`: its common frame and estimate as one
+  compiled call each (``[estimator] jit``).
 """
 
 from flightstack.estimation.config import EstimatorConfig

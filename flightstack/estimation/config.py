@@ -183,8 +183,10 @@ class EstimatorConfig:
     jit: bool = param(
         True,
         unit="-",
-        doc="compile the EKF's RK4 steps with the C compiler at start (about 2 s, once per "
-        "process); false, or no compiler, uses CasADi's virtual machine (~8x slower)",
+        doc="compile the estimator's filter steps with the C compiler (~15 s the first time "
+        "on a machine, then loaded from ~/.cache/pole-acrobatics/casadi in ~0.4 s); false "
+        "uses the numpy path with CasADi's virtual machine for the models (~5x slower); "
+        "without a compiler the same functions run in the virtual machine",
     )
 
     def validate(self) -> None:

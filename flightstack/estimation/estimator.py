@@ -5,7 +5,9 @@ the vehicle filter is predicted through the buffered commands and corrected with
 the vehicle body; the pole EKF of the current mode is predicted (attached: by
 (47)-(48) driven by the vehicle's acceleration over the same interval) and
 updated with the pole body. :meth:`~PoleVehicleEstimator.estimate` carries both
-forward to ``now`` (latency compensation, see ``vehicle.py``).
+forward to ``now`` (latency compensation, see ``vehicle.py``). With ``[estimator]
+jit`` the common frame and estimate are one compiled call each (``frame_step.py``);
+the Python below keeps every decision and computes the same numbers otherwise.
 
 Contact vs free flight, from the measurements and the known inputs only:
 

@@ -7,7 +7,10 @@ covariance by the model's Jacobian, both from CasADi functions built once per
 pole (``ca.jacobian`` on SX symbols), the RK4 steps compiled by the C
 compiler when ``[estimator] jit`` is on, and evaluated through CasADi's
 zero-copy numeric buffers (a plain ``Function`` call costs ~20 us of Python
-conversion, the buffer ~0.2 us; bench/README.md).
+conversion, the buffer ~0.2 us; bench/README.md). With ``jit`` each filter's
+whole predict and whole update are also compiled, one call each
+(:func:`filter_functions`: the same equations on SX, tested equal to the numpy
+path), and ``frame_step.py`` fuses them with the vehicle filter's.
 
 Attached: ``x = (a, b, a', b')``; process (47)-(48) driven by the vehicle's
 acceleration, discrete Jacobian of the RK4 step; white noise on (a'', b'').
