@@ -228,6 +228,10 @@ class MocapModel:
             MocapSample(self._frame_number, float(t), float(t) + cfg.latency, tuple(measured))
         )
 
+    def queued(self) -> deque[MocapSample]:
+        """The frames waiting for delivery, oldest (and first due) first; do not modify."""
+        return self._queue
+
     def due(self, t_now: float) -> list[MocapSample]:
         """Pop the frames whose delivery time is <= ``t_now`` (oldest first)."""
         out = []

@@ -78,6 +78,7 @@ class NatNetMocap:
         self._sock.setblocking(False)
         self._clients: dict[tuple[str, int], float] = {}  # address -> last heard (monotonic)
         self._last_sample: MocapSample | None = None
+        self._prepacked: dict[int, tuple[float, bytes]] = {}  # frame number -> (t sent, packet)
         self._last_transmit = 0.0
         data_port = min(self.address[1] + 1, 65535)  # reported only: unicast uses one socket
         self._server_info = proto.pack_server_info(self._version, data_port=data_port)
@@ -159,9 +160,23 @@ class NatNetMocap:
                 self._stats["frames_unheard"] += 1
                 continue
             self._stats["frames_sent"] += 1
-            packet = self._pack(sample, t_now)
+            pre = self._prepacked.pop(sample.frame_number, None)
+            packet = pre[1] if pre is not None and pre[0] == t_now else self._pack(sample, t_now)
             for addr in list(self._clients):
                 self._send(packet, addr)
+
+    def prepare(self, t_next: float) -> None:
+        """Pack now the frames that fall due by ``t_next``, stamped as sent then, so that
+        :meth:`service` at ``t_next`` only sends them (lockstep: packed after a tick's
+        marker, while the client computes, not on the way to the next marker). A frame
+        served at another time is packed then, as without this."""
+        if not self._clients:
+            return
+        for sample in self.model.queued():
+            if sample.t_due > t_next + 1e-9:  # MocapModel.due's test; the queue is in due order
+                break
+            if sample.frame_number not in self._prepacked:
+                self._prepacked[sample.frame_number] = (t_next, self._pack(sample, t_next))
 
     def close(self) -> None:
         """Close the socket."""

@@ -302,7 +302,7 @@ class SitlServer:
             # lockstep: the tick marker last, in the telemetry's datagram
             v.flush(t_end, marker=self.lockstep)
         self._stamp_before_wait = round(t_end * 1000)
-        if self._after_marker:
+        if self.lockstep:
             self._finish_tick()
 
     def _step_to(self, k_next: int) -> None:
@@ -384,10 +384,12 @@ class SitlServer:
             self._log_truth(k / self.rate_hz, sample)
 
     def _finish_tick(self) -> None:
-        """The tick's work put off until its marker is out (see _step_tick)."""
+        """Lockstep, the tick's marker is out: the work put off by _step_tick, and the
+        NatNet frames of the next tick packed, while the client computes its answer."""
         work, self._after_marker = self._after_marker, []
         for k, sample, taken in work:
             self._record(k, sample, taken)
+        self.mocap.prepare((self.ticks + 1) * self.substeps_per_tick / self.rate_hz)
 
     def _world_event(self, ev) -> None:
         who = "" if ev.vehicle is None else f"vehicle {ev.vehicle + 1}: "

@@ -445,3 +445,35 @@ def test_flightstack_client_follows_the_real_sitl_in_lockstep() -> None:
         assert vehicle.tracking_valid and pole.tracking_valid
         np.testing.assert_allclose(vehicle.p, start, atol=0.05)  # held still at the start
         assert pole.p[2] > vehicle.p[2] + 0.3  # balanced on top
+
+
+@pytest.mark.parametrize("up_axis", ["z", "y"])
+def test_frames_packed_ahead_are_the_frames_packed_when_sent(up_axis: str) -> None:
+    """prepare(t) packs the frames due by t stamped as sent at t: served at t they are
+    byte for byte what service(t) packs itself; served at another time, packed anew."""
+    packets = {}
+    for ahead in (False, True):
+        client = raw_socket()
+        with NatNetMocap(MocapConfig(port=0, up_axis=up_axis), BODIES, seed=3) as server:
+            client.sendto(request(proto.NAT_CONNECT), server.address)
+            time.sleep(0.05)
+            server.service(0.0)  # answers the connect
+            assert recv_id(client)[0] == proto.NAT_SERVERINFO
+            for k in range(1, 7):  # 200 Hz: 5 ms apart, due 30 ms later
+                t = k * 0.005
+                server.capture(t, truth(t))
+            if ahead:
+                server.prepare(0.04)  # frames 1 and 2 due by then
+                server.prepare(0.045)  # and frame 3; 1 and 2 stay packed for 0.04
+            server.service(0.04)
+            server.service(0.05)  # frame 3 sent later than prepared for: packed anew
+            got = []
+            client.settimeout(0.5)
+            for _ in range(4):
+                got.append(recv_id(client))
+        client.close()
+        assert [mid for mid, _ in got] == [proto.NAT_FRAMEOFDATA] * 4
+        packets[ahead] = [data for _, data in got]
+    assert packets[True] == packets[False]
+    stamp_transmit = struct.unpack_from("<Q", packets[True][2], len(packets[True][2]) - 14)[0]
+    assert stamp_transmit == 50_000  # 0.05 s in ticks of 1 MHz, not the prepared 0.045
