@@ -12,8 +12,17 @@ Reports, over ``--seconds`` of ticks, in milliseconds:
 - loop body time (poll + encode + send).
 Target: setpoint period jitter p99 <= 1 ms.
 
+``--lockstep-costs``: the link's own work per lockstep tick, in one process, no
+sockets: the datagrams the SITL sends each 10 ms tick (ATTITUDE, ATTITUDE_QUATERNION,
+LOCAL_POSITION_NED, ODOMETRY every other tick, SYSTEM_TIME marker; packed by
+pymavlink) received, decoded and applied; one SET_ATTITUDE_TARGET and ODOMETRY (the
+link rate-limits it to 50 Hz) encoded. Medians over the ticks, warm and with the
+caches flushed before each tick (16 MB of memory traffic, as the SITL's and other
+processes' work between two ticks does in the flight loop).
+
 Usage: python bench/bench_link.py [--seconds 20] [--rate 100] [--backend pymavlink|mavsdk]
        [--rt] [--append bench/README.md]
+       python bench/bench_link.py --lockstep-costs [--ticks 2000]
 """
 
 from __future__ import annotations
@@ -145,6 +154,86 @@ def run(seconds: float, rate: float, backend: str, rt: bool) -> dict[str, dict[s
     }
 
 
+def lockstep_costs(ticks: int) -> dict[str, dict[str, float]]:
+    """Median µs per tick of the link's receive, setpoint and ODOMETRY work (see doc)."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    from flightstack.link import MavlinkLink, _Transport
+
+    class _Null:
+        def write(self, _data: bytes) -> None:
+            pass
+
+    mav = mavlink2.MAVLink(_Null(), srcSystem=1, srcComponent=1)
+    datagrams = []
+    for k in range(1, ticks + 1):
+        ms = 10 * k
+        msgs = [mavlink2.MAVLink_system_time_message(ms * 1000, ms)]
+        if k % 2:
+            r = 0.01 * k
+            msgs[:0] = [
+                mavlink2.MAVLink_attitude_message(ms, 0.01, -0.02, r, 0.1, 0.2, 0.3),
+                mavlink2.MAVLink_attitude_quaternion_message(ms, 1.0, 0.0, 0.0, 0.0, 0.1, 0.2, 0.3),
+                mavlink2.MAVLink_local_position_ned_message(ms, r, 0.1, -2.0, 0.5, 0.0, -0.1),
+                mavlink2.MAVLink_odometry_message(
+                    ms * 1000, 1, 8, r, 0.1, -2.0, [1.0, 0.0, 0.0, 0.0], 0.5, 0.0, -0.1,
+                    0.1, 0.2, 0.3, [float("nan")] * 21, [float("nan")] * 21, 0, 0, 100,
+                ),
+            ]  # fmt: skip
+        datagrams.append(b"".join(bytes(m.pack(mav)) for m in msgs))
+
+    class _Replay(_Transport):
+        def __init__(self) -> None:
+            self.queue: list[bytes] = []
+
+        def fileno(self) -> int:
+            return -1
+
+        def recv(self):
+            return (self.queue.pop(0), None) if self.queue else None
+
+        def send(self, data: bytes) -> bool:
+            return True
+
+        def close(self) -> None:
+            pass
+
+    class _Link(MavlinkLink):
+        def _open(self, url: str) -> _Transport:
+            return _Replay()
+
+    junk = np.zeros(2_000_000)
+    omega = np.array([0.1, -0.2, 0.3])
+    p, q, v = np.array([0.1, 0.2, 2.0]), np.array([1.0, 0.0, 0.0, 0.0]), np.array([0.1, 0, 0])
+    out: dict[str, dict[str, float]] = {}
+    for cold in (False, True):
+        link = _Link("udpin:127.0.0.1:0")
+        link.enable_lockstep()
+        replay = link._transport
+        rx, sp, od = [], [], []
+        for data in datagrams:
+            replay.queue.append(data)
+            if cold:
+                junk += 1.0  # 16 MB through the caches
+            t0 = time.perf_counter()
+            now = link.wait_tick() / 1000.0
+            link.poll()
+            t1 = time.perf_counter()
+            link.send_rates_thrust(now, omega, 9.9)
+            t2 = time.perf_counter()
+            link.send_odometry(now, p, q, v)
+            t3 = time.perf_counter()
+            rx.append(t1 - t0)
+            sp.append(t2 - t1)
+            od.append(t3 - t2)
+        out["cold" if cold else "warm"] = {
+            "receive + apply": float(np.median(rx)) * 1e6,
+            "send_rates_thrust": float(np.median(sp)) * 1e6,
+            "send_odometry (mean, 50 Hz)": float(np.mean(od)) * 1e6,
+        }
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0)
@@ -154,7 +243,15 @@ def main() -> None:
         "--rt", action="store_true", help="SCHED_FIFO for the loop and the vehicle stand-in"
     )
     ap.add_argument("--append", help="append a Markdown table to this file")
+    ap.add_argument("--lockstep-costs", action="store_true", help="per-tick link work, no I/O")
+    ap.add_argument("--ticks", type=int, default=2000, help="ticks of --lockstep-costs")
     args = ap.parse_args()
+    if args.lockstep_costs:
+        costs = lockstep_costs(args.ticks)
+        print("| µs per lockstep tick | warm | cold caches |\n|---|---:|---:|")
+        for name in costs["warm"]:
+            print(f"| {name} | {costs['warm'][name]:.1f} | {costs['cold'][name]:.1f} |")
+        return
     res = run(args.seconds, args.rate, args.backend, args.rt)
     load = os.getloadavg()[0]
     lines = [
