@@ -6,7 +6,14 @@ and the client's ``poll`` decodes them. Reports the cost per frame on each side
 and the real-time factor of the mocap path alone, at 200 Hz and 1000 Hz with
 three rigid bodies (two vehicles and the pole).
 
+``--client-costs``: the client's own work per lockstep tick, in one process, no
+sockets: two NatNet 3.1 frames (vehicle and pole, the demo's 200 Hz) decoded, checked
+and turned into their run-log records (``MocapFrame.log_records``), median µs per
+tick, warm and with the caches flushed before each tick (16 MB of memory traffic, as
+the SITL's and other processes' work between two ticks does in the flight loop).
+
 Usage: python bench/bench_natnet.py [--seconds 20] [--append bench/README.md]
+       python bench/bench_natnet.py --client-costs [--ticks 2000]
 """
 
 from __future__ import annotations
@@ -73,11 +80,55 @@ def run(rate_hz: float, sim_seconds: float) -> dict[str, float]:
     }
 
 
+def client_costs(ticks: int) -> dict[str, float]:
+    """Median µs per tick of decoding two frames into records (see the module doc)."""
+    from flightstack import mocap as fm
+    from sitl.natnet_protocol import NAT_FRAMEOFDATA, WireBody, pack_frame
+
+    server = ("127.0.0.1", 1510)
+    client = fm.MocapClient(server=server, now=lambda: 0.0)
+    client._info = fm.ServerInfo("Motive", (2, 3, 0, 0), (3, 1, 0, 0), 1_000_000)
+    client._names = {1: "vehicle", 2: "pole"}
+    packets = []
+    for k in range(2 * ticks):
+        t = k * 0.005
+        bodies = [
+            WireBody(1, (0.1 * t, 0.2, 2.0), (0.0, 0.01, 0.0, 0.99995), 1e-4, True),
+            WireBody(2, (0.1 * t, 0.2, 2.6), (0.02, 0.0, 0.0, 0.9998), 2e-4, True),
+        ]
+        us = round(t * 1e6)
+        packets.append(pack_frame("3.1", k + 1, bodies, t, us, us + 500, us + 1000))
+    assert packets[0][0] == NAT_FRAMEOFDATA
+    junk = np.zeros(2_000_000)
+    out = {}
+    for cold in (False, True):
+        client._last_number = None
+        per_tick = []
+        for k in range(ticks):
+            if cold:
+                junk += 1.0  # 16 MB through the caches
+            t0 = time.perf_counter()
+            for data in packets[2 * k : 2 * k + 2]:
+                frame = client._handle(data, server, k * 0.01)
+                frame.log_records()
+            per_tick.append(time.perf_counter() - t0)
+        out["cold" if cold else "warm"] = float(np.median(per_tick)) * 1e6
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="sim seconds per rate")
     ap.add_argument("--append", help="append a results section to this markdown file")
+    ap.add_argument("--client-costs", action="store_true", help="client work per tick, no I/O")
+    ap.add_argument("--ticks", type=int, default=2000, help="ticks of --client-costs")
     args = ap.parse_args()
+    if args.client_costs:
+        c = client_costs(args.ticks)
+        print(
+            f"two frames + log records per tick: warm {c['warm']:.1f} µs, cold {c['cold']:.1f} µs"
+        )
+        return
     load = os.getloadavg()[0]
     rows = [run(rate, args.seconds) for rate in (200.0, 1000.0)]
     lines = [
