@@ -371,10 +371,44 @@ def _skip_channels(data: bytes, pos: int, n: int) -> int:
     return pos
 
 
+def _decode_rigid_bodies_only(payload: bytes, sized: bool, v4: bool) -> _RawFrame | None:
+    """The common frame, rigid bodies and every other dataset empty (Motive streaming
+    rigid bodies only, our SITL), read at fixed offsets; None for anything else."""
+    empty = 8 if sized else 4  # an empty dataset: count 0 (and byte size 0)
+    pos = 4 + 2 * empty  # frame number, marker sets, legacy unlabeled markers
+    if len(payload) < pos + empty or payload[4:pos] != bytes(2 * empty):
+        return None
+    (n,) = _I32.unpack_from(payload, pos)
+    pos += 4
+    if sized:
+        (nbytes,) = _I32.unpack_from(payload, pos)
+        pos += 4
+        if nbytes != n * _RB.size:
+            return None
+    stop = pos + n * _RB.size
+    # skeletons, (assets,) labeled markers, force plates, devices
+    tail = (5 if sized else 4) * empty
+    end = stop + tail + _SUFFIX_TIMES.size + (8 if v4 else 0) + _PARAMS.size
+    if not 0 <= n <= 100_000 or end > len(payload) or payload[stop : stop + tail] != bytes(tail):
+        return None
+    bodies = [
+        _RawBody(bid, (x, y, z), (qx, qy, qz, qw), err, bool(params & 0x01))
+        for bid, x, y, z, qx, qy, qz, qw, err, params in _RB.iter_unpack(payload[pos:stop])
+    ]
+    pos = stop + tail
+    _tc, _tcs, timestamp, mid, received, transmit = _SUFFIX_TIMES.unpack_from(payload, pos)
+    (params,) = _PARAMS.unpack_from(payload, end - _PARAMS.size)
+    (frame_number,) = _I32.unpack_from(payload, 0)
+    return _RawFrame(frame_number, bodies, timestamp, mid, received, transmit, bool(params & 0x02))
+
+
 def decode_frame(payload: bytes, version: tuple[int, ...]) -> _RawFrame:
     """NAT_FRAMEOFDATA payload (NatNet >= 3.0), rigid bodies and timestamps."""
     v = version[:2]
     sized = v >= (4, 1)
+    common = _decode_rigid_bodies_only(payload, sized, v >= (4, 0))
+    if common is not None:
+        return common
     if len(payload) < 4:
         raise _Malformed("truncated at byte 0")
     (frame_number,) = _I32.unpack_from(payload, 0)

@@ -704,3 +704,46 @@ def test_decoder_agrees_with_the_reference_on_damaged_motive_frames(version, edi
     if ref != "malformed":
         ref = (ref[0], [(b[0], *b[1:9], bool(b[9] & 1)) for b in ref[1]], *ref[2:])
     assert repr(ours) == repr(ref)  # repr: NaN equals NaN
+
+
+def rigid_bodies_only_frame(version: tuple[int, int], n_bodies: int) -> bytes:
+    """A frame as Motive streams rigid bodies alone (and our SITL does): the rest empty."""
+    sized, v4 = version >= (4, 1), version >= (4, 0)
+    bodies = b"".join(
+        _rb(k + 1, (0.1 * k, -0.2, 1.5), (0.0, 0.0, 0.6, 0.8), 1e-4, k % 2 == 0)
+        for k in range(n_bodies)
+    )
+    parts = [_i(99), _dataset(sized, 0, b""), _dataset(sized, 0, b"")]
+    parts.append(_dataset(sized, n_bodies, bodies))
+    parts += [_dataset(sized, 0, b"")] * (5 if sized else 4)
+    suffix = struct.pack("<IIdQQQ", 0, 0, 3.25, 2_000_000, 2_001_000, 2_002_000)
+    if v4:
+        suffix += struct.pack("<II", 3, 1 << 30)
+    return b"".join(parts) + suffix + struct.pack("<h", 2)
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    version=st.sampled_from([(3, 0), (3, 1), (4, 0), (4, 1)]),
+    n_bodies=st.integers(0, 4),
+    edits=st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 255)), max_size=3),
+    cut=st.integers(0, 10**6),
+)
+def test_fixed_offset_reading_of_rigid_body_frames_agrees_with_the_reference(
+    version, n_bodies, edits, cut
+):
+    from flightstack.mocap import _decode_rigid_bodies_only
+
+    clean = rigid_bodies_only_frame(version, n_bodies)
+    assert _decode_rigid_bodies_only(clean, version >= (4, 1), version >= (4, 0)) is not None
+    payload = bytearray(clean)
+    for pos, value in edits:
+        payload[pos % len(payload)] = value
+    if cut % 3 == 0:
+        payload = payload[: cut % (len(payload) + 1)]
+    data = bytes(payload)
+    ours = _outcome(_decoded, data, version)
+    ref = _outcome(_reference_decode_frame, data, version)
+    if ref != "malformed":
+        ref = (ref[0], [(b[0], *b[1:9], bool(b[9] & 1)) for b in ref[1]], *ref[2:])
+    assert repr(ours) == repr(ref)
