@@ -38,6 +38,8 @@ class FaultyDirection:
         self._order = 0
         self.outage = False  # an injected total loss (link_loss)
         self.stats = LinkStats()
+        c = config
+        self._clean = not (c.loss or c.delay_s or c.jitter_s or c.duplicate or c.corrupt)
 
     @property
     def transparent(self) -> bool:
@@ -52,6 +54,10 @@ class FaultyDirection:
         self.stats.sent += 1
         if self.outage:
             self.stats.forced_loss += 1
+            return
+        if self._clean:  # no fault configured: due at once, no random draw (as below)
+            self._order += 1
+            heapq.heappush(self._queue, (t, self._order, data))
             return
         c = self.config
         if c.loss and self._rng.random() < c.loss:

@@ -194,13 +194,17 @@ class MavlinkVehicle:
             return
         rates = (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate)
         thrust = msg.thrust
-        if not all(math.isfinite(x) and abs(x) <= MAX_RATE_CMD for x in rates) or not (
-            math.isfinite(thrust) and -1e-3 <= thrust <= 1.0 + 1e-3
+        # NaN and inf fail every comparison: these are also the finiteness checks
+        if not (
+            abs(rates[0]) <= MAX_RATE_CMD
+            and abs(rates[1]) <= MAX_RATE_CMD
+            and abs(rates[2]) <= MAX_RATE_CMD
+            and -1e-3 <= thrust <= 1.0 + 1e-3
         ):
             self.stats["setpoint_refused_value"] += 1
             self.ap.setpoints_refused += 1
             return
-        self.ap.on_setpoint(t, np.array(rates), min(max(thrust, 0.0), 1.0))
+        self.ap.on_setpoint(t, rates, min(max(thrust, 0.0), 1.0))
         self.stats["setpoints"] += 1
         self.new_setpoint = True
 
