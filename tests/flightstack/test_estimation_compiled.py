@@ -9,11 +9,14 @@ replace, not an approximation of them.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from test_estimation_sim import mocap_frames, simulate
 
 from flightstack.estimation import EstimatorConfig, PoleVehicleEstimator
+from flightstack.mocap import MocapFrame
 from planner.config import PoleConfig, VehicleConfig
 
 VEH, POLE = VehicleConfig(), PoleConfig()
@@ -117,3 +120,35 @@ def test_compiled_path_is_the_python_path_through_landing_and_rest(flat):
     assert fast.free.resting and [e.message for e in ref.pop_events()] == [
         e.message for e in fast.pop_events()
     ]
+
+
+def _jump(frames, body: str, t0: float, offset: float):
+    """``body`` moved by ``offset`` m in x from capture time ``t0`` on (a reset)."""
+    out = []
+    for t_del, f in frames:
+        if f.t_capture >= t0:
+            b = f.bodies[body]
+            bodies = dict(f.bodies)
+            bodies[body] = replace(b, p=b.p + np.array([offset, 0.0, 0.0]))
+            f = MocapFrame(f.frame_number, f.t_capture, f.t_receive, bodies)
+        out.append((t_del, f))
+    return out
+
+
+def test_compiled_path_is_the_python_path_through_resets():
+    """The vehicle body jumps (vehicle reset: in that frame the attached update uses
+    the restarted vehicle), later the pole body (pole reset): same as the Python path."""
+    truth = simulate(VEH, POLE, 2.0, seed=3)
+    frames = _jump(_jump(mocap_frames(truth, seed=52), "vehicle", 0.8, 0.05), "pole", 1.4, 0.3)
+    cfg = dict(reset_after=6, release_gap=1.0)  # a 0.3 m jump must not read as "pole left"
+    (ref, a), (fast, b) = (
+        _fly(truth, frames, EstimatorConfig(jit=jit, **cfg)) for jit in (False, True)
+    )
+    assert fast.vehicle.resets == ref.vehicle.resets >= 1
+    assert fast.pole_resets == ref.pole_resets >= 1
+    for x, y in zip(a, b, strict=True):
+        if x[0] == "est" and x[1].valid and x[2].valid:
+            np.testing.assert_allclose(y[1].p, x[1].p, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(y[2].s_p, x[2].s_p, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(y[2].cov, x[2].cov, rtol=1e-6, atol=1e-15)
+    assert [e.message for e in ref.pop_events()] == [e.message for e in fast.pop_events()]
