@@ -221,26 +221,22 @@ class PoleVehicleEstimator:
         p_v, q_v = np.asarray(vb.p, dtype=float), np.asarray(vb.q, dtype=float)
         p_meas, q_p = np.asarray(pb.p, dtype=float), np.asarray(pb.q, dtype=float)
         out = fn(self.vehicle._state(), rows, p_v, q_v, *pole_args, p_meas, q_p)
-        s_prior, acc, s_post, nis_v, n_meas, x_pred, P_pred, x_post, P_post, nis = out[0:10]
+        s_prior, s_next, acc, n_meas, x, P, nis_v, nis = out[0:8]
         self.t_frame = t
-        v_accepted = self.vehicle.take_frame(t, s_prior, s_post, float(nis_v[0]), p_v, q_v)
+        v_accepted = self.vehicle.take_frame(t, s_prior, s_next, nis_v, p_v, q_v)
         p_q = p_v if v_accepted else self.vehicle.x_prior[0:3]
-        m = len(x_pred)
-        inn = CompiledInnovation(
-            float(nis[0]), 5, x_post, P_post.reshape((m, m), order="F"),
-            float(out[10][0]) if self.mode == FREE else math.nan,
-        )  # fmt: skip
-        prior = (x_pred, P_pred.reshape((m, m), order="F"))
+        m = len(x)
         # (segments and the vehicle's covariance only matter to the per-filter path)
         if self.mode == FREE:
-            self._free_frame(t, None, p_meas, n_meas, p_q, None, fused=(prior, inn))
+            inn = CompiledInnovation(nis, 5, x, P.reshape((m, m), order="F"), out[8], True)
+            self._free_frame(t, None, p_meas, n_meas, p_q, None, fused=inn)
         elif self.vehicle.last_reset_t == t:  # the pole's update needs the reset vehicle
             P_q = self.vehicle.P_prior[0:3, 0:3]
             segments = self.vehicle.segments_of(rows, acc)
             self._attached_frame(t, segments, p_meas, n_meas, p_q, P_q)
         else:
-            gap_force = float(out[10][0]), float(out[11][0])
-            self._attached_frame(t, None, p_meas, n_meas, p_q, None, (prior, inn, gap_force))
+            inn = CompiledInnovation(nis, 5, x, P.reshape((m, m), order="F"), gated=True)
+            self._attached_frame(t, None, p_meas, n_meas, p_q, None, (inn, out[8], out[9]))
         return True
 
     def _first_pole_frame(self, t, p_meas, n_meas, p_q) -> None:
@@ -280,12 +276,12 @@ class PoleVehicleEstimator:
         return self.attached.apply(self.attached.innovation(p_meas - p_q, n_meas, R_d))
 
     def _attached_frame(self, t, segments, p_meas, n_meas, p_q, P_q, fused=None) -> None:
-        """``fused``: the compiled frame's (prior, innovation, (gap, F_N / m_p))."""
+        """``fused``: the compiled frame's (innovation, gap, F_N / m_p)."""
         if fused is None:
             self.attached.predict(segments, t)
             accepted = self._attached_update(p_meas, n_meas, p_q, P_q)
         else:
-            (self.attached.ekf.x, self.attached.ekf.P), inn, (gap, force) = fused
+            inn, gap, force = fused
             self.attached.t = t
             accepted = self.attached.apply(inn)
         if accepted:
@@ -327,7 +323,7 @@ class PoleVehicleEstimator:
         self._gap_count = 0
 
     def _free_frame(self, t, segments, p_meas, n_meas, p_q, P_q, fused=None) -> None:
-        """``fused``: the compiled frame's (prior, innovation)."""
+        """``fused``: the compiled frame's innovation."""
         if self._validating and t - self.release_time > self.cfg.release_window + 1e-9:
             # Frames stopped within the window: it is over, the attached hypothesis
             # is dropped unscored (not carried through the gap, where its model
@@ -337,7 +333,7 @@ class PoleVehicleEstimator:
             self.free.predict(t)
             inn_free = self.free.innovation(p_meas, n_meas)
         else:
-            (self.free.ekf.x, self.free.ekf.P), inn_free = fused
+            inn_free = fused
             self.free.t = t
         if self._validating:
             self.attached.predict(segments, t)

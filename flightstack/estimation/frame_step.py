@@ -48,10 +48,10 @@ class FrameFunctions:
     """The compiled frame and estimate steps (:func:`frame_functions`).
 
     ``attached(s, rows, p_v, q_v, x, P, p_p, q_p)`` and ``free`` / ``rest(s, rows,
-    p_v, q_v, x, P, h, p_p, q_p)`` -> ``(s prior, acc, s after, NIS vehicle, n_meas,
-    x predicted, P predicted, x updated, P updated, NIS pole, ...)``, then ``gap,
-    F_N / m_p`` (attached) or the log-likelihood (free). ``attached_estimate(s,
-    rows, x, P)`` -> ``(s, acc, acc at the end, x, P, s_p)``.
+    p_v, q_v, x, P, h, p_p, q_p)`` -> ``(s prior, s next, acc, n_meas, x next, P
+    next, NIS vehicle, NIS pole, ...)``, then ``gap, F_N / m_p`` (attached) or the
+    log-likelihood (free); "next": the update if its gate passes, else the prior.
+    ``attached_estimate(s, rows, x, P)`` -> ``(s, acc, acc at the end, x, P, s_p)``.
     """
 
     attached: ca.Function
@@ -102,7 +102,9 @@ def frame_functions_symbolic(
     p_q = ca.if_else(v_ok, p_v, s_prior[0:3])
     P_prior = ca.reshape(s_prior[7:56], 7, 7)
     P_q = ca.if_else(v_ok, cfg.noise_pos**2 * ca.DM.eye(3), P_prior[0:3, 0:3])
-    head = [s_prior, acc, s_post, nis_v, n_meas]
+    s_next = ca.if_else(v_ok, s_post, s_prior)
+    head = [s_prior, s_next, acc, n_meas]
+    gate5 = gate_threshold(cfg.gate_probability, 5)
 
     xa, Pa = ca.MX.sym("x", 4), ca.MX.sym("P", 4, 4)
     xa_pred, Pa_pred, _alive = attached_predict_symbolic(pole, cfg, FRAME_SEGMENTS)(xa, Pa, hs, acc)
@@ -110,13 +112,12 @@ def frame_functions_symbolic(
     xa_post, Pa_post, nis_a = fns.att_update(xa_pred, Pa_pred, p_p - p_q, n_meas, R_d)
     gap = ca.norm_2(p_p - pole.L * n_meas - p_q)
     # F_N with the states the estimator has after both gates (thrust_now, normal_force)
-    s_v = ca.if_else(v_ok, s_post, s_prior)
-    a_ok = ca.logic_not(nis_a > gate_threshold(cfg.gate_probability, 5))
-    x_a = ca.if_else(a_ok, xa_post, xa_pred)
-    force = pf.att_force(x_a, _rotation_row_major(s_v[56:60]), s_v[6] * s_v[60])
+    a_ok = ca.logic_not(nis_a > gate5)
+    x_a, P_a = ca.if_else(a_ok, xa_post, xa_pred), ca.if_else(a_ok, Pa_post, Pa_pred)
+    force = pf.att_force(x_a, _rotation_row_major(s_next[56:60]), s_next[6] * s_next[60])
     attached = ca.Function(
         "frame_attached", [s, rows, p_v, q_v, xa, Pa, p_p, q_p],
-        [*head, xa_pred, Pa_pred, xa_post, Pa_post, nis_a, gap, force],
+        [*head, x_a, P_a, nis_v, nis_a, gap, force],
     )  # fmt: skip
 
     xf, Pf, h = ca.MX.sym("x", 12), ca.MX.sym("P", 12, 12), ca.MX.sym("h")
@@ -124,10 +125,12 @@ def frame_functions_symbolic(
     for resting in (False, True):
         xf_pred, Pf_pred = free_step_symbolic(pole, cfg, resting)(xf, Pf, h)
         xf_post, Pf_post, nis_f, loglik = fns.free_update(xf_pred, Pf_pred, p_p, n_meas)
+        f_ok = ca.logic_not(nis_f > gate5)
+        x_f, P_f = ca.if_else(f_ok, xf_post, xf_pred), ca.if_else(f_ok, Pf_post, Pf_pred)
         free.append(
             ca.Function(
                 "frame_rest" if resting else "frame_free", [s, rows, p_v, q_v, xf, Pf, h, p_p, q_p],
-                [*head, xf_pred, Pf_pred, xf_post, Pf_post, nis_f, loglik],
+                [*head, x_f, P_f, nis_v, nis_f, loglik],
             )
         )  # fmt: skip
 
@@ -169,19 +172,25 @@ def _packed(fn: ca.Function) -> ca.Function:
 
 class PackedCall:
     """A compiled :func:`_packed` function called with the original inputs (arrays,
-    lists or 1-element sequences); returns flat views of a copy of its outputs."""
+    lists or 1-element sequences); returns flat views of a copy of its outputs, and
+    the trailing scalar outputs as floats."""
 
     def __init__(self, fn: ca.Function, packed: ca.Function):
         self._fast = _Fast(packed)
         self._in = self._fast.args[0]
-        ends = np.cumsum([fn.numel_out(i) for i in range(fn.n_out())])
+        sizes = [fn.numel_out(i) for i in range(fn.n_out())]
+        n_vec = len(sizes)
+        while n_vec and sizes[n_vec - 1] == 1:
+            n_vec -= 1
+        ends = np.cumsum(sizes[:n_vec]).tolist()
         self._slices = [slice(a, b) for a, b in zip([0, *ends[:-1]], ends, strict=True)]
+        self._n = ends[-1] if ends else 0
 
-    def __call__(self, *args) -> list[np.ndarray]:
+    def __call__(self, *args) -> list:
         np.concatenate(args, out=self._in)
         self._fast._run()
         block = self._fast.res[0].copy()
-        return [block[s] for s in self._slices]
+        return [block[s] for s in self._slices] + block[self._n :].tolist()
 
 
 @functools.lru_cache(maxsize=8)

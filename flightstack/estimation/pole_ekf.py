@@ -525,13 +525,15 @@ class Innovation:
 @dataclass
 class CompiledInnovation:
     """An innovation from a compiled update (:class:`FilterFunctions`): its NIS and
-    log-likelihood, and the posterior (unit axis projected) applying it gives."""
+    log-likelihood, and the posterior (unit axis projected); ``gated``: the gate was
+    applied inside as well (``frame_step``), and x, P are the prior if it failed."""
 
     nis: float
     dof: int
     x: np.ndarray
     P: np.ndarray
     log_likelihood: float = math.nan
+    gated: bool = False
 
 
 class _PoleFilter:
@@ -563,13 +565,16 @@ class _PoleFilter:
         """Gate and, if accepted, update; returns whether it was accepted."""
         self.nis = inn.nis
         self.rejected = inn.nis > gate_threshold(self.cfg.gate_probability, inn.dof)
+        compiled = isinstance(inn, CompiledInnovation)
+        if compiled and inn.gated:  # its state is the prior if the same gate failed
+            self.ekf.x, self.ekf.P = inn.x, inn.P
         if self.rejected:
             self.rejections += 1
             self.consecutive_rejections += 1
             return False
         self.consecutive_rejections = 0
         self.updates += 1
-        if isinstance(inn, CompiledInnovation):
+        if compiled:
             self.ekf.x, self.ekf.P = inn.x, inn.P
             return True
         # filterpy's ExtendedKalmanFilter.update written out (the same gain and
