@@ -38,15 +38,27 @@ def _world(jit: bool, mode: str, n_vehicles: int = 1) -> World:
     return w
 
 
-def _time_ticks(w: World, ticks: int, truth: bool, parts: int = 1) -> list[float]:
-    """Wall time per 10 ms tick, in ``parts`` steps (the SITL steps to each truth/mocap time)."""
+def _time_ticks(
+    w: World, ticks: int, truth: bool, parts: int = 1, one_call: bool = False
+) -> list[float]:
+    """Wall time per 10 ms tick, in ``parts`` steps (the SITL steps to each truth/mocap time),
+    or with ``one_call`` in one ``step_to`` to the same points (the lockstep SITL's quiet
+    tick), the truth messages made from its samples."""
     out = []
+    n = round(TICK * w.rate_hz)
     for _ in range(ticks):
         t0 = time.perf_counter()
-        for _ in range(parts):
-            w.step(TICK / parts)
+        if one_call:
+            k = round(w.t * w.rate_hz)
+            _, samples = w.step_to([k + n * (i + 1) // parts for i in range(parts)])
             if truth:
-                w.truth_messages()
+                for sample in samples:
+                    w.truth_messages(sample)
+        else:
+            for _ in range(parts):
+                w.step(TICK / parts)
+                if truth:
+                    w.truth_messages()
         out.append((time.perf_counter() - t0) * 1e6)
     return out
 
@@ -72,27 +84,32 @@ def main() -> int:
         f"machine: {platform.processor() or platform.machine()}, python {platform.python_version()}"
     )
     print(f"World() in a fresh process (C compile of 3 step functions): {_startup_seconds():.2f} s")
-    print(f"{'case':46s} {'median us':>9s} {'p99 us':>8s} {'x budget':>8s} {'RT factor':>9s}")
+    print(f"{'case':52s} {'median us':>9s} {'p99 us':>8s} {'x budget':>8s} {'RT factor':>9s}")
     cases = [
         ("pole on vehicle, step only", "attached", 1, False),
         ("pole on vehicle, step + truth_messages", "attached", 1, True),
         ("pole free, step + truth_messages", "free", 1, True),
         ("pole free, 2 x step(0.005) + 2 x truth", "free5", 1, True),
+        ("pole free, step_to 2 points + 2 x truth", "free5+", 1, True),
+        ("pole on vehicle, 2 x step(0.005) + 2 x truth", "attached5", 1, True),
+        ("pole on vehicle, step_to 2 points + 2 x truth", "attached5+", 1, True),
         ("2 vehicles, pole on one, step + truth", "attached", 2, True),
     ]
     for jit in (True, False):
         for name, mode, nv, truth in cases:
-            parts = 2 if mode == "free5" else 1
+            one_call = mode.endswith("+")
+            mode = mode.removesuffix("+")
+            parts = 2 if mode.endswith("5") else 1
             mode = mode.removesuffix("5")
             w = _world(jit, mode, nv)
-            _time_ticks(w, 50, truth, parts)  # warm-up
-            us = _time_ticks(w, args.ticks, truth, parts)
+            _time_ticks(w, 50, truth, parts, one_call)  # warm-up
+            us = _time_ticks(w, args.ticks, truth, parts, one_call)
             assert w.pole().attached == (mode == "attached")
             med = statistics.median(us)
             p99 = float(np.percentile(us, 99))
             label = f"{name} ({'jit' if jit else 'VM'})"
             print(
-                f"{label:46s} {med:9.1f} {p99:8.1f} {med / BUDGET_US:8.2f} {TICK * 1e6 / med:8.0f}x"
+                f"{label:52s} {med:9.1f} {p99:8.1f} {med / BUDGET_US:8.2f} {TICK * 1e6 / med:8.0f}x"
             )
     return 0
 
