@@ -220,7 +220,7 @@ class PoleVehicleEstimator:
             return False
         p_v, q_v = np.asarray(vb.p, dtype=float), np.asarray(vb.q, dtype=float)
         p_meas, q_p = np.asarray(pb.p, dtype=float), np.asarray(pb.q, dtype=float)
-        out = fn(self.vehicle._state(), rows, p_v, q_v, *pole_args, p_meas, q_p)
+        out = fn(self.vehicle.packed_state(), rows, p_v, q_v, *pole_args, p_meas, q_p)
         s_prior, s_next, acc, n_meas, x, P, nis_v, nis = out[0:8]
         self.t_frame = t
         v_accepted = self.vehicle.take_frame(t, s_prior, s_next, nis_v, p_v, q_v)
@@ -430,7 +430,7 @@ class PoleVehicleEstimator:
         if self.mode == ATTACHED:
             f = self.attached
             s, _acc, acc, x, P, s_p = self._fused["attached_estimate"](
-                self.vehicle._state(), rows, f.x, f.P.ravel("F")
+                self.vehicle.packed_state(), rows, f.x, f.P.ravel("F")
             )
             P = P.reshape((4, 4), order="F")
             pole = PoleEstimate(now, ATTACHED, s_p, x, P, f.nis, f.rejected)
@@ -441,7 +441,12 @@ class PoleVehicleEstimator:
             return None
         fn = self._fused["rest_estimate" if f.resting else "free_estimate"]
         s, _acc, acc, s_p, P = fn(
-            self.vehicle._state(), rows, f.x, f.P.ravel("F"), hs, [0.0] * (FREE_STEPS - len(hs))
+            self.vehicle.packed_state(),
+            rows,
+            f.x,
+            f.P.ravel("F"),
+            hs,
+            [0.0] * (FREE_STEPS - len(hs)),
         )
         pole = PoleEstimate(now, FREE, s_p, None, P.reshape((12, 12), order="F"), f.nis, f.rejected)
         if not f.resting:

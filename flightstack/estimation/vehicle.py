@@ -497,7 +497,7 @@ class VehicleFilter:
 
     # ------------------------------------------------------------------ compiled path
 
-    def _state(self) -> np.ndarray:
+    def packed_state(self) -> np.ndarray:
         """The packed state (see ``_NS``) of kf.x, kf.P and the shape."""
         if self._s is None:
             sh = self.shape
@@ -565,7 +565,7 @@ class VehicleFilter:
         rows = self._rows(t0, t1)
         n = len(rows) // _NROW
         width = _NROW * SEGMENTS
-        s = self._state()
+        s = self.packed_state()
         hs, accs = [], []
         while len(rows) > width:
             chunk, rows = rows[:width], rows[width:]
