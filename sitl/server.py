@@ -109,6 +109,7 @@ class SitlServer:
         self._k = 0  # substeps done (mirrors world.t = k / rate)
         self._truth_cache: tuple = (None, None)
         self._after_marker: list = []  # (substep, WorldSample, capture instants) of _step_tick
+        self._next_plan: tuple | None = None  # (from k, to k, split points, captures)
         self._vehicle_bodies = ["vehicle"] + [f"vehicle{i + 1}" for i in range(1, config.vehicles)]
 
     def _open(self, urls, gcs_url, log_path, run_meta) -> None:
@@ -352,7 +353,10 @@ class SitlServer:
         follow in the order the loop below makes them, so the logs and the mocap stream
         are the same. The compiled call and the Python around it are the tick's largest
         single cost after the syscalls: one call instead of one per split."""
-        points, captures = self._split_points(k_end)
+        plan = self._next_plan
+        if plan is None or plan[0] != self._k or plan[1] != k_end:
+            plan = (self._k, k_end, *self._split_points(k_end))
+        _, _, points, captures = plan
         events, samples = self.world.step_to(points)
         self._k = k_end
         work = list(zip(points, samples, captures, strict=True))
@@ -389,7 +393,11 @@ class SitlServer:
         work, self._after_marker = self._after_marker, []
         for k, sample, taken in work:
             self._record(k, sample, taken)
-        self.mocap.prepare((self.ticks + 1) * self.substeps_per_tick / self.rate_hz)
+        k_next = (self.ticks + 1) * self.substeps_per_tick  # the next tick's end
+        self.mocap.prepare(k_next / self.rate_hz)
+        # its split points: they depend on the mocap schedule and the substep count only,
+        # and nothing captures until the next tick steps
+        self._next_plan = (self._k, k_next, *self._split_points(k_next))
 
     def _world_event(self, ev) -> None:
         who = "" if ev.vehicle is None else f"vehicle {ev.vehicle + 1}: "
