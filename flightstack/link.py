@@ -16,7 +16,8 @@ marker k; :meth:`MavlinkLink.wait_tick` (used by ``clock.LockstepClock``) hands
 the markers out one by one. Exactly one SET_ATTITUDE_TARGET goes out per marker;
 telemetry is stamped with its tick's time; anything else sent after the tick's
 setpoint (commands, ODOMETRY, our heartbeat at 1 Hz of sim time) is held until the
-next marker, so the SITL sees the same traffic in the same ticks on every run.
+next marker, so the SITL sees the same traffic in the same ticks on every run, and
+goes out in one datagram with that tick's first message (normally its setpoint).
 
 Blocking commands (:meth:`arm`, :meth:`set_offboard`, ...) keep the setpoint stream
 alive while they wait, as MAVSDK's offboard plugin does: in real time the last
@@ -80,6 +81,8 @@ MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 #: SET_ATTITUDE_TARGET type_mask: ignore the attitude, use body rates + thrust.
 TYPE_MASK_RATES_THRUST = 128
+#: Bytes of frames sent in one datagram at most (one Ethernet MTU, as the SITL's).
+MAX_DATAGRAM = 1400
 
 
 class LinkError(FlightstackError):
@@ -386,6 +389,7 @@ class MavlinkLink:
         # and gets pymavlink messages; ours sends the per-tick ones hand-packed (mavcodec).
         self._hand_packed = type(self)._send_now is MavlinkLink._send_now
         self._transport = self._open(url)
+        self._coalesce = self._hand_packed and self._transport.datagram
         self._boot = time.monotonic()
         self._lockstep = False
         self._sim_time = 0.0
@@ -401,6 +405,7 @@ class MavlinkLink:
         self._unstamped_state: set[str] = set()
         self._commands: list[PendingCommand] = []
         self._outbox: list[Any] = []  # lockstep: held until the next marker (see _send)
+        self._due: list[Any] = []  # the marker came: out with the tick's next message
         self._last_seq: dict[tuple[int, int], tuple[int, bytes]] = {}
         self._last_hb_sent_sim = -math.inf
         self._last_hb_sent_wall = -math.inf
@@ -494,6 +499,8 @@ class MavlinkLink:
         """
         timeout_s = self.cfg.tick_timeout_s if timeout_s is None else timeout_s
         deadline = time.monotonic() + timeout_s
+        if self._due:  # a tick without a message of ours: send what was due in it
+            self._send_now(None)
         while not self._ticks:
             self._pump(stop_at_marker=True)
             if self._ticks:
@@ -514,8 +521,14 @@ class MavlinkLink:
         self._sim_time = ms / 1000.0
         self.stats.ticks += 1
         outbox, self._outbox = self._outbox, []
-        for msg in outbox:
-            self._send_now(msg)
+        if self._coalesce:
+            # Out with this tick's first message (normally its setpoint), in one
+            # datagram as PX4 batches its messages: the SITL wakes once per tick, not
+            # twice. The same frames, in the same order, in the same tick.
+            self._due += outbox
+        else:
+            for msg in outbox:
+                self._send_now(msg)
         return ms
 
     def _wait_readable(self, timeout_s: float) -> None:
@@ -777,19 +790,37 @@ class MavlinkLink:
             return True
         return self._send_now(msg)
 
-    def _send_now(self, msg: Any) -> bool:
+    def _send_now(self, msg: Any | None) -> bool:
+        """Pack and send ``msg`` (None: nothing more) after the messages due this tick."""
         if not self._transport.ready:
             return False  # udpin before the vehicle has spoken: nobody to send to
-        try:
-            buf = msg.pack(self._mav)
-        except Exception as exc:
-            raise LinkError(f"cannot encode {msg.get_type()}: {exc}") from None
-        self._mav.seq = (self._mav.seq + 1) % 256
-        ok = self._transport.send(buf)
-        if ok:
-            self.stats.count_sent(msg.get_type())
-        else:
-            self.stats.send_errors += 1
+        msgs, self._due = self._due, []
+        if msg is not None:
+            msgs.append(msg)
+        ok = True
+        batch: list[tuple[str, bytes]] = []
+        for m in msgs:
+            try:
+                buf = m.pack(self._mav)
+            except Exception as exc:
+                raise LinkError(f"cannot encode {m.get_type()}: {exc}") from None
+            self._mav.seq = (self._mav.seq + 1) % 256
+            if batch and sum(len(b) for _, b in batch) + len(buf) > MAX_DATAGRAM:
+                self._send_batch(batch)
+                batch = []
+            batch.append((m.get_type(), buf))
+        if batch:
+            ok = self._send_batch(batch)
+        return ok
+
+    def _send_batch(self, batch: list[tuple[str, bytes]]) -> bool:
+        data = batch[0][1] if len(batch) == 1 else b"".join(buf for _, buf in batch)
+        ok = self._transport.send(data)
+        for name, _ in batch:
+            if ok:
+                self.stats.count_sent(name)
+            else:
+                self.stats.send_errors += 1
         return ok
 
     def send_rates_thrust(self, t: float, omega_flu: ArrayLike, a_q: float) -> Setpoint:
@@ -1078,6 +1109,8 @@ class MavlinkLink:
     def close(self) -> None:
         if not self._closed:
             self._closed = True
+            if self._due:
+                self._send_now(None)
             self._transport.close()
 
     def __enter__(self) -> MavlinkLink:

@@ -414,3 +414,35 @@ def test_duplicated_datagrams_are_applied_once():
             time.sleep(0.005)
         texts += [r.text for r in link.poll() if r.TOPIC == "/telemetry/STATUSTEXT"]
         assert texts == ["hello"] and link.stats.seq_duplicates == 2
+
+
+def test_lockstep_messages_held_to_the_next_tick_go_out_with_its_setpoint():
+    """ODOMETRY sent after tick 1's setpoint waits for marker 2 and then travels in one
+    datagram with tick 2's setpoint, in order; in a tick without a setpoint it goes
+    out before the link waits for the next marker."""
+    from flightstack.clock import LockstepClock
+
+    p, q, v = [1.0, 2.0, 3.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+    with (
+        _link(LinkConfig(odometry_rate_hz=100)) as link,
+        ScriptedVehicle(_port(link), lockstep=True, ticks=4) as veh,
+    ):
+        link.connect(timeout_s=3.0)
+        clock = LockstepClock(link)
+        now = clock.next_tick()
+        link.send_rates_thrust(now, [0.0, 0.0, 0.0], 9.81)
+        assert link.send_odometry(now, p, q, v)  # held: tick 1 is answered
+        now = clock.next_tick()
+        link.send_rates_thrust(now, [0.0, 0.0, 0.0], 9.81)
+        _poll_until(link, lambda: len(veh.setpoints) >= 2)
+        raw, _ = veh.setpoints[1]
+        parser = mavlink2.MAVLink(None)
+        frames_in = parser.parse_buffer(raw)
+        assert [m.get_type() for m in frames_in] == ["ODOMETRY", "SET_ATTITUDE_TARGET"]
+        assert (frames_in[1].get_seq() - frames_in[0].get_seq()) % 256 == 1
+        assert link.send_odometry(now + 0.01, p, q, v)  # held to tick 3
+        clock.next_tick()  # tick 3: nothing of ours goes out in it ...
+        assert len(veh.odometry) == 1
+        clock.next_tick()  # ... so its due ODOMETRY went out before this wait
+        _poll_until(link, lambda: len(veh.odometry) >= 2)
+        assert link.stats.sent["ODOMETRY"] == 2 and link.stats.ticks_unanswered == 1
