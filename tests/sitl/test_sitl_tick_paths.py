@@ -92,7 +92,7 @@ def _setpoint(t):
     return (0.2 * math.sin(7 * t), 0.3 * math.sin(5 * t), 0.0), HOVER + 0.05 * math.sin(3 * t)
 
 
-def _fly(tmp_path, name, monkeypatch, split_always: bool):
+def _fly(tmp_path, name, monkeypatch, split_always: bool, latency: float):
     calls = {"one_call": 0}
     real = SitlServer._step_tick
 
@@ -107,7 +107,13 @@ def _fly(tmp_path, name, monkeypatch, split_always: bool):
     overrides = {
         "seed": 4,
         "clock": {"truth_hz": 250.0},
-        "mocap": {"port": 0, "rate_hz": 300.0, "outlier_prob": 0.05, "drop_prob": 0.05},
+        "mocap": {
+            "port": 0,
+            "rate_hz": 300.0,
+            "outlier_prob": 0.05,
+            "drop_prob": 0.05,
+            "latency": latency,
+        },
     }
     conn = client()
     path = tmp_path / f"{name}.mcap"
@@ -145,10 +151,11 @@ def _fly(tmp_path, name, monkeypatch, split_always: bool):
 
 
 @pytest.mark.slow
-def test_one_call_ticks_equal_split_ticks(tmp_path, monkeypatch):
-    truth_a, events_a, natnet_a, one_call_a = _fly(tmp_path, "a", monkeypatch, False)
+@pytest.mark.parametrize("latency", [0.03, 0.0])  # 0: captures due at once, not put off
+def test_one_call_ticks_equal_split_ticks(tmp_path, monkeypatch, latency):
+    truth_a, events_a, natnet_a, one_call_a = _fly(tmp_path, "a", monkeypatch, False, latency)
     monkeypatch.undo()
-    truth_b, events_b, natnet_b, one_call_b = _fly(tmp_path, "b", monkeypatch, True)
+    truth_b, events_b, natnet_b, one_call_b = _fly(tmp_path, "b", monkeypatch, True, latency)
     assert one_call_a >= 290 and one_call_b == 0  # 300 ticks, a few with the injection
     texts = " ".join(text for _, text in events_a)
     assert "pole_ground" in texts and "OFFBOARD" in texts
