@@ -14,7 +14,7 @@
    the bench's load, once with the lockstep demo's (truth log, ODOMETRY, OFFBOARD), split
    into the part before the tick marker (what the client waits for) and after it.
 
-Run: ``/work/venv/bin/python bench/bench_sitl.py [--sim-s 20] [--rt-s 5]``.
+Run: ``/work/venv/bin/python bench/bench_sitl.py [--sim-s 20] [--rt-s 5] [--repeat N]``.
 """
 
 from __future__ import annotations
@@ -287,22 +287,33 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sim-s", type=float, default=20.0, help="lockstep sim seconds")
     p.add_argument("--rt-s", type=float, default=5.0, help="real-time wall seconds")
+    p.add_argument("--repeat", type=int, default=1, help="lockstep runs (median of them)")
     args = p.parse_args()
     load = os.getloadavg()[0]
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"load {load:.2f}, Python {platform.python_version()}")  # fmt: skip
-    ls = bench_lockstep(args.sim_s)
-    print(
-        f"lockstep 1 kHz physics / 200 Hz mocap / 100 Hz setpoints: {ls['sim_s']:.1f} sim s in "
-        f"{ls['wall_s']:.2f} wall s = {ls['rtf']:.1f}x real time (target >= 50x); "
-        f"{ls['markers']} markers, {ls['natnet_frames']} NatNet frames received, "
-        f"{ls['lockstep_timeouts']} timeouts"
-    )
-    srv_us, cl_us = ls["server_cpu_us_per_tick"], ls["client_cpu_us_per_tick"]
-    print(
-        f"CPU per tick: SITL {srv_us:.0f} us, client {cl_us:.0f} us; RTF bound with a free core "
-        f"each {1e4 / max(srv_us, cl_us):.0f}x, on one shared core {1e4 / (srv_us + cl_us):.0f}x"
-    )
+    runs = []
+    for _ in range(args.repeat):
+        ls = bench_lockstep(args.sim_s)
+        runs.append(ls)
+        print(
+            f"lockstep 1 kHz physics / 200 Hz mocap / 100 Hz setpoints: {ls['sim_s']:.1f} sim s "
+            f"in {ls['wall_s']:.2f} wall s = {ls['rtf']:.1f}x real time (target >= 50x); "
+            f"{ls['markers']} markers, {ls['natnet_frames']} NatNet frames received, "
+            f"{ls['lockstep_timeouts']} timeouts"
+        )
+        srv_us, cl_us = ls["server_cpu_us_per_tick"], ls["client_cpu_us_per_tick"]
+        print(
+            f"CPU per tick: SITL {srv_us:.0f} us, client {cl_us:.0f} us; RTF bound with a free "
+            f"core each {1e4 / max(srv_us, cl_us):.0f}x, on one shared core "
+            f"{1e4 / (srv_us + cl_us):.0f}x"
+        )
+    if len(runs) > 1:
+        rtfs = [r["rtf"] for r in runs]
+        print(
+            f"lockstep RTF over {len(runs)} runs: median {np.median(rtfs):.1f}x "
+            f"(min {min(rtfs):.1f}x, max {max(rtfs):.1f}x)"
+        )
     for demo in (False, True):
         tick = bench_tick_cpu(3000, demo)
         what = "demo load (truth log, ODOMETRY, OFFBOARD)" if demo else "bench load"
