@@ -350,9 +350,9 @@ class SitlServer:
 
         The world steps to every split point at once and hands back its state at each
         (any split gives bit-identical states); captures, truth records and events then
-        follow in the order the loop below makes them, so the logs and the mocap stream
-        are the same. The compiled call and the Python around it are the tick's largest
-        single cost after the syscalls: one call instead of one per split."""
+        follow in the order the split loop of :meth:`_tick` makes them, so the logs and
+        the mocap stream are the same. The compiled call and the Python around it are the
+        tick's largest single cost after the syscalls: one call instead of one per split."""
         plan = self._next_plan
         if plan is None or plan[0] != self._k or plan[1] != k_end:
             plan = (self._k, k_end, *self._split_points(k_end))
