@@ -136,7 +136,10 @@ class InputLag:
         dt = t - self._t
         self._t = t
         self.a_q = self._target_a + (self.a_q - self._target_a) * _decay(dt, self.thrust_tau)
-        self.omega = self._target_w + (self.omega - self._target_w) * _decay(dt, self.rate_tau)
+        # on floats (the numpy expression's arithmetic, element by element)
+        d = _decay(dt, self.rate_tau)
+        w = zip(self.omega.tolist(), self._target_w.tolist(), strict=True)
+        self.omega = np.array([target + (o - target) * d for o, target in w])
 
     def command(self, t: float, cmd: Command) -> None:
         """Record the command sent at t (it acts from t on)."""

@@ -80,6 +80,12 @@ class ThrowController:
         self.u_ref = np.array([plan.input_at(tk) for tk in t])
         self.u_cmd_ref = self._feedforward(plan)
         self.K = self._gains(weights)
+        # Per tick (cold caches make every small numpy call count): the plan's steps
+        # between ticks, the inputs as floats, the hover gains negated; same values.
+        self._ds_ref = self.s_ref[1:] - self.s_ref[:-1]
+        self._u_ref = self.u_ref.tolist()
+        self._neg_hover_K = -hover.gains[True]
+        self._Rz: tuple[float, np.ndarray] = (math.nan, np.eye(3))  # (yaw_ref, its rotation)
         self.origin = np.zeros(3)
         self.releasing = False
         self.y_ref = 0.0
@@ -145,13 +151,14 @@ class ThrowController:
         x = min(max(t_rel / self.dt, 0.0), float(self.N))
         k = min(int(x), self.N - 1)
         f = x - k
-        return self.s_ref[k] + f * (self.s_ref[k + 1] - self.s_ref[k])
+        return self.s_ref[k] + f * self._ds_ref[k]
 
     def deviation(self, t_rel: float, s: ControlState, lag_a_q: float, lag_omega_y: float):
         k = self.index(t_rel)
         x = plan_to_2d(s, self.origin, self.L) - self.reference(t_rel)
         if self.lagged:
-            x = np.concatenate([x, [lag_a_q, lag_omega_y] - self.u_ref[k]])
+            u = self._u_ref[k]
+            x = np.array([*x.tolist(), lag_a_q - u[0], lag_omega_y - u[1]])
         return x
 
     def compute(
@@ -222,21 +229,22 @@ class ThrowController:
         """Roll and yaw rates from the hover gains on (y, vy, roll, yaw, b, b')."""
         b3 = s.R[:, 2]
         R_ref = self._yawed(pitch_rotation(math.atan2(b3[0], b3[2])))
-        phi = rotation_error(s.R, R_ref)
-        x = np.zeros(self.hover.gains[True].shape[1])
+        phi = rotation_error(s.R, R_ref).tolist()
+        x = [0.0] * self._neg_hover_K.shape[1]
         x[1] = s.p[1] - self.y_ref
         x[4] = s.v[1]
         x[6] = phi[0]
         x[8] = phi[2]
         x[10] = s.b
         x[12] = s.b_dot
-        if x.size > 13:
+        if len(x) > 13:
             x[14] = lag_omega[0]
             x[16] = lag_omega[2]
-        u = -self.hover.gains[True] @ x
+        u = self._neg_hover_K @ np.array(x)
         return float(u[1]), float(u[3])
 
     def _yawed(self, R: np.ndarray) -> np.ndarray:
-        c, si = math.cos(self.yaw_ref), math.sin(self.yaw_ref)
-        Rz = np.array([[c, -si, 0.0], [si, c, 0.0], [0.0, 0.0, 1.0]])
-        return Rz @ R
+        if self._Rz[0] != self.yaw_ref:  # yaw_ref is a plain attribute: set any time
+            c, si = math.cos(self.yaw_ref), math.sin(self.yaw_ref)
+            self._Rz = (self.yaw_ref, np.array([[c, -si, 0.0], [si, c, 0.0], [0.0, 0.0, 1.0]]))
+        return self._Rz[1] @ R
