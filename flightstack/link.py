@@ -928,7 +928,7 @@ class MavlinkLink:
         p_frd = frames.vec_to_ned(p)
         q_frd = frames.quat_to_ned_frd(q)
         v_world_frd = frames.vec_to_ned(v)
-        if not (np.all(np.isfinite(p_frd)) and np.all(np.isfinite(q_frd))):
+        if not all(map(math.isfinite, p_frd.tolist() + q_frd.tolist())):
             self.stats.invalid_values += 1
             return False
         norm = float(np.linalg.norm(q_frd))

@@ -446,3 +446,12 @@ def test_lockstep_messages_held_to_the_next_tick_go_out_with_its_setpoint():
         clock.next_tick()  # ... so its due ODOMETRY went out before this wait
         _poll_until(link, lambda: len(veh.odometry) >= 2)
         assert link.stats.sent["ODOMETRY"] == 2 and link.stats.ticks_unanswered == 1
+
+
+def test_non_finite_odometry_is_counted_not_sent():
+    with _link(LinkConfig(odometry_rate_hz=50)) as link:
+        q = [1.0, 0.0, 0.0, 0.0]
+        assert not link.send_odometry(1.0, [math.nan, 0.0, 0.0], q, [0.0, 0.0, 0.0])
+        assert not link.send_odometry(2.0, [0.0, 0.0, 0.0], [math.inf, 0, 0, 0], [0.0] * 3)
+        assert not link.send_odometry(3.0, [0.0, 0.0, 0.0], [0.0] * 4, [0.0] * 3)  # no norm
+        assert link.stats.invalid_values == 3 and "ODOMETRY" not in link.stats.sent
