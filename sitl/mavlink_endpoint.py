@@ -41,10 +41,12 @@ _HEADER = struct.Struct("<BBBBBBBHB")  # MAVLink 2: magic, len, flags x2, seq, s
 _CRC = struct.Struct("<H")
 
 
+_MCRF4XX = getattr(mavlink2, "mcrf4xx", None)  # pymavlink's C CRC, if it has one
+
+
 def _crc16(data: bytes) -> int:
     """CRC-16/MCRF4XX (MAVLink's X.25), pymavlink's C version when it has one."""
-    fast = getattr(mavlink2, "mcrf4xx", None)
-    return fast(data, 0xFFFF) if fast is not None else mavlink2.x25crc(data).crc
+    return _MCRF4XX(data, 0xFFFF) if _MCRF4XX is not None else mavlink2.x25crc(data).crc
 
 
 def parse_url(url: str) -> tuple[str, str, int]:

@@ -22,6 +22,7 @@ Frame conversions only through :mod:`planner.frames`.
 from __future__ import annotations
 
 import math
+import struct
 from collections import Counter
 from typing import Any
 
@@ -505,11 +506,10 @@ class MavlinkVehicle:
 
         def odometry(t: float, truth: Any) -> bytes:
             m = self._motion(truth)
-            return _ODOMETRY.pack(
-                round(t * 1e6), *m.p_ned, *m.q_ned, *m.v_body, *m.w_frd, *_COV_UNKNOWN,
-                *_COV_UNKNOWN, M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_FRD, 0,
-                M.MAV_ESTIMATOR_TYPE_VISION, 100,
-            )  # fmt: skip
+            return (
+                _ODOMETRY_HEAD.pack(round(t * 1e6), *m.p_ned, *m.q_ned, *m.v_body, *m.w_frd)
+                + _ODOMETRY_TAIL
+            )
 
         return {
             M.MAVLINK_MSG_ID_ATTITUDE: (M.MAVLink_attitude_message.crc_extra, attitude),
@@ -521,9 +521,12 @@ class MavlinkVehicle:
                 M.MAVLink_local_position_ned_message.crc_extra,
                 local_position,
             ),
-            M.MAVLINK_MSG_ID_ODOMETRY: (M.MAVLink_odometry_message.crc_extra, odometry),
             M.MAVLINK_MSG_ID_SYSTEM_TIME: (_SYSTEM_TIME_CRC, lambda t, truth: self._system_time(t)),
-        }
+        } | (
+            {M.MAVLINK_MSG_ID_ODOMETRY: (M.MAVLink_odometry_message.crc_extra, odometry)}
+            if _ODOMETRY_SPLIT
+            else {}
+        )
 
     def _attitude(self, t: float, truth: Any) -> mav.MAVLink_message:
         m = self._motion(truth)
@@ -567,10 +570,18 @@ _ZERO4 = [0.0, 0.0, 0.0, 0.0]
 _ATTITUDE = mav.MAVLink_attitude_message.unpacker
 _ATTITUDE_QUATERNION = mav.MAVLink_attitude_quaternion_message.unpacker
 _LOCAL_POSITION_NED = mav.MAVLink_local_position_ned_message.unpacker
-_ODOMETRY = mav.MAVLink_odometry_message.unpacker
 _SYSTEM_TIME = mav.MAVLink_system_time_message.unpacker
 _SYSTEM_TIME_CRC = mav.MAVLink_system_time_message.crc_extra
 _COV_UNKNOWN = [math.nan] + [0.0] * 20  # MAVLink: NaN first element = covariance unknown
+# ODOMETRY's payload in two parts of pymavlink's layout (a test checks the split): the
+# per-sample fields, and the constant rest (covariances unknown, frames, estimator type,
+# quality), packed once; another pymavlink's layout: the message object instead
+_ODOMETRY_SPLIT = mav.MAVLink_odometry_message.unpacker.format == "<Qfff4fffffff21f21fBBBBb"
+_ODOMETRY_HEAD = struct.Struct("<Q13f")  # time_usec; x, y, z; q; vx, vy, vz; body rates
+_ODOMETRY_TAIL = struct.pack(
+    "<21f21fBBBBb", *_COV_UNKNOWN, *_COV_UNKNOWN, mav.MAV_FRAME_LOCAL_NED,
+    mav.MAV_FRAME_BODY_FRD, 0, mav.MAV_ESTIMATOR_TYPE_VISION, 100,
+)  # fmt: skip
 
 
 class _Motion:
@@ -578,10 +589,13 @@ class _Motion:
 
     def __init__(self, truth: Any) -> None:
         self._truth = truth
-        self.q_ned = frames.quat_to_ned_frd(truth.q).tolist()
+        # arrays kept for R and v_body (the same values as from the lists, no conversion)
+        self._q_ned = frames.quat_to_ned_frd(truth.q)
+        self._v_ned = frames.vec_to_ned(truth.v)
+        self.q_ned = self._q_ned.tolist()
         self.w_frd = frames.rates_flu_to_frd(truth.omega).tolist()
         self.p_ned = frames.vec_to_ned(truth.p).tolist()
-        self.v_ned = frames.vec_to_ned(truth.v).tolist()
+        self.v_ned = self._v_ned.tolist()
         self._R: np.ndarray | None = None
         self._euler: tuple[float, float, float] | None = None
 
@@ -589,7 +603,7 @@ class _Motion:
     def R(self) -> np.ndarray:
         """FRD body to NED."""
         if self._R is None:
-            self._R = frames.quat_to_rotmat(self.q_ned)
+            self._R = frames.quat_to_rotmat(self._q_ned)
         return self._R
 
     @property
@@ -600,7 +614,7 @@ class _Motion:
 
     @property
     def v_body(self) -> list[float]:
-        return (self.R.T @ np.asarray(self.v_ned)).tolist()
+        return (self.R.T @ self._v_ned).tolist()
 
 
 def _ms(t: float) -> int:
