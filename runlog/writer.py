@@ -1,7 +1,9 @@
 """RunLogger: MCAP (JSON encoding) written by a thread fed from a bounded queue.
 
 The control loop's ``write`` only appends a reference to a bounded deque (no lock,
-~1 us) and never blocks; the writer thread wakes every 50 ms, encodes and writes.
+~1 us) and never blocks; the writer thread wakes every 50 ms, encodes and writes,
+in slices of 0.1 ms after each of which it lets a waiting thread (the loop) have the
+GIL. A message is ~10 us of writer CPU, mostly the C JSON encoder's float formatting.
 If the queue is full the message is dropped and counted (``dropped``,
 ``dropped_by_topic``), and the writer thread reports drops in-band as a WARNING on
 `/events` and in the final ``runlog_stats`` metadata record — never silently.
