@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
@@ -154,9 +155,5 @@ def test_text_and_unknown_types_and_signed_frames_go_to_pymavlink():
     assert mavcodec.decode_datagram(bytes(signed)) is None
     mav.signing.sign_outgoing = True
     sp = mavcodec.pack_set_attitude_target(0, 1, 1, 128, (1, 0, 0, 0), (0, 0, 0), 0.5)
-    try:
-        sp.pack(mav)
-    except ValueError as exc:
-        assert "unsigned" in str(exc)
-    else:
-        raise AssertionError("a signing link must not get unsigned frames")
+    with pytest.raises(ValueError, match="unsigned"):
+        sp.pack(mav)  # a signing link must not get unsigned frames
