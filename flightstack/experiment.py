@@ -605,31 +605,29 @@ class Experiment:
             v = m.mocap.check(now)
         if v is not None or self.phase not in FLYING or s is None:
             return v
-        checks = [
-            lambda: m.geofence.check(now, s.p),
-            lambda: m.tilt.check(now, s.R),
-            lambda: m.saturation.check(now, cmd.saturated),
-        ]
+        v = (
+            m.geofence.check(now, s.p)
+            or m.tilt.check(now, s.R)
+            or m.saturation.check(now, cmd.saturated)
+        )
+        if v is not None:
+            return v
         pole_expected = self.phase == BALANCE or (
             self.phase == THROW
             and self.t_ctl - self.t_throw < self.plan.T - self.cfg.throw.release_earliest_s
         )
         if pole_expected:
             # before the estimator's verdict: a lost pole is why it would diverge
-            checks.append(lambda: self._check_pole(now))
+            v = self._check_pole(now)
+            if v is not None:
+                return v
         if self.estimator_errors:
-            checks.append(
-                lambda: Violation(m.estimator.name, now, "the estimator failed on a mocap frame")
-            )
+            return Violation(m.estimator.name, now, "the estimator failed on a mocap frame")
         if m.divergence_checks:
             div = self.est.diverged
             if self.phase == RECOVER and "pole" in getattr(div, "reason", ""):
                 div = None  # the free pole's estimate no longer steers the vehicle
-            checks.append(lambda: m.estimator.check(now, div))
-        for check in checks:
-            v = check()
-            if v is not None:
-                return v
+            return m.estimator.check(now, div)
         return None
 
     def _check_pole(self, now: float) -> Violation | None:
