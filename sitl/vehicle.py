@@ -522,6 +522,10 @@ class MavlinkVehicle:
                 local_position,
             ),
             M.MAVLINK_MSG_ID_SYSTEM_TIME: (_SYSTEM_TIME_CRC, lambda t, truth: self._system_time(t)),
+            M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: (
+                M.MAVLink_global_position_int_message.crc_extra,
+                lambda t, truth: _GLOBAL_POSITION_INT.pack(*self._global_position_fields(t, truth)),
+            ),
         } | (
             {M.MAVLINK_MSG_ID_ODOMETRY: (M.MAVLink_odometry_message.crc_extra, odometry)}
             if _ODOMETRY_SPLIT
@@ -548,12 +552,16 @@ class MavlinkVehicle:
         )  # fmt: skip
 
     def _global_position(self, t: float, truth: Any) -> mav.MAVLink_message:
+        return mav.MAVLink_global_position_int_message(*self._global_position_fields(t, truth))
+
+    def _global_position_fields(self, t: float, truth: Any) -> tuple[int, ...]:
+        """GLOBAL_POSITION_INT's fields in declaration (= wire) order."""
         m = self._motion(truth)
         lat, lon, alt = self._geodetic(truth.p)
         rel = round(float(truth.p[2] - self.home_p[2]) * 1000)
         hdg = round(math.degrees(m.euler[2]) % 360.0 * 100) % 36000
         vx, vy, vz = (int(min(max(round(c * 100), -32768), 32767)) for c in m.v_ned)
-        return mav.MAVLink_global_position_int_message(_ms(t), lat, lon, alt, rel, vx, vy, vz, hdg)
+        return _ms(t), lat, lon, alt, rel, vx, vy, vz, hdg
 
     def _geodetic(self, p) -> tuple[int, int, int]:
         """Flat-earth lat, lon (1e-7 deg) and AMSL altitude (mm) of a point of our frame."""
@@ -571,6 +579,7 @@ _ATTITUDE = mav.MAVLink_attitude_message.unpacker
 _ATTITUDE_QUATERNION = mav.MAVLink_attitude_quaternion_message.unpacker
 _LOCAL_POSITION_NED = mav.MAVLink_local_position_ned_message.unpacker
 _SYSTEM_TIME = mav.MAVLink_system_time_message.unpacker
+_GLOBAL_POSITION_INT = mav.MAVLink_global_position_int_message.unpacker
 _SYSTEM_TIME_CRC = mav.MAVLink_system_time_message.crc_extra
 _COV_UNKNOWN = [math.nan] + [0.0] * 20  # MAVLink: NaN first element = covariance unknown
 # ODOMETRY's payload in two parts of pymavlink's layout (a test checks the split): the
