@@ -14,8 +14,8 @@ the tests use as the independent client of our SITL server:
   keep-alive before every single datagram) but no non-blocking poll that gives
   each frame its receive time on our clock, which the lockstep loop needs;
 - it opens a second, unused data socket in unicast and prints warnings to stdout;
-- it does not read NatNet 4.x's precision timestamp (so its frame ``param`` is
-  read from the wrong bytes on Motive 3.x).
+- it does not read NatNet 4.1's precision timestamp (so its frame ``param`` is
+  read from the wrong bytes on Motive 3.1).
 
 Decoded: NatNet 3.0 to 4.x (Motive 2.x and 3.x), byte layout as in OptiTrack's
 NatNet SDK (PacketClient.cpp, PythonClient NatNetClient.py). Only rigid bodies
@@ -36,7 +36,8 @@ frames, a repeated number as a duplicate and an older one as out of order
 (after a corrupted frame number), restarts the sequence (``resets``).
 Tracking-invalid bodies are kept with ``tracking_valid = False`` and counted; a
 datagram that does not decode is counted as malformed and dropped. Only the
-server's address is listened to (others count as ``foreign``), model
+server's address is listened to (its command port, or the data port its server
+info announces; others count as ``foreign``), model
 definitions only as answers to our requests, and a server info that changes
 the NatNet version mid-session is refused. Nothing a sender does can raise out
 of :meth:`MocapClient.poll`.
@@ -164,6 +165,7 @@ class ServerInfo:
     app_version: tuple[int, int, int, int]
     natnet_version: tuple[int, int, int, int]
     clock_frequency: int
+    data_port: int = 0  # the server's data port (NatNet 3.0+), 0 when not sent
 
 
 # --------------------------------------------------------------------------- decoding
@@ -216,6 +218,7 @@ _RB = struct.Struct("<i3f4ffh")
 _SUFFIX_TIMES = struct.Struct("<IIdQQQ")
 _SERVER_INFO = struct.Struct("<256s4B4B")
 _SERVER_CLOCK = struct.Struct("<Q")
+_SERVER_DATA_PORT = struct.Struct("<H")
 _PARAMS = struct.Struct("<h")
 
 
@@ -229,10 +232,12 @@ def decode_server_info(payload: bytes) -> ServerInfo:
     name, *versions = r.take(_SERVER_INFO)
     app = name.split(b"\0", 1)[0].decode("utf-8", errors="replace")
     natnet = tuple(versions[4:])
-    clock = (
-        r.take(_SERVER_CLOCK)[0] if natnet[:2] >= MIN_VERSION and r.pos + 8 <= len(payload) else 0
-    )
-    return ServerInfo(app, tuple(versions[:4]), natnet, clock)  # type: ignore[arg-type]
+    clock = data_port = 0
+    if natnet[:2] >= MIN_VERSION and r.pos + 8 <= len(payload):
+        clock = r.take(_SERVER_CLOCK)[0]
+        if r.pos + 2 <= len(payload):
+            data_port = r.take(_SERVER_DATA_PORT)[0]
+    return ServerInfo(app, tuple(versions[:4]), natnet, clock, data_port)  # type: ignore[arg-type]
 
 
 def decode_model_def(payload: bytes, version: tuple[int, ...]) -> dict[int, str]:
@@ -371,7 +376,9 @@ def _skip_channels(data: bytes, pos: int, n: int) -> int:
     return pos
 
 
-def _decode_rigid_bodies_only(payload: bytes, sized: bool, v4: bool) -> _RawFrame | None:
+def _decode_rigid_bodies_only(
+    payload: bytes, sized: bool, precision_stamp: bool
+) -> _RawFrame | None:
     """The common frame, rigid bodies and every other dataset empty (Motive streaming
     rigid bodies only, our SITL), read at fixed offsets; None for anything else."""
     empty = 8 if sized else 4  # an empty dataset: count 0 (and byte size 0)
@@ -388,7 +395,7 @@ def _decode_rigid_bodies_only(payload: bytes, sized: bool, v4: bool) -> _RawFram
     stop = pos + n * _RB.size
     # skeletons, (assets,) labeled markers, force plates, devices
     tail = (5 if sized else 4) * empty
-    end = stop + tail + _SUFFIX_TIMES.size + (8 if v4 else 0) + _PARAMS.size
+    end = stop + tail + _SUFFIX_TIMES.size + (8 if precision_stamp else 0) + _PARAMS.size
     if not 0 <= n <= 100_000 or end > len(payload) or payload[stop : stop + tail] != bytes(tail):
         return None
     bodies = [
@@ -406,7 +413,8 @@ def decode_frame(payload: bytes, version: tuple[int, ...]) -> _RawFrame:
     """NAT_FRAMEOFDATA payload (NatNet >= 3.0), rigid bodies and timestamps."""
     v = version[:2]
     sized = v >= (4, 1)
-    common = _decode_rigid_bodies_only(payload, sized, v >= (4, 0))
+    # the precision timestamp came with 4.1 (PacketClient.cpp of SDK 4.0 has none)
+    common = _decode_rigid_bodies_only(payload, sized, sized)
     if common is not None:
         return common
     if len(payload) < 4:
@@ -448,8 +456,8 @@ def decode_frame(payload: bytes, version: tuple[int, ...]) -> _RawFrame:
         raise _Malformed(f"truncated at byte {pos}")
     _tc, _tcs, timestamp, mid, received, transmit = _SUFFIX_TIMES.unpack_from(payload, pos)
     pos += _SUFFIX_TIMES.size
-    if v >= (4, 0):
-        pos = _skip(payload, pos, 8)  # precision timestamp (s, fraction)
+    if sized:
+        pos = _skip(payload, pos, 8)  # precision timestamp (s, fraction), 4.1+
     if pos + _PARAMS.size > len(payload):
         raise _Malformed(f"truncated at byte {pos}")
     (params,) = _PARAMS.unpack_from(payload, pos)
@@ -700,9 +708,23 @@ class MocapClient:
             self._stats["keepalives_sent"] += 1
             self._send(NAT_KEEPALIVE)
 
+    def _from_data_port(self, addr: tuple) -> bool:
+        """From the server's data port (as announced in its server info)?
+
+        Which of its two ports Motive sends unicast frames from is not
+        documented; both belong to the server.
+        """
+        info = self._info
+        return (
+            info is not None
+            and info.data_port != 0
+            and addr[0] == self._server[0]
+            and addr[1] == info.data_port
+        )
+
     def _handle(self, data: bytes, addr: tuple, t_receive: float) -> MocapFrame | None:
         self._stats["datagrams"] += 1
-        if (addr[0], addr[1]) != self._server:
+        if (addr[0], addr[1]) != self._server and not self._from_data_port(addr):
             self._stats["foreign"] += 1
             return None
         try:

@@ -195,7 +195,8 @@ def pack_frame(
     Layout: frame number; marker sets, legacy unlabeled markers, rigid bodies,
     skeletons, (4.1: assets), labeled markers, force plates, devices, each a count
     (4.1: and a byte size); the suffix (timecode, sub-frame, timestamp, the three
-    high-resolution stamps, 4.1: PTP seconds and fraction, params); end-of-data tag.
+    high-resolution stamps, 4.1: PTP seconds and fraction (0: no PTP), params);
+    end-of-data tag.
     """
     v4 = SUPPORTED_VERSIONS[version] >= (4, 1, 0, 0)
     n = len(bodies)
@@ -210,9 +211,10 @@ def pack_frame(
         values += z  # assets
     values += (*z, *z, *z, 0, 0, timestamp, stamp_mid_exposure, stamp_data_received)
     if v4:
-        seconds = int(timestamp)
-        fraction = int((timestamp - seconds) * 2**32) & 0xFFFFFFFF
-        values += (stamp_transmit, seconds, fraction, 0, 0)
+        # The precision (PTP) timestamp is 0 without PTP hardware, as Motive sends it;
+        # a nonzero one also misled SDK 4.3's Python sample, which reads 4.1 frames
+        # with the 3.x suffix and took its params from these bytes.
+        values += (stamp_transmit, 0, 0, 0, 0)
     else:
         values += (stamp_transmit, 0, 0)
     return st.pack(*values)

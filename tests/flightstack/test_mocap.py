@@ -502,7 +502,7 @@ def _dataset(sized: bool, count: int, body: bytes) -> bytes:
 
 
 def motive_frame(version: tuple[int, int]) -> bytes:
-    sized, v4 = version >= (4, 1), version >= (4, 0)
+    sized = version >= (4, 1)
     parts = [_i(4711)]
     parts.append(_dataset(sized, 1, _s("all") + _i(2) + _f(1, 2, 3, 4, 5, 6)))  # marker sets
     parts.append(_dataset(sized, 1, _f(7, 8, 9)))  # legacy unlabeled markers
@@ -520,7 +520,7 @@ def motive_frame(version: tuple[int, int]) -> bytes:
     parts.append(_dataset(sized, 1, plate))
     parts.append(_dataset(sized, 0, b""))  # devices
     suffix = struct.pack("<IIdQQQ", 0, 0, 12.5, 1_000_000, 1_002_000, 1_004_000)
-    if v4:
+    if sized:  # precision timestamp: NatNet 4.1+ (SDK 4.0's PacketClient.cpp has none)
         suffix += struct.pack("<II", 12, 1 << 31)
     parts.append(suffix + struct.pack("<h", 0) + _i(0))
     payload = b"".join(parts)
@@ -664,7 +664,7 @@ def _reference_decode_frame(payload: bytes, version: tuple[int, ...]) -> tuple:
                 for _ in range(r.count()):
                     r.skip(4 * r.count())
     times = r.take(struct.Struct("<IIdQQQ"))[2:]
-    if v >= (4, 0):
+    if v >= (4, 1):
         r.skip(8)
     (params,) = r.take(struct.Struct("<h"))
     return number, bodies, times, bool(params & 0x02)
@@ -708,7 +708,7 @@ def test_decoder_agrees_with_the_reference_on_damaged_motive_frames(version, edi
 
 def rigid_bodies_only_frame(version: tuple[int, int], n_bodies: int) -> bytes:
     """A frame as Motive streams rigid bodies alone (and our SITL does): the rest empty."""
-    sized, v4 = version >= (4, 1), version >= (4, 0)
+    sized = version >= (4, 1)
     bodies = b"".join(
         _rb(k + 1, (0.1 * k, -0.2, 1.5), (0.0, 0.0, 0.6, 0.8), 1e-4, k % 2 == 0)
         for k in range(n_bodies)
@@ -717,7 +717,7 @@ def rigid_bodies_only_frame(version: tuple[int, int], n_bodies: int) -> bytes:
     parts.append(_dataset(sized, n_bodies, bodies))
     parts += [_dataset(sized, 0, b"")] * (5 if sized else 4)
     suffix = struct.pack("<IIdQQQ", 0, 0, 3.25, 2_000_000, 2_001_000, 2_002_000)
-    if v4:
+    if sized:
         suffix += struct.pack("<II", 3, 1 << 30)
     return b"".join(parts) + suffix + struct.pack("<h", 2)
 
@@ -735,7 +735,9 @@ def test_fixed_offset_reading_of_rigid_body_frames_agrees_with_the_reference(
     from flightstack.mocap import _decode_rigid_bodies_only
 
     clean = rigid_bodies_only_frame(version, n_bodies)
-    assert _decode_rigid_bodies_only(clean, version >= (4, 1), version >= (4, 0)) is not None
+    assert _decode_rigid_bodies_only(clean, version >= (4, 1), version >= (4, 1)) is not None
+    if version == (4, 0):  # Motive 3.0: no precision timestamp; reading one would overrun
+        assert _decode_rigid_bodies_only(clean, False, True) is None
     payload = bytearray(clean)
     for pos, value in edits:
         payload[pos % len(payload)] = value
@@ -747,3 +749,37 @@ def test_fixed_offset_reading_of_rigid_body_frames_agrees_with_the_reference(
     if ref != "malformed":
         ref = (ref[0], [(b[0], *b[1:9], bool(b[9] & 1)) for b in ref[1]], *ref[2:])
     assert repr(ours) == repr(ref)
+
+
+def test_frames_from_the_announced_data_port_are_the_servers() -> None:
+    """Which of its ports Motive sends unicast frames from is not documented: the
+    command port and the data port its server info announces both count as the
+    server; any other port is foreign. Real sockets, real datagrams."""
+    from sitl import natnet_protocol as proto
+    from sitl.natnet_protocol import WireBody
+
+    command = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    data = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    for s in (command, data, other):
+        s.bind(("127.0.0.1", 0))
+    client = MocapClient(server=command.getsockname())
+    try:
+        info = proto.pack_server_info("4.1", data_port=data.getsockname()[1])
+        command.sendto(info, client.local_address)
+        body = WireBody(1, (0.0, 0.0, 1.0), (0.0, 0.0, 0.0, 1.0), 0.0, True)
+        for k, sender in enumerate((data, other)):
+            sender.sendto(
+                proto.pack_frame("4.1", 10 + k, [body], 1.0, 1, 2, 3), client.local_address
+            )
+        deadline = time.monotonic() + 2.0
+        while client.stats["datagrams"] < 3 and time.monotonic() < deadline:
+            client.poll()
+            time.sleep(0.01)
+        assert client.stats["datagrams"] == 3
+        assert client.stats["foreign"] == 1  # the frame from `other` only
+        assert client.stats["malformed"] == 0
+    finally:
+        client.close()
+        for s in (command, data, other):
+            s.close()
