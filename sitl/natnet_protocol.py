@@ -48,6 +48,10 @@ NAT_FRAMEOFDATA = 7
 NAT_MESSAGESTRING = 8
 NAT_DISCONNECT = 9
 NAT_KEEPALIVE = 10
+NAT_DISCONNECTBYTIMEOUT = 11
+NAT_ECHOREQUEST = 12  # NatNetTypes.h (SDK 4.1); clients use it to measure the clock offset
+NAT_ECHORESPONSE = 13
+NAT_DISCOVERY = 14
 NAT_UNRECOGNIZED_REQUEST = 100
 
 REQUEST_IDS = frozenset(
@@ -58,6 +62,7 @@ REQUEST_IDS = frozenset(
         NAT_REQUEST_FRAMEOFDATA,
         NAT_DISCONNECT,
         NAT_KEEPALIVE,
+        NAT_ECHOREQUEST,
     }
 )
 
@@ -218,6 +223,16 @@ def pack_frame(
     else:
         values += (stamp_transmit, 0, 0)
     return st.pack(*values)
+
+
+def pack_echo_response(request_payload: bytes, stamp_received: int) -> bytes:
+    """NAT_ECHORESPONSE: the client's uint64 stamp back, then ours when it came in.
+
+    The layout is not in OptiTrack's samples; this is what open NatNet clients that
+    synchronise clocks by echo (Cristian's algorithm) read: two uint64.
+    """
+    client_stamp = request_payload[:8].ljust(8, b"\0")
+    return pack_packet(NAT_ECHORESPONSE, client_stamp + struct.pack("<Q", stamp_received))
 
 
 def pack_response(code: int) -> bytes:

@@ -11,8 +11,10 @@ Behaviour matched to Motive in unicast mode and to the clients that talk to it
   a lockstep sim runs many times faster than the client's keep-alive clock.
 - NAT_REQUEST_MODELDEF -> NAT_MODELDEF (rigid body names and ids);
   NAT_REQUEST_FRAMEOFDATA -> the last frame again; NAT_REQUEST (a command
-  string) -> NAT_RESPONSE -1 (no remote control); NAT_DISCONNECT forgets the
-  client; an unknown id with a sound header -> NAT_UNRECOGNIZED_REQUEST.
+  string) -> NAT_RESPONSE -1 (no remote control); NAT_ECHOREQUEST ->
+  NAT_ECHORESPONSE (the client's stamp and ours, for clock synchronisation);
+  NAT_DISCONNECT forgets the client; an unknown id with a sound header ->
+  NAT_UNRECOGNIZED_REQUEST.
 - Anything else (random bytes, truncated, bad size, oversize) is counted by
   kind in :attr:`NatNetMocap.stats` and dropped; nothing a client sends can
   raise out of :meth:`NatNetMocap.service`.
@@ -80,6 +82,7 @@ class NatNetMocap:
         self._last_sample: MocapSample | None = None
         self._prepacked: dict[int, tuple[float, bytes]] = {}  # frame number -> (t sent, packet)
         self._last_transmit = 0.0
+        self._now = 0.0  # the caller's clock at the latest service() (echo stamps)
         data_port = min(self.address[1] + 1, 65535)  # reported only: unicast uses one socket
         self._server_info = proto.pack_server_info(self._version, data_port=data_port)
         self._model_def = proto.pack_model_def(self._version, self.model.bodies)
@@ -90,6 +93,7 @@ class NatNetMocap:
             "modeldef_requests": 0,
             "frame_requests": 0,
             "commands": 0,
+            "echoes": 0,
             "disconnects": 0,
             "clients_refused": 0,
             "clients_expired": 0,
@@ -145,6 +149,7 @@ class NatNetMocap:
         every call): a lockstep sim calls this every tick, thousands of times a wall
         second, and nearly every look at the socket would find it empty.
         """
+        self._now = t_now
         if self.request_period_s <= 0.0:
             self._handle_requests()
         else:
@@ -239,6 +244,10 @@ class NatNetMocap:
         elif mid == proto.NAT_DISCONNECT:
             self._stats["disconnects"] += 1
             self._clients.pop(addr, None)
+        elif mid == proto.NAT_ECHOREQUEST:
+            self._stats["echoes"] += 1
+            stamp = max(0, round(self._now * proto.CLOCK_FREQUENCY))
+            self._send(proto.pack_echo_response(request.payload, stamp), addr)
 
     def _expire_clients(self) -> None:
         now = time.monotonic()

@@ -250,6 +250,13 @@ def test_requests_are_answered_like_motive() -> None:
         mocap.service(0.0)
         assert recv_id(s)[0] == proto.NAT_UNRECOGNIZED_REQUEST
 
+        # Echo (clock synchronisation): the client's stamp back, and ours on arrival.
+        s.sendto(request(proto.NAT_ECHOREQUEST, struct.pack("<Q", 123456789)), mocap.address)
+        mocap.service(2.5)
+        mid, echo = recv_id(s)
+        assert mid == proto.NAT_ECHORESPONSE
+        assert struct.unpack_from("<QQ", echo, 4) == (123456789, 2_500_000)
+
         s.sendto(request(proto.NAT_DISCONNECT), mocap.address)
         mocap.service(0.0)
         assert mocap.stats["clients"] == 0
