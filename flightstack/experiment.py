@@ -170,6 +170,8 @@ class Experiment:
         self._last_frame_receive: float | None = None
         self._early_frames: list = []
         self._frames_to_log: list = []
+        self._t_sent = 0.0  # monotonic time this tick's setpoint went out
+        self._w_sent = 0.0  # the same on perf_counter
         self.phase_lock = (
             MocapPhaseLock(self.dt, exp.mocap.phase_lag_s) if exp.mocap.phase_lock else None
         )
@@ -656,6 +658,8 @@ class Experiment:
             step = v.ang_accel_max * v.rate_tau
             cmd.omega = np.clip(cmd.omega, self.lag.omega - step, self.lag.omega + step)
         sp = self.link.send_rates_thrust(self.now, cmd.omega, cmd.a_q)
+        self._t_sent = time.monotonic()
+        self._w_sent = time.perf_counter()
         sp.phase = self.phase
         sp.saturated = bool(sp.saturated or cmd.saturated)
         self._write("/setpoint", sp, self.now)
@@ -669,12 +673,13 @@ class Experiment:
             self.link.send_odometry(self.now, veh.p, veh.q, veh.v)
 
     def _after_send(self, w0: float, frames_n: int) -> None:
-        ms = (time.perf_counter() - w0) * 1000.0
+        ms = (self._w_sent - w0) * 1000.0  # tick start to setpoint sent
         self.compute_ms.append(ms)
         latency = None
         if not getattr(self.clock, "lockstep", True) and frames_n and self._last_frame_receive:
-            # real time: the loop clock is time.monotonic, as the frames' receive times
-            latency = (time.monotonic() - self._last_frame_receive) * 1000.0
+            # real time: the loop clock is time.monotonic, as the frames' receive times;
+            # to the setpoint's send, not to the end of the tick's bookkeeping
+            latency = (self._t_sent - self._last_frame_receive) * 1000.0
         self._write(
             LoopTiming.TOPIC,
             LoopTiming(
