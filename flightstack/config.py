@@ -287,6 +287,24 @@ class SafetyConfig:
             )
 
 
+# --------------------------------------------------------------------------- timing
+
+
+@dataclass(frozen=True)
+class TimingConfig:
+    """[timing]: the real-time loop's scheduling (lockstep ignores it)."""
+
+    realtime_priority: int = param(
+        0,
+        unit="-",
+        lo=0,
+        hi=99,
+        doc="SCHED_FIFO priority of the control loop's thread (0: normal scheduling); "
+        "needs root or CAP_SYS_NICE, else a warning event and normal scheduling",
+        source="PX4 on Linux runs its loops SCHED_FIFO; bench/README.md: tick jitter",
+    )
+
+
 # --------------------------------------------------------------------------- mocap
 
 
@@ -328,6 +346,7 @@ class ExperimentConfig:
     recover: RecoverConfig = section(RecoverConfig)
     safety: SafetyConfig = section(SafetyConfig)
     mocap: MocapClientConfig = section(MocapClientConfig)
+    timing: TimingConfig = section(TimingConfig)
     link: LinkConfig = section(LinkConfig)
     estimator: EstimatorConfig = section(EstimatorConfig)
 

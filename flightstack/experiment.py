@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from flightstack.clock import MocapPhaseLock
+from flightstack.clock import MocapPhaseLock, request_realtime_priority
 from flightstack.config import FlightConfigs
 from flightstack.control import (
     BalanceController,
@@ -222,6 +222,16 @@ class Experiment:
     def _connect(self) -> None:
         self.now = self.t_ctl = self.t0 = self.clock.now()
         self._enter(CONNECT, getattr(self.link, "url", ""))
+        prio = self.cfg.timing.realtime_priority
+        if prio > 0 and not getattr(self.clock, "lockstep", True):
+            if request_realtime_priority(prio):
+                self._event(f"control loop thread at SCHED_FIFO priority {prio}")
+            else:
+                self._event(
+                    f"[timing] realtime_priority = {prio} not granted (needs root or "
+                    "CAP_SYS_NICE): normal scheduling",
+                    "WARNING",
+                )
         try:
             self.mocap.connect()
             self.link.connect()

@@ -172,3 +172,23 @@ def test_realtime_clock_shift_moves_the_grid_not_the_count():
     assert k == pytest.approx(round(k), abs=1e-6) and round(k) == 2 + clock.overruns
     assert clock.shifted_s == pytest.approx(0.0002)
     assert clock.last_late == clock.lateness[-1] >= 0.0
+
+
+def test_realtime_priority_is_fifo_when_granted_and_unchanged_when_not():
+    """In a child process (the test runner keeps normal scheduling)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import os\n"
+        "from flightstack.clock import request_realtime_priority\n"
+        "before = os.sched_getscheduler(0)\n"
+        "ok = request_realtime_priority(10)\n"
+        "after = os.sched_getscheduler(0)\n"
+        "print(ok, after == os.SCHED_FIFO, after == before)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    ok, fifo, unchanged = out.stdout.split()
+    assert (ok, fifo) in (("True", "True"), ("False", "False"))
+    if ok == "False":
+        assert unchanged == "True"
