@@ -109,6 +109,13 @@ def fly(args: argparse.Namespace, progress=None, link=None, plan=None):
     try:
         clock = LockstepClock(link) if args.lockstep else RealTimeClock(exp.link.setpoint_rate_hz)
         mocap = MocapClient(server=natnet, now=link.now, up_axis=exp.mocap.up_axis)
+        if exp.estimator.jit and not getattr(args, "quiet", False) and _first_compile():
+            print(
+                "fly: first run on this machine: compiling the estimator (about 15 s, "
+                "cached afterwards)",
+                file=sys.stderr,
+                flush=True,
+            )
         estimator = PoleVehicleEstimator(cfgs.vehicle, cfgs.pole, exp.estimator)
         run_meta = {
             "command": "fly",
@@ -153,6 +160,16 @@ def fly(args: argparse.Namespace, progress=None, link=None, plan=None):
         link.close()
         if logger is not None:
             logger.close()
+
+
+def _first_compile() -> bool:
+    """No compiled estimator step in the cache yet (a fresh machine)."""
+    from flightstack.estimation.pole_ekf import _cache_dir
+
+    try:
+        return not any(_cache_dir().glob("*.so"))
+    except OSError:
+        return False
 
 
 def _progress_printer(quiet: bool):
