@@ -128,6 +128,21 @@ def parse_request(data: bytes) -> Request:
     return Request(message_id, bytes(data[_HEADER.size : _HEADER.size + size]))
 
 
+def requested_version(connect_payload: bytes) -> str | None:
+    """The NatNet version a 4.x client asks for in NAT_CONNECT, if we speak it.
+
+    The 4.x connect payload is the client's sender block (264 bytes), a
+    subscribed-data-only flag, then the requested bitstream version (4 bytes:
+    major, minor, build, revision); the SDK's C++ client then decodes in that
+    version whatever the server info says. Older clients send "Ping" alone.
+    """
+    if len(connect_payload) < 269:
+        return None
+    major, minor = connect_payload[265], connect_payload[266]
+    key = f"{major}.{minor}"
+    return key if key in SUPPORTED_VERSIONS else None
+
+
 def pack_packet(message_id: int, payload: bytes) -> bytes:
     """Header + payload."""
     return _HEADER.pack(message_id, len(payload)) + payload

@@ -6,6 +6,8 @@ Behaviour matched to Motive in unicast mode and to the clients that talk to it
 - A client sends NAT_CONNECT from its command socket to our command port; we
   answer NAT_SERVERINFO (app "Motive", the NatNet version spoken, clock
   frequency 1 MHz) and from then on send every NAT_FRAMEOFDATA to that address.
+  A 4.x client that asks for a version we speak in its NAT_CONNECT (as the SDK's
+  clients do) gets that version; others get the configured one.
 - NAT_KEEPALIVE (and any other request) refreshes a client; a client silent for
   ``client_timeout`` wall seconds is forgotten. Wall time, not sim time, because
   a lockstep sim runs many times faster than the client's keep-alive clock.
@@ -84,8 +86,14 @@ class NatNetMocap:
         self._last_transmit = 0.0
         self._now = 0.0  # the caller's clock at the latest service() (echo stamps)
         data_port = min(self.address[1] + 1, 65535)  # reported only: unicast uses one socket
-        self._server_info = proto.pack_server_info(self._version, data_port=data_port)
-        self._model_def = proto.pack_model_def(self._version, self.model.bodies)
+        # per NatNet version (a 4.x client may ask for one in NAT_CONNECT)
+        self._server_info = {
+            v: proto.pack_server_info(v, data_port=data_port) for v in proto.SUPPORTED_VERSIONS
+        }
+        self._model_def = {
+            v: proto.pack_model_def(v, self.model.bodies) for v in proto.SUPPORTED_VERSIONS
+        }
+        self._client_version: dict[tuple[str, int], str] = {}  # only those not the default
         self._stats: dict[str, int] = {
             "requests": 0,
             "connects": 0,
@@ -96,6 +104,7 @@ class NatNetMocap:
             "echoes": 0,
             "disconnects": 0,
             "clients_refused": 0,
+            "clients_other_version": 0,
             "clients_expired": 0,
             "malformed": 0,
             "malformed_truncated": 0,
@@ -167,8 +176,15 @@ class NatNetMocap:
             self._stats["frames_sent"] += 1
             pre = self._prepacked.pop(sample.frame_number, None)
             packet = pre[1] if pre is not None and pre[0] == t_now else self._pack(sample, t_now)
+            other: dict[str, bytes] = {}
             for addr in list(self._clients):
-                self._send(packet, addr)
+                version = self._client_version.get(addr)
+                if version is None:
+                    self._send(packet, addr)
+                else:
+                    if version not in other:
+                        other[version] = self._pack(sample, t_now, version)
+                    self._send(other[version], addr)
 
     def prepare(self, t_next: float) -> None:
         """Pack now the frames that fall due by ``t_next``, stamped as sent then, so that
@@ -225,7 +241,13 @@ class NatNetMocap:
             if addr not in self._clients:
                 log.info("NatNet client connected from %s:%d", *addr)
             self._clients[addr] = time.monotonic()
-            self._send(self._server_info, addr)
+            version = proto.requested_version(request.payload) or self._version
+            if version != self._version:
+                self._stats["clients_other_version"] += 1
+                self._client_version[addr] = version
+            else:
+                self._client_version.pop(addr, None)
+            self._send(self._server_info[version], addr)
             return
         if addr in self._clients:
             self._clients[addr] = time.monotonic()
@@ -233,17 +255,19 @@ class NatNetMocap:
             self._stats["keepalives"] += 1
         elif mid == proto.NAT_REQUEST_MODELDEF:
             self._stats["modeldef_requests"] += 1
-            self._send(self._model_def, addr)
+            self._send(self._model_def[self._client_version.get(addr, self._version)], addr)
         elif mid == proto.NAT_REQUEST_FRAMEOFDATA:
             self._stats["frame_requests"] += 1
             if self._last_sample is not None:
-                self._send(self._pack(self._last_sample, self._last_transmit), addr)
+                version = self._client_version.get(addr, self._version)
+                self._send(self._pack(self._last_sample, self._last_transmit, version), addr)
         elif mid == proto.NAT_REQUEST:
             self._stats["commands"] += 1
             self._send(proto.pack_response(-1), addr)
         elif mid == proto.NAT_DISCONNECT:
             self._stats["disconnects"] += 1
             self._clients.pop(addr, None)
+            self._client_version.pop(addr, None)
         elif mid == proto.NAT_ECHOREQUEST:
             self._stats["echoes"] += 1
             stamp = max(0, round(self._now * proto.CLOCK_FREQUENCY))
@@ -258,6 +282,7 @@ class NatNetMocap:
         for addr, heard in list(self._clients.items()):
             if heard < limit:
                 del self._clients[addr]
+                self._client_version.pop(addr, None)
                 self._stats["clients_expired"] += 1
                 log.info("NatNet client %s:%d timed out", *addr)
 
@@ -268,7 +293,7 @@ class NatNetMocap:
         except OSError:
             self._stats["send_errors"] += 1
 
-    def _pack(self, sample: MocapSample, t_transmit: float) -> bytes:
+    def _pack(self, sample: MocapSample, t_transmit: float, version: str | None = None) -> bytes:
         wire = []
         for b in sample.bodies:
             p, (w, x, y, z) = b.p, b.q
@@ -278,7 +303,7 @@ class NatNetMocap:
             wire.append(proto.WireBody(b.body_id, p, (x, y, z, w), b.mean_error, b.tracking_valid))
         stamp_capture = _ticks(sample.t_capture)
         return proto.pack_frame(
-            self._version,
+            version or self._version,
             sample.frame_number,
             wire,
             timestamp=sample.t_capture,

@@ -294,6 +294,40 @@ def test_requests_as_the_natnet_sdk_python_client_sends_them() -> None:
         mocap.close()
 
 
+def test_a_4x_client_gets_the_version_it_asks_for_and_a_plain_one_the_default() -> None:
+    """SDK 4.x clients put the bitstream version they will decode in NAT_CONNECT (the C++
+    sample then ignores the server info's); a "Ping"-only client takes the server's."""
+    from flightstack.mocap import decode_frame
+
+    mocap = NatNetMocap(exact(latency=0.0), BODIES, seed=1)  # default NatNet 3.1
+    sdk, plain = raw_socket(), raw_socket()
+    try:
+        connect = bytearray(269)  # sender block, subscribed-data-only, version 4.1.0.0
+        connect[0:4] = b"Ping"
+        connect[265:269] = bytes([4, 1, 0, 0])
+        sdk.sendto(request(proto.NAT_CONNECT, bytes(connect)), mocap.address)
+        plain.sendto(request(proto.NAT_CONNECT, b"Ping\0"), mocap.address)
+        mocap.service(0.0)
+        for sock, version in ((sdk, (4, 1)), (plain, (3, 1))):
+            mid, info = recv_id(sock)
+            assert mid == proto.NAT_SERVERINFO and tuple(info[264:266]) == version
+        mocap.capture(0.0, truth(0.0))
+        mocap.service(0.0)
+        size = {}
+        for sock, version in ((sdk, (4, 1)), (plain, (3, 1))):
+            mid, frame = recv_id(sock)
+            assert mid == proto.NAT_FRAMEOFDATA
+            raw = decode_frame(frame[4:], version)
+            assert sorted(b.body_id for b in raw.bodies) == sorted(i for _, i in BODIES)
+            size[version] = len(frame)
+        assert size[(4, 1)] > size[(3, 1)]  # 4.1: byte counts, assets, precision stamp
+        assert mocap.stats["clients_other_version"] == 1
+    finally:
+        sdk.close()
+        plain.close()
+        mocap.close()
+
+
 def test_silent_clients_are_forgotten_and_the_client_table_is_bounded() -> None:
     mocap = NatNetMocap(exact(client_timeout=1.0), BODIES, seed=1)
     socks = [raw_socket() for _ in range(MAX_CLIENTS + 2)]
