@@ -7,10 +7,11 @@ Phases (each transition an ``/events`` entry ``phase <name>``)::
     any failure -> abort: land commanded through MAVLink, reason logged
 
 Every tick, on the clock the caller gives (lockstep: the SITL's tick markers;
-real time: a drift-free monotonic clock) and with the same code in both: drain
-telemetry and mocap, update the estimator, compute the phase's command, run the
-safety monitors of the phase, send exactly one rate + thrust setpoint, forward
-the vehicle's mocap pose as ODOMETRY (the link rate-limits it to ~50 Hz), log.
+real time: a drift-free monotonic clock, phase-locked to the mocap frames) and
+with the same code in both: drain telemetry and mocap, update the estimator,
+compute the phase's command, send exactly one rate + thrust setpoint, forward the
+vehicle's mocap pose as ODOMETRY (the link rate-limits it to ~50 Hz), run the
+safety monitors of the phase (a violation aborts at once), log.
 
 The release is detected from the estimator (mode ``free``, from mocap and the
 known inputs), never from the SITL's truth. The links' blocking commands (arm,
