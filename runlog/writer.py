@@ -227,6 +227,21 @@ class _McapWriter(Writer):
             self._Writer__finalize_chunk()
 
 
+#: Niceness of the writer thread: the loop that logs (a control loop, the SITL's step)
+#: must win a contended core; the writer catches up when it is idle (lockstep demo on
+#: 2 cores: ~+18 % real-time factor). Its queue still bounds what a starved writer drops.
+_WRITER_NICE = 10
+
+
+def _lower_thread_priority(nice: int) -> None:
+    """Raise this thread's niceness (Linux: per thread); a no-op where not possible."""
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, max(os.getpriority(os.PRIO_PROCESS, tid), nice))
+    except (AttributeError, OSError):
+        pass
+
+
 _open_loggers: weakref.WeakSet[RunLogger] = weakref.WeakSet()
 
 
@@ -548,6 +563,7 @@ class RunLogger:
     def _run(self) -> None:
         # Polling instead of waking on every put: at the demo's ~1000 msg/s this
         # keeps the thread at 1/poll_s wake-ups per second, whatever the message rate.
+        _lower_thread_priority(_WRITER_NICE)
         cpu0 = time.thread_time()
         last_flush = time.monotonic()
         dirty = False

@@ -6,7 +6,9 @@ from __future__ import annotations
 import io
 import json
 import math
+import os
 import threading
+import time
 
 import jsonschema
 import pytest
@@ -274,3 +276,19 @@ def test_fast_message_records_are_the_mcap_librarys_bytes(messages, compression)
             for _, _, m in make_reader(io.BytesIO(files[0])).iter_messages(log_time_order=False)
         ]
         assert read == [(t, data) for _, t, data in messages]
+
+
+@pytest.mark.skipif(not hasattr(os, "getpriority"), reason="POSIX only")
+def test_writer_thread_runs_nicer_than_the_loop_that_logs(tmp_path):
+    """The writer yields a contended core to the control loop (Linux: nice per thread)."""
+    main_nice = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    log = RunLogger(tmp_path / "nice.mcap")
+    try:
+        deadline = time.monotonic() + 5.0
+        tid = log._thread.native_id
+        while os.getpriority(os.PRIO_PROCESS, tid) == main_nice and time.monotonic() < deadline:
+            time.sleep(0.01)  # the thread sets it as it starts
+        assert os.getpriority(os.PRIO_PROCESS, tid) >= max(main_nice, 10)
+        assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == main_nice
+    finally:
+        log.close()
