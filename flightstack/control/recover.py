@@ -116,6 +116,20 @@ def clearance(
     return float(d[-1])
 
 
+def stop_offset(v0: np.ndarray, a0: np.ndarray, T: float) -> np.ndarray:
+    """Where a velocity eased from (v0, a0) to rest by a cubic in T comes to rest.
+
+    v(s) = (1 - s)^2 (v0 (1 + 2 s) + a0 T s), s = t / T, integrates to
+    v0 T / 2 + a0 T^2 / 12. A deceleration stronger than 3 |v0| / T (a slow vehicle
+    braking hard) would turn the velocity round; per axis it is capped there, so
+    the stop is never behind the start.
+    """
+    cap = 3.0 * np.abs(v0) / T
+    braking = a0 * v0 < 0.0
+    a = np.where(braking, np.clip(a0, -cap, cap), a0)
+    return 0.5 * v0 * T + a * T**2 / 12.0
+
+
 def plan_recovery(
     p0: np.ndarray,
     v0: np.ndarray,
@@ -129,9 +143,13 @@ def plan_recovery(
     # 1.9 |v0| / T (and more with a0); size T so that stays below decel_max.
     speed = float(np.linalg.norm(v0))
     T = max(cfg.min_duration_s, 1.9 * speed / cfg.decel_max)
-    # Stop where constant deceleration would, so the vehicle is not asked to
-    # fly back down against its own momentum.
-    drift = 0.5 * np.asarray(v0, dtype=float) * T
+    # Stop where the velocity, eased from (v0, a0) to rest by a cubic in time,
+    # carries it: v0 T / 2 + a0 T^2 / 12. The quintic is then that profile, with
+    # no overshoot (not flown back against its own momentum) and, with a0 = 0, a
+    # peak of 1.5 |v0| / T. With a0 the deceleration the cut thrust already gives
+    # (about g after a throw upwards) it stops where that takes it, not v0 T / 2
+    # further up, which cost ~2 m of climb after the default throw.
+    drift = stop_offset(np.asarray(v0, dtype=float), np.asarray(a0, dtype=float), T)
     back = -cfg.back_off_m
     candidates = [
         (back, 0.0),

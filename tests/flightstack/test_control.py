@@ -22,7 +22,7 @@ from flightstack.control import (
     plan_to_2d,
     saturate,
 )
-from flightstack.control.recover import predict_pole, segment_distance
+from flightstack.control.recover import predict_pole, segment_distance, stop_offset
 from planner.config import PoleConfig, ThrowConfig, VehicleConfig
 from planner.models import (
     G,
@@ -420,3 +420,37 @@ def test_throw_reference_follows_time_not_the_tick_count(plan, balance, k, jitte
     side = ctl.s_ref[k + 1] if jitter > 0 else ctl.s_ref[k - 1]
     assert np.allclose(ref, ctl.s_ref[k] + abs(jitter) / DT * (side - ctl.s_ref[k]), atol=1e-12)
     assert np.allclose(ctl.reference(k * DT), ctl.s_ref[k], atol=1e-12)
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    v0=st.tuples(*[st.floats(-8, 8)] * 3),
+    a0=st.tuples(*[st.floats(-20, 20)] * 3),
+    T=st.floats(0.3, 3.0),
+)
+def test_recovery_stop_is_where_the_eased_velocity_takes_it(v0, a0, T):
+    """stop_offset = the integral of the cubic velocity profile it describes; that
+    profile never turns round, so the stop is never behind the start; a0 = 0 gives
+    the constant-deceleration point v0 T / 2."""
+    v0, a0 = np.array(v0), np.array(a0)
+    d = stop_offset(v0, a0, T)
+    assert np.allclose(stop_offset(v0, np.zeros(3), T), 0.5 * v0 * T)
+    cap = 3.0 * np.abs(v0) / T
+    a = np.where(a0 * v0 < 0, np.clip(a0, -cap, cap), a0)
+    s_ = np.linspace(0.0, 1.0, 2001)[:, None]
+    v = (1 - s_) ** 2 * (v0 * (1 + 2 * s_) + a * T * s_)
+    assert np.allclose(np.trapezoid(v, dx=T / 2000, axis=0), d, atol=1e-5 * (1 + np.abs(d)))
+    braking = a0 * v0 < 0
+    assert np.all((v * np.sign(v0) >= -1e-9)[:, braking])  # never flown back
+    assert np.all(d[braking] * v0[braking] >= -1e-12)
+
+
+def test_recovery_after_the_throw_stops_lower_without_flying_back(plan):
+    """The cut thrust already decelerates the climb at about g: the stop uses it."""
+    p_q, v_q, acc, _ = _release_of_plan(plan, np.array([0.0, 0.0, 1.5]))
+    cfg = RecoverConfig()
+    traj, _ = plan_recovery(p_q, v_q, acc, None, cfg, POLE)
+    climb = traj.p1[2] - p_q[2]
+    assert acc[2] < 0 and climb < 0.5 * v_q[2] * traj.T - 0.3  # below the old v0 T / 2
+    vz = np.array([traj.at(t)[1][2] for t in np.linspace(0.0, traj.T, 200)])
+    assert np.all(vz >= -1e-6)  # up to rest, never back down
