@@ -286,10 +286,18 @@ def quaternion_z_to(n: Sequence[float]) -> Quaternion:
     nx, ny, nz = nx / norm, ny / norm, nz / norm
     # q = (1 + e_z.n, e_z x n) normalised; e_z x n = (-ny, nx, 0). Near n = -e_z,
     # 1 + nz = (nx^2 + ny^2) / (1 - nz) avoids the cancellation.
-    w = 1.0 + nz if nz >= 0.0 else (nx * nx + ny * ny) / (1.0 - nz)
+    r = math.hypot(nx, ny)
+    if nz < 0.0 and r < 1e-150:
+        # n = -e_z to within rounding: a half turn, about (-ny, nx) if that has a
+        # direction. Scaled first: at denormal nx, ny the division below has a bit
+        # or two of precision left (|q| came out as sqrt 2).
+        if r == 0.0:
+            return Quaternion(x=1.0, y=0.0, z=0.0, w=0.0)
+        ax, ay = -ny * 2.0**600, nx * 2.0**600
+        m = math.hypot(ax, ay)
+        return Quaternion(x=ax / m, y=ay / m, z=0.0, w=0.0)
+    w = 1.0 + nz if nz >= 0.0 else r * r / (1.0 - nz)
     s = math.hypot(w, nx, ny)  # no underflow for tiny nx, ny
-    if s == 0.0:  # n = -e_z exactly: half turn about x
-        return Quaternion(x=1.0, y=0.0, z=0.0, w=0.0)
     return Quaternion(x=-ny / s, y=nx / s, z=0.0, w=w / s)
 
 

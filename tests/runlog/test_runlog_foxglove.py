@@ -6,7 +6,7 @@ import math
 
 import jsonschema
 import numpy as np
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 import runlog
@@ -46,6 +46,8 @@ unit = st.tuples(*[st.floats(-1, 1)] * 3).filter(lambda v: np.linalg.norm(v) > 1
 
 
 @given(unit)
+@example((5e-324, 5e-324, -1.0))  # denormal tilt of -e_z: |q| was sqrt 2 (found by CI)
+@example((1e-200, 0.0, -1.0))
 def test_cylinder_axis_points_along_n(n) -> None:
     n = np.asarray(n) / np.linalg.norm(n)
     q = foxglove.quaternion_z_to(n)
