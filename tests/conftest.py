@@ -6,11 +6,17 @@ session, and shares its run directory: every part's assertions on a real run
 (e2e, estimation, analysis, ...) read the same logs: ``DemoRun.dir / "run.mcap"``,
 ``"sitl.mcap"``, ``"plan.json"``, ``"report/summary.json"``. Tests using it are
 ``slow``. Variants (faults, configs, backend): ``tests/e2e/conftest.py``'s ``run_demo``.
+
+Hypothesis runs derandomized (profile ``ci``): CI is one run on a fresh machine, and
+a red build must fail the same way again on the developer's. ``HYPOTHESIS_PROFILE=
+explore`` draws new examples every run, for hunting bugs (a failure found there goes
+into the test as an ``@example``).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -19,8 +25,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
 
 import runlog
+
+settings.register_profile("ci", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 FLIGHTSTACK = shutil.which("flightstack", path=str(Path(sys.executable).parent)) or "flightstack"
 DEMO_TIMEOUT_S = 240
