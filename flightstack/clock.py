@@ -217,6 +217,17 @@ class MocapPhaseLock:
         ratio = self.tick_period_s / fp
         return round(ratio) >= 1 and abs(ratio - round(ratio)) < 0.02 * ratio
 
+    def frame_missing(self, deadline: float, newest_arrival: float | None) -> bool:
+        """Locked, and the frame this tick was put after (due ``lag_s`` before its
+        deadline) has not arrived: the newest one is older than half a frame period
+        before it."""
+        if not self.locks():
+            return False
+        if newest_arrival is None:
+            return True
+        assert self.frame_period_s is not None
+        return newest_arrival < deadline - self.lag_s - 0.5 * self.frame_period_s
+
     def correction(self, deadline: float, last_arrival: float, late_s: float) -> float:
         """The schedule shift (s) for this tick; 0 while unlocked or after a late start."""
         if not self.locks() or late_s > 0.001:

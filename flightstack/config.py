@@ -333,6 +333,14 @@ class MocapClientConfig:
         doc="real time, phase lock: a tick starts this long after the frame's arrival "
         "(margin for the frames' arrival jitter)",
     )
+    late_frame_wait_s: float = param(
+        0.0006,
+        unit="s",
+        lo=0.0,
+        hi=0.005,
+        doc="real time, phase lock: a tick whose frame is late waits this long at most "
+        "for it (adds at most this to the setpoint period; 0 = never wait)",
+    )
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ offboard, land, disarm) keep the setpoint stream alive while they wait.
 from __future__ import annotations
 
 import collections
+import gc
 import logging
 import math
 import select
@@ -177,6 +178,8 @@ class Experiment:
             MocapPhaseLock(self.dt, exp.mocap.phase_lag_s) if exp.mocap.phase_lock else None
         )
         self.stalls = 0  # real-time ticks that started more than a period late
+        self.late_frame_waits = 0  # real-time ticks that waited for their frame
+        self.late_frames_caught = 0  # ... and got it within late_frame_wait_s
         self.t0: float | None = None  # first tick (the loop clock's origin)
         self._veh = None
         self._pole = None
@@ -207,6 +210,11 @@ class Experiment:
 
     def run(self) -> Outcome:
         """Fly the whole experiment; never raises for a flight failure (see Outcome)."""
+        # Everything made so far (configs, compiled functions, plan) out of the
+        # collector's way: a full collection over it paused the loop for ~60 ms,
+        # mid-flight, longer than the mocap-silence monitor allows.
+        gc.collect()
+        gc.freeze()
         try:
             self._connect()
             while self.phase != DONE:
@@ -219,6 +227,8 @@ class Experiment:
         except KeyboardInterrupt:
             # Ctrl-C mid-flight means "stop": land it (a second Ctrl-C ends the landing).
             return self._abort("interrupted by the user")
+        finally:
+            gc.unfreeze()  # a process that flies again (bench, notebook) collects as usual
 
     def _connect(self) -> None:
         self.now = self.t_ctl = self.t0 = self.clock.now()
@@ -262,10 +272,42 @@ class Experiment:
             if ready:
                 self._early_frames.extend(self.mocap.poll())
 
+    def _wait_for_late_frame(self) -> None:
+        """Real time, phase-locked: wait a little for the frame this tick was put after.
+
+        Frames arrive with some jitter; one that comes just after the tick's start
+        would leave this setpoint on a frame a whole frame period old. Up to
+        ``[mocap] late_frame_wait_s`` of waiting for it bounds what this adds to the
+        setpoint period; a dropped frame costs that wait once.
+        """
+        lock, clock = self.phase_lock, self.clock
+        wait = self.cfg.mocap.late_frame_wait_s
+        if wait <= 0.0 or lock is None or getattr(clock, "lockstep", True):
+            return
+        fileno = getattr(self.mocap, "fileno", None)
+        deadline = clock.last_deadline
+        if fileno is None or deadline is None or clock.last_late > wait:
+            return
+        newest = max((f.t_receive for f in self._early_frames), default=self._last_frame_receive)
+        if not lock.frame_missing(deadline, newest):
+            return
+        self.late_frame_waits += 1
+        limit = deadline + wait
+        while (remaining := limit - time.monotonic()) > 0.0:
+            ready, _, _ = select.select([fileno()], [], [], remaining)
+            if ready:
+                frames_in = self.mocap.poll()
+                self._early_frames.extend(frames_in)
+                if frames_in:
+                    self.late_frames_caught += 1
+                    break
+        self.now = clock.now()
+
     def _tick(self) -> None:
         try:
             self._wait_for_tick()
             self.now = self.clock.next_tick()
+            self._wait_for_late_frame()
         except FlightstackError as exc:
             raise AbortExperiment(f"clock: {exc}") from None
         w0 = time.perf_counter()

@@ -187,12 +187,13 @@ class SitlServer:
         """Run until stopped or ``duration`` sim seconds; always closes the log."""
         try:
             self._event(0.0, f"sitl started ({self.config.clock.mode}, seed {self.config.seed})")
+            # long-lived objects out of the collector's way: fewer, shorter GC pauses
+            # (a full collection over them stalled a real-time step by tens of ms)
+            gc.collect()
+            gc.freeze()
             if self.lockstep:
                 self._wait_first_client()
             else:
-                # long-lived objects out of the collector's way: fewer, shorter GC pauses
-                gc.collect()
-                gc.freeze()
                 self._realtime_priority()
                 self.pacer.start(self.world.t)
             while not self._stop.is_set():

@@ -492,7 +492,7 @@ def section_timing(a: Analysis) -> dict[str, Any]:
     if jitter is not None and "jitter" in jitter:
         clock = decode_metadata(jitter)
         out["realtime_clock"] = clock["jitter"]
-        for key in ("stalls", "schedule_shift_ms"):
+        for key in ("stalls", "schedule_shift_ms", "late_frame_waits", "late_frames_caught"):
             if key in clock:
                 out[key] = clock[key]
     return out

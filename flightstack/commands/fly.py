@@ -149,6 +149,8 @@ def fly(args: argparse.Namespace, progress=None, link=None, plan=None):
                 {
                     "jitter": clock.jitter_stats(),
                     "stalls": experiment.stalls,
+                    "late_frame_waits": experiment.late_frame_waits,
+                    "late_frames_caught": experiment.late_frames_caught,
                     "schedule_shift_ms": clock.shifted_s * 1000.0,
                 },
             )

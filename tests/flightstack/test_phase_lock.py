@@ -82,3 +82,17 @@ def test_late_ticks_and_unknown_frame_rate_change_nothing():
     assert lock.correction(1.0, 0.996, late_s=0.02) == 0.0  # a stalled start
     lock.frame(50, 0.9)  # a jump in frame numbers does not corrupt the period
     assert math.isclose(lock.frame_period_s, 0.005)
+
+
+@settings(max_examples=60, deadline=None)
+@given(arrival=st.floats(-0.02, 0.02), fp=st.sampled_from([0.005, 0.01]))
+def test_a_frame_counts_missing_only_when_older_than_half_a_period_before_it_was_due(arrival, fp):
+    lock = MocapPhaseLock(0.01, lag_s=0.0007)
+    deadline = 1.0
+    assert not lock.frame_missing(deadline, None)  # unlocked: never wait
+    lock.frame(0, 0.0)
+    lock.frame(1, fp)
+    due = deadline - 0.0007
+    missing = lock.frame_missing(deadline, deadline + arrival)
+    assert missing == (deadline + arrival < due - 0.5 * fp)
+    assert lock.frame_missing(deadline, None)  # locked, nothing received yet
