@@ -196,7 +196,6 @@ class MocapPhaseLock:
         self.max_step_s = max_step_s
         self.frame_period_s: float | None = None
         self._prev: tuple[int, float] | None = None  # (frame number, capture time)
-        self.error_s: float | None = None  # latest folded phase error
 
     def frame(self, frame_number: int, t_capture: float) -> None:
         """A received frame: refines the frame period from the capture stamps."""
@@ -236,5 +235,4 @@ class MocapPhaseLock:
         assert fp is not None
         e = deadline - last_arrival - self.lag_s
         e = (e + 0.5 * fp) % fp - 0.5 * fp
-        self.error_s = e
         return float(np.clip(-self.gain * e, -self.max_step_s, self.max_step_s))
