@@ -264,13 +264,21 @@ class Experiment:
         if fileno is None:
             return
         deadline = clock.t0 + (clock.ticks + clock.overruns) * clock.period
-        while True:
-            remaining = deadline - time.monotonic() - 2 * clock.spin_s
-            if remaining <= 0:
-                return
-            ready, _, _ = select.select([fileno()], [], [], remaining)
+        self._take_frames_until(fileno(), deadline - 2 * clock.spin_s, first_only=False)
+
+    def _take_frames_until(self, fd: int, limit: float, first_only: bool) -> bool:
+        """Poll the mocap socket as frames arrive until monotonic ``limit`` (or the
+        first frame); True if one came. They wait in ``_early_frames`` for the tick."""
+        got = False
+        while (remaining := limit - time.monotonic()) > 0.0:
+            ready, _, _ = select.select([fd], [], [], remaining)
             if ready:
-                self._early_frames.extend(self.mocap.poll())
+                frames_in = self.mocap.poll()
+                self._early_frames.extend(frames_in)
+                got = got or bool(frames_in)
+                if got and first_only:
+                    break
+        return got
 
     def _wait_for_late_frame(self) -> None:
         """Real time, phase-locked: wait a little for the frame this tick was put after.
@@ -292,15 +300,8 @@ class Experiment:
         if not lock.frame_missing(deadline, newest):
             return
         self.late_frame_waits += 1
-        limit = deadline + wait
-        while (remaining := limit - time.monotonic()) > 0.0:
-            ready, _, _ = select.select([fileno()], [], [], remaining)
-            if ready:
-                frames_in = self.mocap.poll()
-                self._early_frames.extend(frames_in)
-                if frames_in:
-                    self.late_frames_caught += 1
-                    break
+        if self._take_frames_until(fileno(), deadline + wait, first_only=True):
+            self.late_frames_caught += 1
         self.now = clock.now()
 
     def _tick(self) -> None:
