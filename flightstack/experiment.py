@@ -243,6 +243,10 @@ class Experiment:
                     "CAP_SYS_NICE): normal scheduling",
                     "WARNING",
                 )
+        write_pending = getattr(self.logger, "write_pending", None)
+        if write_pending is not None and hasattr(self.link, "idle_work"):
+            # lockstep: the log is encoded while the link polls for the SITL's next tick
+            self.link.idle_work = write_pending
         try:
             self.mocap.connect()
             self.link.connect()

@@ -128,6 +128,24 @@ class LinkConfig:
         hi=600.0,
         doc="lockstep: wall time without a SYSTEM_TIME tick marker before the link gives up",
     )
+    lockstep_spin_s: float = param(
+        0.002,
+        unit="s",
+        lo=0.0,
+        hi=0.1,
+        doc="lockstep: wall time the link polls for the next marker before it sleeps "
+        "(a process woken from sleep runs its next tick 2-3x slower on a VM); "
+        "only with 2 or more CPUs; 0 = always sleep",
+        source="bench/README.md: lockstep demo",
+    )
+
+
+def _cpus() -> int:
+    """CPUs this process may run on: polling for a peer on the only CPU would starve it."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
 
 
 # --------------------------------------------------------------------------- transports
@@ -413,6 +431,10 @@ class MavlinkLink:
         self._last_setpoint: tuple[list[float], float] | None = None
         self._last_setpoint_wall = -math.inf
         self._closed = False
+        # Lockstep waits: background work run while polling (the run log's encoding),
+        # returning how much it did; see _wait_readable.
+        self.idle_work: Callable[[], int] | None = None
+        self._spin_s = self.cfg.lockstep_spin_s if _cpus() >= 2 else 0.0
 
     def _open(self, url: str) -> _Transport:
         return open_transport(url)
@@ -535,9 +557,27 @@ class MavlinkLink:
         if self._decoded:
             return
         try:
-            select.select([self._transport.fileno()], [], [], max(0.0, timeout_s))
+            fd = self._transport.fileno()
+            if self._lockstep and self._spin_s > 0.0:
+                # Poll, then sleep: the SITL answers in well under a millisecond, and
+                # a vCPU that slept comes back with cold caches (the tick that follows
+                # took 2-3x as long). The wait does the run log's encoding meanwhile.
+                if self._spin_readable(fd, time.monotonic() + min(self._spin_s, timeout_s)):
+                    return
+                timeout_s -= self._spin_s
+            select.select([fd], [], [], max(0.0, timeout_s))
         except (OSError, ValueError):
             time.sleep(max(0.0, timeout_s))
+
+    def _spin_readable(self, fd: int, until: float) -> bool:
+        """Poll ``fd`` until it is readable (True) or monotonic ``until`` has passed with
+        no idle work left (False)."""
+        work = self.idle_work
+        while True:
+            if select.select([fd], [], [], 0.0)[0]:
+                return True
+            if (work is None or not work()) and time.monotonic() >= until:
+                return False
 
     def _read_transport(self) -> bool:
         """Decode one datagram/chunk into ``_decoded``; False when nothing is waiting."""

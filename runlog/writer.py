@@ -321,6 +321,9 @@ class RunLogger:
         self._topics_lock = threading.Lock()
         self._closed = False
         self._close_lock = threading.Lock()
+        # held by whoever encodes and writes: the writer thread or write_pending's caller
+        self._io_lock = threading.Lock()
+        self._dirty = False
         self._drop_lock = threading.Lock()
         self.dropped = 0
         self.dropped_by_topic: collections.Counter[str] = collections.Counter()
@@ -441,6 +444,31 @@ class RunLogger:
         record = {k: json.dumps(v, default=_json_config_default) for k, v in data.items()}
         self._priority.append((_META, name, record))
 
+    def write_pending(self, limit: int = 4) -> int:
+        """Write up to ``limit`` queued messages now, on the calling thread; their number.
+
+        For a loop that waits anyway, as a lockstep loop spins for its peer's next
+        datagram: the encoding then runs in time that loop would spend idle, not on
+        the writer thread, which would contend with it for the GIL and a core when it
+        wakes. Never blocks: 0 if the writer thread is writing or nothing is queued.
+        The order in the file stays the order of ``write`` (the thread flushes as usual).
+        """
+        buf, priority = self._buffer, self._priority
+        if not (buf or priority) or self._closed or not self._io_lock.acquire(blocking=False):
+            return 0
+        n = 0
+        try:
+            while n < limit and (buf or priority):
+                self._write_one(priority.popleft() if priority else buf.popleft())
+                n += 1
+        except OSError as exc:  # as the writer thread: count, the caller goes on
+            self.errors += 1
+            if self.errors <= 10:
+                _log.error("runlog cannot write %s: %s", self.path, exc)
+        finally:
+            self._io_lock.release()
+        return n
+
     def _count_drop(self, topic: str) -> None:
         with self._drop_lock:  # rare path: exact counts even with several producers
             self.dropped += 1
@@ -540,6 +568,7 @@ class RunLogger:
         )
         spec.sequence += 1
         self.written += 1
+        self._dirty = True
         if t > self._last_log_time:
             self._last_log_time = t
 
@@ -566,36 +595,37 @@ class RunLogger:
         _lower_thread_priority(_WRITER_NICE)
         cpu0 = time.thread_time()
         last_flush = time.monotonic()
-        dirty = False
         buf = self._buffer
         priority = self._priority
+        io_lock = self._io_lock
         while True:
             stopping = self._stop.wait(self._poll_s)
             try:
-                slice_end = time.monotonic() + _SLICE_S
                 while buf or priority:
-                    while priority:
-                        self._write_one(priority.popleft())
-                    if buf:
-                        self._write_one(buf.popleft())
-                    dirty = True
-                    now = time.monotonic()
-                    if now - last_flush >= self.flush_interval_s:
-                        self._writer.flush()
-                        last_flush = now = time.monotonic()
-                        dirty = False
-                    if now >= slice_end:
+                    with io_lock:  # write_pending may be writing: one writer at a time
+                        slice_end = time.monotonic() + _SLICE_S
+                        while (buf or priority) and time.monotonic() < slice_end:
+                            while priority:
+                                self._write_one(priority.popleft())
+                            if buf:
+                                self._write_one(buf.popleft())
+                        now = time.monotonic()
+                        if now - last_flush >= self.flush_interval_s:
+                            self._writer.flush()
+                            last_flush = now = time.monotonic()
+                            self._dirty = False
+                    if buf or priority:
                         # A thread waiting for the GIL (the control loop, woken by its
                         # socket) gets it from CPython only after the 5 ms switch
                         # interval; a short real sleep hands it over at once.
                         time.sleep(_YIELD_S)
-                        slice_end = time.monotonic() + _SLICE_S
-                self._report_drops()
-                now = time.monotonic()
-                if dirty and (stopping or now - last_flush >= self.flush_interval_s):
-                    self._writer.flush()
-                    last_flush = now
-                    dirty = False
+                with io_lock:
+                    self._report_drops()
+                    now = time.monotonic()
+                    if self._dirty and (stopping or now - last_flush >= self.flush_interval_s):
+                        self._writer.flush()
+                        last_flush = now
+                        self._dirty = False
             except OSError as exc:  # disk full, file gone: count, keep draining
                 self.errors += 1
                 if self.errors <= 10:

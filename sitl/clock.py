@@ -16,6 +16,7 @@ waits it keeps the NatNet server answering and sends HEARTBEAT once per wall sec
 
 from __future__ import annotations
 
+import os
 import select
 import time
 from collections.abc import Callable, Sequence
@@ -67,13 +68,32 @@ class RealtimePacer:
         return self._late[: min(self._n, len(self._late))].copy()
 
 
+def _cpus() -> int:
+    """CPUs this process may run on: polling for a peer on the only CPU would starve it."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 class LockstepWaiter:
     """Wait, on the wall clock, for the setpoints that answer a tick marker."""
 
     def __init__(
-        self, timeout_s: float, heartbeat_period_s: float = 1.0, idle_period_s: float = 0.005
+        self,
+        timeout_s: float,
+        heartbeat_period_s: float = 1.0,
+        idle_period_s: float = 0.005,
+        spin_s: float = 0.0,
+        background: Callable[[], int] | None = None,
     ) -> None:
         self.timeout_s = timeout_s
+        # Poll this long before sleeping (only with a CPU to spare, see _cpus): the
+        # client answers in well under a millisecond, and a vCPU that slept comes back
+        # with cold caches. ``background()`` (the truth log's encoding) runs meanwhile
+        # and returns how much it did.
+        self.spin_s = spin_s if _cpus() >= 2 else 0.0
+        self.background = background
         self.heartbeat_period_s = heartbeat_period_s
         # NatNet requests while waiting are served this often: a setpoint usually comes first
         self.idle_period_s = idle_period_s
@@ -117,9 +137,21 @@ class LockstepWaiter:
                 if remaining <= 0:
                     self.timeouts += 1
                     return False
-                select.select(sockets, [], [], min(remaining, 0.01))
+                spin_end = t_start + self.spin_s
+                if now < spin_end:
+                    self._spin(sockets, min(spin_end, t_start + limit))
+                else:
+                    select.select(sockets, [], [], min(remaining, 0.01))
         finally:
             self.wait_wall_s += time.monotonic() - t_start
+
+    def _spin(self, sockets: Sequence, until: float) -> None:
+        """Poll until a socket is readable, or monotonic ``until`` has passed with no
+        background work left."""
+        work = self.background
+        while not select.select(sockets, [], [], 0.0)[0]:
+            if (work is None or not work()) and time.monotonic() >= until:
+                return
 
     def note_heartbeat(self) -> None:
         """A heartbeat went out in the normal course: reset the wall-second timer."""

@@ -50,6 +50,15 @@ class ClockConfig:
         hi=10.0,
         doc="wall time the lockstep clock waits for a tick's setpoint before it runs on",
     )
+    lockstep_spin_s: float = param(
+        0.002,
+        unit="s",
+        lo=0.0,
+        hi=0.1,
+        doc="lockstep: wall time the SITL polls for a tick's setpoint before it sleeps (a "
+        "process woken from sleep steps 2-3x slower on a VM); only with 2 or more CPUs; "
+        "0 = always sleep",
+    )
     realtime_priority: int = param(
         0,
         unit="-",

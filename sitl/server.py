@@ -104,7 +104,11 @@ class SitlServer:
         ]
         self._socket_list = self._sockets()
         self.injections = InjectionSchedule(config.inject)
-        self.waiter = LockstepWaiter(config.clock.lockstep_timeout_s)
+        self.waiter = LockstepWaiter(
+            config.clock.lockstep_timeout_s,
+            spin_s=config.clock.lockstep_spin_s,
+            background=self.logger.write_pending if self.logger is not None else None,
+        )
         self.pacer = RealtimePacer()
         self._k = 0  # substeps done (mirrors world.t = k / rate)
         self._truth_cache: tuple = (None, None)

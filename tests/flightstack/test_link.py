@@ -455,3 +455,42 @@ def test_non_finite_odometry_is_counted_not_sent():
         assert not link.send_odometry(2.0, [0.0, 0.0, 0.0], [math.inf, 0, 0, 0], [0.0] * 3)
         assert not link.send_odometry(3.0, [0.0, 0.0, 0.0], [0.0] * 4, [0.0] * 3)  # no norm
         assert link.stats.invalid_values == 3 and "ODOMETRY" not in link.stats.sent
+
+
+def test_lockstep_wait_polls_and_does_idle_work_until_the_marker():
+    """While it polls for the next marker the link runs its idle work (the run log's
+    encoding) to the end, and still takes every marker in order."""
+    from flightstack.clock import LockstepClock
+
+    done = []
+
+    def work() -> int:
+        if len(done) < 50:
+            done.append(time.monotonic())
+            return 1
+        return 0
+
+    with (
+        _link(LinkConfig(lockstep_spin_s=0.05)) as link,
+        ScriptedVehicle(_port(link), lockstep=True, ticks=3) as veh,
+    ):
+        link.connect(timeout_s=3.0)
+        link.idle_work = work
+        clock = LockstepClock(link)
+        times = []
+        for _ in range(3):
+            times.append(clock.next_tick())
+            link.send_rates_thrust(times[-1], [0.0, 0.0, 0.0], 9.81)
+        _poll_until(link, lambda: len(veh.setpoints) >= 3)
+    assert len(done) == 50
+    assert times == [ms / 1000.0 for ms in veh.markers_sent[:3]]
+
+
+def test_lockstep_poll_keeps_the_tick_timeout():
+    with _link(LinkConfig(lockstep_spin_s=0.01)) as link:
+        link.enable_lockstep()
+        link.idle_work = lambda: 0
+        t0 = time.monotonic()
+        with pytest.raises(LinkError, match="no SYSTEM_TIME tick marker"):
+            link.wait_tick(timeout_s=0.2)
+        assert time.monotonic() - t0 >= 0.2

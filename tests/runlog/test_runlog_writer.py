@@ -292,3 +292,33 @@ def test_writer_thread_runs_nicer_than_the_loop_that_logs(tmp_path):
         assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == main_nice
     finally:
         log.close()
+
+
+def test_write_pending_beside_the_writer_thread_keeps_order_and_loses_nothing(tmp_path):
+    """A lockstep loop encodes in its waits (write_pending) while the writer thread
+    also drains: every message once, in write order, sequence numbers unbroken."""
+    path = tmp_path / "pending.mcap"
+    sent = [_pole(k * 0.001) for k in range(3000)]
+    by_caller = 0
+    with RunLogger(path, flush_interval_s=0.01) as log:
+        assert log.write_pending() == 0  # nothing queued
+        for k, m in enumerate(sent):
+            log.write("/truth/pole", m, to_ns(m.t))
+            if k % 3 == 0:
+                log.event(f"event {k}", to_ns(m.t))
+            if k % 2 == 0:
+                by_caller += log.write_pending(limit=3)
+    assert by_caller > 0 and log.dropped == 0 and log.errors == 0
+    assert log.write_pending() == 0  # closed: nothing, no error
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        pole_seq = [
+            msg.sequence
+            for _, channel, msg in reader.iter_messages(log_time_order=False)
+            if channel.topic == "/truth/pole"
+        ]
+    assert pole_seq == list(range(len(sent)))
+    got = [TruthPole.from_dict(d) for topic, _, d in runlog.read(path) if topic == "/truth/pole"]
+    assert got == sent
+    events = [d["message"] for topic, _, d in runlog.read(path) if topic == "/events"]
+    assert events == [f"event {k}" for k in range(0, len(sent), 3)]

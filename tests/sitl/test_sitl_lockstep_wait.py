@@ -1,0 +1,70 @@
+"""LockstepWaiter: polls for the setpoint before it sleeps, doing background work
+meanwhile, and keeps its timeout (real UDP sockets)."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+from sitl.clock import LockstepWaiter
+
+
+def _pair() -> tuple[socket.socket, socket.socket]:
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.setblocking(False)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    return rx, tx
+
+
+def _wait(waiter: LockstepWaiter, rx: socket.socket, got: list) -> bool:
+    def poll() -> None:
+        try:
+            while True:
+                got.append(rx.recv(2048))
+        except BlockingIOError:
+            pass
+
+    return waiter.wait(
+        [rx], poll=poll, done=lambda: bool(got), idle=lambda: None, heartbeat=lambda: None
+    )
+
+
+def test_background_work_runs_while_waiting_and_the_answer_ends_the_wait():
+    rx, tx = _pair()
+    done: list[float] = []
+
+    def work() -> int:
+        if len(done) < 40:
+            done.append(time.monotonic())
+            return 1
+        return 0
+
+    waiter = LockstepWaiter(timeout_s=2.0, spin_s=0.5, background=work)
+    sender = threading.Timer(0.05, tx.sendto, (b"setpoint", rx.getsockname()))
+    got: list[bytes] = []
+    try:
+        sender.start()
+        assert _wait(waiter, rx, got)
+    finally:
+        sender.cancel()
+        rx.close()
+        tx.close()
+    assert got == [b"setpoint"]
+    if waiter.spin_s > 0:  # a one-CPU machine never polls (nothing to hand the CPU to)
+        assert len(done) == 40
+    assert waiter.timeouts == 0
+
+
+def test_timeout_holds_while_polling():
+    rx, tx = _pair()
+    waiter = LockstepWaiter(timeout_s=0.1, spin_s=0.02, background=lambda: 0)
+    t0 = time.monotonic()
+    try:
+        assert not _wait(waiter, rx, [])
+    finally:
+        rx.close()
+        tx.close()
+    assert time.monotonic() - t0 >= 0.1
+    assert waiter.timeouts == 1
