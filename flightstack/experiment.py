@@ -154,6 +154,7 @@ class Experiment:
         self.delay = exp.control.command_delay_s
         self._delay_samples: collections.deque[float] = collections.deque(maxlen=200)
         self._delay_new = False  # samples since the mean was last taken
+        self._tracking: tuple | None = None  # the throw tick's record, made after the send
         self.ticks = 0
         self.t_throw: float | None = None
         self.t_release: float | None = None
@@ -212,8 +213,10 @@ class Experiment:
         """Fly the whole experiment; never raises for a flight failure (see Outcome)."""
         # Everything made so far (configs, compiled functions, plan) out of the
         # collector's way: a full collection over it paused the loop for ~60 ms,
-        # mid-flight, longer than the mocap-silence monitor allows.
-        gc.collect()
+        # mid-flight, longer than the mocap-silence monitor allows. The young
+        # generations' garbage goes first; a full collection here would cost 15-30 ms
+        # of set-up for a little memory.
+        gc.collect(1)
         gc.freeze()
         try:
             self._connect()
@@ -405,7 +408,10 @@ class Experiment:
         return len(frames_in)
 
     def _log_inputs(self) -> None:
-        """This tick's mocap frames and estimates to the log (after the setpoint)."""
+        """This tick's mocap frames, estimates and throw tracking to the log (after the
+        setpoint)."""
+        if self._tracking is not None:
+            self._log_tracking()
         for f in self._frames_to_log:
             for topic, msg in f.log_records():
                 self._write(topic, msg, f.t_receive)
@@ -433,7 +439,8 @@ class Experiment:
             return
         if self._delay_new:  # the mean of 200 samples only when one came in
             self._delay_new = False
-            mean = float(np.mean(self._delay_samples))
+            samples = self._delay_samples
+            mean = math.fsum(samples) / len(samples)  # np.mean of a deque: ~15 us
             measured = max(0.0, mean - 0.5 * self.dt) if mean > 1e-6 else 0.0
             self.delay = min(max(c.command_delay_s, measured), c.max_delay_s)
 
@@ -582,22 +589,29 @@ class Experiment:
                 f"throw: no release within {tc.release_window_s:g} s after T = {T:g} s"
             )
         cmd = self.throw.compute(t_rel, s, self.lag.a_q, self.lag.omega)
+        # its /throw/tracking record is made after the setpoint is out (_log_tracking)
+        self._tracking = (self.now, t_rel, s, cmd.a_q, float(cmd.omega[1]))
+        return cmd
+
+    def _log_tracking(self) -> None:
+        """The throw tick's plan, flown 2D state and inputs on /throw/tracking."""
+        now, t_rel, s, a_q, omega_y = self._tracking
+        self._tracking = None
         k = self.throw.index(t_rel)
         ref = self.throw.reference(t_rel)
         flown = plan_to_2d(s, self.throw.origin, self.pole.L) if s.pole_attached else ref * np.nan
         self._write(
             ThrowTracking.TOPIC,
             ThrowTracking(
-                t=self.now,
+                t=now,
                 t_rel=t_rel,
                 plan=ref.tolist(),
                 flown=flown.tolist(),
                 u_ff=self.throw.u_cmd_ref[min(k, self.throw.N)].tolist(),
-                u=[cmd.a_q, float(cmd.omega[1])],
+                u=[a_q, omega_y],
             ),
-            self.now,
+            now,
         )
-        return cmd
 
     def _release(self, s: ControlState, t_rel: float) -> Command:
         self.t_release = self.now

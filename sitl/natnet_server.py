@@ -126,6 +126,11 @@ class NatNetMocap:
         return host, port
 
     @property
+    def socket(self) -> socket.socket:
+        """The command socket (for a caller's select while it waits)."""
+        return self._sock
+
+    @property
     def stats(self) -> dict[str, int]:
         """Counters of the server and the measurement model (a copy)."""
         return {**self._stats, **self.model.stats, "clients": len(self._clients)}

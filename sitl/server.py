@@ -549,14 +549,27 @@ class SitlServer:
                 ep.heard_valid for v in self.vehicles for ep in v.endpoints
             )
 
-        self.waiter.wait(
-            self._sockets(),
-            poll=lambda: self._poll_all(t),
-            done=heard,
-            idle=lambda: self.mocap.service(t),
-            heartbeat=lambda: self._heartbeats(t),
-            timeout_s=math.inf,
-        )
+        def serve_natnet() -> None:
+            # Before the clock starts a client connects: NatNet first (the flight
+            # stack's order), so answer each request as it comes, not every idle period.
+            self.mocap.request_period_s, period = 0.0, self.mocap.request_period_s
+            try:
+                self.mocap.service(t)
+            finally:
+                self.mocap.request_period_s = period
+
+        idle_period, self.waiter.idle_period_s = self.waiter.idle_period_s, 0.0
+        try:
+            self.waiter.wait(
+                [*self._sockets(), self.mocap.socket],
+                poll=lambda: self._poll_all(t),
+                done=heard,
+                idle=serve_natnet,
+                heartbeat=lambda: self._heartbeats(t),
+                timeout_s=math.inf,
+            )
+        finally:
+            self.waiter.idle_period_s = idle_period
         self._event(t, "first client message: sim clock starts")
 
     def _wait_setpoints(self) -> None:
