@@ -1,5 +1,6 @@
-"""LockstepWaiter: polls for the setpoint before it sleeps, doing background work
-meanwhile, and keeps its timeout (real UDP sockets)."""
+"""The SITL's waits: LockstepWaiter polls for the setpoint before it sleeps, doing
+background work meanwhile, and keeps its timeout (real UDP sockets); RealtimePacer
+does background work while it polls the clock and still releases no step early."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import socket
 import threading
 import time
 
-from sitl.clock import LockstepWaiter
+from sitl.clock import LockstepWaiter, RealtimePacer
 
 
 def _pair() -> tuple[socket.socket, socket.socket]:
@@ -68,3 +69,22 @@ def test_timeout_holds_while_polling():
         tx.close()
     assert time.monotonic() - t0 >= 0.1
     assert waiter.timeouts == 1
+
+
+def test_realtime_pacer_works_in_its_polling_and_never_releases_early():
+    pieces: list[float] = []
+
+    def work() -> int:
+        pieces.append(time.monotonic())
+        return 1
+
+    pacer = RealtimePacer(spin_s=0.01, background=work)  # >= the period: never sleeps
+    pacer.start(0.0)
+    released = []
+    for k in range(1, 21):
+        pacer.wait_until(k * 0.002)
+        released.append(time.monotonic())
+    late = pacer.lateness()
+    assert len(late) == 20 and (late >= 0.0).all()
+    assert all(r >= pacer.wall_deadline(k * 0.002) for k, r in enumerate(released, 1))
+    assert len(pieces) > 20  # work ran in the waits, several pieces per step
