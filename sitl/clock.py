@@ -23,12 +23,24 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+#: the longest a piece of the pacer's background work may take (one log message
+#: encoded and written, cold caches)
+_PIECE_S = 0.0002
+
 
 class RealtimePacer:
     """Absolute-deadline pacing of sim time on the monotonic clock."""
 
-    def __init__(self, spin_s: float = 0.0005, keep: int = 200_000) -> None:
+    def __init__(
+        self,
+        spin_s: float = 0.0005,
+        keep: int = 200_000,
+        background: Callable[[], int] | None = None,
+    ) -> None:
         self.spin_s = spin_s
+        # Work for the polling part of a wait (the truth log's encoding), one small
+        # piece per call, and only while a piece cannot make the step late.
+        self.background = background
         self._t0: float | None = None
         self._late = np.zeros(keep)
         self._n = 0
@@ -55,8 +67,10 @@ class RealtimePacer:
         now = time.monotonic()
         if deadline - now > self.spin_s:
             time.sleep(deadline - now - self.spin_s)
+        work = self.background
         while (now := time.monotonic()) < deadline:
-            pass
+            if work is not None and deadline - now > _PIECE_S:
+                work()
         late = now - deadline
         if self._n < len(self._late):
             self._late[self._n] = late

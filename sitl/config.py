@@ -67,6 +67,15 @@ class ClockConfig:
         doc="real time only: SCHED_FIFO priority of the loop (0: normal scheduling); needs "
         "the right to use it (root or CAP_SYS_NICE), as PX4 SITL on Linux",
     )
+    realtime_spin_s: float = param(
+        0.0005,
+        unit="s",
+        lo=0.0,
+        hi=0.1,
+        doc="real time only: the pacer polls the clock this long before each step instead "
+        "of sleeping (>= the step period: never sleeps, one CPU busy; on this VM a step "
+        "after a sleep starts up to tens of ms late, see bench/README.md)",
+    )
     truth_hz: float = param(
         200.0,
         unit="Hz",

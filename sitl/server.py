@@ -109,7 +109,10 @@ class SitlServer:
             spin_s=config.clock.lockstep_spin_s,
             background=self.logger.write_pending if self.logger is not None else None,
         )
-        self.pacer = RealtimePacer()
+        self.pacer = RealtimePacer(
+            spin_s=config.clock.realtime_spin_s,
+            background=self._write_one_pending if self.logger is not None else None,
+        )
         self._k = 0  # substeps done (mirrors world.t = k / rate)
         self._truth_cache: tuple = (None, None)
         self._after_marker: list = []  # (substep, WorldSample, capture instants) of _step_tick
@@ -600,6 +603,10 @@ class SitlServer:
             self.stats["lockstep_timeouts"] += 1
 
     # ------------------------------------------------------------------ logging
+
+    def _write_one_pending(self) -> int:
+        logger = self.logger
+        return logger.write_pending(limit=1) if logger is not None else 0
 
     def _log_ns(self, t: float) -> int:
         return to_ns(t) if self.lockstep else unix_ns()
