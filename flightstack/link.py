@@ -85,6 +85,26 @@ TYPE_MASK_RATES_THRUST = 128
 MAX_DATAGRAM = 1400
 
 
+#: The payload fields, in wire order, that the per-tick message handlers unpack
+#: (``MavlinkLink._on_attitude`` ...); a test pins them to pymavlink's layouts.
+WIRE_FIELDS: dict[str, tuple[str, ...]] = {
+    "SYSTEM_TIME": ("time_unix_usec", "time_boot_ms"),
+    "ATTITUDE": ("time_boot_ms", "roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed"),
+    "ATTITUDE_QUATERNION": (
+        "time_boot_ms",
+        "q1",
+        "q2",
+        "q3",
+        "q4",
+        "rollspeed",
+        "pitchspeed",
+        "yawspeed",
+        "repr_offset_q",
+    ),
+    "LOCAL_POSITION_NED": ("time_boot_ms", "x", "y", "z", "vx", "vy", "vz"),
+}
+
+
 class LinkError(FlightstackError):
     """The link cannot do its job (no vehicle, port in use, lockstep stalled)."""
 
@@ -434,6 +454,19 @@ class MavlinkLink:
         # Lockstep waits: background work run while polling (the run log's encoding),
         # returning how much it did; see _wait_readable.
         self.idle_work: Callable[[], int] | None = None
+        self._peer_seen: Any = None  # the last sender handed to accept_peer
+        # What _apply does with each message type (others are counted only).
+        self._handlers: dict[str, Callable[..., Telemetry | None]] = {
+            "SYSTEM_TIME": self._on_system_time,
+            "HEARTBEAT": self._on_heartbeat,
+            "ATTITUDE": self._on_attitude,
+            "ATTITUDE_QUATERNION": self._on_attitude_quaternion,
+            "LOCAL_POSITION_NED": self._on_local_position_ned,
+            "EXTENDED_SYS_STATE": self._on_extended_sys_state,
+            "SYS_STATUS": self._on_sys_status,
+            "COMMAND_ACK": self._on_command_ack,
+            "STATUSTEXT": self._on_statustext,
+        }
         self._spin_s = self.cfg.lockstep_spin_s if _cpus() >= 2 else 0.0
 
     def _open(self, url: str) -> _Transport:
@@ -612,19 +645,20 @@ class MavlinkLink:
         self._mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
 
     def _pump(self, stop_at_marker: bool) -> None:
+        decoded, ticks, apply = self._decoded, self._ticks, self._apply
         while True:
-            if stop_at_marker and self._ticks:
+            if stop_at_marker and ticks:
                 return
-            if not self._decoded and not self._read_transport():
+            if not decoded and not self._read_transport():
                 return
-            while self._decoded:
-                msg, addr = self._decoded.popleft()
+            while decoded:
+                msg, addr = decoded.popleft()
                 try:
-                    self._apply(msg, addr)
+                    apply(msg, addr)
                 except Exception as exc:  # a hostile value must not kill the loop
                     self.stats.invalid_values += 1
                     log.debug("dropped %s: %s", msg.get_type(), exc)
-                if stop_at_marker and self._ticks:
+                if stop_at_marker and ticks:
                     return
 
     def _apply(self, msg: Any, addr: Any) -> None:
@@ -636,113 +670,163 @@ class MavlinkLink:
         if sysid != self.target_system:
             self.stats.foreign_messages += 1
             return
-        if addr is not None:
+        if addr is not None and addr != self._peer_seen:  # once per sender, not per message
             self._transport.accept_peer(addr)
+            self._peer_seen = addr
         seq = msg.get_seq()
         if not self._count_seq(sysid, compid, seq, msg):
             return  # a duplicated datagram (same seq, same bytes): applied once
-        self.stats.count_received(mtype)
-        t = self.now()
-        st = self.state
-        rec: Telemetry | None = None
-        if mtype == "SYSTEM_TIME":
-            ms = int(msg.time_boot_ms)
-            if self._lockstep:
-                self._restamp(ms / 1000.0)
-                t = ms / 1000.0
-            rec = TelemetrySystemTime(t, sysid, compid, seq, ms, int(msg.time_unix_usec))
-            st.time_boot_s = max(st.time_boot_s, ms / 1000.0)
-            self._ticks.append(ms)
-        elif mtype == "HEARTBEAT":
-            if msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
-                return  # another component of the system (camera, companion)
-            armed = bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
-            mode = (
-                px4_mode_name(msg.custom_mode)
-                if msg.base_mode & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-                else "UNKNOWN"
-            )
-            rec = TelemetryHeartbeat(
-                t, sysid, compid, seq, msg.type, msg.autopilot, msg.base_mode,
-                msg.custom_mode, msg.system_status, armed, mode,
-            )  # fmt: skip
-            if msg.autopilot != MAV_AUTOPILOT_PX4:
-                self._pending.append(rec)
-                return
-            st.connected, st.sysid, st.armed, st.flight_mode = True, sysid, armed, mode
-            st.custom_mode, st.system_status = msg.custom_mode, msg.system_status
-            st.last_heartbeat_time = t
-            self._unstamped_state.add("last_heartbeat_time")
-        elif mtype == "ATTITUDE":
-            # Plain floats here and below: this runs for every telemetry message.
-            rates = (float(msg.rollspeed), float(msg.pitchspeed), float(msg.yawspeed))
-            angles = (msg.roll, msg.pitch, msg.yaw)
-            if not all(map(math.isfinite, rates + angles)):
-                self.stats.invalid_values += 1
-                return
-            rec = TelemetryAttitude(t, sysid, compid, seq, msg.time_boot_ms, *angles, *rates)
-            st.rates_frd = rates
-            if "ATTITUDE_QUATERNION" not in self.stats.received:
-                q_ned = frames.rotmat_to_quat(frames.rotmat_from_euler_zyx(*angles))
-                st.q_ned_frd = tuple(q_ned.tolist())
-            st.attitude_time = t
-            self._unstamped_state.add("attitude_time")
-            self._stamp(msg.time_boot_ms)
-        elif mtype == "ATTITUDE_QUATERNION":
-            q = [float(msg.q1), float(msg.q2), float(msg.q3), float(msg.q4)]
-            rates = (float(msg.rollspeed), float(msg.pitchspeed), float(msg.yawspeed))
-            norm = math.sqrt(sum(x * x for x in q))
-            if not all(map(math.isfinite, rates)) or not abs(norm - 1) <= 0.1:  # NaN too
-                self.stats.invalid_values += 1
-                return
-            rec = TelemetryAttitudeQuaternion(t, sysid, compid, seq, msg.time_boot_ms, q, *rates)
-            st.q_ned_frd = (q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm)
-            st.rates_frd = rates
-            st.attitude_time = t
-            self._unstamped_state.add("attitude_time")
-            self._stamp(msg.time_boot_ms)
-        elif mtype == "LOCAL_POSITION_NED":
-            pv = [float(x) for x in (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)]
-            if not all(map(math.isfinite, pv)):
-                self.stats.invalid_values += 1
-                return
-            rec = TelemetryLocalPositionNed(t, sysid, compid, seq, msg.time_boot_ms, *pv)
-            st.position_ned = (pv[0], pv[1], pv[2])
-            st.velocity_ned = (pv[3], pv[4], pv[5])
-            st.position_time = t
-            self._unstamped_state.add("position_time")
-            self._stamp(msg.time_boot_ms)
-        elif mtype == "EXTENDED_SYS_STATE":
-            name = LANDED_STATES.get(msg.landed_state, f"UNKNOWN({msg.landed_state})")
-            rec = TelemetryExtendedSysState(
-                t, sysid, compid, seq, msg.vtol_state, msg.landed_state, name
-            )
-            st.landed_state = name
-        elif mtype == "SYS_STATUS":
-            vision = mavlink2.MAV_SYS_STATUS_SENSOR_VISION_POSITION
-            ok = bool(
-                msg.onboard_control_sensors_enabled & vision
-                and msg.onboard_control_sensors_health & vision
-            )
-            rec = TelemetrySysStatus(
-                t, sysid, compid, seq, msg.onboard_control_sensors_present,
-                msg.onboard_control_sensors_enabled, msg.onboard_control_sensors_health,
-                msg.load, msg.voltage_battery, msg.battery_remaining, ok,
-            )  # fmt: skip
-            st.vision_ok = ok
-        elif mtype == "COMMAND_ACK":
-            name = MAV_RESULTS.get(msg.result, f"UNKNOWN({msg.result})")
-            rec = TelemetryCommandAck(t, sysid, compid, seq, msg.command, msg.result, name)
-            self._on_ack(msg.command, msg.result)
-        elif mtype == "STATUSTEXT":
-            text = msg.text
-            if not isinstance(text, str):
-                text = bytes(text).decode(errors="replace")
-            rec = TelemetryStatusText(t, sysid, compid, seq, msg.severity, text.rstrip("\x00"))
+        received = self.stats.received  # LinkStats.count_received, inlined
+        received[mtype] = received.get(mtype, 0) + 1
+        handler = self._handlers.get(mtype)
+        if handler is None:
+            return  # counted, not applied (ODOMETRY, GLOBAL_POSITION_INT, ...)
+        rec = handler(
+            msg, self._sim_time if self._lockstep else time.monotonic(), sysid, compid, seq
+        )
         if rec is not None:
             self._pending.append(rec)
             if self._lockstep and mtype != "SYSTEM_TIME":
                 self._unstamped.append(rec)
+
+    # Message handlers: (msg, t, sysid, compid, seq) -> the record to return, or None.
+    # The per-tick ones (SYSTEM_TIME, ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED)
+    # unpack the payload in wire order (WIRE_FIELDS; one struct.unpack for a
+    # hand-decoded message, see mavcodec.wire_values); the others read fields by name.
+
+    def _on_system_time(self, msg: Any, t: float, sysid: int, compid: int, seq: int) -> Telemetry:
+        usec, ms = mavcodec.wire_values(msg)
+        ms = int(ms)
+        if self._lockstep:
+            self._restamp(ms / 1000.0)
+            t = ms / 1000.0
+        rec = TelemetrySystemTime(t, sysid, compid, seq, ms, int(usec))
+        st = self.state
+        st.time_boot_s = max(st.time_boot_s, ms / 1000.0)
+        self._ticks.append(ms)
+        return rec
+
+    def _on_heartbeat(
+        self, msg: Any, t: float, sysid: int, compid: int, seq: int
+    ) -> Telemetry | None:
+        if msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
+            return None  # another component of the system (camera, companion)
+        armed = bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+        mode = (
+            px4_mode_name(msg.custom_mode)
+            if msg.base_mode & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            else "UNKNOWN"
+        )
+        rec = TelemetryHeartbeat(
+            t, sysid, compid, seq, msg.type, msg.autopilot, msg.base_mode,
+            msg.custom_mode, msg.system_status, armed, mode,
+        )  # fmt: skip
+        if msg.autopilot != MAV_AUTOPILOT_PX4:
+            self._pending.append(rec)  # returned by poll(); not our vehicle's state
+            return None
+        st = self.state
+        st.connected, st.sysid, st.armed, st.flight_mode = True, sysid, armed, mode
+        st.custom_mode, st.system_status = msg.custom_mode, msg.system_status
+        st.last_heartbeat_time = t
+        self._unstamped_state.add("last_heartbeat_time")
+        return rec
+
+    def _on_attitude(
+        self, msg: Any, t: float, sysid: int, compid: int, seq: int
+    ) -> Telemetry | None:
+        ms, roll, pitch, yaw, p, q, r = mavcodec.wire_values(msg)
+        rates = (float(p), float(q), float(r))
+        angles = (roll, pitch, yaw)
+        if not all(map(math.isfinite, rates + angles)):
+            self.stats.invalid_values += 1
+            return None
+        rec = TelemetryAttitude(t, sysid, compid, seq, ms, *angles, *rates)
+        st = self.state
+        st.rates_frd = rates
+        if "ATTITUDE_QUATERNION" not in self.stats.received:
+            q_ned = frames.rotmat_to_quat(frames.rotmat_from_euler_zyx(*angles))
+            st.q_ned_frd = tuple(q_ned.tolist())
+        st.attitude_time = t
+        self._unstamped_state.add("attitude_time")
+        st.time_boot_s = max(st.time_boot_s, ms / 1000.0)
+        return rec
+
+    def _on_attitude_quaternion(
+        self, msg: Any, t: float, sysid: int, compid: int, seq: int
+    ) -> Telemetry | None:
+        v = mavcodec.wire_values(msg)  # time_boot_ms, q1..q4, rates, repr_offset_q[4]
+        ms = v[0]
+        w, x, y, z = float(v[1]), float(v[2]), float(v[3]), float(v[4])
+        rates = (float(v[5]), float(v[6]), float(v[7]))
+        norm = math.sqrt(w * w + x * x + y * y + z * z)
+        isfinite = math.isfinite
+        if not (isfinite(rates[0]) and isfinite(rates[1]) and isfinite(rates[2])) or not (
+            abs(norm - 1) <= 0.1  # NaN too
+        ):
+            self.stats.invalid_values += 1
+            return None
+        rec = TelemetryAttitudeQuaternion(t, sysid, compid, seq, ms, [w, x, y, z], *rates)
+        st = self.state
+        st.q_ned_frd = (w / norm, x / norm, y / norm, z / norm)
+        st.rates_frd = rates
+        st.attitude_time = t
+        self._unstamped_state.add("attitude_time")
+        st.time_boot_s = max(st.time_boot_s, ms / 1000.0)
+        return rec
+
+    def _on_local_position_ned(
+        self, msg: Any, t: float, sysid: int, compid: int, seq: int
+    ) -> Telemetry | None:
+        v = mavcodec.wire_values(msg)  # time_boot_ms, x, y, z, vx, vy, vz
+        ms = v[0]
+        pv = [float(v[1]), float(v[2]), float(v[3]), float(v[4]), float(v[5]), float(v[6])]
+        if not all(map(math.isfinite, pv)):
+            self.stats.invalid_values += 1
+            return None
+        rec = TelemetryLocalPositionNed(t, sysid, compid, seq, ms, *pv)
+        st = self.state
+        st.position_ned = (pv[0], pv[1], pv[2])
+        st.velocity_ned = (pv[3], pv[4], pv[5])
+        st.position_time = t
+        self._unstamped_state.add("position_time")
+        st.time_boot_s = max(st.time_boot_s, ms / 1000.0)
+        return rec
+
+    def _on_extended_sys_state(
+        self, msg: Any, t: float, sysid: int, compid: int, seq: int
+    ) -> Telemetry:
+        name = LANDED_STATES.get(msg.landed_state, f"UNKNOWN({msg.landed_state})")
+        rec = TelemetryExtendedSysState(
+            t, sysid, compid, seq, msg.vtol_state, msg.landed_state, name
+        )
+        self.state.landed_state = name
+        return rec
+
+    def _on_sys_status(self, msg: Any, t: float, sysid: int, compid: int, seq: int) -> Telemetry:
+        vision = mavlink2.MAV_SYS_STATUS_SENSOR_VISION_POSITION
+        ok = bool(
+            msg.onboard_control_sensors_enabled & vision
+            and msg.onboard_control_sensors_health & vision
+        )
+        rec = TelemetrySysStatus(
+            t, sysid, compid, seq, msg.onboard_control_sensors_present,
+            msg.onboard_control_sensors_enabled, msg.onboard_control_sensors_health,
+            msg.load, msg.voltage_battery, msg.battery_remaining, ok,
+        )  # fmt: skip
+        self.state.vision_ok = ok
+        return rec
+
+    def _on_command_ack(self, msg: Any, t: float, sysid: int, compid: int, seq: int) -> Telemetry:
+        name = MAV_RESULTS.get(msg.result, f"UNKNOWN({msg.result})")
+        rec = TelemetryCommandAck(t, sysid, compid, seq, msg.command, msg.result, name)
+        self._on_ack(msg.command, msg.result)
+        return rec
+
+    def _on_statustext(self, msg: Any, t: float, sysid: int, compid: int, seq: int) -> Telemetry:
+        text = msg.text
+        if not isinstance(text, str):
+            text = bytes(text).decode(errors="replace")
+        return TelemetryStatusText(t, sysid, compid, seq, msg.severity, text.rstrip("\x00"))
 
     def _restamp(self, t_marker: float) -> None:
         """Lockstep: what arrived before marker k was sent at the end of tick k, t_k."""
@@ -752,9 +836,6 @@ class MavlinkLink:
             setattr(self.state, name, t_marker)
         self._unstamped.clear()
         self._unstamped_state.clear()
-
-    def _stamp(self, time_boot_ms: int) -> None:
-        self.state.time_boot_s = max(self.state.time_boot_s, time_boot_ms / 1000.0)
 
     def _count_seq(self, sysid: int, compid: int, seq: int, msg: Any) -> bool:
         """Count loss from MAVLink ``seq``; False for an exact duplicate of the last frame."""

@@ -35,6 +35,10 @@ def crc16(data: bytes) -> int:
     return mavlink2.x25crc(data).crc
 
 
+#: :func:`crc16` without the Python call around fastcrc (whose default start is 0xFFFF).
+_crc_of = _FAST_CRC if _FAST_CRC is not None else crc16
+
+
 def frame_v2(
     seq: int, sysid: int, compid: int, msgid: int, crc_extra: int, payload: bytes
 ) -> bytes:
@@ -159,6 +163,31 @@ class Received:
     def get_msgbuf(self) -> bytes:
         return self._msgbuf
 
+    def values(self) -> tuple:
+        """The payload's fields in wire order (see :func:`wire_values`), one ``unpack``."""
+        return self._decoder.values_of(self._msgbuf)
+
+
+def wire_values(msg: Any) -> tuple:
+    """The payload fields of ``msg`` in wire order, as pymavlink's ``unpacker`` reads
+    them: ``ordered_fieldnames``, arrays flattened, extension fields included.
+
+    The link's per-tick handlers unpack this tuple into locals: for a hand-decoded
+    message that is one ``struct.unpack``, where reading the fields by name first
+    builds the whole field dict. pymavlink's message objects (a damaged datagram's
+    good frames, MAVSDK's messages) are read field by field into the same tuple.
+    """
+    if type(msg) is Received:
+        return msg._decoder.values_of(msg._msgbuf)
+    out: list = []
+    for name in msg.ordered_fieldnames:
+        value = getattr(msg, name)
+        if isinstance(value, list):
+            out.extend(value)
+        else:
+            out.append(value)
+    return tuple(out)
+
 
 class _Decoder:
     """One message type's payload layout, mapped to pymavlink's field names."""
@@ -167,6 +196,8 @@ class _Decoder:
         self.name = cls.msgname
         self.crc_extra = bytes((cls.crc_extra,))
         self.layout: struct.Struct = cls.unpacker
+        self.size = self.layout.size
+        self.unpack, self.unpack_from = self.layout.unpack, self.layout.unpack_from
         # pymavlink's decode: field i of ``fieldnames`` is wire field ``orders[i]``, which
         # takes ``lengths[...]`` struct items (arrays become lists)
         starts = [sum(cls.lengths[:k]) for k in range(len(cls.lengths))]
@@ -175,12 +206,16 @@ class _Decoder:
             for i, name in enumerate(cls.fieldnames)
         ]
 
+    def values_of(self, frame: bytes) -> tuple:
+        """The payload's struct items (wire order) of one of this type's frames."""
+        size = self.size
+        if len(frame) - 12 >= size:  # a whole payload (extra bytes are ignored)
+            return self.unpack_from(frame, 10)
+        # MAVLink 2 cut the payload's trailing zeros
+        return self.unpack(frame[10:-2].ljust(size, b"\x00"))
+
     def fields_of(self, frame: bytes) -> dict[str, Any]:
-        size = self.layout.size
-        payload = frame[10:-2]
-        if len(payload) != size:  # MAVLink 2 cut trailing zeros; extra bytes are ignored
-            payload = payload[:size].ljust(size, b"\x00")
-        t = self.layout.unpack(payload)
+        t = self.values_of(frame)
         return {name: t[i] if n == 1 else list(t[i : i + n]) for name, i, n in self.fields}
 
     def received(self, frame: bytes) -> Received:
@@ -206,17 +241,23 @@ def decode_datagram(data: bytes) -> list[Received] | None:
     and its good frames and defects are counted exactly as before.
     """
     out = []
+    decoders = DECODED
+    crc = _crc_of
     i, n = 0, len(data)
     while i < n:
         if n - i < 12 or data[i] != MAGIC_V2 or data[i + 2] != 0:  # v2, unsigned, no flags
             return None
         end = i + 12 + data[i + 1]
-        dec = DECODED.get(data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16)
+        dec = decoders.get(data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16)
         if dec is None or end > n:
             return None
         frame = data[i:end]
-        if crc16(frame[1:-2] + dec.crc_extra) != frame[-2] | frame[-1] << 8:
+        if crc(frame[1:-2] + dec.crc_extra) != frame[-2] | frame[-1] << 8:
             return None
-        out.append(dec.received(frame))
+        # dec.received(frame), inlined: this runs for every message of every tick
+        msg = Received()
+        msg._type, msg._decoder, msg._msgbuf = dec.name, dec, frame
+        msg._seq, msg._sysid, msg._compid = frame[4], frame[5], frame[6]
+        out.append(msg)
         i = end
     return out

@@ -494,3 +494,84 @@ def test_lockstep_poll_keeps_the_tick_timeout():
         with pytest.raises(LinkError, match="no SYSTEM_TIME tick marker"):
             link.wait_tick(timeout_s=0.2)
         assert time.monotonic() - t0 >= 0.2
+
+
+def test_wire_fields_of_the_per_tick_handlers_are_pymavlinks():
+    from flightstack.link import WIRE_FIELDS
+
+    for name, fields in WIRE_FIELDS.items():
+        cls = mavlink2.mavlink_map[getattr(mavlink2, f"MAVLINK_MSG_ID_{name}")]
+        assert tuple(cls.ordered_fieldnames) == fields, name
+
+
+_tel = st.one_of(
+    st.floats(-2.0, 2.0, width=32), st.sampled_from([0.0, 1.0, math.nan, math.inf, -math.inf])
+)
+
+
+@st.composite
+def _ticks(draw) -> list[bytes]:
+    """Datagrams as the SITL sends them: telemetry (random values, NaN and inf too,
+    quaternions near and far from unit), then the tick's SYSTEM_TIME marker; some
+    datagrams duplicated, some sequence numbers skipped."""
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    out = []
+    for k in range(1, draw(st.integers(1, 6)) + 1):
+        ms = 10 * k
+        msgs = []
+        for kind in draw(st.lists(st.sampled_from("AQPOH"), max_size=6)):
+            v = draw(st.lists(_tel, min_size=7, max_size=7))
+            if kind == "A":
+                msgs.append(mavlink2.MAVLink_attitude_message(ms, *v[:6]))
+            elif kind == "Q":
+                if draw(st.booleans()):
+                    v[:4] = [1.0, v[1] * 0.01, 0.0, 0.0]
+                msgs.append(mavlink2.MAVLink_attitude_quaternion_message(ms, *v, [0] * 4))
+            elif kind == "P":
+                msgs.append(mavlink2.MAVLink_local_position_ned_message(ms, *v[:6]))
+            elif kind == "O":
+                nan21 = [math.nan] * 21
+                msgs.append(mavlink2.MAVLink_odometry_message(
+                    ms * 1000, 1, 8, *v[:3], [1.0, 0, 0, 0], *v[3:6], 0, 0, 0,
+                    nan21, nan21, 0, 0, 100))  # fmt: skip
+            else:
+                msgs.append(mavlink2.MAVLink_heartbeat_message(2, 12, 129, PX4_OFFBOARD, 4, 3))
+        msgs.append(mavlink2.MAVLink_system_time_message(ms * 1000, ms))
+        frames_ = []
+        for m in msgs:
+            frames_.append(bytes(m.pack(mav)))
+            mav.seq = (mav.seq + draw(st.sampled_from([1, 1, 1, 2]))) % 256
+        out += [b"".join(frames_)] * draw(st.sampled_from([1, 1, 1, 2]))
+    return out
+
+
+def _fly_ticks(datagrams: list[bytes]) -> tuple[list[bytes], str, str]:
+    """Feed the datagrams to a lockstep link over UDP: its records, state and stats."""
+    records = []
+    with _link() as link, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+        link.enable_lockstep()
+        for data in datagrams:
+            tx.sendto(data, ("127.0.0.1", _port(link)))
+        while link.stats.ticks < len({d[-20:] for d in datagrams}):  # duplicates: one tick
+            link.wait_tick(timeout_s=2.0)
+            records += link.poll()
+        time.sleep(0.01)
+        link._pump(stop_at_marker=False)  # nothing left over
+        records += link.poll()
+        return [r.to_json() for r in records], repr(link.state), link.stats.to_json()
+
+
+@given(_ticks())
+@settings(max_examples=60, deadline=None)
+def test_hand_decoded_telemetry_is_applied_as_pymavlinks(datagrams):
+    # The per-tick handlers read the payload's wire tuple: one unpack of our hand
+    # decode, or pymavlink's parsed fields (its path for damaged datagrams, MAVSDK's)
+    from unittest import mock
+
+    from flightstack import mavcodec
+
+    fast = _fly_ticks(datagrams)
+    with mock.patch.object(mavcodec, "decode_datagram", lambda data: None):
+        reference = _fly_ticks(datagrams)
+    assert fast == reference
+    assert any(b"SYSTEM_TIME" in r or b"time_unix_usec" in r for r in fast[0])

@@ -98,6 +98,11 @@ def _assert_same_messages(ours: list, theirs: list) -> None:
         assert a.get_msgbuf() == b.get_msgbuf()
         for name in b.get_fieldnames():
             assert _same(getattr(a, name), getattr(b, name)), name
+        # the link's per-tick handlers read the wire-order tuple instead of the names:
+        # one unpack for ours, pymavlink's fields gathered one by one for theirs
+        ours, theirs = mavcodec.wire_values(a), mavcodec.wire_values(b)
+        assert isinstance(ours, tuple) and _same(list(ours), list(theirs))
+        assert len(ours) == len(a._decoder.layout.unpack(bytes(a._decoder.size)))
 
 
 _TYPES = [mavlink2.mavlink_map[i] for i in mavcodec.DECODED]
