@@ -303,6 +303,13 @@ class TimingConfig:
         "needs root or CAP_SYS_NICE, else a warning event and normal scheduling",
         source="PX4 on Linux runs its loops SCHED_FIFO; bench/README.md: tick jitter",
     )
+    busy_wait: bool = param(
+        False,
+        unit="-",
+        doc="poll between ticks instead of sleeping (one CPU busy; the run log is encoded "
+        "in the polling): a sleeping thread can wake late, by tens of ms on a VM",
+        source="bench/README.md: real-time demo",
+    )
 
 
 # --------------------------------------------------------------------------- mocap

@@ -24,7 +24,6 @@ import collections
 import gc
 import logging
 import math
-import select
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -32,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from flightstack.clock import MocapPhaseLock, request_realtime_priority
+from flightstack.clock import MocapPhaseLock, request_realtime_priority, wait_readable
 from flightstack.config import FlightConfigs
 from flightstack.control import (
     BalanceController,
@@ -277,9 +276,10 @@ class Experiment:
         """Poll the mocap socket as frames arrive until monotonic ``limit`` (or the
         first frame); True if one came. They wait in ``_early_frames`` for the tick."""
         got = False
-        while (remaining := limit - time.monotonic()) > 0.0:
-            ready, _, _ = select.select([fd], [], [], remaining)
-            if ready:
+        busy = self.cfg.timing.busy_wait
+        work = getattr(self.logger, "write_pending", None) if busy else None
+        while limit > time.monotonic():
+            if wait_readable(fd, limit, busy, work):
                 frames_in = self.mocap.poll()
                 self._early_frames.extend(frames_in)
                 got = got or bool(frames_in)

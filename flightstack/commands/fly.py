@@ -107,7 +107,16 @@ def fly(args: argparse.Namespace, progress=None, link=None, plan=None):
     logger = None
     mocap = None
     try:
-        clock = LockstepClock(link) if args.lockstep else RealTimeClock(exp.link.setpoint_rate_hz)
+        if args.lockstep:
+            clock = LockstepClock(link)
+        else:
+            rate = exp.link.setpoint_rate_hz
+            # busy_wait: the clock's final spin covers the whole period (never sleeps)
+            clock = (
+                RealTimeClock(rate, spin_s=2.0 / rate)
+                if exp.timing.busy_wait
+                else RealTimeClock(rate)
+            )
         mocap = MocapClient(server=natnet, now=link.now, up_axis=exp.mocap.up_axis)
         if exp.estimator.jit and not getattr(args, "quiet", False) and _first_compile():
             print(

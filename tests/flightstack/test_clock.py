@@ -192,3 +192,56 @@ def test_realtime_priority_is_fifo_when_granted_and_unchanged_when_not():
     assert (ok, fifo) in (("True", "True"), ("False", "False"))
     if ok == "False":
         assert unchanged == "True"
+
+
+def _udp_pair():
+    import socket
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    return rx, tx
+
+
+@pytest.mark.parametrize("busy", [False, True])
+def test_wait_readable_returns_when_a_frame_arrives(busy):
+    import threading
+
+    from flightstack.clock import wait_readable
+
+    rx, tx = _udp_pair()
+    pieces = []
+
+    def work(n: int) -> int:
+        pieces.append(n)
+        return n
+
+    timer = threading.Timer(0.03, tx.sendto, (b"frame", rx.getsockname()))
+    try:
+        t0 = time.monotonic()
+        timer.start()
+        assert wait_readable(rx.fileno(), t0 + 2.0, busy, work)
+        assert time.monotonic() - t0 >= 0.03 - 1e-3
+        assert rx.recv(64) == b"frame"
+    finally:
+        timer.cancel()
+        rx.close()
+        tx.close()
+    # polling runs the work one message at a time; sleeping never does
+    assert (pieces and set(pieces) == {1}) if busy else pieces == []
+
+
+@pytest.mark.parametrize("busy", [False, True])
+def test_wait_readable_keeps_its_limit(busy):
+    from flightstack.clock import wait_readable
+
+    rx, tx = _udp_pair()
+    calls = []
+    try:
+        limit = time.monotonic() + 0.02
+        assert not wait_readable(rx.fileno(), limit, busy, lambda n: calls.append(time.monotonic()))
+        assert time.monotonic() >= limit
+    finally:
+        rx.close()
+        tx.close()
+    assert bool(calls) == busy  # polling works meanwhile; sleeping does not
