@@ -67,6 +67,8 @@ def one_flight(out: Path, plan, realtime: bool, seed: int, config: Path | None =
     argv = ["--mavlink", f"udpout:127.0.0.1:{port}", "--natnet", "127.0.0.1:0",
             "--realtime" if realtime else "--lockstep", "--seed", str(seed),
             "--log", str(out / "sitl.mcap")]  # fmt: skip
+    if config is not None:
+        argv += ["--config", str(config)]
     sitl = SitlProcess(argv, out / "sitl.log")
     try:
         natnet = sitl.wait_ready(60.0)
@@ -145,6 +147,12 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=3, help="lockstep runs (default 3)")
     ap.add_argument("--skip-realtime", action="store_true")
     ap.add_argument("--realtime-runs", type=int, default=3, help="real-time runs (default 3)")
+    ap.add_argument(
+        "--busy-wait",
+        action="store_true",
+        help="real time with both sides polling: [timing] busy_wait = true and the SITL's "
+        "[clock] realtime_spin_s = 3 ms (never sleeps)",
+    )
     args = ap.parse_args()
     pc = load_planner_configs(None)
     plan = plan_throw(pc.vehicle, pc.pole, pc.throw)
@@ -167,26 +175,34 @@ def main() -> int:
                   flush=True)  # fmt: skip
         rtf = [r["sim_s"] / r["wall_s"] for r in rows]
         rtf_loop = [r["sim_s"] / r["loop_s"] for r in rows]
-        print("\n| lockstep demo flight | value | target |\n|---|---:|---:|")
-        print(f"| real-time factor, fly() end to end (median of {len(rtf)}) | "
-              f"{np.median(rtf):.1f}x | >= 20x (aim 50x) |")  # fmt: skip
-        print(f"| real-time factor, flight loop only (first tick to end) | "
-              f"{np.median(rtf_loop):.1f}x | - |")  # fmt: skip
-        print(f"| set-up before the first tick | "
-              f"{np.median([r['setup_s'] for r in rows]):.2f} s | - |")  # fmt: skip
-        allc = np.concatenate([r["compute_ms"] for r in rows])
-        print(f"| loop compute per tick (wall) p50 / p99 | {pct(allc, 50):.2f} / "
-              f"{pct(allc, 99):.2f} ms | - |")  # fmt: skip
-        print(f"| loop thread CPU per tick (incl. waiting for the SITL's marker) | "
-              f"{np.median([r['loop_cpu_ms'] for r in rows]):.2f} ms | - |")  # fmt: skip
+        if rows:  # (--runs 0: real time only)
+            print("\n| lockstep demo flight | value | target |\n|---|---:|---:|")
+            print(f"| real-time factor, fly() end to end (median of {len(rtf)}) | "
+                  f"{np.median(rtf):.1f}x | >= 20x (aim 50x) |")  # fmt: skip
+            print(f"| real-time factor, flight loop only (first tick to end) | "
+                  f"{np.median(rtf_loop):.1f}x | - |")  # fmt: skip
+            print(f"| set-up before the first tick | "
+                  f"{np.median([r['setup_s'] for r in rows]):.2f} s | - |")  # fmt: skip
+            allc = np.concatenate([r["compute_ms"] for r in rows])
+            print(f"| loop compute per tick (wall) p50 / p99 | {pct(allc, 50):.2f} / "
+                  f"{pct(allc, 99):.2f} ms | - |")  # fmt: skip
+            print(f"| loop thread CPU per tick (incl. waiting for the SITL's marker) | "
+                  f"{np.median([r['loop_cpu_ms'] for r in rows]):.2f} ms | - |")  # fmt: skip
         if args.skip_realtime:
             return 0
+        config = None
+        if args.busy_wait:
+            config = Path(tmp) / "busy"
+            config.mkdir()
+            (config / "experiment.toml").write_text("[timing]\nbusy_wait = true\n")
+            (config / "sitl.toml").write_text("[clock]\nrealtime_spin_s = 0.003\n")
         rt = [
-            one_flight(Path(tmp) / f"rt{i}", plan, realtime=True, seed=1 + i)
+            one_flight(Path(tmp) / f"rt{i}", plan, realtime=True, seed=1 + i, config=config)
             for i in range(args.realtime_runs)
         ]
         ok = sum(r["success"] for r in rt)
-        print(f"\nreal time, default configs: {ok} of {len(rt)} flights ended in success")
+        what = "both sides polling (--busy-wait)" if args.busy_wait else "default configs"
+        print(f"\nreal time, {what}: {ok} of {len(rt)} flights ended in success")
         for i, r in enumerate(rt):
             verdict = "success" if r["success"] else "ABORT " + r["reason"]
             print(f"  run {i + 1}: {r['sim_s']:.1f} s flown, {r['late_ticks']} ticks started "
