@@ -45,7 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flightstack.estimation.config import EstimatorConfig
-from flightstack.estimation.frame_step import ESTIMATE_SEGMENTS, FRAME_SEGMENTS, frame_calls
+from flightstack.estimation.frame_step import frame_calls
 from flightstack.estimation.pole_ekf import (
     FREE_STEPS,
     AttachedPoleEKF,
@@ -156,17 +156,19 @@ class PoleVehicleEstimator:
     def update_mocap(self, frame) -> None:
         """Process one mocap frame (``flightstack.mocap.MocapFrame``) at its capture time."""
         t = float(frame.t_capture)
-        if self.t_frame is not None and t <= self.t_frame:
-            self.frames_out_of_order += 1
-            return
+        t_frame = self.t_frame
+        if t_frame is not None:
+            if t <= t_frame:
+                self.frames_out_of_order += 1
+                return
+            self._frame_dt = min(t - t_frame, 0.05)
         self.frames += 1
-        if self.t_frame is not None:
-            self._frame_dt = min(t - self.t_frame, 0.05)
-        vb = frame.bodies.get(self.cfg.vehicle_body)
-        pb = frame.bodies.get(self.cfg.pole_body)
+        bodies, cfg = frame.bodies, self.cfg
+        vb = bodies.get(cfg.vehicle_body)
+        pb = bodies.get(cfg.pole_body)
         v_ok = vb is not None and vb.tracking_valid
         p_ok = pb is not None and pb.tracking_valid
-        if self.vehicle.initialised and self._fused_frame(t, vb, pb, v_ok, p_ok):
+        if v_ok and p_ok and self.vehicle.t is not None and self._fused_frame(t, vb, pb):
             return
         if not self.vehicle.initialised:
             if not v_ok:
@@ -201,26 +203,39 @@ class PoleVehicleEstimator:
         else:
             self._free_frame(t, segments, p_meas, n_meas, p_q, P_q)
 
-    def _fused_frame(self, t: float, vb, pb, v_ok: bool, p_ok: bool) -> bool:
+    def _fused_frame(self, t: float, vb, pb) -> bool:
         """The common frame (both bodies seen, attached or free without the release
         test, at most one free step) in one compiled call (``frame_step.py``), the
         same numbers as the per-filter path; False, with nothing changed, if not."""
-        if self._fused is None or not (v_ok and p_ok) or self.mode is None or self._validating:
+        mode = self.mode
+        if self._fused is None or mode is None or self._validating:
             return False
-        if self.mode == ATTACHED:
-            fn, pole_args = self._fused["attached"], (self.attached.x, self.attached.P.ravel("F"))
+        if mode == ATTACHED:
+            f = self.attached
+            call = self._fused["attached"]
+            s_in, rows, pv_in, qv_in, x_in, P_in, pp_in, qp_in = call.inputs
         else:
-            rest = t - self.free.t
+            f = self.free
+            rest = t - f.t
             if rest > self.cfg.max_step:
                 return False
-            fn = self._fused["rest" if self.free.resting else "free"]
-            pole_args = (self.free.x, self.free.P.ravel("F"), (rest if rest > 1e-9 else 0.0,))
-        rows = self.vehicle.rows_to(t, FRAME_SEGMENTS)
-        if rows is None:
+            call = self._fused["rest" if f.resting else "free"]
+            s_in, rows, pv_in, qv_in, x_in, P_in, h_in, pp_in, qp_in = call.inputs
+            h_in[0] = rest if rest > 1e-9 else 0.0
+        if not self.vehicle.rows_into(rows, t):
             return False
+        # the inputs written into the call's buffer in place (see PackedCall)
         p_v, q_v = np.asarray(vb.p, dtype=float), np.asarray(vb.q, dtype=float)
-        p_meas, q_p = np.asarray(pb.p, dtype=float), np.asarray(pb.q, dtype=float)
-        out = fn(self.vehicle.packed_state(), rows, p_v, q_v, *pole_args, p_meas, q_p)
+        p_meas = np.asarray(pb.p, dtype=float)
+        s_in[:] = self.vehicle.packed_state()
+        pv_in[:] = p_v
+        qv_in[:] = q_v
+        x_in[:] = f.ekf.x
+        P_in[:] = f.ekf.P.ravel("F")
+        pp_in[:] = p_meas
+        qp_in[:] = pb.q
+        call.run()
+        out = call.outputs()
         s_prior, s_next, acc, n_meas, x, P, nis_v, nis = out[0:8]
         self.t_frame = t
         v_accepted = self.vehicle.take_frame(t, s_prior, s_next, nis_v, p_v, q_v)
@@ -257,10 +272,12 @@ class PoleVehicleEstimator:
         self._check_resting(t)
 
     def _check_resting(self, t: float) -> None:
+        if self.free.resting:
+            return
         x = self.free.x
         z_low = float(x[2] - self.pole_cfg.L * abs(x[8]))
         z_next = z_low + min(float(x[5]), 0.0) * self._frame_dt  # where it is at the next frame
-        if not self.free.resting and z_next <= self.cfg.ground + self.cfg.land_margin:
+        if z_next <= self.cfg.ground + self.cfg.land_margin:
             self.free.set_resting(2 * self._frame_dt)
             self._rest_time = t
             self._event(t, "INFO", f"pole at rest on the ground (lowest point {z_low:.3f} m)")
@@ -277,30 +294,30 @@ class PoleVehicleEstimator:
 
     def _attached_frame(self, t, segments, p_meas, n_meas, p_q, P_q, fused=None) -> None:
         """``fused``: the compiled frame's (innovation, gap, F_N / m_p)."""
+        att, cfg = self.attached, self.cfg
         if fused is None:
-            self.attached.predict(segments, t)
+            att.predict(segments, t)
             accepted = self._attached_update(p_meas, n_meas, p_q, P_q)
         else:
             inn, gap, force = fused
-            self.attached.t = t
-            accepted = self.attached.apply(inn)
+            att.t = t
+            accepted = att.apply(inn)
         if accepted:
             self.t_pole = t
-        if self.attached.consecutive_rejections >= self.cfg.reset_after:
+        if att.consecutive_rejections >= cfg.reset_after:
             self._reset_pole(t, "attached", p_meas, n_meas, p_q)
             fused = None  # the force of the new state
         if fused is None:
             gap = float(np.linalg.norm(p_meas - self.pole_cfg.L * n_meas - p_q))
             R, a_q = self.vehicle.thrust_now()
-            force = self.attached.normal_force(R, a_q)
-        self.last_gap = gap
-        self._gap_count = self._gap_count + 1 if self.last_gap > self.cfg.release_gap else 0
-        self.last_normal_force = force
-        if self._gap_count >= self.cfg.release_gap_frames:
+            force = att.normal_force(R, a_q)
+        self.last_gap, self.last_normal_force = gap, force
+        self._gap_count = self._gap_count + 1 if gap > cfg.release_gap else 0
+        if self._gap_count >= cfg.release_gap_frames:
             self._release(t, validate=False)
             self.free.reset(t, p_meas, n_meas)
             self._event(t, "WARNING", f"pole left the vehicle (tip {self.last_gap:.3f} m away)")
-        elif self.last_normal_force < self.cfg.release_force:
+        elif force < cfg.release_force:
             self._release(t, validate=True)
             self._event(
                 t, "INFO", f"pole released (normal force {self.last_normal_force:.2f} m/s^2)"
@@ -422,36 +439,41 @@ class PoleVehicleEstimator:
     def _fused_estimate(self, now: float) -> tuple[VehicleEstimate, PoleEstimate] | None:
         """:meth:`estimate`, vehicle and pole in one compiled call (``frame_step.py``),
         when the interval fits one call; None if not."""
-        if self._fused is None or self.mode is None or not now > self.vehicle.t:
+        mode, veh = self.mode, self.vehicle
+        if self._fused is None or mode is None or not now > veh.t:
             return None
-        rows = self.vehicle.rows_to(now, ESTIMATE_SEGMENTS)
-        if rows is None:
-            return None
-        if self.mode == ATTACHED:
+        if mode == ATTACHED:
             f = self.attached
-            s, _acc, acc, x, P, s_p = self._fused["attached_estimate"](
-                self.vehicle.packed_state(), rows, f.x, f.P.ravel("F")
+            call = self._fused["attached_estimate"]
+            s_in, rows_in, x_in, P_in = call.inputs
+            if not veh.rows_into(rows_in, now):
+                return None
+        else:
+            f = self.free
+            hs = f._steps(max(now, f.t))
+            if len(hs) > FREE_STEPS:
+                return None
+            call = self._fused["rest_estimate" if f.resting else "free_estimate"]
+            s_in, rows_in, x_in, P_in, h_in = call.inputs
+            if not veh.rows_into(rows_in, now):
+                return None
+            h_in[:] = hs + [0.0] * (FREE_STEPS - len(hs))
+        # the inputs written into the call's buffer in place (see PackedCall)
+        s_in[:] = veh.packed_state()
+        x_in[:] = f.ekf.x
+        P_in[:] = f.ekf.P.ravel("F")
+        call.run()
+        if mode == ATTACHED:
+            s, _acc, acc, x, P, s_p = call.outputs()
+            pole = PoleEstimate(
+                now, ATTACHED, s_p, x, P.reshape((4, 4), order="F"), f.nis, f.rejected
             )
-            P = P.reshape((4, 4), order="F")
-            pole = PoleEstimate(now, ATTACHED, s_p, x, P, f.nis, f.rejected)
-            return self.vehicle.estimate_of(now, s, acc), pole
-        f = self.free
-        hs = f._steps(max(now, f.t))
-        if len(hs) > FREE_STEPS:
-            return None
-        fn = self._fused["rest_estimate" if f.resting else "free_estimate"]
-        s, _acc, acc, s_p, P = fn(
-            self.vehicle.packed_state(),
-            rows,
-            f.x,
-            f.P.ravel("F"),
-            hs,
-            [0.0] * (FREE_STEPS - len(hs)),
-        )
+            return veh.estimate_of(now, s, acc), pole
+        s, _acc, acc, s_p, P = call.outputs()
         pole = PoleEstimate(now, FREE, s_p, None, P.reshape((12, 12), order="F"), f.nis, f.rejected)
         if not f.resting:
             self._update_prediction(now, s_p)
-        return self.vehicle.estimate_of(now, s, acc), pole
+        return veh.estimate_of(now, s, acc), pole
 
     def _update_prediction(self, now: float, s_p: np.ndarray) -> None:
         if (

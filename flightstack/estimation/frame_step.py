@@ -173,11 +173,20 @@ def _packed(fn: ca.Function) -> ca.Function:
 class PackedCall:
     """A compiled :func:`_packed` function called with the original inputs (arrays,
     lists or 1-element sequences); returns flat views of a copy of its outputs, and
-    the trailing scalar outputs as floats."""
+    the trailing scalar outputs as floats.
+
+    The flight loop's calls fill the input buffer in place instead: ``inputs[i]`` is
+    the flat (column-major) view of input ``i``; then :meth:`run` and :meth:`outputs`
+    (what a call returns). One ``np.concatenate`` of many small pieces, lists among
+    them, costs more Python than the compiled arithmetic it feeds."""
 
     def __init__(self, fn: ca.Function, packed: ca.Function):
         self._fast = _Fast(packed)
         self._in = self._fast.args[0]
+        self._res = self._fast.res[0]
+        ends = np.cumsum([fn.numel_in(i) for i in range(fn.n_in())]).tolist()
+        self.inputs = [self._in[a:b] for a, b in zip([0, *ends[:-1]], ends, strict=True)]
+        self.run = self._fast._run
         sizes = [fn.numel_out(i) for i in range(fn.n_out())]
         n_vec = len(sizes)
         while n_vec and sizes[n_vec - 1] == 1:
@@ -189,7 +198,11 @@ class PackedCall:
     def __call__(self, *args) -> list:
         np.concatenate(args, out=self._in)
         self._fast._run()
-        block = self._fast.res[0].copy()
+        return self.outputs()
+
+    def outputs(self) -> list:
+        """The last run's outputs: flat views of one copy, the trailing scalars as floats."""
+        block = self._res.copy()
         return [block[s] for s in self._slices] + block[self._n :].tolist()
 
 

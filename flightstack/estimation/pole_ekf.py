@@ -987,10 +987,10 @@ class PoleEstimate:
         return math.acos(max(-1.0, min(1.0, float(self.s_p[8]))))
 
     def message(self) -> PoleEstimateMsg:
-        ab = [None] * 4 if self.ab is None else [float(v) for v in self.ab]
+        s = self.s_p.tolist()  # one conversion, then list slices (runs every tick)
+        ab = [None] * 4 if self.ab is None else self.ab.tolist()
         return PoleEstimateMsg(
-            t=self.t, mode=self.mode, p=self.p.tolist(), v=self.v.tolist(),
-            n=self.n.tolist(), omega=self.omega.tolist(),
+            t=self.t, mode=self.mode, p=s[0:3], v=s[3:6], n=s[6:9], omega=s[9:12],
             a=ab[0], b=ab[1], a_dot=ab[2], b_dot=ab[3],
-            cov_diag=np.diag(self.cov).tolist(), nis=self.nis, rejected=self.rejected,
+            cov_diag=self.cov.diagonal().tolist(), nis=self.nis, rejected=self.rejected,
         )  # fmt: skip

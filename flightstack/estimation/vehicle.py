@@ -69,6 +69,8 @@ _NS = 65
 _NROW = 15
 SEGMENTS = 8  # segments per compiled call; longer intervals take several calls
 _NO_RATES = (0.0,) * 8 + (1.0,)  # a row's end: no telemetry rate at either end, active
+_NO_COMMAND = (0.0,) * 5  # a row's command part (a_q, rate, has_command) before any command
+_NO_COMMAND_ROW = np.array([0.0, *_NO_COMMAND, *_NO_RATES])  # its whole row, h = 0
 
 
 @dataclass
@@ -111,7 +113,7 @@ class VehicleEstimate:
             q=self.q.tolist(),
             omega=self.omega.tolist(),
             thrust_scale=self.thrust_scale,
-            cov_diag=np.diag(self.cov).tolist(),
+            cov_diag=self.cov.diagonal().tolist(),
         )
 
 
@@ -120,14 +122,18 @@ class InputHistory:
     """Commanded (a_q, FLU rates) and telemetry rates, with their times, for a short while."""
 
     keep: float = 1.0  # s of history kept
-    commands: deque = field(default_factory=deque)  # (t, a_q, omega (3,))
+    # (t, a_q, omega (3,), (a_q, *omega, 1.0) as floats: a compiled segment row's
+    # command part, and that row without telemetry rates and h = 0 as an array)
+    commands: deque = field(default_factory=deque)
     rates: deque = field(default_factory=deque)  # telemetry body rates (t, omega (3,))
 
     def set_inputs(self, t: float, a_q: float, omega) -> None:
         w = np.asarray(omega, dtype=float).reshape(3)
         if self.commands and t < self.commands[-1][0]:
             return  # a command from the past cannot be applied any more
-        self.commands.append((float(t), float(a_q), w))
+        a = float(a_q)
+        part = (a, *w.tolist(), 1.0)
+        self.commands.append((float(t), a, w, part, np.array([0.0, *part, *_NO_RATES])))
         while len(self.commands) > 2 and self.commands[1][0] < t - self.keep:
             self.commands.popleft()
 
@@ -149,14 +155,18 @@ class InputHistory:
 
     def command_at(self, t: float) -> tuple[float, np.ndarray] | None:
         """The command in force at ``t`` (the first one if ``t`` precedes all)."""
+        c = self.entry_at(t)
+        return None if c is None else (c[1], c[2])
+
+    def entry_at(self, t: float) -> tuple | None:
+        """The ``commands`` entry of :meth:`command_at`."""
         if not self.commands:
             return None
         # newest first: t is nearly always within the last few commands
         for c in reversed(self.commands):
             if c[0] <= t:
-                return c[1], c[2]
-        c = self.commands[0]
-        return c[1], c[2]
+                return c
+        return self.commands[0]
 
     def breakpoints(self, t0: float, t1: float) -> list[float]:
         """Times in (t0, t1) where the command changes or a rate was measured, with
@@ -276,7 +286,8 @@ class VehicleFilter:
         self.kf.H = np.hstack([np.eye(3), np.zeros((3, 4))])
         self.kf.R = np.eye(3) * cfg.noise_pos**2
         self.t: float | None = None
-        self.shape: _Shape | None = None
+        self._s: np.ndarray | None = None
+        self._shape: _Shape | None = None
         self.gate = float(chi2.ppf(cfg.gate_probability, 3))
         self.nis: float | None = None
         self.rejected = False
@@ -284,6 +295,7 @@ class VehicleFilter:
         self.resets = 0
         self.last_reset_t: float | None = None
         self.frames_used = 0
+        self._s_prior: np.ndarray | None = None
         self.x_prior = np.zeros(7)
         self.P_prior = np.eye(7)
         self.frames_rejected = 0
@@ -293,11 +305,47 @@ class VehicleFilter:
         if self._fast:
             frame_fn, predict_fn = vehicle_functions(vehicle, cfg)
             self._frame_fn, self._predict_fn = _Fast(frame_fn), _Fast(predict_fn)
-        self._s: np.ndarray | None = None
 
     @property
     def initialised(self) -> bool:
         return self.t is not None
+
+    # On the compiled path the state lives packed (``_s``, the prior ``_s_prior``);
+    # shape and prior are unpacked when first read, which most frames do not.
+
+    @property
+    def shape(self) -> _Shape | None:
+        """Attitude and lags at the filter time."""
+        if self._shape is None and self._s is not None:
+            s = self._s
+            self._shape = _Shape(s[56:60], float(s[60]), s[61:64], bool(s[64]))
+        return self._shape
+
+    @shape.setter
+    def shape(self, value: _Shape | None) -> None:
+        self._shape = value
+
+    @property
+    def x_prior(self) -> np.ndarray:
+        """(p, v, k) predicted to the newest frame, before its correction."""
+        if self._x_prior is None:
+            self._x_prior = self._s_prior[0:7]
+        return self._x_prior
+
+    @x_prior.setter
+    def x_prior(self, value: np.ndarray) -> None:
+        self._x_prior = value
+
+    @property
+    def P_prior(self) -> np.ndarray:
+        """The covariance of :attr:`x_prior`."""
+        if self._P_prior is None:
+            self._P_prior = self._s_prior[7:56].reshape((7, 7), order="F")
+        return self._P_prior
+
+    @P_prior.setter
+    def P_prior(self, value: np.ndarray) -> None:
+        self._P_prior = value
 
     # ------------------------------------------------------------------ model
 
@@ -487,7 +535,7 @@ class VehicleFilter:
         """A compiled frame's outputs (packed prior and posterior at ``t``, the
         pose's NIS) gated and taken as :meth:`frame` does; whether it was accepted."""
         self.t = t
-        self.x_prior, self.P_prior = s_prior[0:7], s_prior[7:56].reshape((7, 7), order="F")
+        self._s_prior, self._x_prior, self._P_prior = s_prior, None, None
         if self._gate(nis, p, q):
             self._set_state(s_post)
             return True
@@ -509,14 +557,13 @@ class VehicleFilter:
 
     def _set_state(self, s: np.ndarray) -> None:
         """kf.x, kf.P and the shape as views of a packed state that nothing else holds."""
-        self._s = s
+        self._s, self._shape = s, None
         self.kf.x, self.kf.P = s[0:7], s[7:56].reshape((7, 7), order="F")
-        self.shape = _Shape(s[56:60], float(s[60]), s[61:64], bool(s[64]))
 
     def _rows(self, t0: float, t1: float) -> list[float]:
         """The steps :meth:`propagate` takes from t0 to t1, as flat segment rows."""
         inputs, max_step = self.inputs, self.cfg.max_step
-        has_cmd = 1.0 if inputs.commands else 0.0
+        entry_at = inputs.entry_at
         rates = bool(inputs.rates)  # the offboard loop sends none
         rows: list[float] = []
         ts = inputs.breakpoints(t0, t1)
@@ -525,9 +572,9 @@ class VehicleFilter:
             while rest > 1e-9:
                 h = min(rest, max_step)
                 s0 = tb - rest
-                cmd = inputs.command_at(s0)
-                a, w = (0.0, _ZERO3) if cmd is None else cmd
-                rows += (h, a, *w.tolist(), has_cmd)
+                c = entry_at(s0)
+                rows.append(h)
+                rows += _NO_COMMAND if c is None else c[3]
                 if rates:
                     for r in (inputs.rate_at(s0), inputs.rate_at(s0 + h)):
                         rows += (0.0, 0.0, 0.0, 0.0) if r is None else (1.0, r[0], r[1], r[2])
@@ -537,13 +584,39 @@ class VehicleFilter:
                 rest -= h
         return rows
 
-    def rows_to(self, t1: float, segments: int = SEGMENTS) -> list[float] | None:
-        """The segment rows from the filter time to ``t1`` padded for one compiled
-        call of ``segments`` rows (as ``frame_step`` takes them), or None if more."""
-        rows = self._rows(self.t, t1)
-        if not self._fast or len(rows) > _NROW * segments:
-            return None
-        return rows + [0.0] * (_NROW * segments - len(rows))
+    def rows_into(self, buf: np.ndarray, t1: float) -> bool:
+        """:meth:`_rows` from the filter time to ``t1`` written into ``buf`` (a compiled
+        call's rows input, as ``frame_step`` takes them), zero-padded; False (``buf``
+        partly written) if they do not fit."""
+        if not self._fast:
+            return False
+        inputs = self.inputs
+        if inputs.rates:  # telemetry rates in the rows: the general way
+            rows = self._rows(self.t, t1)
+            n = len(rows)
+            if n > len(buf):
+                return False
+            buf[:n] = rows
+            buf[n:] = 0.0
+            return True
+        # The offboard loop's case: each row is its command's (InputHistory.commands)
+        # with h in front; the same steps as _rows, without a list of floats to convert.
+        max_step, entry_at = self.cfg.max_step, inputs.entry_at
+        k, end = 0, len(buf)
+        ts = inputs.breakpoints(self.t, t1)
+        for ta, tb in zip(ts[:-1], ts[1:], strict=True):
+            rest = tb - ta
+            while rest > 1e-9:
+                if k == end:
+                    return False
+                h = min(rest, max_step)
+                c = entry_at(tb - rest)
+                buf[k : k + _NROW] = _NO_COMMAND_ROW if c is None else c[4]
+                buf[k] = h
+                k += _NROW
+                rest -= h
+        buf[k:] = 0.0
+        return True
 
     @staticmethod
     def segments_of(rows: list[float], acc: np.ndarray) -> Segments:
@@ -554,9 +627,11 @@ class VehicleFilter:
 
     def estimate_of(self, now: float, s: np.ndarray, acc: np.ndarray) -> VehicleEstimate:
         """The estimate at ``now`` of a packed state that nothing else holds."""
+        # (positional: keywords cost a third more, and this runs every tick)
+        # t, p, v, q, omega, acc, thrust_scale, cov
         return VehicleEstimate(
-            t=now, p=s[0:3], v=s[3:6], q=s[56:60], omega=s[61:64], acc=acc,
-            thrust_scale=float(s[6]), cov=s[7:56].reshape((7, 7), order="F"),
+            now, s[0:3], s[3:6], s[56:60], s[61:64], acc, float(s[6]),
+            s[7:56].reshape((7, 7), order="F"),
         )  # fmt: skip
 
     def _run(self, t0: float, t1: float, last: _Fast, *args) -> tuple[list[np.ndarray], Segments]:

@@ -1,0 +1,184 @@
+"""The flight loop's lean estimator path against the general one.
+
+The fused calls fill their compiled input buffer in place (``PackedCall.inputs``),
+the segment rows are written from per-command templates (``VehicleFilter.rows_into``),
+the vehicle's shape and prior are unpacked only when read, and the estimates'
+messages convert each array once: each must give exactly what the general code
+gives (the rows and the call bit for bit; the estimates to the compiled-vs-numpy
+tolerance of ``test_estimation_compiled``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from test_estimation_sim import mocap_frames, simulate
+
+from flightstack.estimation import FREE, EstimatorConfig, PoleVehicleEstimator
+from flightstack.estimation.frame_step import frame_calls
+from flightstack.estimation.vehicle import _NROW, InputHistory, VehicleFilter
+from planner.config import PoleConfig, VehicleConfig
+
+VEH, POLE = VehicleConfig(), PoleConfig()
+
+# --------------------------------------------------------------------------- segment rows
+
+_time = st.floats(0.0, 0.2, allow_nan=False)
+_rate = st.lists(st.floats(-3.0, 3.0, allow_nan=False), min_size=3, max_size=3)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    commands=st.lists(st.tuples(_time, st.floats(0.0, 20.0), _rate), max_size=12),
+    rates=st.lists(st.tuples(_time, _rate), max_size=4),
+    t0=_time,
+    span=st.floats(1e-6, 0.08),
+    max_step=st.sampled_from([0.004, 0.01, 0.02]),
+    segments=st.integers(1, 6),
+)
+def test_rows_into_writes_the_rows(commands, rates, t0, span, max_step, segments):
+    """Any command history (repeated times too), with or without telemetry rates:
+    the buffer holds ``_rows`` zero-padded, bit for bit; False if they do not fit."""
+    inputs = InputHistory()
+    for t, a, w in sorted(commands, key=lambda c: c[0]):
+        inputs.set_inputs(t, a, w)
+    for t, w in sorted(rates, key=lambda r: r[0]):
+        inputs.set_rate(t, w)
+    vf = VehicleFilter(VEH, EstimatorConfig(max_step=max_step), inputs)
+    vf.t = t0
+    rows = vf._rows(t0, t0 + span)
+    buf = np.full(_NROW * segments, np.nan)
+    ok = vf.rows_into(buf, t0 + span)
+    assert ok == (len(rows) <= len(buf))
+    if ok:
+        want = np.array(rows + [0.0] * (len(buf) - len(rows)))
+        assert want.tobytes() == buf.tobytes()
+
+
+def test_rows_into_before_any_command_and_without_jit():
+    inputs = InputHistory()
+    vf = VehicleFilter(VEH, EstimatorConfig(), inputs)
+    vf.t = 1.0
+    buf = np.full(_NROW * 3, np.nan)
+    assert vf.rows_into(buf, 1.025)
+    assert np.array_equal(buf, np.array(vf._rows(1.0, 1.025)))
+    np.testing.assert_allclose(buf[0::_NROW], [0.01, 0.01, 0.005], rtol=1e-9)
+    assert not np.any(buf[5::_NROW])  # no command in force: a zero "has command" flag
+    slow = VehicleFilter(VEH, EstimatorConfig(jit=False), inputs)
+    slow.t = 1.0
+    assert not slow.rows_into(buf, 1.025)  # the rows only feed compiled calls
+
+
+# --------------------------------------------------------------------------- packed calls
+
+
+@pytest.mark.parametrize("name", ["attached", "free", "attached_estimate", "free_estimate"])
+def test_packed_call_filled_in_place_is_the_call(name):
+    """``inputs`` + ``run`` + ``outputs`` return what calling with the arguments does,
+    and the outputs do not change when the buffers are used again."""
+    calls = frame_calls(VEH, POLE, EstimatorConfig())
+    call = calls[name]
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        args = [rng.normal(0, 0.3, len(v)) for v in call.inputs]
+        args[0][56:60] = [1.0, 0.0, 0.0, 0.0]  # a unit attitude; the rest is any number
+        want = call(*args)
+        for view, a in zip(call.inputs, args, strict=True):
+            view[:] = a
+        call.run()
+        got = call.outputs()
+        call(*[a + 1.0 for a in args])  # the returned arrays are copies
+        assert len(got) == len(want)
+        for g, w in zip(got, want, strict=True):
+            assert np.asarray(g).tobytes() == np.asarray(w).tobytes()
+
+
+# --------------------------------------------------------------------------- estimator
+
+
+def _trace(truth, frames, cfg):
+    est = PoleVehicleEstimator(VEH, POLE, cfg)
+    out, fi = [], 0
+    for k, (_tc, a_q, omega) in enumerate(truth.commands):
+        now = k * 0.01
+        while fi < len(frames) and frames[fi][0] <= now + 1e-9:
+            est.update_mocap(frames[fi][1])
+            fi += 1
+            vf = est.vehicle
+            if vf.initialised:
+                sh = vf.shape
+                out.append(("frame", est.mode, vf.x_prior.copy(), vf.P_prior.copy(),
+                            vf.kf.x.copy(), sh.q.copy(), sh.a_eff, sh.w_eff.copy(),
+                            sh.commands_in_force, est.last_gap, est.last_normal_force))  # fmt: skip
+        v, p = est.estimate(now)
+        out.append(("estimate", v, p, v.message().to_dict(), p.message().to_dict()))
+        est.set_inputs(now, a_q, omega)
+    return est, out
+
+
+def _close(a, b, what):
+    if isinstance(a, float | int | bool | str) or a is None:
+        if isinstance(a, float) and isinstance(b, float):
+            assert abs(a - b) <= 1e-7 * max(1.0, abs(a)) or (np.isnan(a) and np.isnan(b)), what
+        else:
+            assert a == b, what
+        return
+    np.testing.assert_allclose(np.asarray(b, float), np.asarray(a, float), rtol=1e-6, atol=1e-9)
+
+
+@settings(max_examples=4, deadline=None)
+@given(seed=st.integers(0, 10_000), throw=st.booleans())
+def test_estimator_lean_path_is_the_numpy_path(seed, throw):
+    """Random flights (drops, outliers): every frame's vehicle prior, state and shape
+    (read through the lazy unpacking), every estimate and both messages of each tick
+    agree between the compiled lean path and the numpy one."""
+    truth = simulate(VEH, POLE, 2.4, throw_at=1.4 if throw else None, seed=seed)
+    frames = mocap_frames(truth, drop=0.05, outliers=0.01, seed=seed + 1)
+    (ref, a), (fast, b) = (_trace(truth, frames, EstimatorConfig(jit=j)) for j in (False, True))
+    assert fast._fused is not None and ref._fused is None
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        assert x[0] == y[0]
+        if x[0] == "frame":
+            assert x[1] == y[1] and x[8] == y[8]
+            for i in (2, 3, 4, 5, 6, 7, 9, 10):
+                _close(x[i], y[i], f"frame field {i}")
+            continue
+        (va, pa, vma, pma), (vb, pb, vmb, pmb) = x[1:], y[1:]
+        assert va.valid == vb.valid and pa.valid == pb.valid and pa.mode == pb.mode
+        if not (va.valid and pa.valid):
+            continue
+        for key in vma:
+            _close(vma[key], vmb[key], f"vehicle message {key}")
+        for key in pma:
+            _close(pma[key], pmb[key], f"pole message {key}")
+        np.testing.assert_allclose(vb.cov, va.cov, rtol=1e-7, atol=1e-15)
+        np.testing.assert_allclose(pb.s_p, pa.s_p, rtol=0, atol=1e-9)
+    assert [e.message for e in ref.pop_events()] == [e.message for e in fast.pop_events()]
+
+
+def test_messages_carry_the_estimate():
+    """Each message field is the estimate's own number (attached and free)."""
+    truth = simulate(VEH, POLE, 2.4, throw_at=1.4, seed=5)
+    est, out = _trace(truth, mocap_frames(truth, seed=6), EstimatorConfig())
+    seen = set()
+    for rec in out:
+        if rec[0] != "estimate":
+            continue
+        v, p, vm, pm = rec[1:]
+        if not v.valid:  # NaN goes to the log as null
+            continue
+        assert vm["cov_diag"] == [v.cov[i, i] for i in range(7)]
+        assert vm["p"] == list(v.p) and vm["q"] == list(v.q) and vm["omega"] == list(v.omega)
+        if not p.valid:
+            continue
+        seen.add(p.mode)
+        want = [list(p.p), list(p.v), list(p.n), list(p.omega)]
+        assert [pm[k] for k in ("p", "v", "n", "omega")] == want
+        assert pm["cov_diag"] == [p.cov[i, i] for i in range(len(p.cov))]
+        ab = [pm[k] for k in ("a", "b", "a_dot", "b_dot")]
+        assert ab == ([None] * 4 if p.ab is None else list(p.ab))
+        assert all(type(x) is float for x in pm["p"] + pm["cov_diag"])
+    assert seen == {"attached", FREE}
