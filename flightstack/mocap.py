@@ -124,7 +124,19 @@ class MocapFrame:
 
     def log_records(self) -> list[tuple[str, MocapBody]]:
         """``(topic, message)`` per body for the run log (``/mocap/<body>``)."""
-        return [(f"/mocap/{name}", MocapBody.of(self, b)) for name, b in self.bodies.items()]
+        of = MocapBody.of
+        return [(_topic(name), of(self, b)) for name, b in self.bodies.items()]
+
+
+_TOPICS: dict[str, str] = {}
+
+
+def _topic(body: str) -> str:
+    """``/mocap/<body>``, made once per body name (this runs for every body of every frame)."""
+    topic = _TOPICS.get(body)
+    if topic is None:
+        topic = _TOPICS[body] = f"/mocap/{body}"
+    return topic
 
 
 @dataclass
@@ -144,16 +156,18 @@ class MocapBody(Message):
 
     @classmethod
     def of(cls, frame: MocapFrame, pose: RigidBodyPose) -> MocapBody:
+        # positional, in field order: body, id, frame_number, t_capture, t_receive, p, q,
+        # tracking_valid, mean_error (by keyword the call costs twice as much)
         return cls(
-            body=pose.name,
-            id=pose.id,
-            frame_number=frame.frame_number,
-            t_capture=frame.t_capture,
-            t_receive=frame.t_receive,
-            p=pose.p.tolist(),
-            q=pose.q.tolist(),
-            tracking_valid=pose.tracking_valid,
-            mean_error=pose.mean_error,
+            pose.name,
+            pose.id,
+            frame.frame_number,
+            frame.t_capture,
+            frame.t_receive,
+            pose.p.tolist(),
+            pose.q.tolist(),
+            pose.tracking_valid,
+            pose.mean_error,
         )
 
 
@@ -376,14 +390,22 @@ def _skip_channels(data: bytes, pos: int, n: int) -> int:
     return pos
 
 
-def _decode_rigid_bodies_only(
-    payload: bytes, sized: bool, precision_stamp: bool
-) -> _RawFrame | None:
+# The frame's parts as the client takes them: (frame_number, bodies, timestamp,
+# stamp_mid_exposure, stamp_data_received, stamp_transmit, models_changed), each body
+# the tuple _RB unpacks (id, x, y, z, qx, qy, qz, qw, mean_error, params). decode_frame
+# wraps them in _RawFrame and _RawBody; the client reads them as they are (named tuples
+# per body and frame were a tenth of its cost per frame).
+#: Runs of empty datasets (count, and byte size from 4.1): 2 or 4 and 5 of them.
+_ZEROS = {n: bytes(n) for n in (2 * 4, 2 * 8, 4 * 4, 5 * 8)}
+
+
+def _rigid_bodies_only(payload: bytes, sized: bool, precision_stamp: bool) -> tuple | None:
     """The common frame, rigid bodies and every other dataset empty (Motive streaming
     rigid bodies only, our SITL), read at fixed offsets; None for anything else."""
     empty = 8 if sized else 4  # an empty dataset: count 0 (and byte size 0)
     pos = 4 + 2 * empty  # frame number, marker sets, legacy unlabeled markers
-    if len(payload) < pos + empty or payload[4:pos] != bytes(2 * empty):
+    size = len(payload)
+    if size < pos + empty or payload[4:pos] != _ZEROS[2 * empty]:
         return None
     (n,) = _I32.unpack_from(payload, pos)
     pos += 4
@@ -396,25 +418,44 @@ def _decode_rigid_bodies_only(
     # skeletons, (assets,) labeled markers, force plates, devices
     tail = (5 if sized else 4) * empty
     end = stop + tail + _SUFFIX_TIMES.size + (8 if precision_stamp else 0) + _PARAMS.size
-    if not 0 <= n <= 100_000 or end > len(payload) or payload[stop : stop + tail] != bytes(tail):
+    if not 0 <= n <= 100_000 or end > size or payload[stop : stop + tail] != _ZEROS[tail]:
         return None
-    bodies = [
-        _RawBody(bid, (x, y, z), (qx, qy, qz, qw), err, bool(params & 0x01))
-        for bid, x, y, z, qx, qy, qz, qw, err, params in _RB.iter_unpack(payload[pos:stop])
-    ]
-    pos = stop + tail
-    _tc, _tcs, timestamp, mid, received, transmit = _SUFFIX_TIMES.unpack_from(payload, pos)
+    bodies = list(_RB.iter_unpack(payload[pos:stop]))
+    _tc, _tcs, timestamp, mid, received, transmit = _SUFFIX_TIMES.unpack_from(payload, stop + tail)
     (params,) = _PARAMS.unpack_from(payload, end - _PARAMS.size)
     (frame_number,) = _I32.unpack_from(payload, 0)
-    return _RawFrame(frame_number, bodies, timestamp, mid, received, transmit, bool(params & 0x02))
+    return frame_number, bodies, timestamp, mid, received, transmit, bool(params & 0x02)
+
+
+def _raw_frame(parts: tuple) -> _RawFrame:
+    number, bodies, *times = parts
+    return _RawFrame(
+        number,
+        [
+            _RawBody(bid, (x, y, z), (qx, qy, qz, qw), err, bool(params & 0x01))
+            for bid, x, y, z, qx, qy, qz, qw, err, params in bodies
+        ],
+        *times,
+    )
+
+
+def _decode_rigid_bodies_only(
+    payload: bytes, sized: bool, precision_stamp: bool
+) -> _RawFrame | None:
+    """:func:`_rigid_bodies_only` as a :class:`_RawFrame` (None for other frames)."""
+    parts = _rigid_bodies_only(payload, sized, precision_stamp)
+    return None if parts is None else _raw_frame(parts)
 
 
 def decode_frame(payload: bytes, version: tuple[int, ...]) -> _RawFrame:
     """NAT_FRAMEOFDATA payload (NatNet >= 3.0), rigid bodies and timestamps."""
-    v = version[:2]
-    sized = v >= (4, 1)
+    return _raw_frame(_frame_parts(payload, version[:2] >= (4, 1)))
+
+
+def _frame_parts(payload: bytes, sized: bool) -> tuple:
+    """The parts of a NAT_FRAMEOFDATA payload; ``sized``: NatNet 4.1+ (dataset sizes)."""
     # the precision timestamp came with 4.1 (PacketClient.cpp of SDK 4.0 has none)
-    common = _decode_rigid_bodies_only(payload, sized, sized)
+    common = _rigid_bodies_only(payload, sized, sized)
     if common is not None:
         return common
     if len(payload) < 4:
@@ -433,10 +474,7 @@ def decode_frame(payload: bytes, version: tuple[int, ...]) -> _RawFrame:
     pos = end if end is not None else _skip(payload, pos, 12 * n)
     n, pos, end = _dataset(payload, pos, sized)  # rigid bodies
     stop = _skip(payload, pos, n * _RB.size)
-    bodies = [
-        _RawBody(bid, (x, y, z), (qx, qy, qz, qw), err, bool(params & 0x01))
-        for bid, x, y, z, qx, qy, qz, qw, err, params in _RB.iter_unpack(payload[pos:stop])
-    ]
+    bodies = list(_RB.iter_unpack(payload[pos:stop]))
     pos = end if end is not None else stop
     n, pos, end = _dataset(payload, pos, sized)  # skeletons: id, rigid bodies
     if end is not None:
@@ -461,7 +499,7 @@ def decode_frame(payload: bytes, version: tuple[int, ...]) -> _RawFrame:
     if pos + _PARAMS.size > len(payload):
         raise _Malformed(f"truncated at byte {pos}")
     (params,) = _PARAMS.unpack_from(payload, pos)
-    return _RawFrame(frame_number, bodies, timestamp, mid, received, transmit, bool(params & 0x02))
+    return frame_number, bodies, timestamp, mid, received, transmit, bool(params & 0x02)
 
 
 # --------------------------------------------------------------------------- client
@@ -724,7 +762,8 @@ class MocapClient:
 
     def _handle(self, data: bytes, addr: tuple, t_receive: float) -> MocapFrame | None:
         self._stats["datagrams"] += 1
-        if (addr[0], addr[1]) != self._server and not self._from_data_port(addr):
+        server = self._server
+        if addr != server and (addr[0], addr[1]) != server and not self._from_data_port(addr):
             self._stats["foreign"] += 1
             return None
         try:
@@ -759,11 +798,13 @@ class MocapClient:
         return None
 
     def _on_frame(self, payload: bytes, t_receive: float) -> MocapFrame | None:
-        if self._info is None or self._names is None:
+        info = self._info
+        if info is None or self._names is None:
             self._stats["before_connect"] += 1
             return None
-        raw = decode_frame(payload, self._info.natnet_version)
-        number = raw.frame_number
+        number, bodies, _timestamp, mid, received, transmit, models_changed = _frame_parts(
+            payload, info.natnet_version[:2] >= (4, 1)
+        )
         if self._last_number is not None:
             step = number - self._last_number
             if step == 0:
@@ -784,35 +825,36 @@ class MocapClient:
         self._last_number = number
         self._behind = 0
         self._stats["frames"] += 1
-        if raw.models_changed:  # Motive's "tracked model list changed" flag
+        if models_changed:  # Motive's "tracked model list changed" flag
             self._request_modeldef()
-        t_capture = self._capture_time(raw, t_receive)
-        bodies: dict[str, RigidBodyPose] = {}
-        for b in raw.bodies:
+        t_capture = self._capture_time(mid, received, transmit, t_receive)
+        poses: dict[str, RigidBodyPose] = {}
+        for b in bodies:
             pose = self._pose(b)
-            bodies[pose.name] = pose
-        return MocapFrame(number, t_capture, t_receive, bodies)
+            poses[pose.name] = pose
+        return MocapFrame(number, t_capture, t_receive, poses)
 
-    def _capture_time(self, raw: _RawFrame, t_receive: float) -> float:
-        """Motive's capture stamp on our clock (the receive time if unusable)."""
+    def _capture_time(self, mid: int, received: int, transmit: int, t_receive: float) -> float:
+        """Motive's capture stamp (mid-exposure, else data received) on our clock (the
+        receive time if unusable)."""
         freq = self._info.clock_frequency if self._info else 0
-        if freq > 0 and raw.stamp_transmit:
-            for stamp in (raw.stamp_mid_exposure, raw.stamp_data_received):
-                latency = (raw.stamp_transmit - stamp) / freq
+        if freq > 0 and transmit:
+            for stamp in (mid, received):
+                latency = (transmit - stamp) / freq
                 if 0.0 <= latency <= MAX_LATENCY:
-                    return stamp / freq + self._sync.offset(t_receive, raw.stamp_transmit / freq)
+                    return stamp / freq + self._sync.offset(t_receive, transmit / freq)
         self._stats["no_stamps"] += 1
         return t_receive
 
-    def _pose(self, b: _RawBody) -> RigidBodyPose:
-        name = (self._names or {}).get(b.body_id)
+    def _pose(self, b: tuple) -> RigidBodyPose:
+        """One body of :func:`_frame_parts` (the tuple ``_RB`` unpacks) as a pose."""
+        body_id, x, y, z, qx, qy, qz, qw, mean_error, params = b
+        name = (self._names or {}).get(body_id)
         if name is None:
             self._stats["unknown_bodies"] += 1
-            name = f"rigid_body_{b.body_id}"
+            name = f"rigid_body_{body_id}"
             self._request_modeldef()
-        x, y, z = b.position
-        qx, qy, qz, qw = b.quat_xyzw
-        valid = b.tracking_valid
+        valid = bool(params & 0x01)
         if valid:
             # Plain floats: this runs for every body of every frame.
             norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
@@ -828,8 +870,8 @@ class MocapClient:
         else:
             self._stats["invalid"] += 1
             p, q = np.array([x, y, z]), np.array([qw, qx, qy, qz])
-        err = float(b.mean_error) if math.isfinite(b.mean_error) else math.nan
-        return RigidBodyPose(b.body_id, name, p, q, valid, err)
+        err = float(mean_error) if math.isfinite(mean_error) else math.nan
+        return RigidBodyPose(body_id, name, p, q, valid, err)
 
     def _request_modeldef(self) -> None:
         t = time.monotonic()

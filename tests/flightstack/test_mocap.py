@@ -783,3 +783,87 @@ def test_frames_from_the_announced_data_port_are_the_servers() -> None:
         client.close()
         for s in (command, data, other):
             s.close()
+
+
+_f32 = st.one_of(
+    st.floats(-3.0, 3.0, width=32), st.sampled_from([0.0, math.nan, math.inf, -math.inf])
+)
+_body = st.tuples(
+    st.sampled_from([1, 2, 7]),  # 7: not in the model definitions
+    st.tuples(_f32, _f32, _f32),
+    st.one_of(  # unit (as Motive sends it), slightly off, or anything
+        st.just((0.0, 0.0, 0.6, 0.8)), st.just((0.0, 0.0, 0.6004, 0.8)), st.tuples(*[_f32] * 4)
+    ),
+    _f32,
+    st.booleans(),
+)
+
+
+def _reference_pose(raw_body, names: dict[int, str], yup: bool) -> tuple:
+    """The pose rules on decode_frame's body: tracked, finite and |q| within 1e-3 of 1:
+    normalised, (w, x, y, z), Y-up converted; otherwise as sent, not valid."""
+    x, y, z = raw_body.position
+    qx, qy, qz, qw = raw_body.quat_xyzw
+    norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    valid = (
+        raw_body.tracking_valid
+        and math.isfinite(x + y + z)
+        and math.isfinite(norm)
+        and abs(norm - 1.0) < 1e-3
+    )
+    if valid:
+        p, q = np.array([x, y, z]), np.array([qw, qx, qy, qz]) / norm
+        if yup:
+            p, q = frames.vec_from_motive_yup(p), frames.quat_from_motive_yup(q)
+    else:
+        p, q = np.array([x, y, z]), np.array([qw, qx, qy, qz])
+    err = raw_body.mean_error if math.isfinite(raw_body.mean_error) else math.nan
+    name = names.get(raw_body.body_id, f"rigid_body_{raw_body.body_id}")
+    return raw_body.body_id, name, repr(p.tolist()), repr(q.tolist()), valid, repr(err)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    version=st.sampled_from([(3, 0), (3, 1), (4, 0), (4, 1)]),
+    bodies=st.lists(_body, max_size=4, unique_by=lambda b: b[0]),
+    yup=st.booleans(),
+)
+def test_client_poses_follow_the_decoded_bodies(version, bodies, yup) -> None:
+    """The client reads the decoder's body tuples directly (no named tuples): its poses
+    are the rules applied to what decode_frame reads, for the fixed-offset frames and
+    for full Motive ones."""
+    from flightstack.mocap import NAT_FRAMEOFDATA, ServerInfo
+
+    sized = version >= (4, 1)
+    rb = b"".join(_rb(*b) for b in bodies)
+    parts = [
+        _i(5),
+        _dataset(sized, 0, b""),
+        _dataset(sized, 0, b""),
+        _dataset(sized, len(bodies), rb),
+    ]
+    parts += [_dataset(sized, 0, b"")] * (5 if sized else 4)
+    suffix = struct.pack("<IIdQQQ", 0, 0, 3.25, 2_000_000, 2_001_000, 2_002_000)
+    suffix += struct.pack("<II", 3, 0) if sized else b""
+    payloads = [b"".join(parts) + suffix + struct.pack("<h", 0)]
+    payloads.append(motive_frame(version)[4:])  # every dataset: the general decoder
+    names = {1: "vehicle", 2: "pole"}
+    server = ("127.0.0.1", 1510)
+    with MocapClient(server=server, up_axis="y" if yup else "z") as client:
+        client._info = ServerInfo("Motive", (3, 1, 0, 0), (*version, 0, 0), 1_000_000)
+        client._names = dict(names)
+        for k, payload in enumerate(payloads):
+            frame = client._handle(struct.pack("<HH", NAT_FRAMEOFDATA, len(payload)) + payload,
+                                   server, 1.0 + k)  # fmt: skip
+            raw = decode_frame(payload, version)
+            want = {}
+            for b in raw.bodies:
+                ref = _reference_pose(b, names, yup)
+                want[ref[1]] = ref
+            got = {
+                name: (b.id, b.name, repr(b.p.tolist()), repr(b.q.tolist()), b.tracking_valid,
+                       repr(b.mean_error))
+                for name, b in frame.bodies.items()
+            }  # fmt: skip
+            assert got == want
+            assert frame.frame_number == raw.frame_number and frame.t_receive == 1.0 + k
