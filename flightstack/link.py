@@ -919,29 +919,33 @@ class MavlinkLink:
         if msg is not None:
             msgs.append(msg)
         ok = True
+        mav = self._mav
         batch: list[tuple[str, bytes]] = []
+        size = 0  # bytes in batch
         for m in msgs:
             try:
-                buf = m.pack(self._mav)
+                buf = m.pack(mav)
             except Exception as exc:
                 raise LinkError(f"cannot encode {m.get_type()}: {exc}") from None
-            self._mav.seq = (self._mav.seq + 1) % 256
-            if batch and sum(len(b) for _, b in batch) + len(buf) > MAX_DATAGRAM:
+            mav.seq = (mav.seq + 1) % 256
+            if batch and size + len(buf) > MAX_DATAGRAM:
                 self._send_batch(batch)
-                batch = []
+                batch, size = [], 0
             batch.append((m.get_type(), buf))
+            size += len(buf)
         if batch:
             ok = self._send_batch(batch)
         return ok
 
     def _send_batch(self, batch: list[tuple[str, bytes]]) -> bool:
-        data = batch[0][1] if len(batch) == 1 else b"".join(buf for _, buf in batch)
+        data = batch[0][1] if len(batch) == 1 else b"".join([buf for _, buf in batch])
         ok = self._transport.send(data)
-        for name, _ in batch:
-            if ok:
-                self.stats.count_sent(name)
-            else:
-                self.stats.send_errors += 1
+        if ok:
+            sent = self.stats.sent  # LinkStats.count_sent, inlined
+            for name, _ in batch:
+                sent[name] = sent.get(name, 0) + 1
+        else:
+            self.stats.send_errors += len(batch)
         return ok
 
     def send_rates_thrust(self, t: float, omega_flu: ArrayLike, a_q: float) -> Setpoint:
@@ -969,18 +973,11 @@ class MavlinkLink:
             a_sent = min(max(a_req, v.a_q_min), v.a_q_max)
             saturated = omega_sent != omega or a_sent != a_req
         self._last_setpoint = (omega_sent, a_sent)
-        sp = self._encode_setpoint(t, omega_sent, a_sent)
+        ms, thrust, rates_frd, sent = self._encode_setpoint(t, omega_sent, a_sent)
+        # positional, in field order (by keyword the call costs twice as much): t,
+        # time_boot_ms, omega, a_q, omega_sent, a_q_sent, thrust, rates_frd, saturated, sent
         return Setpoint(
-            t=float(t),
-            time_boot_ms=sp[0],
-            omega=omega,
-            a_q=a_req,
-            omega_sent=omega_sent,
-            a_q_sent=a_sent,
-            thrust=sp[1],
-            rates_frd=sp[2],
-            saturated=saturated,
-            sent=sp[3],
+            float(t), ms, omega, a_req, omega_sent, a_sent, thrust, rates_frd, saturated, sent
         )
 
     def _encode_setpoint(
@@ -1005,7 +1002,7 @@ class MavlinkLink:
             msg = mavlink2.MAVLink_set_attitude_target_message(
                 *args[:4], list(args[4]), *rates, thrust
             )
-        self._send(msg)
+        self._send_now(msg)  # what _send does with a setpoint: never held
         self._tick_answered = True
         self._last_setpoint_wall = time.monotonic()
         return ms, thrust, rates, True

@@ -46,12 +46,17 @@ def frame_v2(
 
     MAVLink 2 cuts the payload's trailing zero bytes, keeping at least one.
     """
+    return _frame(seq, sysid, compid, msgid, bytes((crc_extra,)), payload)
+
+
+def _frame(seq: int, sysid: int, compid: int, msgid: int, extra: bytes, payload: bytes) -> bytes:
+    """:func:`frame_v2` with the CRC extra as its byte, as :class:`Packed` keeps it."""
     body = payload.rstrip(b"\x00") or payload[:1]
     frame = (
         _HEADER.pack(MAGIC_V2, len(body), 0, 0, seq, sysid, compid, msgid & 0xFFFF, msgid >> 16)
         + body
     )
-    return frame + _CRC.pack(crc16(frame[1:] + bytes((crc_extra,))))
+    return frame + _CRC.pack(_crc_of(frame[1:] + extra))
 
 
 # --------------------------------------------------------------------------- send
@@ -69,7 +74,7 @@ class Packed:
     def __init__(self, cls: type, payload: bytes) -> None:
         self.name = cls.msgname
         self.msgid = cls.id
-        self.crc_extra = cls.crc_extra
+        self.crc_extra = bytes((cls.crc_extra,))  # the byte the CRC runs over last
         self.payload = payload
 
     def get_type(self) -> str:
@@ -78,7 +83,7 @@ class Packed:
     def pack(self, mav: Any) -> bytes:
         if mav.signing.sign_outgoing:
             raise ValueError("hand-packed frames are unsigned; the link does not sign")
-        return frame_v2(
+        return _frame(
             mav.seq, mav.srcSystem, mav.srcComponent, self.msgid, self.crc_extra, self.payload
         )
 
