@@ -17,6 +17,7 @@ per-filter path, which computes the same numbers in more calls.
 from __future__ import annotations
 
 import functools
+import operator
 from dataclasses import dataclass, fields
 
 import casadi as ca
@@ -192,7 +193,8 @@ class PackedCall:
         while n_vec and sizes[n_vec - 1] == 1:
             n_vec -= 1
         ends = np.cumsum(sizes[:n_vec]).tolist()
-        self._slices = [slice(a, b) for a, b in zip([0, *ends[:-1]], ends, strict=True)]
+        slices = [slice(a, b) for a, b in zip([0, *ends[:-1]], ends, strict=True)]
+        self._views = operator.itemgetter(*slices, slice(0, 0))  # a tuple even for one
         self._n = ends[-1] if ends else 0
 
     def __call__(self, *args) -> list:
@@ -203,7 +205,7 @@ class PackedCall:
     def outputs(self) -> list:
         """The last run's outputs: flat views of one copy, the trailing scalars as floats."""
         block = self._res.copy()
-        return [block[s] for s in self._slices] + block[self._n :].tolist()
+        return [*self._views(block)[:-1], *block[self._n :].tolist()]
 
 
 @functools.lru_cache(maxsize=8)

@@ -604,7 +604,9 @@ class VehicleFilter:
         max_step, entry_at = self.cfg.max_step, inputs.entry_at
         k, end = 0, len(buf)
         ts = inputs.breakpoints(self.t, t1)
-        for ta, tb in zip(ts[:-1], ts[1:], strict=True):
+        ta = ts[0]
+        for i in range(1, len(ts)):
+            tb = ts[i]
             rest = tb - ta
             while rest > 1e-9:
                 if k == end:
@@ -615,6 +617,7 @@ class VehicleFilter:
                 buf[k] = h
                 k += _NROW
                 rest -= h
+            ta = tb
         buf[k:] = 0.0
         return True
 
