@@ -219,6 +219,9 @@ class _Udp(_Transport):
             raise LinkError(f"cannot open {url}: {exc.strerror or exc}") from None
         self._fixed_peer = not listen
         self._sock.setblocking(False)
+        # recv() receives into this buffer and copies out each datagram: recvfrom(65535)
+        # allocates 64 KiB per call (and per empty socket), ~40 % of its cost here
+        self._view = memoryview(bytearray(65535))
 
     @property
     def local_address(self) -> tuple[str, int]:
@@ -228,12 +231,14 @@ class _Udp(_Transport):
         return self._sock.fileno()
 
     def recv(self) -> tuple[bytes, Any] | None:
+        view = self._view
         try:
-            return self._sock.recvfrom(65535)
+            n, addr = self._sock.recvfrom_into(view)
         except (BlockingIOError, InterruptedError):
             return None
         except ConnectionRefusedError:  # ICMP from an earlier send to a closed port
             return b"", None
+        return bytes(view[:n]), addr
 
     @property
     def ready(self) -> bool:
@@ -852,7 +857,8 @@ class MavlinkLink:
             self.stats.seq_duplicates += 1
             return False
         if d < 128:
-            self.stats.seq_lost += max(0, d - 1)
+            if d > 1:
+                self.stats.seq_lost += d - 1
             self._last_seq[key] = (seq, raw)
         else:
             self.stats.seq_reordered += 1  # keep counting from the newest
@@ -1136,6 +1142,8 @@ class MavlinkLink:
         self._commands.remove(pc)
 
     def _service_commands(self) -> None:
+        if not self._commands:
+            return  # the usual tick: nothing in flight
         now = self.now()
         for pc in list(self._commands):
             if pc.future is not None or now < pc.deadline:

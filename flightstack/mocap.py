@@ -579,6 +579,9 @@ class MocapClient:
         self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         self._sock.bind(("127.0.0.1" if ip.startswith("127.") else "0.0.0.0", 0))
         self._sock.setblocking(False)
+        # poll() receives into this buffer and copies out each datagram: recvfrom(65536)
+        # allocates 64 KiB per call (and per empty socket), ~40 % of its cost here
+        self._view = memoryview(bytearray(65536))
         self._info: ServerInfo | None = None
         self._names: dict[int, str] | None = None
         self._last_number: int | None = None
@@ -668,15 +671,16 @@ class MocapClient:
         """Frames received since the last call, oldest first; never blocks."""
         self._keepalive()
         out, self._pending = self._pending, []
+        recv_into, view = self._sock.recvfrom_into, self._view
         for _ in range(_MAX_DATAGRAMS_PER_POLL):
             try:
-                data, addr = self._sock.recvfrom(65536)
+                n, addr = recv_into(view)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:  # ICMP port unreachable while the server is down
                 self._stats["socket_errors"] += 1
                 break
-            frame = self._handle(data, addr, self._now())
+            frame = self._handle(bytes(view[:n]), addr, self._now())
             if frame is not None:
                 out.append(frame)
         return out
