@@ -45,7 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flightstack.estimation.config import EstimatorConfig
-from flightstack.estimation.frame_step import frame_calls
+from flightstack.estimation.frame_step import ESTIMATE_SEGMENTS, FRAME_SEGMENTS, frame_calls
 from flightstack.estimation.pole_ekf import (
     FREE_STEPS,
     AttachedPoleEKF,
@@ -57,7 +57,7 @@ from flightstack.estimation.pole_ekf import (
     pole_functions,
 )
 from flightstack.estimation.prediction import PolePrediction, predict_pole
-from flightstack.estimation.vehicle import InputHistory, VehicleEstimate, VehicleFilter
+from flightstack.estimation.vehicle import _NROW, InputHistory, VehicleEstimate, VehicleFilter
 from planner.config import PoleConfig, VehicleConfig
 
 ATTACHED = "attached"
@@ -109,6 +109,9 @@ class PoleVehicleEstimator:
         self._handover = _Fast(pole_functions(pole, cfg.jit).handover)
         # One compiled call per frame and per estimate in the common cases (frame_step.py).
         self._fused = frame_calls(vehicle, pole, cfg) if cfg.jit else None
+        # the segment rows of a frame and of an estimate, before the call that fits is chosen
+        self._frame_rows = np.zeros(_NROW * FRAME_SEGMENTS)
+        self._estimate_rows = np.zeros(_NROW * ESTIMATE_SEGMENTS)
         self.mode: str | None = None  # None until the first pole frame
         self.t_frame: float | None = None
         self.t_pole: float | None = None  # newest accepted pole measurement
@@ -210,23 +213,26 @@ class PoleVehicleEstimator:
         mode = self.mode
         if self._fused is None or mode is None or self._validating:
             return False
+        rows = self._frame_rows
+        k = self.vehicle.rows_into(rows, t)
+        if k is None:
+            return False
         if mode == ATTACHED:
             f = self.attached
-            call = self._fused["attached"]
-            s_in, rows, pv_in, qv_in, x_in, P_in, pp_in, qp_in = call.inputs
+            call = self._fused["attached"][k]
+            s_in, rows_in, pv_in, qv_in, x_in, P_in, pp_in, qp_in = call.inputs
         else:
             f = self.free
             rest = t - f.t
             if rest > self.cfg.max_step:
                 return False
-            call = self._fused["rest" if f.resting else "free"]
-            s_in, rows, pv_in, qv_in, x_in, P_in, h_in, pp_in, qp_in = call.inputs
+            call = self._fused["rest" if f.resting else "free"][k]
+            s_in, rows_in, pv_in, qv_in, x_in, P_in, h_in, pp_in, qp_in = call.inputs
             h_in[0] = rest if rest > 1e-9 else 0.0
-        if not self.vehicle.rows_into(rows, t):
-            return False
         # the inputs written into the call's buffer in place (see PackedCall)
         p_v, q_v = np.asarray(vb.p, dtype=float), np.asarray(vb.q, dtype=float)
         p_meas = np.asarray(pb.p, dtype=float)
+        rows_in[:] = rows[: len(rows_in)]
         s_in[:] = self.vehicle.packed_state()
         pv_in[:] = p_v
         qv_in[:] = q_v
@@ -442,23 +448,24 @@ class PoleVehicleEstimator:
         mode, veh = self.mode, self.vehicle
         if self._fused is None or mode is None or not now > veh.t:
             return None
+        rows = self._estimate_rows
+        k = veh.rows_into(rows, now)
+        if k is None:
+            return None
         if mode == ATTACHED:
             f = self.attached
-            call = self._fused["attached_estimate"]
+            call = self._fused["attached_estimate"][k]
             s_in, rows_in, x_in, P_in = call.inputs
-            if not veh.rows_into(rows_in, now):
-                return None
         else:
             f = self.free
             hs = f._steps(max(now, f.t))
             if len(hs) > FREE_STEPS:
                 return None
-            call = self._fused["rest_estimate" if f.resting else "free_estimate"]
+            call = self._fused["rest_estimate" if f.resting else "free_estimate"][k]
             s_in, rows_in, x_in, P_in, h_in = call.inputs
-            if not veh.rows_into(rows_in, now):
-                return None
             h_in[:] = hs + [0.0] * (FREE_STEPS - len(hs))
         # the inputs written into the call's buffer in place (see PackedCall)
+        rows_in[:] = rows[: len(rows_in)]
         s_in[:] = veh.packed_state()
         x_in[:] = f.ekf.x
         P_in[:] = f.ekf.P.ravel("F")

@@ -27,7 +27,7 @@ from flightstack.estimation.config import EstimatorConfig
 from flightstack.estimation.pole_ekf import (
     FREE_STEPS,
     _Fast,
-    _function_of,
+    _functions_of,
     _sx_pole_functions,
     attached_predict_symbolic,
     filter_functions_symbolic,
@@ -42,6 +42,19 @@ from planner.config import PoleConfig, VehicleConfig
 # More take the per-filter path.
 FRAME_SEGMENTS = 3
 ESTIMATE_SEGMENTS = 6
+# Each unused slot costs its whole arithmetic (~0.4-1.2 us a call hot, more with
+# cold caches), so the intervals of the lockstep loop (a frame: 1 segment; an
+# estimate 30 ms ahead: 3) also have calls of exactly that size; an interval takes
+# the smallest call it fits, with the same numbers (an inactive slot passes the
+# state on unchanged). A free estimate's cost is its pole steps (~18 us): one size.
+VARIANTS = {
+    "attached": (1, FRAME_SEGMENTS),
+    "free": (1, FRAME_SEGMENTS),
+    "rest": (1, FRAME_SEGMENTS),
+    "attached_estimate": (3, ESTIMATE_SEGMENTS),
+    "free_estimate": (ESTIMATE_SEGMENTS,),
+    "rest_estimate": (3, ESTIMATE_SEGMENTS),
+}
 
 
 @dataclass(frozen=True)
@@ -84,14 +97,22 @@ def _rotation_row_major(q):
 
 @functools.lru_cache(maxsize=8)
 def frame_functions_symbolic(
-    vehicle: VehicleConfig, pole: PoleConfig, cfg: EstimatorConfig
+    vehicle: VehicleConfig,
+    pole: PoleConfig,
+    cfg: EstimatorConfig,
+    frame_segments: int = FRAME_SEGMENTS,
+    estimate_segments: int = ESTIMATE_SEGMENTS,
 ) -> FrameFunctions:
     """:class:`FrameFunctions`, not compiled: MX functions calling the filters' own
-    (each filter's code once in the compiled library)."""
-    veh_frame, _ = vehicle_functions_symbolic(vehicle, cfg, FRAME_SEGMENTS)
-    _, veh_predict = vehicle_functions_symbolic(vehicle, cfg, ESTIMATE_SEGMENTS)
+    (each filter's code once in the compiled library); the frame functions take
+    ``frame_segments`` rows, the estimates ``estimate_segments`` (a size other than
+    the default named in the function's name: ``frame_attached_s1``)."""
+    veh_frame, _ = vehicle_functions_symbolic(vehicle, cfg, frame_segments)
+    _, veh_predict = vehicle_functions_symbolic(vehicle, cfg, estimate_segments)
     fns, pf = filter_functions_symbolic(pole, cfg), _sx_pole_functions(pole)
-    s, rows = ca.MX.sym("s", _NS), ca.MX.sym("rows", _NROW, FRAME_SEGMENTS)
+    f_tag = "" if frame_segments == FRAME_SEGMENTS else f"_s{frame_segments}"
+    e_tag = "" if estimate_segments == ESTIMATE_SEGMENTS else f"_s{estimate_segments}"
+    s, rows = ca.MX.sym("s", _NS), ca.MX.sym("rows", _NROW, frame_segments)
     p_v, q_v, p_p, q_p = (
         ca.MX.sym(n, k) for n, k in (("p_v", 3), ("q_v", 4), ("p_p", 3), ("q_p", 4))
     )
@@ -108,7 +129,7 @@ def frame_functions_symbolic(
     gate5 = gate_threshold(cfg.gate_probability, 5)
 
     xa, Pa = ca.MX.sym("x", 4), ca.MX.sym("P", 4, 4)
-    xa_pred, Pa_pred, _alive = attached_predict_symbolic(pole, cfg, FRAME_SEGMENTS)(xa, Pa, hs, acc)
+    xa_pred, Pa_pred, _alive = attached_predict_symbolic(pole, cfg, frame_segments)(xa, Pa, hs, acc)
     R_d = cfg.noise_pos**2 * ca.DM.eye(3) + P_q
     xa_post, Pa_post, nis_a = fns.att_update(xa_pred, Pa_pred, p_p - p_q, n_meas, R_d)
     gap = ca.norm_2(p_p - pole.L * n_meas - p_q)
@@ -117,7 +138,7 @@ def frame_functions_symbolic(
     x_a, P_a = ca.if_else(a_ok, xa_post, xa_pred), ca.if_else(a_ok, Pa_post, Pa_pred)
     force = pf.att_force(x_a, _rotation_row_major(s_next[56:60]), s_next[6] * s_next[60])
     attached = ca.Function(
-        "frame_attached", [s, rows, p_v, q_v, xa, Pa, p_p, q_p],
+        "frame_attached" + f_tag, [s, rows, p_v, q_v, xa, Pa, p_p, q_p],
         [*head, x_a, P_a, nis_v, nis_a, gap, force],
     )  # fmt: skip
 
@@ -130,20 +151,21 @@ def frame_functions_symbolic(
         x_f, P_f = ca.if_else(f_ok, xf_post, xf_pred), ca.if_else(f_ok, Pf_post, Pf_pred)
         free.append(
             ca.Function(
-                "frame_rest" if resting else "frame_free", [s, rows, p_v, q_v, xf, Pf, h, p_p, q_p],
+                ("frame_rest" if resting else "frame_free") + f_tag,
+                [s, rows, p_v, q_v, xf, Pf, h, p_p, q_p],
                 [*head, x_f, P_f, nis_v, nis_f, loglik],
             )
         )  # fmt: skip
 
-    rows = ca.MX.sym("rows", _NROW, ESTIMATE_SEGMENTS)
+    rows = ca.MX.sym("rows", _NROW, estimate_segments)
     hs = rows[0, :].T
     s_end, acc, acc_end = veh_predict(s, rows)
-    xa_end, Pa_end, _alive = attached_predict_symbolic(pole, cfg, ESTIMATE_SEGMENTS)(
+    xa_end, Pa_end, _alive = attached_predict_symbolic(pole, cfg, estimate_segments)(
         xa, Pa, hs, acc
     )
     s_p = pf.handover(s_end[0:3], s_end[3:6], xa_end)[0]
     estimate = ca.Function(
-        "estimate_attached", [s, rows, xa, Pa], [s_end, acc, acc_end, xa_end, Pa_end, s_p]
+        "estimate_attached" + e_tag, [s, rows, xa, Pa], [s_end, acc, acc_end, xa_end, Pa_end, s_p]
     )
     hf = ca.MX.sym("h", FREE_STEPS)
     ahead = []
@@ -151,7 +173,7 @@ def frame_functions_symbolic(
         _s, _P, x_end, P_end = fn(xf, Pf, hf)
         ahead.append(
             ca.Function(
-                fn.name().replace("ahead", "estimate"), [s, rows, xf, Pf, hf],
+                fn.name().replace("ahead", "estimate") + e_tag, [s, rows, xf, Pf, hf],
                 [s_end, acc, acc_end, x_end, P_end],
             )
         )  # fmt: skip
@@ -216,11 +238,37 @@ def frame_functions(
     see :class:`PackedCall`) and compiled (cached on disk, see ``pole_ekf``)."""
     fns = frame_functions_symbolic(vehicle, pole, cfg)
     return FrameFunctions(
-        *[_function_of(_packed(getattr(fns, f.name)), cfg.jit) for f in fields(fns)]
+        *_functions_of([_packed(getattr(fns, f.name)) for f in fields(fns)], cfg.jit)
     )
 
 
-def frame_calls(vehicle: VehicleConfig, pole: PoleConfig, cfg: EstimatorConfig) -> dict:
-    """The :class:`FrameFunctions` as :class:`PackedCall` by field name."""
-    fns, packed = frame_functions_symbolic(vehicle, pole, cfg), frame_functions(vehicle, pole, cfg)
-    return {f.name: PackedCall(getattr(fns, f.name), getattr(packed, f.name)) for f in fields(fns)}
+def _symbolic_variant(vehicle, pole, cfg, name: str, segments: int) -> ca.Function:
+    """Field ``name``, taking ``segments`` rows."""
+    est = name.endswith("_estimate")
+    sizes = (FRAME_SEGMENTS, segments) if est else (segments, ESTIMATE_SEGMENTS)
+    return getattr(frame_functions_symbolic(vehicle, pole, cfg, *sizes), name)
+
+
+@functools.lru_cache(maxsize=8)
+def _variant_functions(
+    vehicle: VehicleConfig, pole: PoleConfig, cfg: EstimatorConfig
+) -> dict[tuple[str, int], tuple[ca.Function, ca.Function]]:
+    """(field, segments) of :data:`VARIANTS` -> (symbolic, packed and compiled)."""
+    keys = [(name, k) for name, ks in VARIANTS.items() for k in ks]
+    symbolic = [_symbolic_variant(vehicle, pole, cfg, name, k) for name, k in keys]
+    compiled = _functions_of([_packed(fn) for fn in symbolic], cfg.jit)
+    return {key: (s, c) for key, s, c in zip(keys, symbolic, compiled, strict=True)}
+
+
+def frame_calls(
+    vehicle: VehicleConfig, pole: PoleConfig, cfg: EstimatorConfig
+) -> dict[str, list[PackedCall]]:
+    """The :class:`FrameFunctions` as :class:`PackedCall` by field name, each a list
+    indexed by the number of segment rows (0 to the most): the smallest call of
+    :data:`VARIANTS` that takes them (its own buffers, one per size)."""
+    fns = _variant_functions(vehicle, pole, cfg)
+    out = {}
+    for name, sizes in VARIANTS.items():
+        calls = {k: PackedCall(*fns[name, k]) for k in sizes}
+        out[name] = [calls[min(k for k in sizes if k >= n)] for n in range(max(sizes) + 1)]
+    return out

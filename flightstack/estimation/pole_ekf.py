@@ -51,6 +51,7 @@ import shutil
 import subprocess
 import tempfile
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
@@ -152,7 +153,6 @@ def _compiled(fn: ca.Function) -> ca.Function:
     source (the same code CasADi's own JIT compiles; a new process then loads it in
     ~1 ms instead of compiling for 0.5-2 s)."""
     src, lib = _library_path(fn)
-    d, key = lib.parent, lib.stem.rsplit("-", 1)[1]
     cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
     if cc is None:
         raise OSError("no C compiler (gcc or cc) found")
@@ -163,20 +163,48 @@ def _compiled(fn: ca.Function) -> ca.Function:
             log.warning("cached %s does not load; compiling it again", lib)
             lib.unlink(missing_ok=True)
     if not lib.exists():
-        # compile to private names, then rename: parallel processes never see half a file
-        tag = f"{os.getpid()}-{threading.get_ident()}"
-        c_file, tmp_lib = d / f"{fn.name()}-{key}-{tag}.c", d / f"{fn.name()}-{key}-{tag}.so"
-        try:
-            c_file.write_text(src)
-            subprocess.run(
-                [cc, *_CFLAGS, "-o", str(tmp_lib), str(c_file)],
-                check=True, capture_output=True, timeout=120,
-            )  # fmt: skip
-            os.replace(tmp_lib, lib)
-        finally:
-            c_file.unlink(missing_ok=True)
-            tmp_lib.unlink(missing_ok=True)
+        _build(cc, fn.name(), src, lib)
     return ca.external(fn.name(), str(lib))
+
+
+def _build(cc: str, name: str, src: str, lib: Path) -> None:
+    """Compile ``src`` into ``lib``."""
+    # compile to private names, then rename: parallel processes never see half a file
+    d, key = lib.parent, lib.stem.rsplit("-", 1)[1]
+    tag = f"{os.getpid()}-{threading.get_ident()}"
+    c_file, tmp_lib = d / f"{name}-{key}-{tag}.c", d / f"{name}-{key}-{tag}.so"
+    try:
+        c_file.write_text(src)
+        subprocess.run(
+            [cc, *_CFLAGS, "-o", str(tmp_lib), str(c_file)],
+            check=True, capture_output=True, timeout=120,
+        )  # fmt: skip
+        os.replace(tmp_lib, lib)
+    finally:
+        c_file.unlink(missing_ok=True)
+        tmp_lib.unlink(missing_ok=True)
+
+
+def _functions_of(fns: list[ca.Function], jit: bool) -> list[ca.Function]:
+    """:func:`_function_of` of each; the libraries not cached yet are first compiled
+    side by side, one C compiler per core (a fresh machine's first run compiles
+    a dozen; the C is generated here, one at a time, as CasADi is not thread-safe)."""
+    if jit:
+        cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
+        todo = []
+        try:
+            for fn in fns:
+                src, lib = _library_path(fn)
+                if not lib.exists():
+                    todo.append((cc, fn.name(), src, lib))
+        except OSError:  # no cache directory: _function_of says so, once per function
+            todo = []
+        if cc is not None and len(todo) > 1:
+            with ThreadPoolExecutor(min(len(todo), os.cpu_count() or 1)) as pool:
+                for job, res in [(job, pool.submit(_build, *job)) for job in todo]:
+                    if res.exception() is not None:  # compiled (or reported) again below
+                        log.debug("parallel compilation of %s failed: %s", job[1], res.exception())
+    return [_function_of(fn, jit) for fn in fns]
 
 
 def _function(name: str, inputs, outputs, jit: bool) -> ca.Function:

@@ -584,21 +584,21 @@ class VehicleFilter:
                 rest -= h
         return rows
 
-    def rows_into(self, buf: np.ndarray, t1: float) -> bool:
-        """:meth:`_rows` from the filter time to ``t1`` written into ``buf`` (a compiled
-        call's rows input, as ``frame_step`` takes them), zero-padded; False (``buf``
-        partly written) if they do not fit."""
+    def rows_into(self, buf: np.ndarray, t1: float) -> int | None:
+        """:meth:`_rows` from the filter time to ``t1`` written into ``buf`` (for a
+        compiled call's rows input, as ``frame_step`` takes them), zero-padded; the
+        number of rows, or None (``buf`` partly written) if they do not fit."""
         if not self._fast:
-            return False
+            return None
         inputs = self.inputs
         if inputs.rates:  # telemetry rates in the rows: the general way
             rows = self._rows(self.t, t1)
             n = len(rows)
             if n > len(buf):
-                return False
+                return None
             buf[:n] = rows
             buf[n:] = 0.0
-            return True
+            return n // _NROW
         # The offboard loop's case: each row is its command's (InputHistory.commands)
         # with h in front; the same steps as _rows, without a list of floats to convert.
         max_step, entry_at = self.cfg.max_step, inputs.entry_at
@@ -610,7 +610,7 @@ class VehicleFilter:
             rest = tb - ta
             while rest > 1e-9:
                 if k == end:
-                    return False
+                    return None
                 h = min(rest, max_step)
                 c = entry_at(tb - rest)
                 buf[k : k + _NROW] = _NO_COMMAND_ROW if c is None else c[4]
@@ -619,7 +619,7 @@ class VehicleFilter:
                 rest -= h
             ta = tb
         buf[k:] = 0.0
-        return True
+        return k // _NROW
 
     @staticmethod
     def segments_of(rows: list[float], acc: np.ndarray) -> Segments:

@@ -17,7 +17,8 @@ from hypothesis import strategies as st
 from test_estimation_sim import mocap_frames, simulate
 
 from flightstack.estimation import FREE, EstimatorConfig, PoleVehicleEstimator
-from flightstack.estimation.frame_step import frame_calls
+from flightstack.estimation.frame_step import VARIANTS, frame_calls
+from flightstack.estimation.pole_ekf import FREE_STEPS
 from flightstack.estimation.vehicle import _NROW, InputHistory, VehicleFilter
 from planner.config import PoleConfig, VehicleConfig
 
@@ -50,9 +51,9 @@ def test_rows_into_writes_the_rows(commands, rates, t0, span, max_step, segments
     vf.t = t0
     rows = vf._rows(t0, t0 + span)
     buf = np.full(_NROW * segments, np.nan)
-    ok = vf.rows_into(buf, t0 + span)
-    assert ok == (len(rows) <= len(buf))
-    if ok:
+    n = vf.rows_into(buf, t0 + span)
+    assert n == (len(rows) // _NROW if len(rows) <= len(buf) else None)
+    if n is not None:
         want = np.array(rows + [0.0] * (len(buf) - len(rows)))
         assert want.tobytes() == buf.tobytes()
 
@@ -62,13 +63,13 @@ def test_rows_into_before_any_command_and_without_jit():
     vf = VehicleFilter(VEH, EstimatorConfig(), inputs)
     vf.t = 1.0
     buf = np.full(_NROW * 3, np.nan)
-    assert vf.rows_into(buf, 1.025)
+    assert vf.rows_into(buf, 1.025) == 3
     assert np.array_equal(buf, np.array(vf._rows(1.0, 1.025)))
     np.testing.assert_allclose(buf[0::_NROW], [0.01, 0.01, 0.005], rtol=1e-9)
     assert not np.any(buf[5::_NROW])  # no command in force: a zero "has command" flag
     slow = VehicleFilter(VEH, EstimatorConfig(jit=False), inputs)
     slow.t = 1.0
-    assert not slow.rows_into(buf, 1.025)  # the rows only feed compiled calls
+    assert slow.rows_into(buf, 1.025) is None  # the rows only feed compiled calls
 
 
 # --------------------------------------------------------------------------- packed calls
@@ -79,7 +80,7 @@ def test_packed_call_filled_in_place_is_the_call(name):
     """``inputs`` + ``run`` + ``outputs`` return what calling with the arguments does,
     and the outputs do not change when the buffers are used again."""
     calls = frame_calls(VEH, POLE, EstimatorConfig())
-    call = calls[name]
+    call = calls[name][-1]
     rng = np.random.default_rng(7)
     for _ in range(5):
         args = [rng.normal(0, 0.3, len(v)) for v in call.inputs]
@@ -93,6 +94,72 @@ def test_packed_call_filled_in_place_is_the_call(name):
         assert len(got) == len(want)
         for g, w in zip(got, want, strict=True):
             assert np.asarray(g).tobytes() == np.asarray(w).tobytes()
+
+
+def _unit(v) -> np.ndarray:
+    v = np.asarray(v, dtype=float)
+    return v / np.linalg.norm(v)
+
+
+def _flight_inputs(name: str, rows: np.ndarray, rng) -> list[np.ndarray]:
+    """The inputs of call ``name`` (``FrameFunctions``' order) in a flight-like state,
+    the measurements close to it (so the gates pass), with ``rows``."""
+    s = np.zeros(65)
+    s[0:3], s[3:6], s[6] = [0.1, -0.2, 1.5], rng.normal(0, 0.01, 3), 1.0
+    s[7:56] = (np.diag([1e-6] * 3 + [1e-4] * 3 + [1e-4]) + 1e-8).ravel()
+    s[56:60], s[60], s[61:64], s[64] = _unit([1.0, *rng.normal(0, 0.05, 3)]), 9.9, [0, 0, 0], 1.0
+    s[61:64] = rng.normal(0, 0.3, 3)
+    p_v, q_v = s[0:3] + rng.normal(0, 1e-3, 3), _unit(s[56:60] + rng.normal(0, 0.01, 4))
+    if name.startswith("attached"):
+        x, P = rng.normal(0, 1e-4, 4), np.diag([1e-4, 1e-4, 1e-2, 1e-2])
+        p_p, q_p = p_v + [0.0, 0.0, POLE.L], _unit([1.0, *rng.normal(0, 1e-3, 3)])
+    else:
+        x = np.array([0.1, -0.2, 2.5, *rng.normal(0, 1, 3), *_unit([0.1, 0.0, 1.0]), 0, 0.5, 0])
+        x[9:12] -= (x[6:9] @ x[9:12]) * x[6:9]
+        P = np.eye(12) * 1e-4
+        p_p = x[0:3] + 0.005 * x[3:6] + rng.normal(0, 1e-4, 3)
+        q_p = _unit([1.0, 0.0, 0.05, 0.0])  # about the axis x[6:9]
+    if name.endswith("estimate"):
+        h = [np.full(FREE_STEPS, 0.01)] if not name.startswith("attached") else []
+        return [s, rows, x, P.ravel("F"), *h]
+    h = [] if name == "attached" else [np.array([0.005])]
+    return [s, rows, p_v, q_v, x, P.ravel("F"), *h, p_p, q_p]
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_smaller_calls_give_the_same_numbers(name):
+    """Every size of one call (``VARIANTS``), on the rows that fit it: the outputs of
+    the full-size call, bit for bit (an inactive slot passes the state on)."""
+    calls = frame_calls(VEH, POLE, EstimatorConfig())[name]
+    full = calls[-1]
+    inputs = InputHistory()
+    rng = np.random.default_rng(3)
+    for k in range(12):
+        inputs.set_inputs(0.01 * k, 9.81 + rng.normal(0, 0.1), rng.normal(0, 0.5, 3))
+    vf = VehicleFilter(VEH, EstimatorConfig(), inputs)
+    vf.t = 0.0302
+    for span in (0.001, 0.004, 0.005, 0.009, 0.015, 0.025, 0.03, 0.035, 0.05):
+        rows = np.zeros(len(full.inputs[1]))
+        n = vf.rows_into(rows, vf.t + span)
+        if n is None:
+            continue
+        small = calls[n]
+        for sizes in {len(small.inputs[1]), len(full.inputs[1])}:
+            assert sizes >= n * _NROW
+        args = _flight_inputs(name, rows, rng)
+        want = full(*args)
+        got = small(*[rows[: len(v)] if i == 1 else a for i, (v, a) in enumerate(
+            zip(small.inputs, args, strict=True))])  # fmt: skip
+        if name in ("attached", "free", "rest"):
+            tail = 1 if name == "attached" else 0  # (gap, force) or (log-likelihood)
+            assert got[-3 - tail] <= 7.81 and got[-2 - tail] <= 11.07  # both gates passed
+        # the vehicle's segment accelerations come per slot: the used ones compared
+        for i, (g, w) in enumerate(zip(got, want, strict=True)):
+            g, w = np.asarray(g), np.asarray(w)
+            if g.shape != w.shape:
+                assert i == (2 if name in ("attached", "free", "rest") else 1)
+                g, w = g[: 3 * n], w[: 3 * n]
+            assert g.tobytes() == w.tobytes(), (name, n, i)
 
 
 # --------------------------------------------------------------------------- estimator
