@@ -148,11 +148,11 @@ def _library_path(fn: ca.Function) -> tuple[str, Path]:
     return src, _cache_dir() / f"{fn.name()}-{key}.so"
 
 
-def _compiled(fn: ca.Function) -> ca.Function:
+def _compiled(fn: ca.Function, where: tuple[str, Path] | None = None) -> ca.Function:
     """``fn`` as C, compiled once into a shared library cached under the hash of its
     source (the same code CasADi's own JIT compiles; a new process then loads it in
-    ~1 ms instead of compiling for 0.5-2 s)."""
-    src, lib = _library_path(fn)
+    ~1 ms instead of compiling for 0.5-2 s); ``where``: its :func:`_library_path`."""
+    src, lib = _library_path(fn) if where is None else where
     cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
     if cc is None:
         raise OSError("no C compiler (gcc or cc) found")
@@ -189,22 +189,20 @@ def _functions_of(fns: list[ca.Function], jit: bool) -> list[ca.Function]:
     """:func:`_function_of` of each; the libraries not cached yet are first compiled
     side by side, one C compiler per core (a fresh machine's first run compiles
     a dozen; the C is generated here, one at a time, as CasADi is not thread-safe)."""
-    if jit:
-        cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
-        todo = []
-        try:
-            for fn in fns:
-                src, lib = _library_path(fn)
-                if not lib.exists():
-                    todo.append((cc, fn.name(), src, lib))
-        except OSError:  # no cache directory: _function_of says so, once per function
-            todo = []
-        if cc is not None and len(todo) > 1:
-            with ThreadPoolExecutor(min(len(todo), os.cpu_count() or 1)) as pool:
-                for job, res in [(job, pool.submit(_build, *job)) for job in todo]:
-                    if res.exception() is not None:  # compiled (or reported) again below
-                        log.debug("parallel compilation of %s failed: %s", job[1], res.exception())
-    return [_function_of(fn, jit) for fn in fns]
+    if not jit:
+        return list(fns)
+    cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
+    try:
+        where = [_library_path(fn) for fn in fns]  # (the C is generated once)
+    except OSError:  # no cache directory: _function_of says so, once per function
+        return [_function_of(fn, jit) for fn in fns]
+    todo = [(cc, fn.name(), *w) for fn, w in zip(fns, where, strict=True) if not w[1].exists()]
+    if cc is not None and len(todo) > 1:
+        with ThreadPoolExecutor(min(len(todo), os.cpu_count() or 1)) as pool:
+            for job, res in [(job, pool.submit(_build, *job)) for job in todo]:
+                if res.exception() is not None:  # compiled (or reported) again below
+                    log.debug("parallel compilation of %s failed: %s", job[1], res.exception())
+    return [_function_of(fn, jit, w) for fn, w in zip(fns, where, strict=True)]
 
 
 def _function(name: str, inputs, outputs, jit: bool) -> ca.Function:
@@ -212,12 +210,13 @@ def _function(name: str, inputs, outputs, jit: bool) -> ca.Function:
     return _function_of(ca.Function(name, inputs, outputs), jit)
 
 
-def _function_of(fn: ca.Function, jit: bool) -> ca.Function:
-    """``fn`` compiled by the C compiler if ``jit`` (itself, in CasADi's VM, if that fails)."""
+def _function_of(fn: ca.Function, jit: bool, where: tuple[str, Path] | None = None) -> ca.Function:
+    """``fn`` compiled by the C compiler if ``jit`` (itself, in CasADi's VM, if that
+    fails); ``where``: its :func:`_library_path`, if known."""
     name = fn.name()
     if jit:
         try:
-            return _compiled(fn)
+            return _compiled(fn, where)
         except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
             log.warning("C compilation of %s failed, using CasADi's VM: %s", name, exc)
     return fn
@@ -233,11 +232,11 @@ def pole_functions(pole: PoleConfig, jit: bool = False) -> PoleFunctions:
     fns = _sx_pole_functions(pole)
     if not jit:
         return fns
+    att_step, free_step, free_predict = _functions_of(
+        [fns.att_step, fns.free_step, fns.free_predict], jit
+    )
     return dataclasses.replace(
-        fns,
-        att_step=_function_of(fns.att_step, jit),
-        free_step=_function_of(fns.free_step, jit),
-        free_predict=_function_of(fns.free_predict, jit),
+        fns, att_step=att_step, free_step=free_step, free_predict=free_predict
     )
 
 
@@ -498,7 +497,7 @@ def filter_functions(pole: PoleConfig, cfg: EstimatorConfig) -> FilterFunctions:
     """:func:`filter_functions_symbolic`, compiled (cached on disk like :func:`pole_functions`)."""
     fns = filter_functions_symbolic(pole, cfg)
     return FilterFunctions(
-        *[_function_of(getattr(fns, f.name), cfg.jit) for f in dataclasses.fields(fns)]
+        *_functions_of([getattr(fns, f.name) for f in dataclasses.fields(fns)], cfg.jit)
     )
 
 

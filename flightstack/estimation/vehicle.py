@@ -42,7 +42,7 @@ from filterpy.kalman import KalmanFilter
 from scipy.stats import chi2
 
 from flightstack.estimation.config import EstimatorConfig
-from flightstack.estimation.pole_ekf import _Fast, _function_of
+from flightstack.estimation.pole_ekf import _Fast, _functions_of
 from planner import frames
 from planner.config import VehicleConfig
 from planner.models import G
@@ -861,4 +861,5 @@ def vehicle_functions(
 ) -> tuple[ca.Function, ca.Function]:
     """:func:`vehicle_functions_symbolic`, compiled (cached on disk, see ``pole_ekf``)."""
     frame, predict = vehicle_functions_symbolic(vehicle, cfg)
-    return _function_of(frame, cfg.jit), _function_of(predict, cfg.jit)
+    frame, predict = _functions_of([frame, predict], cfg.jit)
+    return frame, predict
