@@ -18,9 +18,7 @@ from __future__ import annotations
 
 import math
 import os
-import select
 import time
-from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
@@ -80,32 +78,6 @@ def request_realtime_priority(priority: int = 50) -> bool:
     except (AttributeError, OSError, PermissionError):
         return False
     return True
-
-
-#: the longest one piece of a polling wait's work may take (one run-log message
-#: encoded and written, cold caches): pieces run only while this much time is left
-PIECE_S = 0.0002
-
-
-def wait_readable(
-    fd: int, limit: float, busy: bool = False, work: Callable[..., int] | None = None
-) -> bool:
-    """Wait until ``fd`` is readable (True) or monotonic ``limit`` has passed (False).
-
-    ``busy``: poll instead of sleeping in ``select`` (``[timing] busy_wait``), and
-    call ``work(1)`` (one run-log message) between polls while it cannot make the
-    wait late.
-    """
-    if not busy:
-        return bool(select.select([fd], [], [], max(0.0, limit - time.monotonic()))[0])
-    while True:
-        if select.select([fd], [], [], 0.0)[0]:
-            return True
-        remaining = limit - time.monotonic()
-        if remaining <= 0.0:
-            return False
-        if work is not None and remaining > PIECE_S:
-            work(1)
 
 
 class RealTimeClock:

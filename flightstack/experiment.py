@@ -24,6 +24,7 @@ import collections
 import gc
 import logging
 import math
+import select
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -31,7 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from flightstack.clock import MocapPhaseLock, request_realtime_priority, wait_readable
+import spinwait
+from flightstack.clock import MocapPhaseLock, request_realtime_priority
 from flightstack.config import FlightConfigs
 from flightstack.control import (
     BalanceController,
@@ -248,7 +250,7 @@ class Experiment:
         write_pending = getattr(self.logger, "write_pending", None)
         if write_pending is not None and hasattr(self.link, "idle_work"):
             # lockstep: the log is encoded while the link polls for the SITL's next tick
-            self.link.idle_work = write_pending
+            self.link.idle_work = lambda: write_pending(1)
         try:
             self.mocap.connect()
             self.link.connect()
@@ -277,9 +279,14 @@ class Experiment:
         first frame); True if one came. They wait in ``_early_frames`` for the tick."""
         got = False
         busy = self.cfg.timing.busy_wait
-        work = getattr(self.logger, "write_pending", None) if busy else None
-        while limit > time.monotonic():
-            if wait_readable(fd, limit, busy, work):
+        write_pending = getattr(self.logger, "write_pending", None)
+        work = (lambda: write_pending(1)) if busy and write_pending is not None else None
+        while (remaining := limit - time.monotonic()) > 0.0:
+            if busy:  # [timing] busy_wait: poll, the run log written meanwhile
+                ready = spinwait.poll([fd], limit, work)
+            else:
+                ready = bool(select.select([fd], [], [], remaining)[0])
+            if ready:
                 frames_in = self.mocap.poll()
                 self._early_frames.extend(frames_in)
                 got = got or bool(frames_in)

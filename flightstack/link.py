@@ -46,6 +46,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from pymavlink.dialects.v20 import common as mavlink2
 
+import spinwait
 from flightstack import mavcodec
 from flightstack.errors import FlightstackError
 from flightstack.telemetry import (
@@ -158,14 +159,6 @@ class LinkConfig:
         "only with 2 or more CPUs; 0 = always sleep",
         source="bench/README.md: lockstep demo",
     )
-
-
-def _cpus() -> int:
-    """CPUs this process may run on: polling for a peer on the only CPU would starve it."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
 
 
 # --------------------------------------------------------------------------- transports
@@ -456,9 +449,9 @@ class MavlinkLink:
         self._last_setpoint: tuple[list[float], float] | None = None
         self._last_setpoint_wall = -math.inf
         self._closed = False
-        # Lockstep waits: background work run while polling (the run log's encoding),
-        # returning how much it did; see _wait_readable.
-        self.idle_work: Callable[[], int] | None = None
+        # Lockstep waits: one piece of background work run while polling (a run-log
+        # message); see _wait_readable.
+        self.idle_work: Callable[[], object] | None = None
         self._peer_seen: Any = None  # the last sender handed to accept_peer
         # What _apply does with each message type (others are counted only).
         self._handlers: dict[str, Callable[..., Telemetry | None]] = {
@@ -472,7 +465,7 @@ class MavlinkLink:
             "COMMAND_ACK": self._on_command_ack,
             "STATUSTEXT": self._on_statustext,
         }
-        self._spin_s = self.cfg.lockstep_spin_s if _cpus() >= 2 else 0.0
+        self.poll_budget = spinwait.PollBudget(self.cfg.lockstep_spin_s)
 
     def _open(self, url: str) -> _Transport:
         return open_transport(url)
@@ -596,26 +589,24 @@ class MavlinkLink:
             return
         try:
             fd = self._transport.fileno()
-            if self._lockstep and self._spin_s > 0.0:
+            budget = self.poll_budget
+            spin = budget.spin_s if self._lockstep else 0.0
+            if spin > 0.0:
                 # Poll, then sleep: the SITL answers in well under a millisecond, and
                 # a vCPU that slept comes back with cold caches (the tick that follows
                 # took 2-3x as long). The wait does the run log's encoding meanwhile.
-                if self._spin_readable(fd, time.monotonic() + min(self._spin_s, timeout_s)):
+                spin = min(spin, timeout_s)
+                t0 = time.monotonic()
+                answered = spinwait.poll([fd], t0 + spin, self.idle_work)
+                budget.record(answered, time.monotonic() - t0)
+                if answered:
                     return
-                timeout_s -= self._spin_s
+                timeout_s -= spin
+            elif self._lockstep:
+                budget.waited()
             select.select([fd], [], [], max(0.0, timeout_s))
         except (OSError, ValueError):
             time.sleep(max(0.0, timeout_s))
-
-    def _spin_readable(self, fd: int, until: float) -> bool:
-        """Poll ``fd`` until it is readable (True) or monotonic ``until`` has passed with
-        no idle work left (False)."""
-        work = self.idle_work
-        while True:
-            if select.select([fd], [], [], 0.0)[0]:
-                return True
-            if (work is None or not work()) and time.monotonic() >= until:
-                return False
 
     def _read_transport(self) -> bool:
         """Decode one datagram/chunk into ``_decoded``; False when nothing is waiting."""

@@ -16,16 +16,13 @@ waits it keeps the NatNet server answering and sends HEARTBEAT once per wall sec
 
 from __future__ import annotations
 
-import os
 import select
 import time
 from collections.abc import Callable, Sequence
 
 import numpy as np
 
-#: the longest a piece of the pacer's background work may take (one log message
-#: encoded and written, cold caches)
-_PIECE_S = 0.0002
+import spinwait
 
 
 class RealtimePacer:
@@ -69,7 +66,7 @@ class RealtimePacer:
             time.sleep(deadline - now - self.spin_s)
         work = self.background
         while (now := time.monotonic()) < deadline:
-            if work is not None and deadline - now > _PIECE_S:
+            if work is not None and deadline - now > spinwait.PIECE_S:
                 work()
         late = now - deadline
         if self._n < len(self._late):
@@ -80,14 +77,6 @@ class RealtimePacer:
     def lateness(self) -> np.ndarray:
         """Lateness of the recorded steps (s)."""
         return self._late[: min(self._n, len(self._late))].copy()
-
-
-def _cpus() -> int:
-    """CPUs this process may run on: polling for a peer on the only CPU would starve it."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
 
 
 class LockstepWaiter:
@@ -102,11 +91,10 @@ class LockstepWaiter:
         background: Callable[[], int] | None = None,
     ) -> None:
         self.timeout_s = timeout_s
-        # Poll this long before sleeping (only with a CPU to spare, see _cpus): the
+        # Poll up to spin_s before sleeping (while polling pays, see spinwait): the
         # client answers in well under a millisecond, and a vCPU that slept comes back
-        # with cold caches. ``background()`` (the truth log's encoding) runs meanwhile
-        # and returns how much it did.
-        self.spin_s = spin_s if _cpus() >= 2 else 0.0
+        # with cold caches. ``background()`` (one truth-log message) runs meanwhile.
+        self.poll_budget = spinwait.PollBudget(spin_s)
         self.background = background
         self.heartbeat_period_s = heartbeat_period_s
         # NatNet requests while waiting are served this often: a setpoint usually comes first
@@ -135,10 +123,18 @@ class LockstepWaiter:
         t_start = time.monotonic()
         limit = self.timeout_s if timeout_s is None else timeout_s
         self.waits += 1
+        budget = self.poll_budget
+        spin_s = budget.spin_s
+        work = self.background
+        polled = answered = False
+        t_done = t_start
         try:
             while True:
                 poll()
                 if done():
+                    # answered while polling: polling paid (PollBudget)
+                    t_done = time.monotonic()
+                    answered = polled and t_done <= t_start + spin_s
                     return True
                 now = time.monotonic()
                 if now - self._last_heartbeat >= self.heartbeat_period_s:
@@ -151,21 +147,18 @@ class LockstepWaiter:
                 if remaining <= 0:
                     self.timeouts += 1
                     return False
-                spin_end = t_start + self.spin_s
+                spin_end = t_start + spin_s
                 if now < spin_end:
-                    self._spin(sockets, min(spin_end, t_start + limit))
+                    polled = True
+                    spinwait.poll(sockets, min(spin_end, t_start + limit), work)
                 else:
                     select.select(sockets, [], [], min(remaining, 0.01))
         finally:
             self.wait_wall_s += time.monotonic() - t_start
-
-    def _spin(self, sockets: Sequence, until: float) -> None:
-        """Poll until a socket is readable, or monotonic ``until`` has passed with no
-        background work left."""
-        work = self.background
-        while not select.select(sockets, [], [], 0.0)[0]:
-            if (work is None or not work()) and time.monotonic() >= until:
-                return
+            if polled:
+                budget.record(answered, t_done - t_start)
+            else:
+                budget.waited()
 
     def note_heartbeat(self) -> None:
         """A heartbeat went out in the normal course: reset the wall-second timer."""

@@ -107,7 +107,7 @@ class SitlServer:
         self.waiter = LockstepWaiter(
             config.clock.lockstep_timeout_s,
             spin_s=config.clock.lockstep_spin_s,
-            background=self.logger.write_pending if self.logger is not None else None,
+            background=self._write_one_pending if self.logger is not None else None,
         )
         self.pacer = RealtimePacer(
             spin_s=config.clock.realtime_spin_s,

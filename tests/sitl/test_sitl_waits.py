@@ -53,7 +53,7 @@ def test_background_work_runs_while_waiting_and_the_answer_ends_the_wait():
         rx.close()
         tx.close()
     assert got == [b"setpoint"]
-    if waiter.spin_s > 0:  # a one-CPU machine never polls (nothing to hand the CPU to)
+    if waiter.poll_budget.spin_s > 0:  # a one-CPU machine never polls
         assert len(done) == 40
     assert waiter.timeouts == 0
 
@@ -88,3 +88,22 @@ def test_realtime_pacer_works_in_its_polling_and_never_releases_early():
     assert len(late) == 20 and (late >= 0.0).all()
     assert all(r >= pacer.wall_deadline(k * 0.002) for k, r in enumerate(released, 1))
     assert len(pieces) > 20  # work ran in the waits, several pieces per step
+
+
+def test_waits_that_sleep_anyway_switch_polling_off():
+    """A client that does not answer within the polling (no CPU for it, or slow)
+    makes polling pointless: after 5 such waits of 20 the waiter sleeps at once."""
+    rx, tx = _pair()
+    waiter = LockstepWaiter(timeout_s=0.005, spin_s=0.002, background=lambda: 0)
+    if waiter.poll_budget.spin_s == 0:
+        rx.close()
+        tx.close()
+        return  # one CPU: never polls
+    try:
+        for _ in range(5):
+            assert not _wait(waiter, rx, [])
+    finally:
+        rx.close()
+        tx.close()
+    assert waiter.timeouts == 5
+    assert waiter.poll_budget.pauses == 1 and waiter.poll_budget.spin_s == 0.0
