@@ -195,21 +195,37 @@ def demo() -> None:
     replays = {}
     for jit in (True, False):
         est = PoleVehicleEstimator(veh_cfg, pole_cfg, dataclasses.replace(cfg, jit=jit))
-        cpu, out, acc0 = [], [], 0.0
+        cpu, out, acc0, per_call = [], [], 0.0, {"frame": [], "estimate": [], "messages": []}
         for c in calls:
             t0 = time.thread_time()
             if c[0] == "frame":
                 est.update_mocap(c[1])
-                acc0 += time.thread_time() - t0
+                dt = time.thread_time() - t0
+                acc0 += dt
+                per_call["frame"].append(dt)
             elif c[0] == "estimate":
-                out.append(est.estimate(c[1]))
-                cpu.append(acc0 + time.thread_time() - t0)
+                v, p = est.estimate(c[1])
+                dt = time.thread_time() - t0
+                out.append((v, p))
+                cpu.append(acc0 + dt)
+                per_call["estimate"].append(dt)
                 acc0 = 0.0
+                t0 = time.thread_time()
+                v.message()
+                if p.valid:
+                    p.message()
+                per_call["messages"].append(time.thread_time() - t0)
             else:
                 est.set_inputs(*c[1:])
         replays[jit] = cpu, out
         print(f"replayed, {'compiled (jit) ' if jit else 'numpy (no jit)'}: {stats(cpu)}, "
               f"mean {np.mean(cpu) * 1e6:.1f} us")  # fmt: skip
+        for name, what in (
+            ("frame", "update_mocap"),
+            ("estimate", "estimate"),
+            ("messages", "both estimates' message() (logging, after the setpoint)"),
+        ):
+            print(f"  per call, {what}: {stats(per_call[name])}")  # fmt: skip
     diff = 0.0
     for (v1, p1), (v2, p2) in zip(replays[True][1], replays[False][1], strict=True):
         if v1.valid and p1.valid and p2.valid:

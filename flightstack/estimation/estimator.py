@@ -244,19 +244,19 @@ class PoleVehicleEstimator:
         out = call.outputs()
         s_prior, s_next, acc, n_meas, x, P, nis_v, nis = out[0:8]
         self.t_frame = t
-        v_accepted = self.vehicle.take_frame(t, s_prior, s_next, nis_v, p_v, q_v)
-        p_q = p_v if v_accepted else self.vehicle.x_prior[0:3]
-        m = len(x)
+        veh = self.vehicle
+        v_accepted = veh.take_frame(t, s_prior, s_next, nis_v, p_v, q_v)
+        p_q = p_v if v_accepted else veh.x_prior[0:3]
         # (segments and the vehicle's covariance only matter to the per-filter path)
-        if self.mode == FREE:
-            inn = CompiledInnovation(nis, 5, x, P.reshape((m, m), order="F"), out[8], True)
+        if mode == FREE:
+            inn = CompiledInnovation(nis, 5, x, P.reshape((12, 12), order="F"), out[8], True)
             self._free_frame(t, None, p_meas, n_meas, p_q, None, fused=inn)
-        elif self.vehicle.last_reset_t == t:  # the pole's update needs the reset vehicle
-            P_q = self.vehicle.P_prior[0:3, 0:3]
-            segments = self.vehicle.segments_of(rows, acc)
+        elif veh.last_reset_t == t:  # the pole's update needs the reset vehicle
+            P_q = veh.P_prior[0:3, 0:3]
+            segments = veh.segments_of(rows, acc)
             self._attached_frame(t, segments, p_meas, n_meas, p_q, P_q)
         else:
-            inn = CompiledInnovation(nis, 5, x, P.reshape((m, m), order="F"), gated=True)
+            inn = CompiledInnovation(nis, 5, x, P.reshape((4, 4), order="F"), gated=True)
             self._attached_frame(t, None, p_meas, n_meas, p_q, None, (inn, out[8], out[9]))
         return True
 
