@@ -601,17 +601,26 @@ class VehicleFilter:
             return n // _NROW
         # The offboard loop's case: each row is its command's (InputHistory.commands)
         # with h in front; the same steps as _rows, without a list of floats to convert.
-        max_step, entry_at = self.cfg.max_step, inputs.entry_at
+        max_step, entry_at, t0 = self.cfg.max_step, inputs.entry_at, self.t
+        # the breakpoints without rates: command times in (t0, t1), each once, ascending
+        # (newest first, the deque's times ascend: equal times come together)
+        inner: list[float] = []
+        for c in reversed(inputs.commands):
+            tc = c[0]
+            if tc <= t0:
+                break
+            if tc < t1 and (not inner or inner[-1] != tc):
+                inner.append(tc)
+        ts = [t0, *reversed(inner), t1]
         k, end = 0, len(buf)
-        ts = inputs.breakpoints(self.t, t1)
-        ta = ts[0]
+        ta = t0
         for i in range(1, len(ts)):
             tb = ts[i]
             rest = tb - ta
             while rest > 1e-9:
                 if k == end:
                     return None
-                h = min(rest, max_step)
+                h = rest if rest < max_step else max_step  # min(rest, max_step)
                 c = entry_at(tb - rest)
                 buf[k : k + _NROW] = _NO_COMMAND_ROW if c is None else c[4]
                 buf[k] = h

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from test_estimation_sim import mocap_frames, simulate
 
@@ -31,6 +31,11 @@ _rate = st.lists(st.floats(-3.0, 3.0, allow_nan=False), min_size=3, max_size=3)
 
 
 @settings(max_examples=200, deadline=None)
+@example(  # repeated command times (the newest of equal ones is in force), no rates
+    commands=[(0.01, 9.0, [0.1, 0, 0]), (0.02, 9.5, [0, 0.2, 0]), (0.02, 9.7, [0, 0, 0.3]),
+              (0.02, 9.9, [0.1, 0.1, 0]), (0.03, 10.0, [0, 0, 0])],
+    rates=[], t0=0.005, span=0.04, max_step=0.01, segments=6,
+)  # fmt: skip
 @given(
     commands=st.lists(st.tuples(_time, st.floats(0.0, 20.0), _rate), max_size=12),
     rates=st.lists(st.tuples(_time, _rate), max_size=4),
