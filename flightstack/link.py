@@ -677,15 +677,15 @@ class MavlinkLink:
         handler = self._handlers.get(mtype)
         if handler is None:
             return  # counted, not applied (ODOMETRY, GLOBAL_POSITION_INT, ...)
-        rec = handler(
-            msg, self._sim_time if self._lockstep else time.monotonic(), sysid, compid, seq
-        )
+        t = self._sim_time if self._lockstep else time.monotonic()  # self.now(), inlined
+        rec = handler(msg, t, sysid, compid, seq)
         if rec is not None:
             self._pending.append(rec)
             if self._lockstep and mtype != "SYSTEM_TIME":
                 self._unstamped.append(rec)
 
-    # Message handlers: (msg, t, sysid, compid, seq) -> the record to return, or None.
+    # Message handlers: (msg, t, sysid, compid, seq) -> the record to return (restamped
+    # in lockstep), or None (a non-PX4 HEARTBEAT's record goes to _pending as it is).
     # The per-tick ones (SYSTEM_TIME, ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED)
     # unpack the payload in wire order (WIRE_FIELDS; one struct.unpack for a
     # hand-decoded message, see mavcodec.wire_values); the others read fields by name.

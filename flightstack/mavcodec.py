@@ -11,7 +11,8 @@ Only what is simple is done here: unsigned MAVLink 2 frames of the message types
 :data:`DECODED` on receive (whole datagrams of them, CRC checked), SET_ATTITUDE_TARGET
 and ODOMETRY on send. Anything else (a bad CRC, a truncated frame, garbage, MAVLink 1,
 signing, other message types) is left to pymavlink, which names and counts the defect
-as before.
+as before. A decoded message reads its fields by name (pymavlink's) or, as the link's
+per-tick handlers do, as the payload's wire-order tuple (:func:`wire_values`).
 """
 
 from __future__ import annotations
@@ -167,10 +168,6 @@ class Received:
 
     def get_msgbuf(self) -> bytes:
         return self._msgbuf
-
-    def values(self) -> tuple:
-        """The payload's fields in wire order (see :func:`wire_values`), one ``unpack``."""
-        return self._decoder.values_of(self._msgbuf)
 
 
 def wire_values(msg: Any) -> tuple:
