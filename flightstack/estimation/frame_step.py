@@ -216,7 +216,9 @@ class PackedCall:
             n_vec -= 1
         ends = np.cumsum(sizes[:n_vec]).tolist()
         slices = [slice(a, b) for a, b in zip([0, *ends[:-1]], ends, strict=True)]
-        self._views = operator.itemgetter(*slices, slice(0, 0))  # a tuple even for one
+        # one C call cutting the block (itemgetter of one key returns no tuple)
+        get = operator.itemgetter(*slices) if len(slices) > 1 else None
+        self._views = get or (lambda block: tuple(block[s] for s in slices))
         self._n = ends[-1] if ends else 0
 
     def __call__(self, *args) -> list:
@@ -227,7 +229,7 @@ class PackedCall:
     def outputs(self) -> list:
         """The last run's outputs: flat views of one copy, the trailing scalars as floats."""
         block = self._res.copy()
-        return [*self._views(block)[:-1], *block[self._n :].tolist()]
+        return [*self._views(block), *block[self._n :].tolist()]
 
 
 @functools.lru_cache(maxsize=8)

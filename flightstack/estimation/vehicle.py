@@ -52,7 +52,6 @@ TOPIC_VEHICLE = "/estimate/vehicle"
 _EZ = np.array([0.0, 0.0, 1.0])
 _GVEC = np.array([0.0, 0.0, G])
 _EYE7 = np.eye(7)
-_ZERO3 = np.zeros(3)
 GROUND_MARGIN = 0.05  # m: a vehicle this close to the ground may be standing on it
 _K_BOUNDS = (0.5, 2.0)  # thrust scale factor: beyond this the thrust mapping is wrong, not off
 

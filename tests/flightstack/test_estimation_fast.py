@@ -101,6 +101,26 @@ def test_packed_call_filled_in_place_is_the_call(name):
             assert np.asarray(g).tobytes() == np.asarray(w).tobytes()
 
 
+@pytest.mark.parametrize("vectors", [1, 2])
+def test_packed_call_of_few_outputs(vectors):
+    """One vector output and a scalar (the views cut one by one), or two: the
+    function's own outputs, the scalar as a float."""
+    import casadi as ca
+
+    from flightstack.estimation.frame_step import PackedCall, _packed
+
+    x, y = ca.SX.sym("x", 3), ca.SX.sym("y")
+    exprs = [x * y, ca.vertcat(y, y + 1)][:vectors] + [ca.sum1(x)]
+    fn = ca.Function("f", [x, y], exprs)
+    call = PackedCall(fn, _packed(fn))
+    got = call([1.0, 2.0, 3.0], [0.5])
+    want = [np.asarray(o).ravel() for o in fn([1.0, 2.0, 3.0], 0.5)]
+    assert len(got) == len(want) == vectors + 1
+    for g, w in zip(got[:-1], want[:-1], strict=True):
+        assert np.array_equal(g, w)
+    assert type(got[-1]) is float and got[-1] == 6.0
+
+
 def _unit(v) -> np.ndarray:
     v = np.asarray(v, dtype=float)
     return v / np.linalg.norm(v)
