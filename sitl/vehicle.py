@@ -363,9 +363,12 @@ class MavlinkVehicle:
             ep.send(self._heartbeat(), t)
 
     def send_heartbeat_now(self) -> None:
-        """Past the link faults (while the lockstep sim waits and sim time stands still)."""
+        """Past the link's random faults (while the lockstep sim waits and sim time stands
+        still), but not through an injected total loss: a heartbeat in the middle of a
+        ``link_loss`` would restart the client's heartbeat watchdog."""
         for ep in self.endpoints:
-            ep.send_now(self._heartbeat())
+            if not ep.link.down.outage:
+                ep.send_now(self._heartbeat())
 
     def tick_marker(self, t: float) -> mav.MAVLink_message:
         return mav.MAVLink_system_time_message(

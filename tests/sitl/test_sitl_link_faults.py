@@ -120,3 +120,45 @@ def test_conservation_and_order_properties(loss, dup, delay, jitter, seed):
     if jitter == 0:  # a constant delay keeps the order
         idx = [sent.index(x) for _, x in out]
         assert idx == sorted(idx)
+
+
+def test_waiting_sims_wall_second_heartbeat_respects_an_injected_outage():
+    """The heartbeat a waiting lockstep sim sends once per wall second goes past the
+    random faults, not through a link_loss: it would restart the client's watchdog."""
+    import socket
+
+    from planner.config import PoleConfig, VehicleConfig
+    from sitl.config import load_sitl_config
+    from sitl.server import SitlServer
+
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    sink.settimeout(0.5)
+    cfg = load_sitl_config(None, {"mocap": {"port": 0}})
+    srv = SitlServer(
+        cfg, VehicleConfig(), PoleConfig(),
+        mavlink_urls=[f"udpout:127.0.0.1:{sink.getsockname()[1]}"], duration=0.0,
+    )  # fmt: skip
+    try:
+        vehicle = srv.vehicles[0]
+        parser = mav2.MAVLink(None)
+
+        def heartbeats() -> int:
+            sink.settimeout(0.2)
+            n = 0
+            try:
+                while True:
+                    for m in parser.parse_buffer(sink.recv(65536)) or []:
+                        n += m.get_type() == "HEARTBEAT"
+            except TimeoutError:
+                return n
+
+        vehicle.endpoints[0].link.set_outage(True)
+        vehicle.send_heartbeat_now()
+        assert heartbeats() == 0
+        vehicle.endpoints[0].link.set_outage(False)
+        vehicle.send_heartbeat_now()
+        assert heartbeats() == 1
+    finally:
+        srv.close()
+        sink.close()
