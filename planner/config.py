@@ -263,6 +263,14 @@ class VehicleConfig:
         """Inverse of :meth:`thrust_to_accel`; a_q is clipped to what u in [0, 1] reaches."""
         import numpy as np
 
+        if isinstance(a_q, float | int):
+            # One setpoint: the same arithmetic on floats (numpy on a scalar is ~8 us of
+            # the loop's send path; NaN passes through as with np.clip).
+            a = min(max(float(a_q), 0.0), self.thrust_full) / self.thrust_full
+            k = self.thrust_curve
+            if k < 1e-9:
+                return a
+            return (-(1.0 - k) + math.sqrt((1.0 - k) ** 2 + 4.0 * k * a)) / (2.0 * k)
         a = np.clip(np.asarray(a_q, dtype=float), 0.0, self.thrust_full) / self.thrust_full
         k = self.thrust_curve
         if k < 1e-9:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from planner.config import (
     DEFAULT_CONFIG_DIR,
@@ -114,3 +116,22 @@ def test_thrust_mapping_round_trip():
         assert v.thrust_to_accel(v.accel_to_thrust(a)) == pytest.approx(a, rel=1e-12)
     assert 0.0 < v.hover_thrust < 1.0
     assert v.thrust_to_accel(1.0) == pytest.approx(v.thrust_full)
+
+
+@given(
+    st.floats(allow_nan=True, allow_infinity=True, width=64),
+    st.sampled_from([0.0, 0.3, 0.7, 1.0]),
+)
+def test_accel_to_thrust_scalar_path_equals_the_array_path(a_q, curve):
+    """The float fast path (one setpoint) computes the numpy path's numbers bit for bit."""
+    import math
+
+    import numpy as np
+
+    from planner.config import VehicleConfig
+
+    v = VehicleConfig(thrust_curve=curve)
+    fast = v.accel_to_thrust(a_q)
+    ref = float(v.accel_to_thrust(np.array([a_q]))[0])
+    assert isinstance(fast, float)
+    assert fast == ref or (math.isnan(fast) and math.isnan(ref))
