@@ -494,6 +494,19 @@ class RunLogger:
                 return
             self._closed = True
         self._stop.set()
+        # The rest is written here, not left to the writer thread: it runs niced, and
+        # on a busy machine it took 0.1-0.25 s to finish a demo's last messages.
+        with self._io_lock:
+            try:
+                while self._priority or self._buffer:
+                    q = self._priority if self._priority else self._buffer
+                    self._write_one(q.popleft())
+                if self._dirty:
+                    self._writer.flush()
+                    self._dirty = False
+            except OSError as exc:  # as the writer thread: counted, the close goes on
+                self.errors += 1
+                _log.error("runlog cannot write %s: %s", self.path, exc)
         self._thread.join(timeout_s)
         if self._thread.is_alive():
             _log.error("runlog writer of %s did not finish in %.1f s", self.path, timeout_s)
