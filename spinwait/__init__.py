@@ -61,25 +61,35 @@ class PollBudget:
 
     ``spin_s`` while the waits are answered quickly, within ``answer_s`` (default
     half of ``spin_s``). When ``misses`` of the last ``window`` waits were not (they
-    slept anyway, or polled long: the peer is not getting a CPU of its own, or is
-    busy with something long), polling is off for the next ``pause`` waits, then
-    tried again. Off from the start with fewer than 2 CPUs.
+    slept anyway, or polled long: the peer is not getting a CPU of its own), polling
+    is off for a pause of ``pause`` waits, then tried again; a pause that follows
+    straight on the last one (the next ``window`` waits missed again) lasts twice as
+    long, up to ``max_pause``. Off from the start with fewer than 2 CPUs.
+
+    On a quiet machine misses come in short runs (a blocking command, a log chunk
+    compressed): those cost one short pause. Beside busy processes nearly every
+    wait misses, and the pauses grow until the probing costs little.
     """
 
     def __init__(
         self,
         spin_s: float,
         window: int = 20,
-        misses: int = 5,
-        pause: int = 500,
+        misses: int = 10,
+        pause: int = 50,
+        max_pause: int = 1600,
         answer_s: float | None = None,
     ) -> None:
         self._spin_s = spin_s if available_cpus() >= 2 else 0.0
         self.answer_s = spin_s / 2 if answer_s is None else answer_s
         self.misses = misses
+        self.window = window
         self.pause = pause
+        self.max_pause = max_pause
+        self._next_pause = pause
         self._recent: collections.deque[bool] = collections.deque(maxlen=window)
         self._paused = 0
+        self._since_pause = 0  # waits polled since the last pause ended
         self.pauses = 0  # times polling was switched off
 
     @property
@@ -91,13 +101,18 @@ class PollBudget:
         ``waited_s`` of it), or not."""
         if self._paused:
             return
+        self._since_pause += 1
         self._recent.append(not answered or waited_s > self.answer_s)
         if sum(self._recent) >= self.misses:
-            self._paused = self.pause
+            # straight after the last pause: back off further; else start short again
+            quick = self.pauses and self._since_pause <= self.window
+            self._paused = min(self._next_pause * 2, self.max_pause) if quick else self.pause
+            self._next_pause = self._paused
             self.pauses += 1
             self._recent.clear()
+            self._since_pause = 0
 
     def waited(self) -> None:
-        """A wait ended (polled or not): counts down a pause."""
+        """A wait ended without polling: counts down a pause."""
         if self._paused:
             self._paused -= 1

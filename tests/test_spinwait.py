@@ -82,24 +82,46 @@ def test_budget_pauses_after_misses_and_tries_again():
     assert b.spin_s == 0.002
 
 
+def _pause_length(b: PollBudget) -> int:
+    n = 0
+    while b.spin_s == 0.0:
+        b.waited()
+        n += 1
+    return n
+
+
+def test_pauses_back_off_while_misses_go_on_and_start_short_again():
+    b = _budget(window=20, misses=5, pause=50, max_pause=300)
+    lengths = []
+    for _ in range(5):  # every wait misses: each probe of 5 waits ends in a longer pause
+        for _ in range(5):
+            b.record(False)
+        lengths.append(_pause_length(b))
+    assert lengths == [50, 100, 200, 300, 300]
+    for _ in range(100):  # answered again, for longer than a window ...
+        b.record(True)
+    for _ in range(5):  # ... so the next run of misses costs a short pause
+        b.record(False)
+    assert _pause_length(b) == 50
+
+
 @given(st.lists(st.booleans(), max_size=400))
-def test_budget_never_polls_through_a_run_of_misses(outcomes):
-    """Whatever the history, polling is off after `misses` misses within the window,
-    and a pause lasts exactly `pause` waits."""
-    b = _budget(window=10, misses=3, pause=7)
+def test_budget_polls_unless_a_window_had_too_many_misses(outcomes):
+    """Whatever the history: polling stops exactly when `misses` of the waits since
+    the last pause (at most `window`) missed, and a pause is `pause` times a power of
+    two, at most `max_pause`."""
+    b = _budget(window=10, misses=3, pause=7, max_pause=56)
     recent: list[bool] = []
-    paused = 0
     for answered in outcomes:
-        if paused:
-            assert b.spin_s == 0.0
-            b.waited()
-            paused -= 1
-            continue
         assert b.spin_s == 0.002
         b.record(answered)
         recent = (recent + [not answered])[-10:]
         if sum(recent) >= 3:
-            paused, recent = 7, []
+            n = _pause_length(b)
+            assert n in (7, 14, 28, 56)
+            recent = []
+        else:
+            assert b.spin_s == 0.002
 
 
 def test_one_cpu_never_polls(monkeypatch):

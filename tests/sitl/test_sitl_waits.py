@@ -92,7 +92,7 @@ def test_realtime_pacer_works_in_its_polling_and_never_releases_early():
 
 def test_waits_that_sleep_anyway_switch_polling_off():
     """A client that does not answer within the polling (no CPU for it, or slow)
-    makes polling pointless: after 5 such waits of 20 the waiter sleeps at once."""
+    makes polling pointless: after 10 such waits of 20 the waiter sleeps at once."""
     rx, tx = _pair()
     waiter = LockstepWaiter(timeout_s=0.005, spin_s=0.002, background=lambda: 0)
     if waiter.poll_budget.spin_s == 0:
@@ -100,10 +100,10 @@ def test_waits_that_sleep_anyway_switch_polling_off():
         tx.close()
         return  # one CPU: never polls
     try:
-        for _ in range(5):
+        for _ in range(10):
             assert not _wait(waiter, rx, [])
     finally:
         rx.close()
         tx.close()
-    assert waiter.timeouts == 5
+    assert waiter.timeouts == 10
     assert waiter.poll_budget.pauses == 1 and waiter.poll_budget.spin_s == 0.0
