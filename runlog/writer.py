@@ -324,6 +324,7 @@ class RunLogger:
         # held by whoever encodes and writes: the writer thread or write_pending's caller
         self._io_lock = threading.Lock()
         self._dirty = False
+        self._finished = False  # close() has written the summary (under _io_lock)
         self._drop_lock = threading.Lock()
         self.dropped = 0
         self.dropped_by_topic: collections.Counter[str] = collections.Counter()
@@ -494,35 +495,34 @@ class RunLogger:
                 return
             self._closed = True
         self._stop.set()
-        # The rest is written here, not left to the writer thread: it runs niced, and
-        # on a busy machine it took 0.1-0.25 s to finish a demo's last messages.
+        # All of it here, not left to the writer thread: the thread runs niced, and on
+        # a busy machine it took 0.1-0.25 s to write a demo's last messages, and tens
+        # of ms more only to be scheduled and exit.
         with self._io_lock:
             try:
                 while self._priority or self._buffer:
                     q = self._priority if self._priority else self._buffer
                     self._write_one(q.popleft())
-                if self._dirty:
-                    self._writer.flush()
-                    self._dirty = False
+                self._report_drops()
             except OSError as exc:  # as the writer thread: counted, the close goes on
                 self.errors += 1
                 _log.error("runlog cannot write %s: %s", self.path, exc)
-        self._thread.join(timeout_s)
+            self._finished = True  # the writer thread writes nothing more
+            while self._buffer:  # a write racing with close() is counted, not lost silently
+                self._count_drop(self._buffer.popleft()[1])
+            try:
+                self._writer.add_metadata(
+                    "runlog_stats", {k: json.dumps(v) for k, v in self.stats().items()}
+                )
+                self._writer.finish()
+            except (OSError, ValueError) as exc:
+                _log.error("runlog could not finish %s: %s", self.path, exc)
+            finally:
+                self._file.close()
+                _open_loggers.discard(self)
+        self._thread.join(timeout_s)  # it exits at its next look (nothing left for it)
         if self._thread.is_alive():
-            _log.error("runlog writer of %s did not finish in %.1f s", self.path, timeout_s)
-            return
-        while self._buffer:  # a write racing with close() is counted, not lost silently
-            self._count_drop(self._buffer.popleft()[1])
-        try:
-            self._writer.add_metadata(
-                "runlog_stats", {k: json.dumps(v) for k, v in self.stats().items()}
-            )
-            self._writer.finish()
-        except (OSError, ValueError) as exc:
-            _log.error("runlog could not finish %s: %s", self.path, exc)
-        finally:
-            self._file.close()
-            _open_loggers.discard(self)
+            _log.error("runlog writer of %s did not exit in %.1f s", self.path, timeout_s)
         if self.dropped:
             _log.warning(
                 "runlog dropped %d messages in %s (queue full): %s",
@@ -616,6 +616,8 @@ class RunLogger:
             try:
                 while buf or priority:
                     with io_lock:  # write_pending may be writing: one writer at a time
+                        if self._finished:  # close() wrote the rest and the summary
+                            return
                         slice_end = time.monotonic() + _SLICE_S
                         while (buf or priority) and time.monotonic() < slice_end:
                             while priority:
@@ -633,6 +635,8 @@ class RunLogger:
                         # interval; a short real sleep hands it over at once.
                         time.sleep(_YIELD_S)
                 with io_lock:
+                    if self._finished:
+                        return
                     self._report_drops()
                     now = time.monotonic()
                     if self._dirty and (stopping or now - last_flush >= self.flush_interval_s):
