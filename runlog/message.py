@@ -42,6 +42,8 @@ import types
 import typing
 from typing import Any, ClassVar
 
+import orjson
+
 from runlog.errors import SchemaError
 
 JSON_SCHEMA_DIALECT = "http://json-schema.org/draft-07/schema#"
@@ -145,12 +147,31 @@ def _dumps(obj: Any) -> str:
         raise ValueError("Circular reference detected") from None
 
 
+#: orjson: messages are dataclasses handed to ``_json_default`` (exactly their
+#: fields), NaN and infinities become null as ``sanitize`` makes them, non-str keys
+#: become strings as json makes them; numpy values go through ``tolist`` as in json.
+_ORJSON_OPTION = orjson.OPT_PASSTHROUGH_DATACLASS | orjson.OPT_NON_STR_KEYS
+
+
 def encode_json(obj: Any) -> bytes:
     """Encode a message (or dict) as compact JSON, non-finite floats as null.
 
-    The fast path lets ``json`` refuse NaN; only then is the object sanitized,
-    so the common all-finite message is encoded in one pass.
+    orjson writes it (a run log's main cost per message: ~0.5-1 us against 2-12 us
+    for json's C encoder, same values when read back; its floats and non-ASCII text
+    are spelled differently). What orjson refuses (an int beyond 64 bits, a cycle, a
+    value nothing can log) takes the json path, which says what is wrong. That
+    path lets ``json`` refuse NaN; only then is the object sanitized, so the common
+    all-finite message is encoded in one pass.
     """
+    try:
+        return orjson.dumps(obj, default=_json_default, option=_ORJSON_OPTION)
+    except TypeError:  # orjson.JSONEncodeError
+        pass
+    return encode_json_stdlib(obj)
+
+
+def encode_json_stdlib(obj: Any) -> bytes:
+    """:func:`encode_json` by the standard library's json alone."""
     try:
         text = _dumps(obj)
     except ValueError:

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from runlog_types import Everything, Mode, TruthPole, Vec
 
 from runlog import Message, SchemaError, encode_json, foxglove
-from runlog.message import viewer_problems, viewer_schema
+from runlog.message import encode_json_stdlib, viewer_problems, viewer_schema
 
 
 def _everything(**over) -> Everything:
@@ -182,14 +182,26 @@ json_values = st.recursive(
 
 
 @given(json_values)
-def test_encoding_is_json_dumps_of_the_sanitized_value(value) -> None:
-    # what the writer's one-time C encoder must write: json.dumps' own bytes
+def test_encoding_reads_back_as_json_dumps_of_the_sanitized_value(value) -> None:
+    """orjson's bytes (floats and non-ASCII text spelled its way) read back as the
+    very values json.dumps writes, float bits and -0.0 included."""
+    from runlog.message import sanitize
+
+    ref = json.dumps(sanitize(value), allow_nan=False, separators=(",", ":"))
+    assert repr(json.loads(encode_json(value))) == repr(json.loads(ref))
+    msg = _everything(d={"v": 1.0}, lf=[1.0, math.nan])
+    assert repr(json.loads(encode_json(msg))) == repr(json.loads(encode_json_stdlib(msg)))
+
+
+@given(json_values)
+def test_stdlib_encoding_is_json_dumps_of_the_sanitized_value(value) -> None:
+    # what the one-time C encoder must write: json.dumps' own bytes
     from runlog.message import sanitize
 
     ref = json.dumps(sanitize(value), allow_nan=False, separators=(",", ":")).encode()
-    assert encode_json(value) == ref
+    assert encode_json_stdlib(value) == ref
     assert (
-        encode_json(_everything(d={"v": 1.0}, lf=[1.0, math.nan]))
+        encode_json_stdlib(_everything(d={"v": 1.0}, lf=[1.0, math.nan]))
         == json.dumps(
             sanitize(_everything(d={"v": 1.0}, lf=[1.0, math.nan])),
             allow_nan=False,
