@@ -245,7 +245,7 @@ def bench_tick_cpu(ticks: int, demo: bool = False) -> dict:
     }
 
 
-def bench_realtime(wall_s: float, priority: int = 0) -> dict:
+def bench_realtime(wall_s: float, priority: int = 0, spin_s: float | None = None) -> dict:
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sink.bind(("127.0.0.1", 0))
     cfg = load_sitl_config(
@@ -253,7 +253,8 @@ def bench_realtime(wall_s: float, priority: int = 0) -> dict:
         {
             "mocap": {"port": 0},
             "physics": {"rate_hz": 500.0},
-            "clock": {"mode": "realtime", "realtime_priority": priority},
+            "clock": {"mode": "realtime", "realtime_priority": priority}
+            | ({} if spin_s is None else {"realtime_spin_s": spin_s}),
         },  # fmt: skip
     )
     srv = SitlServer(
@@ -288,12 +289,13 @@ def main() -> int:
     p.add_argument("--sim-s", type=float, default=20.0, help="lockstep sim seconds")
     p.add_argument("--rt-s", type=float, default=5.0, help="real-time wall seconds")
     p.add_argument("--repeat", type=int, default=1, help="lockstep runs (median of them)")
+    p.add_argument("--realtime-only", action="store_true", help="only the real-time runs")
     args = p.parse_args()
     load = os.getloadavg()[0]
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"load {load:.2f}, Python {platform.python_version()}")  # fmt: skip
     runs = []
-    for _ in range(args.repeat):
+    for _ in range(0 if args.realtime_only else args.repeat):
         ls = bench_lockstep(args.sim_s)
         runs.append(ls)
         print(
@@ -314,7 +316,7 @@ def main() -> int:
             f"lockstep RTF over {len(runs)} runs: median {np.median(rtfs):.1f}x "
             f"(min {min(rtfs):.1f}x, max {max(rtfs):.1f}x)"
         )
-    for demo in (False, True):
+    for demo in () if args.realtime_only else (False, True):
         tick = bench_tick_cpu(3000, demo)
         what = "demo load (truth log, ODOMETRY, OFFBOARD)" if demo else "bench load"
         print(
@@ -328,9 +330,11 @@ def main() -> int:
         f"machine floor, pacer alone at 500 Hz: p50 {idle['p50_ms']:.3f} ms, "
         f"p99 {idle['p99_ms']:.3f} ms"
     )
-    for prio in (0, 50):
-        rt = bench_realtime(args.rt_s, prio)
+    # the default poll (the last 0.5 ms before a step), then polling the whole period
+    for prio, spin in ((0, None), (50, None), (0, 0.003), (50, 0.003)):
+        rt = bench_realtime(args.rt_s, prio, spin)
         how = "normal scheduling" if prio == 0 else f"SCHED_FIFO {prio}"
+        how += ", never sleeps (realtime_spin_s = 3 ms)" if spin else ""
         print(
             f"real time 500 Hz ({how}): {rt['steps']} steps, lateness p50 {rt['p50_ms']:.3f} "
             f"ms, p99 {rt['p99_ms']:.3f} ms (target <= 1 ms), max {rt['max_ms']:.3f} ms"
