@@ -240,7 +240,11 @@ def frame_functions(
     see :class:`PackedCall`) and compiled (cached on disk, see ``pole_ekf``)."""
     fns = frame_functions_symbolic(vehicle, pole, cfg)
     return FrameFunctions(
-        *_functions_of([_packed(getattr(fns, f.name)) for f in fields(fns)], cfg.jit)
+        *_functions_of(
+            [_packed(getattr(fns, f.name)) for f in fields(fns)],
+            cfg.jit,
+            repr((vehicle, pole, cfg)),
+        )
     )
 
 
@@ -258,7 +262,7 @@ def _variant_functions(
     """(field, segments) of :data:`VARIANTS` -> (symbolic, packed and compiled)."""
     keys = [(name, k) for name, ks in VARIANTS.items() for k in ks]
     symbolic = [_symbolic_variant(vehicle, pole, cfg, name, k) for name, k in keys]
-    compiled = _functions_of([_packed(fn) for fn in symbolic], cfg.jit)
+    compiled = _functions_of([_packed(fn) for fn in symbolic], cfg.jit, repr((vehicle, pole, cfg)))
     return {key: (s, c) for key, s, c in zip(keys, symbolic, compiled, strict=True)}
 
 

@@ -49,6 +49,7 @@ import math
 import os
 import shutil
 import subprocess
+import sys
 import tempfile
 import threading
 from concurrent.futures import ThreadPoolExecutor
@@ -139,32 +140,108 @@ def _cache_dir() -> Path:
     raise OSError("no writable cache directory for compiled CasADi functions")
 
 
-def _library_path(fn: ca.Function) -> tuple[str, Path]:
-    """The C source of ``fn`` and the cached library it compiles to."""
+def _source(fn: ca.Function) -> str:
+    """The C source of ``fn`` (what CasADi's own JIT compiles)."""
     cg = ca.CodeGenerator(fn.name() + ".c", {"with_header": False})
     cg.add(fn)
-    src = cg.dump()
+    return cg.dump()
+
+
+@functools.lru_cache(maxsize=1)
+def _builder_fingerprint() -> str:
+    """Hash of everything a compiled step's C code follows from besides its configs:
+    the code that builds the functions (``flightstack.estimation`` and ``planner``,
+    every module) and the versions of CasADi, numpy, scipy and Python."""
+    import scipy
+
+    h = hashlib.sha256("\0".join([ca.__version__, np.__version__, scipy.__version__,
+                                  sys.version, *_CFLAGS]).encode())  # fmt: skip
+    for package in (Path(__file__).parent, Path(models.__file__).parent):
+        for path in sorted(package.glob("*.py")):
+            h.update(path.name.encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()
+
+
+def _signature(fn: ca.Function) -> str:
+    """Name, inputs and outputs (names and sparsity) and size of ``fn``'s graph."""
+    parts = [fn.name()]
+    for i in range(fn.n_in()):
+        sp = fn.sparsity_in(i)
+        parts.append(f"{fn.name_in(i)}:{sp.size1()}x{sp.size2()}:{sp.nnz()}")
+    for i in range(fn.n_out()):
+        sp = fn.sparsity_out(i)
+        parts.append(f"{fn.name_out(i)}:{sp.size1()}x{sp.size2()}:{sp.nnz()}")
+    try:
+        parts.append(str(fn.n_instructions()))
+    except RuntimeError:  # not every Function kind counts its instructions
+        pass
+    return "/".join(parts)
+
+
+#: where a compiled step is: (its C source, if it had to be generated; the library
+#: to load; the context key's name for it, to be made once that library exists)
+Where = tuple[str | None, Path, Path | None]
+
+
+def _library_path(fn: ca.Function, context: str | None = None) -> Where:
+    """Where ``fn``'s compiled library is (see :data:`Where`).
+
+    Libraries are kept under the hash of their C source. With a ``context`` (the repr
+    of the configs ``fn`` was built from) each also gets a second name, keyed by
+    ``fn``'s signature, that context and :func:`_builder_fingerprint`: a process
+    that finds it generates no C at all (that took ~0.5 s of an estimator's
+    start-up). An edit of the builders' code then costs the C generation once, and a
+    compilation only if the C changed.
+    """
+    d = _cache_dir()
+    alias = None
+    if context is not None:
+        key = hashlib.sha256(
+            "\0".join([_builder_fingerprint(), _signature(fn), context]).encode()
+        ).hexdigest()[:16]
+        alias = d / f"{fn.name()}-c{key}.so"
+        if alias.exists():
+            return None, alias, None
+    src = _source(fn)
     key = hashlib.sha256("\0".join([src, ca.__version__, *_CFLAGS]).encode()).hexdigest()[:16]
-    return src, _cache_dir() / f"{fn.name()}-{key}.so"
+    return src, d / f"{fn.name()}-{key}.so", alias
 
 
-def _compiled(fn: ca.Function, where: tuple[str, Path] | None = None) -> ca.Function:
+def _link(lib: Path, alias: Path) -> None:
+    """Give ``lib`` its second name (atomically; a failure only costs the next start-up
+    the C generation)."""
+    tmp = alias.with_name(f"{alias.stem}-{os.getpid()}-{threading.get_ident()}.so")
+    try:
+        os.link(lib, tmp)
+        os.replace(tmp, alias)
+    except OSError:
+        tmp.unlink(missing_ok=True)
+
+
+def _compiled(fn: ca.Function, where: Where | None = None) -> ca.Function:
     """``fn`` as C, compiled once into a shared library cached under the hash of its
     source (the same code CasADi's own JIT compiles; a new process then loads it in
     ~1 ms instead of compiling for 0.5-2 s); ``where``: its :func:`_library_path`."""
-    src, lib = _library_path(fn) if where is None else where
+    src, lib, alias = _library_path(fn) if where is None else where
     cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
     if cc is None:
         raise OSError("no C compiler (gcc or cc) found")
     if lib.exists():
         try:
-            return ca.external(fn.name(), str(lib))
+            loaded = ca.external(fn.name(), str(lib))
+            if alias is not None:
+                _link(lib, alias)
+            return loaded
         except RuntimeError:  # a damaged file (disk full, killed mid-copy): build anew
             log.warning("cached %s does not load; compiling it again", lib)
             lib.unlink(missing_ok=True)
-    if not lib.exists():
-        _build(cc, fn.name(), src, lib)
-    return ca.external(fn.name(), str(lib))
+            if src is None:  # it was the context's name: build under the source's
+                return _compiled(fn, _library_path(fn))
+    _build(cc, fn.name(), _source(fn) if src is None else src, lib)
+    loaded = ca.external(fn.name(), str(lib))
+    if alias is not None:
+        _link(lib, alias)
+    return loaded
 
 
 def _build(cc: str, name: str, src: str, lib: Path) -> None:
@@ -185,7 +262,9 @@ def _build(cc: str, name: str, src: str, lib: Path) -> None:
         tmp_lib.unlink(missing_ok=True)
 
 
-def _functions_of(fns: list[ca.Function], jit: bool) -> list[ca.Function]:
+def _functions_of(
+    fns: list[ca.Function], jit: bool, context: str | None = None
+) -> list[ca.Function]:
     """:func:`_function_of` of each; the libraries not cached yet are first compiled
     side by side, one C compiler per core (a fresh machine's first run compiles
     a dozen; the C is generated here, one at a time, as CasADi is not thread-safe)."""
@@ -193,10 +272,14 @@ def _functions_of(fns: list[ca.Function], jit: bool) -> list[ca.Function]:
         return list(fns)
     cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
     try:
-        where = [_library_path(fn) for fn in fns]  # (the C is generated once)
+        where = [_library_path(fn, context) for fn in fns]  # (the C is generated once)
     except OSError:  # no cache directory: _function_of says so, once per function
         return [_function_of(fn, jit) for fn in fns]
-    todo = [(cc, fn.name(), *w) for fn, w in zip(fns, where, strict=True) if not w[1].exists()]
+    todo = [
+        (cc, fn.name(), w[0], w[1])
+        for fn, w in zip(fns, where, strict=True)
+        if w[0] is not None and not w[1].exists()
+    ]
     if cc is not None and len(todo) > 1:
         with ThreadPoolExecutor(min(len(todo), os.cpu_count() or 1)) as pool:
             for job, res in [(job, pool.submit(_build, *job)) for job in todo]:
@@ -210,7 +293,7 @@ def _function(name: str, inputs, outputs, jit: bool) -> ca.Function:
     return _function_of(ca.Function(name, inputs, outputs), jit)
 
 
-def _function_of(fn: ca.Function, jit: bool, where: tuple[str, Path] | None = None) -> ca.Function:
+def _function_of(fn: ca.Function, jit: bool, where: Where | None = None) -> ca.Function:
     """``fn`` compiled by the C compiler if ``jit`` (itself, in CasADi's VM, if that
     fails); ``where``: its :func:`_library_path`, if known."""
     name = fn.name()
@@ -233,7 +316,7 @@ def pole_functions(pole: PoleConfig, jit: bool = False) -> PoleFunctions:
     if not jit:
         return fns
     att_step, free_step, free_predict = _functions_of(
-        [fns.att_step, fns.free_step, fns.free_predict], jit
+        [fns.att_step, fns.free_step, fns.free_predict], jit, repr(pole)
     )
     return dataclasses.replace(
         fns, att_step=att_step, free_step=free_step, free_predict=free_predict
@@ -497,7 +580,9 @@ def filter_functions(pole: PoleConfig, cfg: EstimatorConfig) -> FilterFunctions:
     """:func:`filter_functions_symbolic`, compiled (cached on disk like :func:`pole_functions`)."""
     fns = filter_functions_symbolic(pole, cfg)
     return FilterFunctions(
-        *_functions_of([getattr(fns, f.name) for f in dataclasses.fields(fns)], cfg.jit)
+        *_functions_of(
+            [getattr(fns, f.name) for f in dataclasses.fields(fns)], cfg.jit, repr((pole, cfg))
+        )
     )
 
 

@@ -869,5 +869,5 @@ def vehicle_functions(
 ) -> tuple[ca.Function, ca.Function]:
     """:func:`vehicle_functions_symbolic`, compiled (cached on disk, see ``pole_ekf``)."""
     frame, predict = vehicle_functions_symbolic(vehicle, cfg)
-    frame, predict = _functions_of([frame, predict], cfg.jit)
+    frame, predict = _functions_of([frame, predict], cfg.jit, repr((vehicle, cfg)))
     return frame, predict
