@@ -37,13 +37,13 @@ from __future__ import annotations
 
 import functools
 import logging
-import os
-import tempfile
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
 from planner import models
+from planner.compiled import CompileCache
 
 log = logging.getLogger(__name__)
 
@@ -65,18 +65,6 @@ Y_TIP = 1  #: free pole: z of the lower tip
 
 #: Substeps per compiled call at most (bounds the cache of mapaccum functions).
 MAX_CHUNK = 100
-
-# The C source goes to the temp directory, not the working directory (it may be read-only).
-_JIT_OPTS = {
-    "jit": True,
-    "compiler": "shell",
-    "jit_cleanup": True,
-    "jit_options": {
-        "flags": ["-O2"],
-        "verbose": False,
-        "directory": tempfile.gettempdir() + os.sep,
-    },
-}
 
 
 def params_vector(
@@ -215,20 +203,20 @@ def _build(kind: str) -> tuple[str, list, list]:
     raise ValueError(f"unknown step function kind {kind!r}")
 
 
+#: the physics steps, compiled once per machine (see planner.compiled)
+_CACHE = CompileCache(packages=(str(Path(__file__).parent),), cflags=("-O2",))
+
+
 @functools.cache
 def step_function(kind: str, jit: bool) -> ca.Function:
-    """One RK4 step of ``kind`` ("vehicle", "attached", "free"), compiled once per process.
+    """One RK4 step of ``kind`` ("vehicle", "attached", "free").
 
     With ``jit`` the SX graph is compiled by the C compiler (well under a second
-    each); if that fails the CasADi virtual machine is used, with a warning.
+    each) into the cache of ``planner.compiled``, so a later process only loads it;
+    if that fails the CasADi virtual machine is used, with a warning.
     """
     name, inputs, outputs = _build(kind)
-    if jit:
-        try:
-            return ca.Function(name, inputs, outputs, _JIT_OPTS)
-        except RuntimeError as exc:
-            log.warning("C compilation of %s failed, using CasADi's VM: %s", name, exc)
-    return ca.Function(name, inputs, outputs)
+    return _CACHE.function(ca.Function(name, inputs, outputs), jit, context=kind)
 
 
 @functools.cache

@@ -43,16 +43,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
 import logging
 import math
-import os
-import shutil
-import subprocess
-import sys
-import tempfile
-import threading
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
@@ -64,6 +56,7 @@ from scipy.stats import chi2
 
 from flightstack.estimation.config import EstimatorConfig
 from planner import models
+from planner.compiled import CompileCache, cache_dir
 from planner.config import PoleConfig
 from runlog import Message
 
@@ -121,188 +114,22 @@ class PoleFunctions:
     free_predict: ca.Function | None = None
 
 
-_CFLAGS = ("-O1", "-shared", "-fPIC")
-
-
-def _cache_dir() -> Path:
-    """Where compiled steps are kept between processes (XDG cache, else the temp dir)."""
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    for d in (
-        Path(base) / "pole-acrobatics" / "casadi",
-        Path(tempfile.gettempdir()) / "pole-acrobatics-casadi",
-    ):
-        try:
-            d.mkdir(parents=True, exist_ok=True)
-            if os.access(d, os.W_OK):
-                return d
-        except OSError:
-            continue
-    raise OSError("no writable cache directory for compiled CasADi functions")
-
-
-def _source(fn: ca.Function) -> str:
-    """The C source of ``fn`` (what CasADi's own JIT compiles)."""
-    cg = ca.CodeGenerator(fn.name() + ".c", {"with_header": False})
-    cg.add(fn)
-    return cg.dump()
-
-
-@functools.lru_cache(maxsize=1)
-def _builder_fingerprint() -> str:
-    """Hash of everything a compiled step's C code follows from besides its configs:
-    the code that builds the functions (``flightstack.estimation`` and ``planner``,
-    every module) and the versions of CasADi, numpy, scipy and Python."""
-    import scipy
-
-    h = hashlib.sha256("\0".join([ca.__version__, np.__version__, scipy.__version__,
-                                  sys.version, *_CFLAGS]).encode())  # fmt: skip
-    for package in (Path(__file__).parent, Path(models.__file__).parent):
-        for path in sorted(package.glob("*.py")):
-            h.update(path.name.encode() + b"\0" + path.read_bytes())
-    return h.hexdigest()
-
-
-def _signature(fn: ca.Function) -> str:
-    """Name, inputs and outputs (names and sparsity) and size of ``fn``'s graph."""
-    parts = [fn.name()]
-    for i in range(fn.n_in()):
-        sp = fn.sparsity_in(i)
-        parts.append(f"{fn.name_in(i)}:{sp.size1()}x{sp.size2()}:{sp.nnz()}")
-    for i in range(fn.n_out()):
-        sp = fn.sparsity_out(i)
-        parts.append(f"{fn.name_out(i)}:{sp.size1()}x{sp.size2()}:{sp.nnz()}")
-    try:
-        parts.append(str(fn.n_instructions()))
-    except RuntimeError:  # not every Function kind counts its instructions
-        pass
-    return "/".join(parts)
-
-
-#: where a compiled step is: (its C source, if it had to be generated; the library
-#: to load; the context key's name for it, to be made once that library exists)
-Where = tuple[str | None, Path, Path | None]
-
-
-def _library_path(fn: ca.Function, context: str | None = None) -> Where:
-    """Where ``fn``'s compiled library is (see :data:`Where`).
-
-    Libraries are kept under the hash of their C source. With a ``context`` (the repr
-    of the configs ``fn`` was built from) each also gets a second name, keyed by
-    ``fn``'s signature, that context and :func:`_builder_fingerprint`: a process
-    that finds it generates no C at all (that took ~0.5 s of an estimator's
-    start-up). An edit of the builders' code then costs the C generation once, and a
-    compilation only if the C changed.
-    """
-    d = _cache_dir()
-    alias = None
-    if context is not None:
-        key = hashlib.sha256(
-            "\0".join([_builder_fingerprint(), _signature(fn), context]).encode()
-        ).hexdigest()[:16]
-        alias = d / f"{fn.name()}-c{key}.so"
-        if alias.exists():
-            return None, alias, None
-    src = _source(fn)
-    key = hashlib.sha256("\0".join([src, ca.__version__, *_CFLAGS]).encode()).hexdigest()[:16]
-    return src, d / f"{fn.name()}-{key}.so", alias
-
-
-def _link(lib: Path, alias: Path) -> None:
-    """Give ``lib`` its second name (atomically; a failure only costs the next start-up
-    the C generation)."""
-    tmp = alias.with_name(f"{alias.stem}-{os.getpid()}-{threading.get_ident()}.so")
-    try:
-        os.link(lib, tmp)
-        os.replace(tmp, alias)
-    except OSError:
-        tmp.unlink(missing_ok=True)
-
-
-def _compiled(fn: ca.Function, where: Where | None = None) -> ca.Function:
-    """``fn`` as C, compiled once into a shared library cached under the hash of its
-    source (the same code CasADi's own JIT compiles; a new process then loads it in
-    ~1 ms instead of compiling for 0.5-2 s); ``where``: its :func:`_library_path`."""
-    src, lib, alias = _library_path(fn) if where is None else where
-    cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
-    if cc is None:
-        raise OSError("no C compiler (gcc or cc) found")
-    if lib.exists():
-        try:
-            loaded = ca.external(fn.name(), str(lib))
-            if alias is not None:
-                _link(lib, alias)
-            return loaded
-        except RuntimeError:  # a damaged file (disk full, killed mid-copy): build anew
-            log.warning("cached %s does not load; compiling it again", lib)
-            lib.unlink(missing_ok=True)
-            if src is None:  # it was the context's name: build under the source's
-                return _compiled(fn, _library_path(fn))
-    _build(cc, fn.name(), _source(fn) if src is None else src, lib)
-    loaded = ca.external(fn.name(), str(lib))
-    if alias is not None:
-        _link(lib, alias)
-    return loaded
-
-
-def _build(cc: str, name: str, src: str, lib: Path) -> None:
-    """Compile ``src`` into ``lib``."""
-    # compile to private names, then rename: parallel processes never see half a file
-    d, key = lib.parent, lib.stem.rsplit("-", 1)[1]
-    tag = f"{os.getpid()}-{threading.get_ident()}"
-    c_file, tmp_lib = d / f"{name}-{key}-{tag}.c", d / f"{name}-{key}-{tag}.so"
-    try:
-        c_file.write_text(src)
-        subprocess.run(
-            [cc, *_CFLAGS, "-o", str(tmp_lib), str(c_file)],
-            check=True, capture_output=True, timeout=120,
-        )  # fmt: skip
-        os.replace(tmp_lib, lib)
-    finally:
-        c_file.unlink(missing_ok=True)
-        tmp_lib.unlink(missing_ok=True)
+#: the estimator's compiled steps (cached on disk, see planner.compiled)
+_CACHE = CompileCache(packages=(str(Path(__file__).parent),), cflags=("-O1",))
+_cache_dir = cache_dir
 
 
 def _functions_of(
     fns: list[ca.Function], jit: bool, context: str | None = None
 ) -> list[ca.Function]:
-    """:func:`_function_of` of each; the libraries not cached yet are first compiled
-    side by side, one C compiler per core (a fresh machine's first run compiles
-    a dozen; the C is generated here, one at a time, as CasADi is not thread-safe)."""
-    if not jit:
-        return list(fns)
-    cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
-    try:
-        where = [_library_path(fn, context) for fn in fns]  # (the C is generated once)
-    except OSError:  # no cache directory: _function_of says so, once per function
-        return [_function_of(fn, jit) for fn in fns]
-    todo = [
-        (cc, fn.name(), w[0], w[1])
-        for fn, w in zip(fns, where, strict=True)
-        if w[0] is not None and not w[1].exists()
-    ]
-    if cc is not None and len(todo) > 1:
-        with ThreadPoolExecutor(min(len(todo), os.cpu_count() or 1)) as pool:
-            for job, res in [(job, pool.submit(_build, *job)) for job in todo]:
-                if res.exception() is not None:  # compiled (or reported) again below
-                    log.debug("parallel compilation of %s failed: %s", job[1], res.exception())
-    return [_function_of(fn, jit, w) for fn, w in zip(fns, where, strict=True)]
+    """``fns`` compiled if ``jit`` (:meth:`planner.compiled.CompileCache.functions`);
+    ``context``: the repr of the configs they were built from."""
+    return _CACHE.functions(fns, jit, context)
 
 
 def _function(name: str, inputs, outputs, jit: bool) -> ca.Function:
     """A CasADi Function, compiled by the C compiler if ``jit`` (VM if that fails)."""
-    return _function_of(ca.Function(name, inputs, outputs), jit)
-
-
-def _function_of(fn: ca.Function, jit: bool, where: Where | None = None) -> ca.Function:
-    """``fn`` compiled by the C compiler if ``jit`` (itself, in CasADi's VM, if that
-    fails); ``where``: its :func:`_library_path`, if known."""
-    name = fn.name()
-    if jit:
-        try:
-            return _compiled(fn, where)
-        except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
-            log.warning("C compilation of %s failed, using CasADi's VM: %s", name, exc)
-    return fn
+    return _CACHE.function(ca.Function(name, inputs, outputs), jit)
 
 
 @functools.lru_cache(maxsize=8)
@@ -311,7 +138,7 @@ def pole_functions(pole: PoleConfig, jit: bool = False) -> PoleFunctions:
 
     ``jit`` compiles the two RK4 steps and the free covariance step (free RK4:
     ~25 us in CasADi's VM, ~3 us compiled; a few seconds of compilation the first
-    time, then loaded from the cache, see :func:`_compiled`)."""
+    time, then loaded from the cache, see planner.compiled)."""
     fns = _sx_pole_functions(pole)
     if not jit:
         return fns

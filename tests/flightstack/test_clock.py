@@ -167,9 +167,12 @@ def test_realtime_clock_shift_moves_the_grid_not_the_count():
     clock.shift(0.0003)
     clock.shift(-0.0001)
     clock.next_tick()
+    # a stall of this (shared) machine skips deadlines: those skipped before the last
+    # tick move its deadline; those skipped at it move the next one only
+    skipped_before = clock.overruns
     clock.next_tick()
     k = (clock.last_deadline - t0 - 0.0002) / clock.period
-    assert k == pytest.approx(round(k), abs=1e-6) and round(k) == 2 + clock.overruns
+    assert k == pytest.approx(round(k), abs=1e-6) and round(k) == 2 + skipped_before
     assert clock.shifted_s == pytest.approx(0.0002)
     assert clock.last_late == clock.lateness[-1] >= 0.0
 

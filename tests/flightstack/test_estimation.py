@@ -625,7 +625,7 @@ def test_compiled_steps_cached_and_equal_to_the_vm(tmp_path, monkeypatch):
     assert len(list(cache.glob("cache_probe-*.so"))) == 1 and not list(cache.glob("*.c"))
     # a damaged file where another function's library goes: compiled again, not used
     out2 = [ca.cos(x) * x[2]]
-    lib = pole_ekf._library_path(ca.Function("cache_probe2", [x], out2))[1]
+    lib = pole_ekf._CACHE.library_path(ca.Function("cache_probe2", [x], out2))[1]
     lib.write_bytes(b"not a shared library")
     fn = pole_ekf._function("cache_probe2", [x], out2, jit=True)
     np.testing.assert_allclose(np.asarray(fn(arg)).ravel(), np.cos(arg) * arg[2], rtol=1e-14)
@@ -653,38 +653,3 @@ def test_compiled_free_covariance_step_equals_the_numpy_one():
         np.testing.assert_allclose(x1, x2, rtol=1e-12, atol=1e-14)
         np.testing.assert_allclose(P1, P2, rtol=1e-10, atol=1e-14)
         assert abs(np.linalg.norm(x1[6:9]) - 1.0) < 1e-12 and abs(x1[6:9] @ x1[9:12]) < 1e-12
-
-
-def test_a_cached_step_with_a_context_loads_without_generating_c(tmp_path, monkeypatch):
-    """The second name (builders' code, signature, configs) finds the library without
-    generating its C; another context does not share it; the source-keyed library is
-    found again after the code changed, without compiling."""
-    import casadi as ca
-
-    from flightstack.estimation import pole_ekf
-
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
-    x = ca.SX.sym("x", 3)
-    fn = ca.Function("ctx_probe", [x], [ca.sin(x) * x[1]])
-    arg = np.array([0.2, -1.3, 0.7])
-    first = pole_ekf._functions_of([fn], True, "config A")[0]
-    src, lib, alias = pole_ekf._library_path(fn, "config A")
-    assert src is None and alias is None and lib.name.startswith("ctx_probe-c")
-
-    def no_c(_fn):
-        raise AssertionError("C generated although the library is cached")
-
-    with monkeypatch.context() as m:
-        m.setattr(pole_ekf, "_source", no_c)
-        again = pole_ekf._functions_of([fn], True, "config A")[0]
-    np.testing.assert_array_equal(np.asarray(again(arg)), np.asarray(first(arg)))
-    other = pole_ekf._library_path(fn, "config B")
-    assert other[0] is not None and other[2] != lib  # another context: its own name
-    # the builders' code changed: new second name, the same source-keyed library
-    monkeypatch.setattr(pole_ekf, "_builder_fingerprint", lambda: "edited")
-    src, by_source, alias = pole_ekf._library_path(fn, "config A")
-    assert src is not None and by_source.exists() and alias is not None and not alias.exists()
-    built = []
-    monkeypatch.setattr(pole_ekf, "_build", lambda *a: built.append(a))
-    pole_ekf._functions_of([fn], True, "config A")
-    assert built == [] and alias.exists()

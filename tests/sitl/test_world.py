@@ -555,9 +555,10 @@ def test_truth_messages_round_trip_through_an_mcap_file(tmp_path):
     assert attached[0] and not attached[-1]  # the pushed pole was released on the way
 
 
-def test_without_a_c_compiler_the_virtual_machine_is_used(monkeypatch, caplog):
-    opts = dict(dyn._JIT_OPTS, jit_options={"compiler": "/nonexistent/cc", "verbose": False})
-    monkeypatch.setattr(dyn, "_JIT_OPTS", opts)
+def test_without_a_c_compiler_the_virtual_machine_is_used(tmp_path, monkeypatch, caplog):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))  # nothing compiled yet
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    monkeypatch.setenv("PATH", str(tmp_path))  # no gcc, no cc
     fn = dyn.step_function.__wrapped__("vehicle", True)  # bypass the per-process cache
     assert "VM" in caplog.text
     x = np.zeros(dyn.NV)
