@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import spinwait
 from flightstack.estimation.config import EstimatorConfig
 from flightstack.link import LinkConfig
 from planner.config import (
@@ -307,9 +308,14 @@ class TimingConfig:
         False,
         unit="-",
         doc="poll between ticks instead of sleeping (one CPU busy; the run log is encoded "
-        "in the polling): a sleeping thread can wake late, by tens of ms on a VM",
+        "in the polling; only with 2 or more CPUs), for a machine whose sleeping threads "
+        "wake late (on this VM the p99s did not change: its stalls are the host's)",
         source="bench/README.md: real-time demo",
     )
+
+    def polls(self) -> bool:
+        """busy_wait, where there is a CPU to spare for it."""
+        return self.busy_wait and spinwait.available_cpus() >= 2
 
 
 # --------------------------------------------------------------------------- mocap

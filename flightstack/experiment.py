@@ -64,6 +64,9 @@ FLYING = (BALANCE, THROW, RECOVER)
 #: exit status of ``flightstack fly`` after an abort
 EXIT_ABORT = 3
 
+#: [timing] busy_wait: frames are taken as they arrive until this long before a tick
+_BUSY_MARGIN_S = 0.0002
+
 
 class AbortExperiment(FlightstackError):
     """Raised inside the loop to end in ABORT with a one-line reason."""
@@ -272,13 +275,16 @@ class Experiment:
         if fileno is None:
             return
         deadline = clock.t0 + (clock.ticks + clock.overruns) * clock.period
-        self._take_frames_until(fileno(), deadline - 2 * clock.spin_s, first_only=False)
+        # the clock's own wait covers what is left: sleeping then spinning 2 * spin_s
+        # before the deadline, or ([timing] busy_wait) spinning the last 0.2 ms
+        margin = _BUSY_MARGIN_S if self.cfg.timing.polls() else 2 * clock.spin_s
+        self._take_frames_until(fileno(), deadline - margin, first_only=False)
 
     def _take_frames_until(self, fd: int, limit: float, first_only: bool) -> bool:
         """Poll the mocap socket as frames arrive until monotonic ``limit`` (or the
         first frame); True if one came. They wait in ``_early_frames`` for the tick."""
         got = False
-        busy = self.cfg.timing.busy_wait
+        busy = self.cfg.timing.polls()
         write_pending = getattr(self.logger, "write_pending", None)
         work = (lambda: write_pending(1)) if busy and write_pending is not None else None
         while (remaining := limit - time.monotonic()) > 0.0:

@@ -114,7 +114,7 @@ def fly(args: argparse.Namespace, progress=None, link=None, plan=None):
             # busy_wait: the clock's final spin covers the whole period (never sleeps)
             clock = (
                 RealTimeClock(rate, spin_s=2.0 / rate)
-                if exp.timing.busy_wait
+                if exp.timing.polls()
                 else RealTimeClock(rate)
             )
         mocap = MocapClient(server=natnet, now=link.now, up_axis=exp.mocap.up_axis)

@@ -195,3 +195,66 @@ def test_realtime_priority_is_fifo_when_granted_and_unchanged_when_not():
     assert (ok, fifo) in (("True", "True"), ("False", "False"))
     if ok == "False":
         assert unchanged == "True"
+
+
+@pytest.mark.parametrize("busy", [False, True])
+def test_real_time_wait_takes_frames_as_they_arrive(busy):
+    """Between ticks the loop takes mocap frames off the socket when they arrive (their
+    receive time is the arrival), sleeping in select or, with [timing] busy_wait,
+    polling; a real UDP socket and the experiment's own wait."""
+    import dataclasses
+    import socket
+    import threading
+    from types import SimpleNamespace
+
+    import spinwait
+    from flightstack.config import TimingConfig
+    from flightstack.experiment import Experiment
+
+    if busy and spinwait.available_cpus() < 2:
+        pytest.skip("one CPU: busy_wait sleeps anyway")
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.setblocking(False)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+    class Mocap:  # the NatNet client's socket side: a frame per datagram, stamped on receipt
+        def fileno(self):
+            return rx.fileno()
+
+        def poll(self):
+            out = []
+            while True:
+                try:
+                    rx.recv(64)
+                except BlockingIOError:
+                    return out
+                out.append(time.monotonic())
+
+    clock = RealTimeClock(20.0, spin_s=0.1 if busy else 0.0005)
+    timing = dataclasses.replace(TimingConfig(), busy_wait=busy)
+    loop = SimpleNamespace(
+        clock=clock, mocap=Mocap(), cfg=SimpleNamespace(timing=timing), _early_frames=[],
+        logger=None,
+    )  # fmt: skip
+    loop._take_frames_until = lambda *a, **k: Experiment._take_frames_until(loop, *a, **k)
+    clock.next_tick()
+    sent = []
+
+    def send():
+        sent.append(time.monotonic())
+        tx.sendto(b"frame", rx.getsockname())
+
+    timer = threading.Timer(0.02, send)
+    try:
+        timer.start()
+        Experiment._wait_for_tick(loop)  # until just before the next tick (50 ms)
+        start = clock.next_tick()
+    finally:
+        timer.cancel()
+        rx.close()
+        tx.close()
+    assert len(loop._early_frames) == 1
+    # taken when it came (well before the tick), not at the tick
+    assert loop._early_frames[0] - sent[0] < start - sent[0] - 0.01
