@@ -120,7 +120,7 @@ def fly(args: argparse.Namespace, progress=None, link=None, plan=None):
         mocap = MocapClient(server=natnet, now=link.now, up_axis=exp.mocap.up_axis)
         if exp.estimator.jit and not getattr(args, "quiet", False) and _first_compile():
             print(
-                "fly: first run on this machine: compiling the estimator (about 15 s, "
+                "fly: first run on this machine: compiling the estimator (about 15-30 s, "
                 "cached afterwards)",
                 file=sys.stderr,
                 flush=True,
@@ -174,11 +174,12 @@ def fly(args: argparse.Namespace, progress=None, link=None, plan=None):
 
 
 def _first_compile() -> bool:
-    """No compiled estimator step in the cache yet (a fresh machine)."""
+    """No compiled estimator step in the cache yet (a fresh machine; the SITL's steps,
+    compiled first by ``demo``, do not count)."""
     from flightstack.estimation.pole_ekf import _cache_dir
 
     try:
-        return not any(_cache_dir().glob("*.so"))
+        return not any(_cache_dir().glob("frame_attached-*.so"))
     except OSError:
         return False
 

@@ -653,3 +653,18 @@ def test_compiled_free_covariance_step_equals_the_numpy_one():
         np.testing.assert_allclose(x1, x2, rtol=1e-12, atol=1e-14)
         np.testing.assert_allclose(P1, P2, rtol=1e-10, atol=1e-14)
         assert abs(np.linalg.norm(x1[6:9]) - 1.0) < 1e-12 and abs(x1[6:9] @ x1[9:12]) < 1e-12
+
+
+def test_first_compile_notice_is_about_the_estimator(tmp_path, monkeypatch):
+    """`fly` warns of the first compilation until the estimator's steps are cached;
+    the SITL's steps (``demo`` starts the SITL first) do not count."""
+    from flightstack.commands.fly import _first_compile
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    cache = tmp_path / "pole-acrobatics" / "casadi"
+    assert _first_compile()
+    cache.mkdir(parents=True, exist_ok=True)
+    (cache / "sitl_vehicle_step-0123456789abcdef.so").write_bytes(b"x")
+    assert _first_compile()
+    (cache / "frame_attached-0123456789abcdef.so").write_bytes(b"x")
+    assert not _first_compile()
