@@ -693,7 +693,13 @@ def _outcome(decode, payload, version):
     cut=st.integers(0, 10**6),
 )
 def test_decoder_agrees_with_the_reference_on_damaged_motive_frames(version, edits, cut):
-    payload = bytearray(motive_frame(version)[4:])
+    _assert_damaged_agrees(motive_frame(version)[4:], edits, cut, version)
+
+
+def _assert_damaged_agrees(clean: bytes, edits, cut: int, version) -> None:
+    """``clean`` with bytes set (``edits``) and maybe cut: our decoder's outcome is the
+    reference decoder's (frame, bodies, ... or "malformed")."""
+    payload = bytearray(clean)
     for pos, value in edits:
         payload[pos % len(payload)] = value
     if cut % 3 == 0:
@@ -738,17 +744,7 @@ def test_fixed_offset_reading_of_rigid_body_frames_agrees_with_the_reference(
     assert _decode_rigid_bodies_only(clean, version >= (4, 1), version >= (4, 1)) is not None
     if version == (4, 0):  # Motive 3.0: no precision timestamp; reading one would overrun
         assert _decode_rigid_bodies_only(clean, False, True) is None
-    payload = bytearray(clean)
-    for pos, value in edits:
-        payload[pos % len(payload)] = value
-    if cut % 3 == 0:
-        payload = payload[: cut % (len(payload) + 1)]
-    data = bytes(payload)
-    ours = _outcome(_decoded, data, version)
-    ref = _outcome(_reference_decode_frame, data, version)
-    if ref != "malformed":
-        ref = (ref[0], [(b[0], *b[1:9], bool(b[9] & 1)) for b in ref[1]], *ref[2:])
-    assert repr(ours) == repr(ref)
+    _assert_damaged_agrees(clean, edits, cut, version)
 
 
 def test_frames_from_the_announced_data_port_are_the_servers() -> None:

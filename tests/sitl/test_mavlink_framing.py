@@ -187,61 +187,18 @@ def test_setpoint_decode_equals_pymavlink(ids, mask, q, rest, header, corrupt):
     """SET_ATTITUDE_TARGET decoded by the endpoint is pymavlink's message, field for field
     and header for header; a corrupted frame gets the counter pymavlink's error gives."""
     ms, ts, tc = ids
-    seq, sysid, compid = header
-    sender = mav.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-    sender.seq = seq
     sp = mav.MAVLink_set_attitude_target_message(ms, ts, tc, mask, q, *rest)
-    frame = bytearray(sp.pack(sender))
-    if corrupt is not None:
-        i, x = corrupt
-        i = 2 + i % (len(frame) - 2)  # not the magic or the length byte
-        frame[i] ^= x
-    clean = LinkDirectionConfig()
-    ep = MavlinkEndpoint("udpout:127.0.0.1:9", 1, link=FaultyLink(clean, clean, 0, (0,)))
-    try:
-        ours = ep._decode_frame(bytearray(frame))
-    finally:
-        ep.close()
-    try:
-        ref = mav.MAVLink(None).decode(bytearray(frame))
-    except mav.MAVError as exc:
-        assert isinstance(ours, str) and ("CRC" in str(exc)) == (ours == "bad_crc")
-        return
-    if isinstance(ref, mav.MAVLink_unknown):
-        assert ours == "unknown_msgid"
-        return
-    assert not isinstance(ours, str)
-    assert ours.get_type() == ref.get_type()
-    assert str(ours.to_dict()) == str(ref.to_dict())  # str: NaN == NaN
-    assert vars(ours.get_header()) == vars(ref.get_header())
-    assert (ours._payload, ours._crc, ours._signed) == (ref._payload, ref._crc, ref._signed)
-    assert ours.get_msgbuf() == ref.get_msgbuf()
+    _assert_decodes_as_pymavlink(sp, header, corrupt)
 
 
-# what a client streams and the endpoint decodes by hand (sitl.mavlink_endpoint._FAST)
-FAST = [
-    mav.MAVLink_set_attitude_target_message,
-    mav.MAVLink_odometry_message,
-    mav.MAVLink_vision_position_estimate_message,
-    mav.MAVLink_heartbeat_message,
-]
-
-
-@settings(max_examples=600, deadline=None)
-@given(
-    st.sampled_from(FAST).flatmap(messages_of),
-    st.tuples(st.integers(0, 255), st.integers(1, 255), st.integers(0, 255)),
-    st.one_of(st.none(), st.tuples(st.integers(2, 400), st.integers(1, 255))),
-)
-def test_fast_decode_equals_pymavlink(message, header, corrupt):
-    """Every hand-decoded type, random field values (zeros: cut payloads; extensions),
-    is pymavlink's message; a corrupted frame gets the counter pymavlink's error gives."""
-    cls, fields = message
-    assert cls.id in sitl_endpoint._FAST
+def _assert_decodes_as_pymavlink(msg, header, corrupt) -> None:
+    """``msg`` framed with ``header`` (seq, sysid, compid), a byte XORed if ``corrupt``
+    (position, value): the endpoint's decode is pymavlink's message (type, fields and
+    their types, header, payload, CRC, bytes), or the counter pymavlink's error gives."""
     seq, sysid, compid = header
     sender = mav.MAVLink(None, srcSystem=sysid, srcComponent=compid)
     sender.seq = seq
-    frame = bytearray(cls(**fields).pack(sender))
+    frame = bytearray(msg.pack(sender))
     if corrupt is not None:
         i, x = corrupt
         i = 2 + i % (len(frame) - 2)  # not the magic or the length byte
@@ -268,3 +225,26 @@ def test_fast_decode_equals_pymavlink(message, header, corrupt):
     assert vars(ours.get_header()) == vars(ref.get_header())
     assert (ours._payload, ours._crc, ours._signed) == (ref._payload, ref._crc, ref._signed)
     assert ours.get_msgbuf() == ref.get_msgbuf()
+
+
+# what a client streams and the endpoint decodes by hand (sitl.mavlink_endpoint._FAST)
+FAST = [
+    mav.MAVLink_set_attitude_target_message,
+    mav.MAVLink_odometry_message,
+    mav.MAVLink_vision_position_estimate_message,
+    mav.MAVLink_heartbeat_message,
+]
+
+
+@settings(max_examples=600, deadline=None)
+@given(
+    st.sampled_from(FAST).flatmap(messages_of),
+    st.tuples(st.integers(0, 255), st.integers(1, 255), st.integers(0, 255)),
+    st.one_of(st.none(), st.tuples(st.integers(2, 400), st.integers(1, 255))),
+)
+def test_fast_decode_equals_pymavlink(message, header, corrupt):
+    """Every hand-decoded type, random field values (zeros: cut payloads; extensions),
+    is pymavlink's message; a corrupted frame gets the counter pymavlink's error gives."""
+    cls, fields = message
+    assert cls.id in sitl_endpoint._FAST
+    _assert_decodes_as_pymavlink(cls(**fields), header, corrupt)
