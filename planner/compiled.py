@@ -8,13 +8,18 @@ it in about a millisecond. Generating the C source only to hash it costs ~0.5 s
 per process for the estimator, so every library also gets a second name keyed by
 the function's signature, the configs it was built from (``context``) and a
 fingerprint of the code that builds it: a start that finds that name generates
-no C at all. Both ``flightstack`` and ``sitl`` use this (it imports nothing of theirs).
+no C at all. Building the CasADi graphs themselves (with their common-subexpression
+passes) still cost the flight stack ~0.2 s per start, so :meth:`CompileCache.by_label`
+also keeps each library under a caller's label with that context and fingerprint: a
+start that finds them all loads them and builds nothing. Both ``flightstack`` and
+``sitl`` use this (it imports nothing of theirs).
 """
 
 from __future__ import annotations
 
 import functools
 import hashlib
+import json
 import logging
 import os
 import shutil
@@ -22,9 +27,11 @@ import subprocess
 import sys
 import tempfile
 import threading
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import casadi as ca
 
@@ -220,3 +227,67 @@ class CompileCache:
                     if res.exception() is not None:  # compiled (or reported) again below
                         log.debug("parallel compilation of %s failed: %s", job[1], res.exception())
         return [self.function(fn, jit, where=w) for fn, w in zip(fns, where, strict=True)]
+
+    def by_label(
+        self,
+        labels: Sequence[str],
+        build: Callable[[], Sequence[ca.Function]],
+        jit: bool,
+        context: str,
+        describe: Callable[[ca.Function], Any] | None = None,
+    ) -> tuple[list[ca.Function], list[Any]]:
+        """The functions ``build()`` makes (one per label, in order) compiled if ``jit``
+        (:meth:`functions`), and ``describe`` of each (JSON-able: what a caller needs of
+        the function as built, e.g. the layout of a packed call's inputs; None without).
+
+        Each compiled library is also kept under its label, keyed by ``context`` and
+        :func:`fingerprint`, with its function's name and description beside it: a
+        start that finds every label loads them and never calls ``build``. Labels are
+        the caller's names (unique per context, usable in a file name)."""
+        if jit:
+            found = [self._load_labelled(label, context) for label in labels]
+            if all(f is not None for f in found):
+                return [f[0] for f in found], [f[1] for f in found]
+        fns = list(build())
+        if len(fns) != len(labels):
+            raise ValueError(f"build() made {len(fns)} functions for {len(labels)} labels")
+        out = self.functions(fns, jit, context)
+        infos = [None if describe is None else describe(fn) for fn in fns]
+        if jit:
+            for label, fn, got, info in zip(labels, fns, out, infos, strict=True):
+                if got is not fn:  # compiled (not CasADi's VM after a failed compile)
+                    self._label(label, context, fn, info)
+        return out, infos
+
+    def _labelled_path(self, label: str, context: str) -> Path:
+        key = hashlib.sha256(
+            "\0".join([fingerprint(self.packages, self.cflags), label, context]).encode()
+        ).hexdigest()[:16]
+        return cache_dir() / f"{label}-n{key}.so"
+
+    def _load_labelled(self, label: str, context: str) -> tuple[ca.Function, Any] | None:
+        """The library kept under ``label`` and its (name, description), or None."""
+        try:
+            lib = self._labelled_path(label, context)
+            if not lib.exists():
+                return None
+            info = json.loads(lib.with_suffix(".json").read_text())
+            return ca.external(info["name"], str(lib)), info["describe"]
+        except (OSError, ValueError, KeyError, TypeError, RuntimeError) as exc:
+            # missing or damaged: the caller builds (and labels) it anew
+            log.debug("no usable labelled library %s: %s", label, exc)
+            return None
+
+    def _label(self, label: str, context: str, fn: ca.Function, info: Any) -> None:
+        """Give ``fn``'s cached library the name of ``label`` (its description first, so
+        a library under that name always has one); a failure only costs a build."""
+        try:
+            _, lib, _ = self.library_path(fn, context)  # its signature's name: no C made
+            alias = self._labelled_path(label, context)
+            meta = alias.with_suffix(".json")
+            tmp = meta.with_name(f"{meta.stem}-{os.getpid()}-{threading.get_ident()}.json")
+            tmp.write_text(json.dumps({"name": fn.name(), "describe": info}))
+            os.replace(tmp, meta)
+            _link(lib, alias)
+        except OSError as exc:
+            log.debug("could not label %s: %s", label, exc)

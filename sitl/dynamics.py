@@ -212,11 +212,14 @@ def step_function(kind: str, jit: bool) -> ca.Function:
     """One RK4 step of ``kind`` ("vehicle", "attached", "free").
 
     With ``jit`` the SX graph is compiled by the C compiler (well under a second
-    each) into the cache of ``planner.compiled``, so a later process only loads it;
-    if that fails the CasADi virtual machine is used, with a warning.
+    each) into the cache of ``planner.compiled``, so a later process only loads it
+    (without building the graph); if that fails the CasADi virtual machine is used,
+    with a warning.
     """
-    name, inputs, outputs = _build(kind)
-    return _CACHE.function(ca.Function(name, inputs, outputs), jit, context=kind)
+    (fn,), _ = _CACHE.by_label(
+        [f"sitl_{kind}_step"], lambda: [ca.Function(*_build(kind))], jit, context=kind
+    )
+    return fn
 
 
 @functools.cache

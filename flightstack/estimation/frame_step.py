@@ -25,6 +25,7 @@ import numpy as np
 
 from flightstack.estimation.config import EstimatorConfig
 from flightstack.estimation.pole_ekf import (
+    _CACHE,
     FREE_STEPS,
     _Fast,
     _functions_of,
@@ -180,6 +181,14 @@ def frame_functions_symbolic(
     return FrameFunctions(attached, free[0], free[1], estimate, *ahead)
 
 
+def layout_of(fn: ca.Function) -> tuple[list[int], list[int]]:
+    """The element counts of ``fn``'s inputs and of its outputs (a packed call's layout)."""
+    return (
+        [fn.numel_in(i) for i in range(fn.n_in())],
+        [fn.numel_out(i) for i in range(fn.n_out())],
+    )
+
+
 def _packed(fn: ca.Function) -> ca.Function:
     """``fn`` with one input vector (its inputs' elements in order, column-major) and
     one output vector: the call's Python side then copies two buffers, not twenty."""
@@ -203,14 +212,15 @@ class PackedCall:
     (what a call returns). One ``np.concatenate`` of many small pieces, lists among
     them, costs more Python than the compiled arithmetic it feeds."""
 
-    def __init__(self, fn: ca.Function, packed: ca.Function):
+    def __init__(self, layout: ca.Function | tuple[list[int], list[int]], packed: ca.Function):
+        """``layout``: the function ``packed`` was made of, or its :func:`layout_of`."""
+        sizes_in, sizes = layout_of(layout) if isinstance(layout, ca.Function) else layout
         self._fast = _Fast(packed)
         self._in = self._fast.args[0]
         self._res = self._fast.res[0]
-        ends = np.cumsum([fn.numel_in(i) for i in range(fn.n_in())]).tolist()
+        ends = np.cumsum(sizes_in).tolist()
         self.inputs = [self._in[a:b] for a, b in zip([0, *ends[:-1]], ends, strict=True)]
         self.run = self._fast._run
-        sizes = [fn.numel_out(i) for i in range(fn.n_out())]
         n_vec = len(sizes)
         while n_vec and sizes[n_vec - 1] == 1:
             n_vec -= 1
@@ -259,11 +269,30 @@ def _symbolic_variant(vehicle, pole, cfg, name: str, segments: int) -> ca.Functi
 def _variant_functions(
     vehicle: VehicleConfig, pole: PoleConfig, cfg: EstimatorConfig
 ) -> dict[tuple[str, int], tuple[ca.Function, ca.Function]]:
-    """(field, segments) of :data:`VARIANTS` -> (symbolic, packed and compiled)."""
+    """(field, segments) of :data:`VARIANTS` -> (layout, packed and compiled); a start
+    that finds them all compiled in the cache builds none of their graphs."""
     keys = [(name, k) for name, ks in VARIANTS.items() for k in ks]
-    symbolic = [_symbolic_variant(vehicle, pole, cfg, name, k) for name, k in keys]
-    compiled = _functions_of([_packed(fn) for fn in symbolic], cfg.jit, repr((vehicle, pole, cfg)))
-    return {key: (s, c) for key, s, c in zip(keys, symbolic, compiled, strict=True)}
+    layouts = {}
+
+    def build() -> list[ca.Function]:
+        fns = []
+        for name, k in keys:
+            fn = _symbolic_variant(vehicle, pole, cfg, name, k)
+            layouts[fn.name()] = layout_of(fn)
+            fns.append(_packed(fn))
+        return fns
+
+    compiled, described = _CACHE.by_label(
+        [f"variant_{name}_{k}" for name, k in keys],
+        build,
+        cfg.jit,
+        repr((vehicle, pole, cfg)),
+        describe=lambda fn: layouts[fn.name()],
+    )
+    return {
+        key: ((list(d[0]), list(d[1])), c)
+        for key, d, c in zip(keys, described, compiled, strict=True)
+    }
 
 
 def frame_calls(

@@ -138,22 +138,33 @@ def pole_functions(pole: PoleConfig, jit: bool = False) -> PoleFunctions:
 
     ``jit`` compiles the two RK4 steps and the free covariance step (free RK4:
     ~25 us in CasADi's VM, ~3 us compiled; a few seconds of compilation the first
-    time, then loaded from the cache, see planner.compiled)."""
-    fns = _sx_pole_functions(pole)
+    time, then loaded from the cache without building them, see planner.compiled)."""
     if not jit:
-        return fns
-    att_step, free_step, free_predict = _functions_of(
-        [fns.att_step, fns.free_step, fns.free_predict], jit, repr(pole)
+        return _sx_pole_functions(pole)
+
+    def build() -> list[ca.Function]:
+        fns = _sx_pole_functions(pole)
+        return [fns.att_step, fns.free_step, fns.free_predict]
+
+    (att_step, free_step, free_predict), _ = _CACHE.by_label(
+        ["att_step", "free_step", "free_predict"], build, jit, repr(pole)
     )
-    return dataclasses.replace(
-        fns, att_step=att_step, free_step=free_step, free_predict=free_predict
-    )
+    _, att_axis, att_force, handover = _sx_attached_functions(pole)  # these stay in the VM
+    return PoleFunctions(att_step, att_axis, att_force, free_step, handover, free_predict)
 
 
 @functools.lru_cache(maxsize=8)
 def _sx_pole_functions(pole: PoleConfig) -> PoleFunctions:
     """:func:`pole_functions` as SX functions (what the compiled filters are built of)."""
-    L, mass = pole.L, pole.mass
+    att_step, att_axis, att_force, handover = _sx_attached_functions(pole)
+    free_step, free_predict = _sx_free_functions(pole)
+    return PoleFunctions(att_step, att_axis, att_force, free_step, handover, free_predict)
+
+
+@functools.lru_cache(maxsize=8)
+def _sx_attached_functions(pole: PoleConfig) -> tuple[ca.Function, ...]:
+    """The attached pole's SX functions: (att_step, att_axis, att_force, handover)."""
+    L = pole.L
     x = ca.SX.sym("x", 4)
     acc = ca.SX.sym("acc", 3)
     dt = ca.SX.sym("dt")
@@ -179,6 +190,20 @@ def _sx_pole_functions(pole: PoleConfig) -> PoleFunctions:
     fn = models.normal_force_3d(s_qp, u_q, L, 1.0)  # (63) in 3D, per pole mass
     att_force = ca.Function("att_force", [x, r, a_q], [fn])
 
+    p_q = ca.SX.sym("p_q", 3)
+    v_q = ca.SX.sym("v_q", 3)
+    sp = models.attached_to_free(p_q, v_q, x[0], x[1], x[2], x[3], L)
+    handover = ca.Function(
+        "handover", [p_q, v_q, x], [sp, ca.densify(ca.jacobian(sp, ca.vertcat(p_q, v_q, x)))]
+    )
+    return att_step, att_axis, att_force, handover
+
+
+@functools.lru_cache(maxsize=8)
+def _sx_free_functions(pole: PoleConfig) -> tuple[ca.Function, ca.Function]:
+    """The free pole's SX functions: (free_step, free_predict)."""
+    L, mass = pole.L, pole.mass
+    dt = ca.SX.sym("dt")
     s = ca.SX.sym("s_p", 12)
 
     def f_p(z):
@@ -215,14 +240,7 @@ def _sx_pole_functions(pole: PoleConfig) -> PoleFunctions:
     om = sn[9:12] - ca.dot(n_u, sn[9:12]) * n_u
     s_next, P_next = ca.cse([ca.vertcat(sn[0:6], n_u, om), ca.densify(F @ P @ F.T + Q)])
     free_predict = ca.Function("free_predict", [s, P, dt, qa, qw], [s_next, P_next])
-
-    p_q = ca.SX.sym("p_q", 3)
-    v_q = ca.SX.sym("v_q", 3)
-    sp = models.attached_to_free(p_q, v_q, x[0], x[1], x[2], x[3], L)
-    handover = ca.Function(
-        "handover", [p_q, v_q, x], [sp, ca.densify(ca.jacobian(sp, ca.vertcat(p_q, v_q, x)))]
-    )
-    return PoleFunctions(att_step, att_axis, att_force, free_step, handover, free_predict)
+    return free_step, free_predict
 
 
 # --------------------------------------------------------------------------- compiled filters
@@ -405,12 +423,13 @@ def free_step_symbolic(pole: PoleConfig, cfg: EstimatorConfig, resting: bool) ->
 @functools.lru_cache(maxsize=8)
 def filter_functions(pole: PoleConfig, cfg: EstimatorConfig) -> FilterFunctions:
     """:func:`filter_functions_symbolic`, compiled (cached on disk like :func:`pole_functions`)."""
-    fns = filter_functions_symbolic(pole, cfg)
-    return FilterFunctions(
-        *_functions_of(
-            [getattr(fns, f.name) for f in dataclasses.fields(fns)], cfg.jit, repr((pole, cfg))
-        )
-    )
+    names = [f.name for f in dataclasses.fields(FilterFunctions)]
+
+    def build() -> list[ca.Function]:
+        fns = filter_functions_symbolic(pole, cfg)
+        return [getattr(fns, name) for name in names]
+
+    return FilterFunctions(*_CACHE.by_label(names, build, cfg.jit, repr((pole, cfg)))[0])
 
 
 # --------------------------------------------------------------------------- helpers

@@ -42,7 +42,7 @@ from filterpy.kalman import KalmanFilter
 from scipy.stats import chi2
 
 from flightstack.estimation.config import EstimatorConfig
-from flightstack.estimation.pole_ekf import _Fast, _functions_of
+from flightstack.estimation.pole_ekf import _CACHE, _Fast
 from planner import frames
 from planner.config import VehicleConfig
 from planner.models import G
@@ -868,6 +868,10 @@ def vehicle_functions(
     vehicle: VehicleConfig, cfg: EstimatorConfig
 ) -> tuple[ca.Function, ca.Function]:
     """:func:`vehicle_functions_symbolic`, compiled (cached on disk, see ``pole_ekf``)."""
-    frame, predict = vehicle_functions_symbolic(vehicle, cfg)
-    frame, predict = _functions_of([frame, predict], cfg.jit, repr((vehicle, cfg)))
+    (frame, predict), _ = _CACHE.by_label(
+        ["veh_frame", "veh_predict"],
+        lambda: vehicle_functions_symbolic(vehicle, cfg),
+        cfg.jit,
+        repr((vehicle, cfg)),
+    )
     return frame, predict
