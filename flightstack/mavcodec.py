@@ -1,64 +1,27 @@
 """MAVLink 2 frames of the link's per-tick messages, packed and decoded by hand.
 
-pymavlink's own codec costs most of the link's time per tick: its parser feeds a
-datagram through ``parse_char`` frame by frame and builds two objects per message
-(header, message), and its ``pack`` builds a header object and a bytearray before
-the CRC. Here the same bytes come from pymavlink's own payload layouts (each message
-class's ``unpacker`` struct and ``crc_extra``), framed as ``MAVLink_message._pack``
-frames them; tests compare the bytes and the decoded fields with pymavlink's.
+pymavlink's own codec costs most of the link's time per tick (see :mod:`mavwire`, which
+frames and decodes from pymavlink's own tables and is shared with the SITL). This
+module is the link's side of it: the per-tick SET_ATTITUDE_TARGET and ODOMETRY packed
+(:class:`Packed`, framed with the link's sequence number when sent), and received
+datagrams decoded into stand-ins for pymavlink's messages (:class:`Received`).
 
-Only what is simple is done here: unsigned MAVLink 2 frames of the message types in
-:data:`DECODED` on receive (whole datagrams of them, CRC checked), SET_ATTITUDE_TARGET
-and ODOMETRY on send. Anything else (a bad CRC, a truncated frame, garbage, MAVLink 1,
-signing, other message types) is left to pymavlink, which names and counts the defect
-as before. A decoded message reads its fields by name (pymavlink's) or, as the link's
-per-tick handlers do, as the payload's wire-order tuple (:func:`wire_values`).
+Only what is simple is decoded here: whole datagrams of unsigned MAVLink 2 frames of
+the message types in :data:`DECODED`, CRC checked. Anything else (a bad CRC, a
+truncated frame, garbage, MAVLink 1, signing, other message types) is left to
+pymavlink, which names and counts the defect as before. A decoded message reads its
+fields by name (pymavlink's) or, as the link's per-tick handlers do, as the payload's
+wire-order tuple (:func:`wire_values`).
 """
 
 from __future__ import annotations
 
 import math
-import struct
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-MAGIC_V2 = 0xFD
-_HEADER = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sys, comp, msgid
-_CRC = struct.Struct("<H")
-_FAST_CRC = getattr(mavlink2, "mcrf4xx", None)  # pymavlink's C CRC (fastcrc), if installed
-
-
-def crc16(data: bytes) -> int:
-    """CRC-16/MCRF4XX (MAVLink's X.25) of ``data``, as pymavlink computes it."""
-    if _FAST_CRC is not None:
-        return _FAST_CRC(data, 0xFFFF)
-    return mavlink2.x25crc(data).crc
-
-
-#: :func:`crc16` without the Python call around fastcrc (whose default start is 0xFFFF).
-_crc_of = _FAST_CRC if _FAST_CRC is not None else crc16
-
-
-def frame_v2(
-    seq: int, sysid: int, compid: int, msgid: int, crc_extra: int, payload: bytes
-) -> bytes:
-    """An unsigned MAVLink 2 frame, byte for byte as ``MAVLink_message._pack`` makes it.
-
-    MAVLink 2 cuts the payload's trailing zero bytes, keeping at least one.
-    """
-    return _frame(seq, sysid, compid, msgid, bytes((crc_extra,)), payload)
-
-
-def _frame(seq: int, sysid: int, compid: int, msgid: int, extra: bytes, payload: bytes) -> bytes:
-    """:func:`frame_v2` with the CRC extra as its byte, as :class:`Packed` keeps it."""
-    body = payload.rstrip(b"\x00") or payload[:1]
-    frame = (
-        _HEADER.pack(MAGIC_V2, len(body), 0, 0, seq, sysid, compid, msgid & 0xFFFF, msgid >> 16)
-        + body
-    )
-    return frame + _CRC.pack(_crc_of(frame[1:] + extra))
-
+from mavwire import LAYOUTS, MAGIC_V2, Layout, crc16, pack_frame
 
 # --------------------------------------------------------------------------- send
 
@@ -70,30 +33,31 @@ class Packed:
     ``pack(mav)`` (which frames with ``mav.seq``, ``mav.srcSystem``, ``mav.srcComponent``).
     """
 
-    __slots__ = ("name", "msgid", "crc_extra", "payload")
+    __slots__ = ("layout", "payload")
 
-    def __init__(self, cls: type, payload: bytes) -> None:
-        self.name = cls.msgname
-        self.msgid = cls.id
-        self.crc_extra = bytes((cls.crc_extra,))  # the byte the CRC runs over last
+    def __init__(self, layout: Layout, payload: bytes) -> None:
+        self.layout = layout  # the message type (name, id, CRC extra)
         self.payload = payload
 
     def get_type(self) -> str:
-        return self.name
+        return self.layout.name
 
     def pack(self, mav: Any) -> bytes:
         if mav.signing.sign_outgoing:
             raise ValueError("hand-packed frames are unsigned; the link does not sign")
-        return _frame(
-            mav.seq, mav.srcSystem, mav.srcComponent, self.msgid, self.crc_extra, self.payload
+        layout = self.layout
+        return pack_frame(
+            mav.seq, mav.srcSystem, mav.srcComponent, layout.msgid, layout.crc_extra, self.payload
         )
 
 
-_SET_ATTITUDE_TARGET = mavlink2.MAVLink_set_attitude_target_message
-_ODOMETRY = mavlink2.MAVLink_odometry_message
+_SET_ATTITUDE_TARGET = LAYOUTS[mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET]
+_ODOMETRY = LAYOUTS[mavlink2.MAVLINK_MSG_ID_ODOMETRY]
 # pymavlink's payload structs: the fields in wire order (largest type first)
-_SETPOINT_LAYOUT = _SET_ATTITUDE_TARGET.unpacker  # time_boot_ms, q[4], rates[3], thrust, ids, mask
-_ODOMETRY_LAYOUT = _ODOMETRY.unpacker  # time_usec, xyz, q[4], v, rates, cov[21] x2, frames, ...
+_SETPOINT_LAYOUT = mavlink2.MAVLink_set_attitude_target_message.unpacker
+# time_boot_ms, q[4], rates[3], thrust, ids, mask
+_ODOMETRY_LAYOUT = mavlink2.MAVLink_odometry_message.unpacker
+# time_usec, xyz, q[4], v, rates, cov[21] x2, frames, ...
 _NAN_TAIL = (math.nan,) * (3 + 21 + 21)  # unknown angular rates, pose and velocity covariances
 
 
@@ -148,7 +112,8 @@ class Received:
         # only called for what is not set yet: the payload's fields
         if name.startswith("_") or self.__dict__:
             raise AttributeError(name)
-        self.__dict__.update(self._decoder.fields_of(self._msgbuf))
+        dec = self._decoder
+        self.__dict__.update(dec.fields_of(dec.values(self._msgbuf)))
         try:
             return self.__dict__[name]
         except KeyError:
@@ -180,7 +145,7 @@ def wire_values(msg: Any) -> tuple:
     good frames, MAVSDK's messages) are read field by field into the same tuple.
     """
     if type(msg) is Received:
-        return msg._decoder.values_of(msg._msgbuf)
+        return msg._decoder.values(msg._msgbuf)
     out: list = []
     for name in msg.ordered_fieldnames:
         value = getattr(msg, name)
@@ -191,49 +156,9 @@ def wire_values(msg: Any) -> tuple:
     return tuple(out)
 
 
-class _Decoder:
-    """One message type's payload layout, mapped to pymavlink's field names."""
-
-    def __init__(self, cls: type) -> None:
-        self.name = cls.msgname
-        self.crc_extra = bytes((cls.crc_extra,))
-        self.layout: struct.Struct = cls.unpacker
-        self.size = self.layout.size
-        self.unpack, self.unpack_from = self.layout.unpack, self.layout.unpack_from
-        # pymavlink's decode: field i of ``fieldnames`` is wire field ``orders[i]``, which
-        # takes ``lengths[...]`` struct items (arrays become lists)
-        starts = [sum(cls.lengths[:k]) for k in range(len(cls.lengths))]
-        self.fields = [
-            (name, starts[cls.orders[i]], cls.lengths[cls.orders[i]])
-            for i, name in enumerate(cls.fieldnames)
-        ]
-
-    def values_of(self, frame: bytes) -> tuple:
-        """The payload's struct items (wire order) of one of this type's frames."""
-        size = self.size
-        if len(frame) - 12 >= size:  # a whole payload (extra bytes are ignored)
-            return self.unpack_from(frame, 10)
-        # MAVLink 2 cut the payload's trailing zeros
-        return self.unpack(frame[10:-2].ljust(size, b"\x00"))
-
-    def fields_of(self, frame: bytes) -> dict[str, Any]:
-        t = self.values_of(frame)
-        return {name: t[i] if n == 1 else list(t[i : i + n]) for name, i, n in self.fields}
-
-    def received(self, frame: bytes) -> Received:
-        msg = Received()
-        msg._type, msg._decoder, msg._msgbuf = self.name, self, frame
-        msg._seq, msg._sysid, msg._compid = frame[4], frame[5], frame[6]
-        return msg
-
-
-#: Message types decoded by hand: those without text fields (pymavlink strips a
-#: text's padding; STATUSTEXT and the like go through pymavlink).
-DECODED = {
-    msgid: _Decoder(cls)
-    for msgid, cls in mavlink2.mavlink_map.items()
-    if not any(t == "char" for t in cls.fieldtypes)
-}
+#: Message types decoded by hand (``mavwire.LAYOUTS``): those without text fields
+#: (pymavlink strips a text's padding; STATUSTEXT and the like go through pymavlink).
+DECODED: dict[int, Layout] = LAYOUTS
 
 
 def decode_datagram(data: bytes) -> list[Received] | None:
@@ -244,7 +169,7 @@ def decode_datagram(data: bytes) -> list[Received] | None:
     """
     out = []
     decoders = DECODED
-    crc = _crc_of
+    crc = crc16
     i, n = 0, len(data)
     while i < n:
         if n - i < 12 or data[i] != MAGIC_V2 or data[i + 2] != 0:  # v2, unsigned, no flags
@@ -254,9 +179,9 @@ def decode_datagram(data: bytes) -> list[Received] | None:
         if dec is None or end > n:
             return None
         frame = data[i:end]
-        if crc(frame[1:-2] + dec.crc_extra) != frame[-2] | frame[-1] << 8:
+        # dec.crc_ok(frame), inlined (as the rest): this runs for every message of every tick
+        if crc(frame[1:-2] + dec.extra) != frame[-2] | frame[-1] << 8:
             return None
-        # dec.received(frame), inlined: this runs for every message of every tick
         msg = Received()
         msg._type, msg._decoder, msg._msgbuf = dec.name, dec, frame
         msg._seq, msg._sysid, msg._compid = frame[4], frame[5], frame[6]

@@ -9,6 +9,9 @@ corrupted frame costs only itself; each bad thing is counted in :attr:`stats` an
 dropped, never raised: random bytes, truncated frames, CRC errors, MAVLink 1 frames,
 unknown message ids, and (with signing on) unsigned or badly signed frames.
 Messages for another system or component are dropped by :meth:`target_ok`.
+Unsigned frames are made, and a client's per-tick ones decoded, by hand from
+pymavlink's tables (:mod:`mavwire`, shared with the flight stack); the rest, signing
+included, by pymavlink.
 
 Incoming datagrams go through the ``up`` direction of the link's faults and
 outgoing ones through ``down``, both in the caller's clock (sim time in lockstep);
@@ -20,33 +23,21 @@ from __future__ import annotations
 import contextlib
 import logging
 import socket
-import struct
 import time
 from collections import Counter
 from functools import partial
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mavwire import LAYOUTS, MAGIC_V1, MAGIC_V2, decode_frame, pack_frame
 from sitl.errors import SitlError
 from sitl.link_faults import FaultyLink
 
 log = logging.getLogger(__name__)
 
-MAGIC_V2 = 0xFD
-MAGIC_V1 = 0xFE
 _SIGNING_EPOCH = 1420070400  # 2015-01-01, MAVLink signing timestamps count 10 us from here
 MSG_ID_SET_ATTITUDE_TARGET = mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET
 MAX_DATAGRAM = 1400  # bytes of frames packed into one outgoing datagram (one Ethernet MTU)
-_HEADER = struct.Struct("<BBBBBBBHB")  # MAVLink 2: magic, len, flags x2, seq, sys, comp, msgid
-_CRC = struct.Struct("<H")
-
-
-_MCRF4XX = getattr(mavlink2, "mcrf4xx", None)  # pymavlink's C CRC, if it has one
-
-
-def _crc16(data: bytes) -> int:
-    """CRC-16/MCRF4XX (MAVLink's X.25), pymavlink's C version when it has one."""
-    return _MCRF4XX(data, 0xFFFF) if _MCRF4XX is not None else mavlink2.x25crc(data).crc
 
 
 def parse_url(url: str) -> tuple[str, str, int]:
@@ -87,48 +78,10 @@ def peek_setpoint_ms(data: bytes) -> list[int]:
     return out
 
 
-class _FastDecoder:
-    """Decodes one message type as ``MAVLink.decode`` does, from pymavlink's own tables
-    (payload struct, wire order, array lengths): the same message object and header, at
-    a third of the cost. For the messages a client streams every tick or two; types with
-    char fields (strings, which pymavlink trims) are not taken."""
-
-    def __init__(self, cls: type) -> None:
-        if "char" in cls.fieldtypes:
-            raise ValueError(f"{cls.__name__} has char fields")
-        self.cls = cls
-        self.unpacker = cls.unpacker
-        self.crc_extra = bytes((cls.crc_extra,))
-        # constructor argument i: unpacked values [tip, tip + L), a list when L > 1 (as
-        # pymavlink's decode: wire order by field size, orders = constructor -> wire)
-        lengths = cls.lengths
-        self.args = [(sum(lengths[:order]), lengths[order]) for order in cls.orders]
-
-    def decode(self, frame: bytearray) -> mavlink2.MAVLink_message | None:
-        """An unsigned frame of this type (checked by the caller), or None on a bad CRC."""
-        n = len(frame)
-        crc = frame[n - 2] | (frame[n - 1] << 8)
-        if _crc16(bytes(frame[1 : n - 2]) + self.crc_extra) != crc:
-            return None  # pymavlink's decode then names the defect
-        size = self.unpacker.size
-        values = self.unpacker.unpack(bytes(frame[10 : n - 2])[:size].ljust(size, b"\x00"))
-        msg = self.cls(
-            *[values[tip] if L == 1 else list(values[tip : tip + L]) for tip, L in self.args]
-        )
-        msg._signed = False
-        msg._msgbuf = frame
-        msg._payload = frame[6 : n - 2]  # sic: pymavlink's offset
-        msg._crc = crc
-        msg._header = mavlink2.MAVLink_header(
-            msg.id, frame[2], frame[3], frame[1], frame[4], frame[5], frame[6]
-        )
-        return msg
-
-
-#: Message ids decoded by hand: the per-tick setpoint and what a client under motion
-#: capture streams at tens of Hz (external vision) and its heartbeat.
+#: Message types decoded by hand (``mavwire`` layouts): the per-tick setpoint and what a
+#: client under motion capture streams at tens of Hz (external vision) and its heartbeat.
 _FAST = {
-    cls.id: _FastDecoder(cls)
+    cls.id: LAYOUTS[cls.id]
     for cls in (
         mavlink2.MAVLink_set_attitude_target_message,
         mavlink2.MAVLink_odometry_message,
@@ -136,17 +89,26 @@ _FAST = {
         mavlink2.MAVLink_heartbeat_message,
     )
 }
+_Header = mavlink2.MAVLink_header
 
 
 def _decode_fast(frame: bytearray) -> mavlink2.MAVLink_message | None:
     """An unsigned MAVLink 2 frame of one of the ``_FAST`` types decoded as
-    ``MAVLink.decode`` does (same message object and header; a test compares), or None
-    for anything else, including a bad CRC: pymavlink's decode then says what is wrong."""
-    n = len(frame)
-    if n < 12 or frame[0] != MAGIC_V2 or n != 12 + frame[1]:
+    ``MAVLink.decode`` does: the same message object, header, payload, CRC and buffer
+    (a test compares), at a third of the cost. None for anything else, including a bad
+    CRC: pymavlink's decode then says what is wrong."""
+    got = decode_frame(frame, _FAST)
+    if got is None:
         return None
-    decoder = _FAST.get(frame[7] | (frame[8] << 8) | (frame[9] << 16))
-    return None if decoder is None else decoder.decode(frame)
+    layout, values = got
+    # layout.message(values), inlined: this runs for every setpoint
+    msg = layout.cls(*[values[i] if k == 1 else list(values[i : i + k]) for i, k in layout.args])
+    msg._signed = False
+    msg._msgbuf = frame
+    msg._payload = frame[6:-2]  # sic: pymavlink's offset
+    msg._crc = frame[-2] | (frame[-1] << 8)
+    msg._header = _Header(msg.id, frame[2], frame[3], frame[1], frame[4], frame[5], frame[6])
+    return msg
 
 
 class _NullFile:
@@ -340,17 +302,10 @@ class MavlinkEndpoint:
     def _frame(
         msgid: int, mav, crc_extra: int, payload: bytes, force_mavlink1: bool = False
     ) -> bytes:
-        """An unsigned MAVLink 2 frame, byte for byte as ``MAVLink_message._pack`` makes it
-        (trailing zeros of the payload cut, at least one byte kept)."""
+        """``MAVLink_message._pack`` for an unsigned link: :func:`mavwire.pack_frame`."""
         if force_mavlink1:
             raise ValueError("MAVLink 1 frames are not sent")
-        body = payload.rstrip(b"\x00") or payload[:1]
-        head = _HEADER.pack(
-            MAGIC_V2, len(body), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
-            msgid & 0xFFFF, msgid >> 16,
-        )  # fmt: skip
-        frame = head + body
-        return frame + _CRC.pack(_crc16(frame[1:] + bytes((crc_extra,))))
+        return pack_frame(mav.seq, mav.srcSystem, mav.srcComponent, msgid, crc_extra, payload)
 
     def send(self, msg: mavlink2.MAVLink_message, t: float) -> None:
         """Queue on the down link (faults apply); :meth:`flush` sends what is due."""
@@ -367,8 +322,10 @@ class MavlinkEndpoint:
         self.link.down.push(self._frame_payload(msgid, crc_extra, payload), t)
 
     def _frame_payload(self, msgid: int, crc_extra: int, payload: bytes) -> bytes:
-        frame = self._frame(msgid, self.mav, crc_extra, payload)
-        self.mav.seq = (self.mav.seq + 1) % 256
+        mav = self.mav
+        seq = mav.seq
+        frame = pack_frame(seq, mav.srcSystem, mav.srcComponent, msgid, crc_extra, payload)
+        mav.seq = (seq + 1) % 256
         return frame
 
     def send_now(self, msg: mavlink2.MAVLink_message) -> None:

@@ -102,7 +102,7 @@ def _assert_same_messages(ours: list, theirs: list) -> None:
         # one unpack for ours, pymavlink's fields gathered one by one for theirs
         ours, theirs = mavcodec.wire_values(a), mavcodec.wire_values(b)
         assert isinstance(ours, tuple) and _same(list(ours), list(theirs))
-        assert len(ours) == len(a._decoder.layout.unpack(bytes(a._decoder.size)))
+        assert len(ours) == len(a._decoder.unpack(bytes(a._decoder.size)))
 
 
 _TYPES = [mavlink2.mavlink_map[i] for i in mavcodec.DECODED]
