@@ -122,11 +122,6 @@ def run(args: argparse.Namespace) -> int:
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))
     t_wall = time.monotonic()
 
-    say(f"demo: planning the throw -> {out / 'plan.json'}")
-    pc = load_planner_configs(args.config)
-    plan = plan_throw(pc.vehicle, pc.pole, pc.throw)
-    save_plan(plan, out / "plan.json")
-
     cfgs = load_experiment_config(args.config)
     # Our end of the link first, on a free port; the SITL sends to it.
     if args.backend == "pymavlink":
@@ -143,9 +138,15 @@ def run(args: argparse.Namespace) -> int:
     if args.config:
         sitl_argv += ["--config", str(args.config)]
     sitl_argv += args.sitl_arg
+    # The SITL starts up (a new Python process) while the throw is planned here; in
+    # lockstep its clock waits for our first message, in real time it hovers held.
     say(f"demo: starting the SITL ({mode[2:]}, seed {args.seed})")
     sitl = SitlProcess(sitl_argv, out / "sitl.log")
     try:
+        say(f"demo: planning the throw -> {out / 'plan.json'}")
+        pc = load_planner_configs(args.config)
+        plan = plan_throw(pc.vehicle, pc.pole, pc.throw)
+        save_plan(plan, out / "plan.json")
         natnet = sitl.wait_ready(SITL_START_TIMEOUT_S)
         fly_args = argparse.Namespace(
             config=args.config,
@@ -162,8 +163,13 @@ def run(args: argparse.Namespace) -> int:
         def progress(phase: str, now: float, text: str) -> None:
             say(f"demo: t = {now:6.2f} s  {phase:<9} {text}")
 
-        outcome = fly(fly_args, progress, link=link, plan=plan)
+        t_fly = time.monotonic()
+        link_owner, link = link, None  # fly() closes it from here on
+        outcome = fly(fly_args, progress, link=link_owner, plan=plan)
+        fly_s = time.monotonic() - t_fly
     finally:
+        if link is not None:  # planning or the SITL's start-up failed
+            link.close()
         sitl.stop()
     sim_s = outcome.t_end
     wall_s = time.monotonic() - t_wall
@@ -172,7 +178,7 @@ def run(args: argparse.Namespace) -> int:
     from flightstack.analysis import analyze_run
 
     summary = analyze_run(out, plots=not args.no_plots)
-    print(format_summary(summary, outcome, out, sim_s, wall_s))
+    print(format_summary(summary, outcome, out, sim_s, wall_s, fly_s))
     if not outcome.success:
         print(f"flightstack demo: ABORT in {outcome.last_phase}: {outcome.reason}", file=sys.stderr)
         return outcome.exit_code
@@ -183,8 +189,12 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def format_summary(summary: dict, outcome, out: Path, sim_s: float, wall_s: float) -> str:
-    """The few lines a user wants after a demo."""
+def format_summary(
+    summary: dict, outcome, out: Path, sim_s: float, wall_s: float, fly_s: float | None = None
+) -> str:
+    """The few lines a user wants after a demo; ``fly_s``: the flight's own wall time
+    (its set-up, the loop and the log's close), ``wall_s`` with planning and the SITL's
+    start-up too."""
     lines = []
     rel = summary.get("release", {})
     if rel.get("available") is False or "delta" not in rel:
@@ -209,7 +219,14 @@ def format_summary(summary: dict, outcome, out: Path, sim_s: float, wall_s: floa
     verdict = "SUCCESS" if summary.get("success") else "FAILED"
     flight = "landed and disarmed" if outcome.success else f"ABORT: {outcome.reason}"
     lines.append(f"throw {verdict}; flight: {flight}")
-    rtf = f", {sim_s / wall_s:.1f}x real time" if wall_s > 0 else ""
-    lines.append(f"{sim_s:.1f} s simulated in {wall_s:.1f} s wall{rtf}")
+    if fly_s is not None and fly_s > 0:
+        lines.append(
+            f"{sim_s:.1f} s simulated: the flight took {fly_s:.2f} s wall, "
+            f"{sim_s / fly_s:.1f}x real time ({wall_s:.1f} s with planning and the SITL's "
+            "start-up)"
+        )
+    else:
+        rtf = f", {sim_s / wall_s:.1f}x real time" if wall_s > 0 else ""
+        lines.append(f"{sim_s:.1f} s simulated in {wall_s:.1f} s wall{rtf}")
     lines.append(f"run directory: {out}")
     return "\n".join(lines)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -20,6 +22,22 @@ def test_demo_writes_the_run_directory(demo_run):
     assert len(list((d / "report").glob("*.png"))) >= 6
     assert "throw SUCCESS" in demo_run.stdout
     assert f"run directory: {d.relative_to(d.parent.parent)}" in demo_run.stdout
+
+
+def test_demo_reports_the_flights_own_real_time_factor(demo_run):
+    """The summary's speed line: the flight's wall time and its real-time factor (what
+    bench_demo.py measures), apart from the whole run with planning and SITL start-up."""
+    m = re.search(
+        r"([\d.]+) s simulated: the flight took ([\d.]+) s wall, ([\d.]+)x real time "
+        r"\(([\d.]+) s with planning and the SITL's start-up\)",
+        demo_run.stdout,
+    )
+    assert m is not None, demo_run.stdout
+    sim_s, fly_s, rtf, total_s = map(float, m.groups())
+    plan = load_plan(demo_run.dir / "plan.json")
+    assert sim_s > plan.T  # arming, balance, throw, recovery and landing
+    assert fly_s <= total_s + 0.05  # both rounded to what they print
+    assert rtf == pytest.approx(sim_s / fly_s, rel=0.1)
 
 
 def test_demo_throw_meets_the_success_criterion(demo_run):
