@@ -181,8 +181,11 @@ def main() -> int:
                   f"{np.median(rtf):.1f}x | >= 20x (aim 50x) |")  # fmt: skip
             print(f"| real-time factor, flight loop only (first tick to end) | "
                   f"{np.median(rtf_loop):.1f}x | - |")  # fmt: skip
-            print(f"| set-up before the first tick | "
-                  f"{np.median([r['setup_s'] for r in rows]):.2f} s | - |")  # fmt: skip
+            print(f"| the same, the process's first flight (what `flightstack demo` flies) | "
+                  f"{rtf[0]:.1f}x | - |")  # fmt: skip
+            print(f"| set-up before the first tick (median; the first flight's) | "
+                  f"{np.median([r['setup_s'] for r in rows]):.2f} s; "
+                  f"{rows[0]['setup_s']:.2f} s | - |")  # fmt: skip
             allc = np.concatenate([r["compute_ms"] for r in rows])
             print(f"| loop compute per tick (wall) p50 / p99 | {pct(allc, 50):.2f} / "
                   f"{pct(allc, 99):.2f} ms | - |")  # fmt: skip
