@@ -85,6 +85,7 @@ class Outcome:
     ticks: int = 0
     compute_ms: list[float] = field(default_factory=list)
     landed: bool = False
+    wall_s: float | None = None  # of the flight: connecting to the end (set-up not counted)
 
     @property
     def exit_code(self) -> int:
@@ -222,6 +223,15 @@ class Experiment:
         # of set-up for a little memory.
         gc.collect(1)
         gc.freeze()
+        t_wall = time.monotonic()
+        try:
+            outcome = self._fly()
+        finally:
+            gc.unfreeze()  # a process that flies again (bench, notebook) collects as usual
+        outcome.wall_s = time.monotonic() - t_wall
+        return outcome
+
+    def _fly(self) -> Outcome:
         try:
             self._connect()
             while self.phase != DONE:
@@ -234,8 +244,6 @@ class Experiment:
         except KeyboardInterrupt:
             # Ctrl-C mid-flight means "stop": land it (a second Ctrl-C ends the landing).
             return self._abort("interrupted by the user")
-        finally:
-            gc.unfreeze()  # a process that flies again (bench, notebook) collects as usual
 
     def _connect(self) -> None:
         self.now = self.t_ctl = self.t0 = self.clock.now()

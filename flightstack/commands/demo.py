@@ -192,9 +192,10 @@ def run(args: argparse.Namespace) -> int:
 def format_summary(
     summary: dict, outcome, out: Path, sim_s: float, wall_s: float, fly_s: float | None = None
 ) -> str:
-    """The few lines a user wants after a demo; ``fly_s``: the flight's own wall time
-    (its set-up, the loop and the log's close), ``wall_s`` with planning and the SITL's
-    start-up too."""
+    """The few lines a user wants after a demo. The real-time factor is the flight's
+    (``outcome.wall_s``: connecting to the end); ``fly_s`` adds its set-up (the first run
+    on a machine compiles the estimator there) and the log's close, ``wall_s`` planning
+    and the SITL's start-up too."""
     lines = []
     rel = summary.get("release", {})
     if rel.get("available") is False or "delta" not in rel:
@@ -219,11 +220,12 @@ def format_summary(
     verdict = "SUCCESS" if summary.get("success") else "FAILED"
     flight = "landed and disarmed" if outcome.success else f"ABORT: {outcome.reason}"
     lines.append(f"throw {verdict}; flight: {flight}")
-    if fly_s is not None and fly_s > 0:
+    flight_s = getattr(outcome, "wall_s", None)
+    if flight_s and fly_s is not None:
         lines.append(
-            f"{sim_s:.1f} s simulated: the flight took {fly_s:.2f} s wall, "
-            f"{sim_s / fly_s:.1f}x real time ({wall_s:.1f} s with planning and the SITL's "
-            "start-up)"
+            f"{sim_s:.1f} s simulated: the flight took {flight_s:.2f} s wall, "
+            f"{sim_s / flight_s:.1f}x real time (set-up before it {fly_s - flight_s:.2f} s; "
+            f"{wall_s:.1f} s in all with planning and the SITL's start-up)"
         )
     else:
         rtf = f", {sim_s / wall_s:.1f}x real time" if wall_s > 0 else ""

@@ -25,19 +25,20 @@ def test_demo_writes_the_run_directory(demo_run):
 
 
 def test_demo_reports_the_flights_own_real_time_factor(demo_run):
-    """The summary's speed line: the flight's wall time and its real-time factor (what
-    bench_demo.py measures), apart from the whole run with planning and SITL start-up."""
+    """The summary's speed line: the flight's wall time and its real-time factor, apart
+    from its set-up and from the whole run with planning and SITL start-up."""
     m = re.search(
         r"([\d.]+) s simulated: the flight took ([\d.]+) s wall, ([\d.]+)x real time "
-        r"\(([\d.]+) s with planning and the SITL's start-up\)",
+        r"\(set-up before it ([\d.]+) s; ([\d.]+) s in all with planning and the SITL's "
+        r"start-up\)",
         demo_run.stdout,
     )
     assert m is not None, demo_run.stdout
-    sim_s, fly_s, rtf, total_s = map(float, m.groups())
+    sim_s, flight_s, rtf, setup_s, total_s = map(float, m.groups())
     plan = load_plan(demo_run.dir / "plan.json")
     assert sim_s > plan.T  # arming, balance, throw, recovery and landing
-    assert fly_s <= total_s + 0.05  # both rounded to what they print
-    assert rtf == pytest.approx(sim_s / fly_s, rel=0.1)
+    assert flight_s + setup_s <= total_s + 0.06  # each rounded to what it prints
+    assert rtf == pytest.approx(sim_s / flight_s, rel=0.1)
 
 
 def test_demo_throw_meets_the_success_criterion(demo_run):
