@@ -10,21 +10,13 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
 
 from flightstack import mavcodec
-
-
-class _Null:
-    def write(self, _data: bytes) -> None:
-        pass
-
-
-def _mav(seq: int, sysid: int, compid: int) -> mavlink2.MAVLink:
-    mav = mavlink2.MAVLink(_Null(), srcSystem=sysid, srcComponent=compid)
-    mav.seq = seq
-    return mav
+from tests.test_mavwire import frame_of as _frame_of
+from tests.test_mavwire import same as _same
+from tests.test_mavwire import sender as _mav
 
 
 def _parser() -> mavlink2.MAVLink:
-    parser = mavlink2.MAVLink(_Null())
+    parser = mavlink2.MAVLink(None)
     parser.robust_parsing = True
     return parser
 
@@ -71,20 +63,6 @@ def test_odometry_bytes_equal_pymavlink(hdr, usec, p, q, v, quality):
         usec, local, body, *p, list(q), *v, nan, nan, nan, nan21, nan21, 0, mocap, quality
     )
     assert ours.pack(_mav(*hdr)) == bytes(theirs.pack(_mav(*hdr)))
-
-
-def _frame_of(cls: type, payload: bytes, hdr: tuple[int, int, int]) -> bytes:
-    """A frame of ``payload`` made by pymavlink's own framing (``MAVLink_message._pack``)."""
-    msg = mavlink2.MAVLink_message(cls.id, cls.msgname)
-    return bytes(msg._pack(_mav(*hdr), cls.crc_extra, payload))
-
-
-def _same(a, b) -> bool:
-    if isinstance(a, list):
-        return isinstance(b, list) and len(a) == len(b) and all(map(_same, a, b))
-    if isinstance(a, float) and math.isnan(a):
-        return isinstance(b, float) and math.isnan(b)
-    return type(a) is type(b) and a == b
 
 
 def _assert_same_messages(ours: list, theirs: list) -> None:

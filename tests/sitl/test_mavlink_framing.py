@@ -19,6 +19,7 @@ from sitl.mavlink_endpoint import MavlinkEndpoint
 from sitl.params import default_params
 from sitl.vehicle import MavlinkVehicle
 from sitl.world import VehicleTruth
+from tests.test_mavwire import messages_of
 
 # everything the vehicle sends
 SENT = [
@@ -38,43 +39,6 @@ SENT = [
     mav.MAVLink_statustext_message,
     mav.MAVLink_timesync_message,
 ]
-
-_INTS = {
-    "uint8_t": (0, 2**8 - 1),
-    "int8_t": (-(2**7), 2**7 - 1),
-    "uint16_t": (0, 2**16 - 1),
-    "int16_t": (-(2**15), 2**15 - 1),
-    "uint32_t": (0, 2**32 - 1),
-    "int32_t": (-(2**31), 2**31 - 1),
-    "uint64_t": (0, 2**64 - 1),
-    "int64_t": (-(2**63), 2**63 - 1),
-}
-
-
-def _scalar(ftype: str) -> st.SearchStrategy:
-    if ftype in _INTS:
-        lo, hi = _INTS[ftype]
-        return st.one_of(st.just(0), st.integers(lo, hi))  # zeros: trailing-zero cuts
-    if ftype == "float":
-        return st.one_of(st.just(0.0), st.floats(width=32))
-    return st.one_of(st.just(0.0), st.floats())
-
-
-@st.composite
-def messages_of(draw, cls: type) -> tuple[type, dict]:
-    """Random field values of message class ``cls``."""
-    types = dict(zip(cls.fieldnames, cls.fieldtypes, strict=True))
-    lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
-    fields = {}
-    for name in cls.fieldnames:
-        ftype, n = types[name], lengths[name]
-        if ftype == "char":
-            fields[name] = draw(st.binary(max_size=n).map(lambda b: b.replace(b"\x00", b"a")))
-        elif n:
-            fields[name] = draw(st.lists(_scalar(ftype), min_size=n, max_size=n))
-        else:
-            fields[name] = draw(_scalar(ftype))
-    return cls, fields
 
 
 def messages() -> st.SearchStrategy:
