@@ -106,6 +106,14 @@ class ControlConfig:
     max_delay_s: float = param(
         0.1, unit="s", lo=0.0, hi=1.0, doc="largest delay the loop compensates"
     )
+    thrust_scale: bool = param(
+        True,
+        unit="-",
+        doc="while the loop flies (balance, throw, recover) divide the thrust it wants by "
+        "the estimator's thrust scale k (real / configured thrust curve), so a thrust "
+        "curve that is off costs no hover offset and no throw error",
+        source="a real vehicle's thrust curve is never exactly known (issue 3)",
+    )
     balance: BalanceWeights = section(BalanceWeights)
     throw: TrackingWeights = section(TrackingWeights)
     recover: RecoverGains = section(RecoverGains)

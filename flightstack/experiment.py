@@ -750,20 +750,37 @@ class Experiment:
         if v.rate_tau > 0:
             step = v.ang_accel_max * v.rate_tau
             cmd.omega = np.clip(cmd.omega, self.lag.omega - step, self.lag.omega + step)
-        sp = self.link.send_rates_thrust(self.now, cmd.omega, cmd.a_q)
+        k = self._thrust_scale()
+        sp = self.link.send_rates_thrust(self.now, cmd.omega, cmd.a_q / k)
         self._t_sent = time.monotonic()
         self._w_sent = time.perf_counter()
         sp.phase = self.phase
         sp.saturated = bool(sp.saturated or cmd.saturated)
+        sp.a_q, sp.thrust_scale = cmd.a_q, k
         self._write("/setpoint", sp, self.now)
         a_sent = float(sp.a_q_sent)
         w_sent = np.asarray(sp.omega_sent, dtype=float)
-        # stamped with the time they act on the vehicle (see _update_delay)
+        # stamped with the time they act on the vehicle (see _update_delay); the
+        # estimator models the thrust that went out, the controllers' lag the one the
+        # vehicle makes of it
         self.est.set_inputs(self.t_ctl, a_sent, w_sent)
-        self.lag.command(self.t_ctl, Command(a_sent, w_sent))
+        self.lag.command(self.t_ctl, Command(a_sent * k, w_sent))
         veh = self._veh
         if veh is not None and getattr(veh, "valid", False):
             self.link.send_odometry(self.now, veh.p, veh.q, veh.v)
+
+    def _thrust_scale(self) -> float:
+        """The vehicle estimate's thrust scale k while the loop flies the vehicle (1 in
+        the other phases: held at the start, k cannot be observed; landing, the
+        autopilot flies). The vehicle makes k times the configured thrust curve's
+        acceleration, so a request divided by k comes out as asked."""
+        if not self.cfg.control.thrust_scale or self.phase not in (BALANCE, THROW, RECOVER):
+            return 1.0
+        veh = self._veh
+        if veh is None or not getattr(veh, "valid", False):
+            return 1.0
+        k = float(getattr(veh, "thrust_scale", 1.0))
+        return k if math.isfinite(k) and k > 0.0 else 1.0
 
     def _after_send(self, w0: float, frames_n: int) -> None:
         ms = (self._w_sent - w0) * 1000.0  # tick start to setpoint sent

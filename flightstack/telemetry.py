@@ -273,6 +273,8 @@ class Setpoint(Message):
     the normalised thrust of ``a_q_sent`` by ``VehicleConfig.accel_to_thrust`` and
     ``rates_frd`` the body rates on the wire. ``phase`` is filled by the caller.
     ``sent`` is false when lockstep had no unanswered tick to send it for.
+    ``thrust_scale``: the estimated k (real / configured thrust curve) the request
+    was divided by before the bounds (``[control] thrust_scale``; 1 when not).
     """
 
     SCHEMA_NAME: ClassVar[str] = "pole_acrobatics.Setpoint"
@@ -288,6 +290,7 @@ class Setpoint(Message):
     saturated: bool
     sent: bool = True
     phase: str = ""
+    thrust_scale: float = 1.0
 
 
 @dataclass

@@ -143,8 +143,12 @@ class Autopilot:
         self._target_p: np.ndarray | None = None
         self._target_yaw = 0.0
         self._z_integral = 0.0
+        self._land_integral = 0.0  # AUTO.LAND: descent-rate error, m
         self._ground_since: float | None = None
         self._last_t: float | None = None
+        # hover thrust estimate: real / configured thrust curve, and the command in force
+        self.thrust_scale = 1.0
+        self._thrust_cmd: float | None = None
 
     # ------------------------------------------------------------------ state, as MAVLink shows it
 
@@ -260,10 +264,31 @@ class Autopilot:
             self.held = False
             self._emit(t, "released", "hover start: vehicle released")
         if not self.armed:
+            self._thrust_cmd = None
             return MOTORS_OFF
+        self._estimate_thrust_scale(dt, truth)
         if self.mode == (MAIN_OFFBOARD, 0) and self.setpoint is not None:
-            return self.setpoint
-        return self._internal(t, dt, truth)
+            cmd = self.setpoint
+        else:
+            cmd = self._internal(t, dt, truth)
+        self._thrust_cmd = cmd.thrust
+        return cmd
+
+    def _estimate_thrust_scale(self, dt: float, truth: Any) -> None:
+        """PX4's hover thrust estimate (MPC_USE_HTE), in every mode: the thrust the
+        vehicle makes (the accelerometer's specific force along the body z axis) over
+        what the configured curve gives for the command in force, low-passed over
+        ``hte_tau_s`` while it flies. The internal controller divides by it, so a
+        thrust curve that is off costs its hold and its landing nothing."""
+        tau, u = self.config.hte_tau_s, self._thrust_cmd
+        if tau <= 0.0 or dt <= 0.0 or u is None or self.held or truth.on_ground:
+            return
+        believed = float(self.vehicle.thrust_to_accel(u))
+        if believed < 0.3 * G:  # idle, or nearly: the ratio says nothing
+            return
+        k = min(1.0, dt / tau)
+        ratio = float(truth.a_q) / believed
+        self.thrust_scale = _clip(self.thrust_scale + k * (ratio - self.thrust_scale), 0.5, 2.0)
 
     # ------------------------------------------------------------------ internal controller
 
@@ -280,7 +305,16 @@ class Autopilot:
                 return MOTORS_OFF
             self._ground_since = None
             target = np.array([self._target_p[0], self._target_p[1], p[2]])
-            return self._track(truth, target, np.array([0.0, 0.0, -self.config.land_speed]), 0.0)
+            # PI on the descent rate: with a thrust curve that is off, P alone would
+            # stop the descent (PX4 estimates its hover thrust for the same reason)
+            c = self.config
+            v_ref = -c.land_speed
+            if c.land_ki > 0.0:
+                lim = 0.5 * G / c.land_ki
+                err = v_ref - float(truth.v[2])
+                self._land_integral = _clip(self._land_integral + err * dt, -lim, lim)
+            a_corr = c.land_ki * self._land_integral
+            return self._track(truth, target, np.array([0.0, 0.0, v_ref]), 0.0, a_corr)
         if self.mode in _IDLE_LIKE:
             if truth.on_ground:
                 return MOTORS_OFF
@@ -294,15 +328,18 @@ class Autopilot:
         )
         return self._track(truth, self._target_p, np.zeros(3), self._z_integral)
 
-    def _track(self, truth: Any, p_ref: np.ndarray, v_ref: np.ndarray, z_int: float) -> Command:
-        """PD(+I on height) on position: the wanted acceleration a = p'' + g e_z.
+    def _track(
+        self, truth: Any, p_ref: np.ndarray, v_ref: np.ndarray, z_int: float, a_corr: float = 0.0
+    ) -> Command:
+        """PD(+I on height) on position: the wanted acceleration a = p'' + g e_z
+        (``a_corr``: a vertical correction of the caller's, m/s^2).
 
         The vehicle model p'' = R e_z a_q - g e_z (the seed's vehicle dynamics, (4) of the
         paper) makes a the thrust vector: tilt e_z of the body toward it, a_q = a . R e_z.
         """
         c = self.config
         a = c.pos_kp * (p_ref - np.asarray(truth.p)) + c.pos_kd * (v_ref - np.asarray(truth.v))
-        a[2] += G + c.pos_ki * z_int
+        a[2] += G + c.pos_ki * z_int + a_corr
         a[2] = max(a[2], 0.3 * G)
         lim = math.tan(c.max_tilt) * a[2]
         horiz = math.hypot(a[0], a[1])
@@ -321,13 +358,16 @@ class Autopilot:
         w[2] += 0.5 * self.config.att_gain * yaw_err
         m = self.vehicle.omega_max
         w = np.array([_clip(c, -m, m) for c in w.tolist()])
-        a_q = float(_clip(a_des @ z_b, self.vehicle.a_q_min, self.vehicle.a_q_max))
+        a_q = float(
+            _clip(a_des @ z_b / self.thrust_scale, self.vehicle.a_q_min, self.vehicle.a_q_max)
+        )
         return Command(w, float(self.vehicle.accel_to_thrust(a_q)))
 
     def _capture_target(self, truth: Any) -> None:
         self._target_p = np.array(truth.p, dtype=float)
         _, _, self._target_yaw = frames.euler_zyx_from_rotmat(frames.quat_to_rotmat(truth.q))
         self._z_integral = 0.0
+        self._land_integral = 0.0  # AUTO.LAND: descent-rate error, m
 
     # ------------------------------------------------------------------ helpers
 

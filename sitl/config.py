@@ -144,6 +144,25 @@ class AutopilotConfig:
     land_speed: float = param(
         0.6, unit="m/s", lo=0.1, hi=3.0, doc="AUTO.LAND descent rate", source="PX4 MPC_LAND_SPEED"
     )
+    hte_tau_s: float = param(
+        2.0,
+        unit="s",
+        lo=0.0,
+        hi=30.0,
+        doc="time constant of the hover thrust estimate (real / configured thrust curve, "
+        "from the specific force while flying; the internal controller divides by it; "
+        "0 = off)",
+        source="PX4 MPC_USE_HTE (hover thrust estimator, on by default)",
+    )
+    land_ki: float = param(
+        2.0,
+        unit="1/s^2",
+        lo=0.0,
+        hi=20.0,
+        doc="AUTO.LAND integral gain on the descent-rate error (absorbs what the hover "
+        "thrust estimate has not: a thrust curve that is off can stop a P-only descent)",
+        source="PX4 MPC_Z_VEL_I_ACC (2.0)",
+    )
     auto_disarm_s: float = param(
         1.0,
         unit="s",

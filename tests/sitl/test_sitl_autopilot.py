@@ -186,6 +186,52 @@ def test_hold_absorbs_a_thrust_mismatch(mismatch):
     assert abs(world.vehicle(0).p[2] - 2.0) < 0.05  # the height integral took it out
 
 
+@pytest.mark.parametrize("mismatch", [0.85, 1.3])
+def test_land_lands_with_a_thrust_mismatch(mismatch):
+    """A P-only descent-rate loop would stop short (at 1.3 the vehicle would even climb);
+    the descent-rate integral brings it down at land speed and it disarms."""
+    phys = load_sitl_config(None, {"physics": {"start": "ground", "thrust_mismatch": mismatch}})
+    world = World(VEH, PoleConfig(), phys.physics, 1, 0)
+    world.set_vehicle_state(0, [0.0, 0.0, 2.0])
+    cfg = AutopilotConfig()
+    ap = autopilot(cfg)
+    ap.request_arm(0.0, True, False, on_ground=False)
+    ap.request_mode(0.0, MAIN_AUTO, SUB_AUTO_LAND, world.vehicle(0))
+    world.set_armed(0, True)
+    vz, landed_at = [], None
+    for k in range(1500):
+        tr = world.vehicle(0)
+        cmd = ap.update(k * 0.01, tr)
+        world.set_armed(0, ap.armed)
+        world.command(0, cmd.rates_flu, cmd.thrust)
+        world.step(0.01)
+        if 0.3 < tr.p[2] < 0.8:
+            vz.append(tr.v[2])
+        if landed_at is None and world.vehicle(0).on_ground:
+            landed_at = k * 0.01
+    assert landed_at is not None and landed_at < 2.0 / cfg.land_speed + 3.0
+    assert vz and abs(np.mean(vz) + cfg.land_speed) < 0.15  # the integral took it out
+    assert not ap.armed
+    assert ap.thrust_scale == pytest.approx(mismatch, abs=0.05)
+
+
+def test_land_without_thrust_estimate_or_integral_stalls_with_too_much_thrust():
+    """The reason for ``hte_tau_s`` and ``land_ki``: without either, 30 % too much thrust
+    keeps the vehicle up."""
+    phys = load_sitl_config(None, {"physics": {"start": "ground", "thrust_mismatch": 1.3}})
+    world = World(VEH, PoleConfig(), phys.physics, 1, 0)
+    world.set_vehicle_state(0, [0.0, 0.0, 2.0])
+    ap = autopilot(AutopilotConfig(land_ki=0.0, hte_tau_s=0.0))
+    ap.request_arm(0.0, True, False, on_ground=False)
+    ap.request_mode(0.0, MAIN_AUTO, SUB_AUTO_LAND, world.vehicle(0))
+    world.set_armed(0, True)
+    for k in range(1000):
+        cmd = ap.update(k * 0.01, world.vehicle(0))
+        world.command(0, cmd.rates_flu, cmd.thrust)
+        world.step(0.01)
+    assert world.vehicle(0).p[2] > 1.9 and ap.armed
+
+
 _f = st.floats(allow_nan=False, allow_infinity=False, min_value=-1e6, max_value=1e6)
 
 

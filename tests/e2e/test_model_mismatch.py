@@ -1,0 +1,48 @@
+"""A vehicle whose thrust curve is not the configured one (issue 3's thrust mismatch):
+the estimator's thrust scale k corrects the setpoints (``[control] thrust_scale``)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tests.e2e.conftest import run_demo
+
+pytestmark = pytest.mark.slow
+
+
+def _config(tmp_path, mismatch: float, compensate: bool = True):
+    d = tmp_path / "config"
+    d.mkdir()
+    (d / "sitl.toml").write_text(f"[physics]\nthrust_mismatch = {mismatch}\n")
+    if not compensate:
+        (d / "experiment.toml").write_text("[control]\nthrust_scale = false\n")
+    return d
+
+
+@pytest.mark.parametrize("mismatch", [0.85, 1.2])
+def test_a_thrust_curve_that_is_off_is_estimated_and_compensated(tmp_path, mismatch):
+    run = run_demo(tmp_path / "run", "--config", str(_config(tmp_path, mismatch)))
+    assert run.returncode == 0, run.stderr[-600:]
+    assert run.summary()["success"] is True, run.summary().get("success_reasons")
+    sp = [m for _, m in run.topics()["/setpoint"]]
+    throw = [m for m in sp if m["phase"] == "throw"]
+    k = np.array([m["thrust_scale"] for m in throw])
+    assert len(k) > 100 and np.all(np.abs(k - mismatch) < 0.04), (k.min(), k.max())
+    # what went out, times k, is what the controller asked for (unless saturated)
+    free = [m for m in throw if not m["saturated"]]
+    asked = np.array([m["a_q"] for m in free])
+    made = np.array([m["a_q_sent"] * m["thrust_scale"] for m in free])
+    np.testing.assert_allclose(made, asked, rtol=1e-12)
+    # held at the start k is not observable: nothing is corrected before the balance
+    assert all(m["thrust_scale"] == 1.0 for m in sp if m["phase"] in ("arm", "stream"))
+
+
+def test_without_the_correction_the_balance_never_settles(tmp_path):
+    """Why the correction is on by default: 15 % less thrust than configured leaves the
+    hover LQR (no integral action) a steady height error beyond the settle tolerance."""
+    run = run_demo(tmp_path / "run", "--config", str(_config(tmp_path, 0.85, compensate=False)))
+    assert run.returncode == 3, run.stderr[-400:]
+    assert "balance: not settled" in run.stderr, run.stderr[-400:]
+    sp = [m for _, m in run.topics()["/setpoint"]]
+    assert all(m["thrust_scale"] == 1.0 for m in sp)
