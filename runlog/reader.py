@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import orjson
 from mcap.exceptions import InvalidMagic, McapError
 from mcap.records import Channel, Chunk, Footer, Metadata, Schema
 from mcap.records import Message as McapMessage
@@ -34,6 +35,34 @@ _log = logging.getLogger(__name__)
 
 # Everything a truncated or torn tail can raise while being parsed.
 _TAIL_ERRORS = (McapError, struct.error, ValueError, EOFError, ZstdError, RuntimeError, KeyError)
+
+
+# orjson decodes a message ~5x faster than json.loads and gives the same objects,
+# except for an integer beyond 64 bits, which it silently turns into a float. Such
+# an integer is a run of >= 19 digits that starts a token (after "[", ":", ",",
+# "-", whitespace or at the start): with digits mapped to "0", ".eE" (fraction,
+# exponent) to "." and everything else to " ", it shows as " 000...0". A string or
+# a float that only looks like one merely takes the json.loads path.
+_DIGIT_CLASSES = bytes(
+    ord("0") if c in b"0123456789" else ord(".") if c in b".eE" else ord(" ") for c in range(256)
+)
+_LONG_RUN = b"0" * 19
+
+
+def _loads(data: bytes) -> Any:
+    """``json.loads(data)``, the same objects, faster (orjson where it agrees).
+
+    What orjson refuses (NaN/Infinity, 1e400, lone surrogates, a BOM, UTF-16/32)
+    and possibly big integers go to ``json.loads``, so results and errors
+    (``ValueError``) are json.loads's.
+    """
+    classes = data.translate(_DIGIT_CLASSES)
+    if b" " + _LONG_RUN not in classes and not classes.startswith(_LONG_RUN):
+        try:
+            return orjson.loads(data)
+        except orjson.JSONDecodeError:
+            pass
+    return json.loads(data)
 
 
 @dataclass(frozen=True)
@@ -154,7 +183,7 @@ class LogReader:
         if wanted is not None and channel.topic not in wanted:
             return None
         try:
-            data = json.loads(msg.data)
+            data = _loads(msg.data)
         except ValueError:
             self.malformed += 1
             return None

@@ -14,6 +14,7 @@ import logging
 import os
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
+from itertools import chain
 from pathlib import Path
 from typing import Any
 
@@ -112,8 +113,8 @@ def _flatten(data: Any, prefix: str, out: dict[str, Any]) -> None:
     out[prefix[:-1]] = data
 
 
-def _column(values: list[Any]) -> np.ndarray:
-    """The best array for one field's values across messages."""
+def _column_general(values: list[Any]) -> np.ndarray:
+    """The best array for one field's values across messages (any mix of types)."""
     sample = next((v for v in values if v is not None), None)
     if sample is None:  # e.g. an optional float that was never set
         return np.full(len(values), np.nan)
@@ -138,7 +139,49 @@ def _column(values: list[Any]) -> np.ndarray:
     return out
 
 
+_NONE = type(None)
+_NUMBERS = {int, float, _NONE}
+
+
+def _column(values: list[Any]) -> np.ndarray:
+    """:func:`_column_general`'s array, with the common cases decided by the set of
+    exact types (JSON gives exact ones) instead of per-value isinstance checks."""
+    types = set(map(type, values))
+    if types <= _NUMBERS:  # (bool is not int here: a bool column is bool, a mix object)
+        if types != {_NONE}:
+            return np.array(values, dtype=float)  # numpy turns None into NaN
+    elif types == {bool}:
+        return np.array(values, dtype=bool)
+    elif types == {list}:
+        same_length = len(set(map(len, values))) == 1
+        if same_length and set(map(type, chain.from_iterable(values))) <= _NUMBERS:
+            return np.array(values, dtype=float).reshape(len(values), len(values[0]))
+    return _column_general(values)
+
+
+def _uniform_columns(rows: list[dict[str, Any]], prefix: str, out: dict[str, np.ndarray]) -> bool:
+    """Flatten column by column when every row has the same keys in the same order and
+    each field is a dict in all rows or in none: then every row flattens to the same
+    key sequence, the one this builds. False (``out`` partly filled) otherwise."""
+    keys = list(rows[0])
+    if any(list(r) != keys for r in rows):
+        return False
+    for k in keys:
+        values = [r[k] for r in rows]
+        kinds = set(map(type, values))
+        if dict in kinds:
+            if kinds != {dict} or not _uniform_columns(values, f"{prefix}{k}.", out):
+                return False
+        else:
+            out[prefix + k] = _column(values)
+    return True
+
+
 def _columns(rows: list[dict[str, Any]]) -> dict[str, np.ndarray]:
+    if rows and all(type(r) is dict for r in rows):
+        out: dict[str, np.ndarray] = {}
+        if _uniform_columns(rows, "", out):
+            return out
     flat_rows = []
     keys: dict[str, None] = {}
     for row in rows:

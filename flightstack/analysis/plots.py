@@ -8,7 +8,12 @@ the first message), on the run log's clock.
 
 from __future__ import annotations
 
+import logging
+import multiprocessing
+import os
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import matplotlib
@@ -29,6 +34,8 @@ from flightstack.analysis.throw import (  # noqa: E402
     alpha_of_axis,
     theta_of_quaternions,
 )
+
+_log = logging.getLogger(__name__)
 
 DPI = 110
 LABELS = {
@@ -54,6 +61,10 @@ def _placeholder(path: Path, title: str, note: str) -> str:
 
 def _save(fig: plt.Figure, path: Path) -> str:
     fig.tight_layout()
+    # tight_layout leaves a placeholder layout engine, for which savefig draws the whole
+    # figure once without rendering before the real draw; the layout is done, so drop
+    # the engine: the same pixels, a third less time per plot.
+    fig.set_layout_engine(None)
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
     return "ok"
@@ -418,10 +429,78 @@ PLOTS: dict[str, tuple[str, Callable[[Analysis, Path], str]]] = {
 }
 
 
-def make_plots(a: Analysis, out: Path) -> dict[str, dict[str, str]]:
-    """Draw every plot into ``out``; returns {file: {"title", "status"}}."""
+def make_plots(a: Analysis, out: Path, workers: int | None = None) -> dict[str, dict[str, str]]:
+    """Draw every plot into ``out``; returns {file: {"title", "status"}}.
+
+    ``workers`` processes draw them in parallel (default: one per CPU this process
+    may use; 1 = here, serially); the PNGs are the same either way.
+    """
     out.mkdir(parents=True, exist_ok=True)
-    result = {}
-    for name, (title, fn) in PLOTS.items():
-        result[name] = {"title": title, "status": fn(a, out / name)}
-    return result
+    n = min(len(PLOTS), workers if workers is not None else _usable_cpus())
+    statuses = _draw_in_parallel(a, out, n) if n > 1 else {}
+    for name, (_, fn) in PLOTS.items():
+        if name not in statuses:  # serial, or what the workers did not draw
+            statuses[name] = fn(a, out / name)
+    return {name: {"title": title, "status": statuses[name]} for name, (title, _) in PLOTS.items()}
+
+
+def _usable_cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+# Slowest first, so that the pool's greedy order balances the workers (measured on the
+# demo: timing's log-scale histograms ~0.5 s, xz_path ~0.1 s).
+_COST_ORDER = (
+    "timing.png",
+    "plan_vs_flown.png",
+    "estimate.png",
+    "nis.png",
+    "setpoints.png",
+    "normal_force.png",
+    "xz_path.png",
+)
+
+# What forked workers draw from: the parent's analysis, inherited through fork()
+# (nothing is pickled but the plot's name and its status).
+_FORKED: tuple[Analysis, Path] | None = None
+
+
+def _draw_forked(name: str) -> tuple[str, str | None]:
+    """In a worker: draw one plot; None if it raised (the parent then draws it itself,
+    so an error surfaces exactly as in the serial path)."""
+    assert _FORKED is not None
+    a, out = _FORKED
+    try:
+        return name, PLOTS[name][1](a, out / name)
+    except Exception:
+        _log.debug("worker failed on %s; the parent redraws it", name, exc_info=True)
+        return name, None
+    finally:
+        plt.close("all")
+
+
+def _draw_in_parallel(a: Analysis, out: Path, workers: int) -> dict[str, str]:
+    """{name: status} of the plots forked workers drew; what fails is left out.
+
+    Only fork shares the loaded analysis for free (spawn would pickle it and re-import
+    everything), so without fork this draws nothing and the caller goes serial.
+    """
+    global _FORKED
+    if "fork" not in multiprocessing.get_all_start_methods():
+        return {}
+    order = [n for n in _COST_ORDER if n in PLOTS] + [n for n in PLOTS if n not in _COST_ORDER]
+    statuses: dict[str, str] = {}
+    _FORKED = (a, out)
+    try:
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
+            for name, status in pool.map(_draw_forked, order):
+                if status is not None:
+                    statuses[name] = status
+    except (OSError, BrokenProcessPool) as exc:  # fork refused, a worker killed, ...
+        _log.warning("drawing the plots in parallel failed (%s); drawing them here", exc)
+    finally:
+        _FORKED = None
+    return statuses

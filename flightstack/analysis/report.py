@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 from flightstack.analysis.load import RunData, load_run
-from flightstack.analysis.plots import make_plots
 from flightstack.analysis.summary import build_analysis, build_summary
 from flightstack.analysis.throw import STATE_NAMES, ThrowCriteria
 from flightstack.errors import FlightstackError
@@ -113,7 +112,11 @@ def analyze_run(
     analysis = build_analysis(run, truth_data, plan_obj, plan_path, criteria)
     summary = build_summary(analysis)
     out_dir.mkdir(parents=True, exist_ok=True)
-    summary["plots"] = make_plots(analysis, out_dir) if plots else {}
+    summary["plots"] = {}
+    if plots:  # matplotlib is imported only when plots are drawn
+        from flightstack.analysis.plots import make_plots
+
+        summary["plots"] = make_plots(analysis, out_dir)
     summary = _json_safe(summary)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
     (out_dir / "report.md").write_text(render_report(summary))

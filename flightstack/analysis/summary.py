@@ -13,7 +13,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.stats import chi2
 
 from flightstack.analysis.load import RunData, TopicData
 from flightstack.analysis.throw import (
@@ -425,7 +424,23 @@ def nis_data(a: Analysis) -> tuple[np.ndarray, np.ndarray, float, int] | None:
     dof = int(np.nanmax(est[dof_key])) if dof_key else POLE_NIS_DOF
     prob = config_value(a.run, "experiment", "estimator", "gate_probability")
     prob = float(prob) if isinstance(prob, int | float) else NIS_GATE_PROBABILITY
-    return est.t, nis, float(chi2.ppf(prob, dof)), dof
+    return est.t, nis, chi2_ppf(prob, dof), dof
+
+
+def chi2_ppf(prob: float, dof: int) -> float:
+    """``scipy.stats.chi2.ppf(prob, dof)``, bit for bit, without importing scipy.stats.
+
+    Inside (0, 1) scipy computes it as ``2 * gammaincinv(dof / 2, prob)``; importing
+    scipy.special costs ~0.2 s against ~0.55 s for scipy.stats. The ends and odd
+    arguments go to scipy.stats itself.
+    """
+    if 0.0 < prob < 1.0 and dof > 0:
+        from scipy.special import gammaincinv
+
+        return float(2 * gammaincinv(dof / 2, prob))
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(prob, dof))
 
 
 def section_nis(a: Analysis) -> dict[str, Any]:

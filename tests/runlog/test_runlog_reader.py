@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import signal
 import subprocess
@@ -11,10 +13,13 @@ import time
 from pathlib import Path
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 from runlog_types import TruthPole
 
 import runlog
 from runlog import LogReadError, RunLogger, to_ns
+from runlog.reader import _loads
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -123,3 +128,118 @@ def test_sigkill_keeps_everything_older_than_one_second(tmp_path: Path) -> None:
     assert reader.metadata["run"]["seed"] == "1"
     assert seqs == list(range(len(seqs)))  # an unbroken prefix
     assert seqs[-1] >= old_enough[-1]
+
+
+# The reader decodes with orjson where it gives json.loads's objects. Equality here is
+# strict: same types (1 is not 1.0), same key order, NaN equals NaN, -0.0 is not 0.0.
+def _same(a: object, b: object) -> bool:
+    if type(a) is not type(b):
+        return False
+    if isinstance(a, float):
+        return (math.isnan(a) and math.isnan(b)) or (
+            a == b and math.copysign(1, a) == math.copysign(1, b)
+        )  # type: ignore[arg-type]
+    if isinstance(a, dict):
+        return list(a) == list(b) and all(_same(a[k], b[k]) for k in a)  # type: ignore[index]
+    if isinstance(a, list):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))  # type: ignore[arg-type]
+    return a == b
+
+
+def _decode_both(data: bytes) -> tuple[object, object]:
+    """(json.loads result or its ValueError's type, the same for the reader's decode)."""
+    out = []
+    for fn in (json.loads, _loads):
+        try:
+            out.append(fn(data))
+        except ValueError:
+            out.append(ValueError)
+    return out[0], out[1]
+
+
+TRICKY = [
+    b'{"a": NaN, "b": Infinity, "c": -Infinity}',  # json.loads reads these, orjson refuses
+    b'{"a": null, "b": [null, 1.5, null]}',  # what runlog writes for NaN
+    b'{"a": 1e400, "b": -1e400}',  # inf in json.loads
+    b'{"a": 9223372036854775807, "b": -9223372036854775808, "c": 18446744073709551615}',
+    b'{"a": 9223372036854775808, "b": -9223372036854775809, "c": 18446744073709551616}',
+    b'{"a": [123456789012345678901234567890, -1000000000000000000000]}',  # orjson: floats
+    b"123456789012345678901234567890",
+    b'{"a": 1234567890123456789.5, "b": 1.2345678901234567890123e-5}',
+    b'{"a": 0.000044493678238417166, "b": 5e-324, "c": 2.4703282292062328e-324}',
+    b'{"a": -0, "b": -0.0, "c": 0e0, "d": 1E2}',
+    b'{"a": "\\ud800", "b": "\\udfff\\ud800"}',  # lone surrogates
+    b'{"a": "\\u00e9\\ud83d\\ude00", "b": "\xc3\xa9"}',
+    b'{"a": "1234567890123456789012"}',
+    b'\xef\xbb\xbf{"a": 1}',  # BOM
+    '{"a": 1}'.encode("utf-16"),
+    '{"a": 1}'.encode("utf-32-le"),
+    b'{"a": 1, "a": 2, "b": 3}',  # duplicate keys: the last value, the first position
+    b' \n\t{"a" : [ 1 , 2 ] }\r\n',
+    b'{"a": 1} x',
+    b'{"a": "\x01"}',
+    b'{"a": \xff}',
+    b'{"a":',
+    b"",
+    b"nul",
+]
+
+
+@pytest.mark.parametrize("data", TRICKY)
+def test_decode_equals_json_loads_on_tricky_payloads(data: bytes) -> None:
+    expected, got = _decode_both(data)
+    assert _same(expected, got), (expected, got)
+
+
+_JSON_VALUES = st.recursive(
+    st.none()
+    | st.booleans()
+    | st.integers()
+    | st.integers(min_value=-(2**70), max_value=2**70)
+    | st.floats()
+    | st.floats(min_value=-1e-3, max_value=1e-3)
+    | st.text(),
+    lambda inner: (
+        st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=5), inner, max_size=5)
+    ),
+    max_leaves=20,
+)
+
+
+@given(_JSON_VALUES, st.sampled_from([None, 1]))
+def test_decode_equals_json_loads_on_any_json(value: object, indent: int | None) -> None:
+    data = json.dumps(value, indent=indent, ensure_ascii=False).encode("utf-8", "surrogatepass")
+    expected, got = _decode_both(data)
+    assert expected is not ValueError
+    assert _same(expected, got), (data, expected, got)
+
+
+@given(
+    st.binary(max_size=40)
+    | st.text(alphabet='{}[]":,.-+eE0123456789 nulaNIfity\\', max_size=40).map(str.encode)
+)
+def test_decode_equals_json_loads_on_any_bytes(data: bytes) -> None:
+    expected, got = _decode_both(data)
+    assert _same(expected, got), (data, expected, got)
+
+
+def test_reader_decodes_a_raw_mcap_like_json_loads(tmp_path: Path) -> None:
+    """Messages not written by RunLogger (NaN, big integers) read as json.loads reads them."""
+    from mcap.writer import Writer
+
+    path = tmp_path / "raw.mcap"
+    payloads = [p for p in TRICKY if not isinstance(_decode_both(p)[0], type)]
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        schema = w.register_schema("x", "jsonschema", b"{}")
+        channel = w.register_channel("/x", "json", schema)
+        for i, p in enumerate(payloads + [b"{not json"]):
+            w.add_message(channel, log_time=i, data=p, publish_time=i)
+        w.finish()
+    reader = runlog.LogReader(path)
+    got = [r.data for r in reader]
+    assert reader.malformed == 1 and reader.complete
+    assert len(got) == len(payloads)
+    for p, data in zip(payloads, got, strict=True):
+        assert _same(json.loads(p), data), p
