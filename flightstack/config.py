@@ -278,6 +278,15 @@ class SafetyConfig:
         hi=2.0,
         doc="pole lost when its measured lower tip is this far from the vehicle",
     )
+    pole_confirm_s: float = param(
+        0.03,
+        unit="s",
+        lo=0.0,
+        hi=0.5,
+        doc="the pole is lost by tilt, tip or height once every frame has said so for this "
+        "long (capture time): an outlier frame is not a lost pole; 0 = the first frame",
+        source="a falling pole takes ~0.3 s to clear its cup; OptiTrack swaps markers now and then",
+    )
     mocap_silence_s: float = param(
         0.05, unit="s", lo=0.005, hi=5.0, doc="longest gap between mocap frames", source="issue 4"
     )

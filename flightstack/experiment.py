@@ -726,19 +726,17 @@ class Experiment:
         return None
 
     def _check_pole(self, now: float) -> Violation | None:
-        """Pole lost? From the newest mocap frame, and the estimator's mode."""
+        """Pole lost? From this tick's mocap frames, and the estimator's mode."""
         pole = self._pole
         mode = pole.mode if pole is not None and getattr(pole, "valid", False) else None
-        frame = self._last_frame
-        if frame is None:
-            return self.monitors.pole.check(now, mode, [np.nan] * 3)
-        est = self.cfg.estimator
-        pb = frame.bodies.get(est.pole_body)
-        vb = frame.bodies.get(est.vehicle_body)
-        if pb is None or vb is None or not (pb.tracking_valid and vb.tracking_valid):
-            return self.monitors.pole.check(now, mode, [np.nan] * 3)
-        n = frames.quat_to_rotmat(pb.q)[:, 2]
-        return self.monitors.pole.check(now, mode, n, pb.p, vb.p)
+        monitor, est = self.monitors.pole, self.cfg.estimator
+        for frame in self._frames_to_log:
+            pb = frame.bodies.get(est.pole_body)
+            vb = frame.bodies.get(est.vehicle_body)
+            if pb is None or vb is None or not (pb.tracking_valid and vb.tracking_valid):
+                continue
+            monitor.frame(frame.t_capture, frames.quat_axis_z(pb.q), pb.p, vb.p)
+        return monitor.check(now, mode)
 
     # ------------------------------------------------------------------ send
 

@@ -79,58 +79,82 @@ class PoleLostMonitor:
     """While the pole should be on the vehicle: not free, not tilted past the cup, not off it.
 
     ``tilt_max`` is the cup's limit (``PoleConfig.cup_tilt_limit`` unless the safety
-    config narrows it). Judged on the newest mocap frame (pole axis n and centre,
+    config narrows it). Judged on the mocap frames themselves (pole axis n and centre,
     vehicle position), so it does not wait for the estimator: "too low" means the
     pole's centre is more than ``low_m`` below where an attached pole of that tilt
     would be (L cos(tilt) above the vehicle), "off" that its lower tip p - L n is
     more than ``gap_m`` from the vehicle; and the estimator must not see it free.
+    A frame's verdict counts once it has held in every frame for ``confirm_s`` of
+    capture time: one outlier (a marker swapped for a frame) is not a lost pole.
     """
 
     name = "pole lost"
 
-    def __init__(self, pole: PoleConfig, tilt_max: float, low_m: float, gap_m: float) -> None:
+    def __init__(
+        self, pole: PoleConfig, tilt_max: float, low_m: float, gap_m: float, confirm_s: float = 0.0
+    ) -> None:
         self.L = pole.L
         self.tilt_max = tilt_max if tilt_max > 0 else pole.cup_tilt_limit
         self.low_m = low_m
         self.gap_m = gap_m
+        self.confirm_s = confirm_s
+        self._since: float | None = None  # capture time of the first frame of a bad run
+        self._last: tuple[float, str] | None = None  # the run's newest: time, reason
 
-    def check(
-        self,
-        now: float,
-        mode: str | None,
-        n,
-        p_pole=None,
-        p_vehicle=None,
-    ) -> Violation | None:
-        if mode == "free":
-            return Violation(self.name, now, "the estimator sees the pole in free flight")
-        n = np.asarray(n, dtype=float)
-        if not np.all(np.isfinite(n)) or np.linalg.norm(n) < 1e-9:
+    def condition(self, n, p_pole=None, p_vehicle=None) -> str | None:
+        """What is wrong in one frame (None: nothing, or nothing to judge)."""
+        nx, ny, nz = (float(c) for c in n)
+        norm = math.sqrt(nx * nx + ny * ny + nz * nz)
+        if not math.isfinite(norm) or norm < 1e-9:
             return None
-        n = n / np.linalg.norm(n)
-        tilt = math.acos(max(-1.0, min(1.0, float(n[2]))))
+        nx, ny, nz = nx / norm, ny / norm, nz / norm
+        tilt = math.acos(max(-1.0, min(1.0, nz)))
         if tilt > self.tilt_max:
-            return Violation(
-                self.name, now, f"pole tilt {math.degrees(tilt):.1f} deg beyond the cup's "
+            return (
+                f"pole tilt {math.degrees(tilt):.1f} deg beyond the cup's "
                 f"{math.degrees(self.tilt_max):.1f} deg"
-            )  # fmt: skip
+            )
         if p_pole is None or p_vehicle is None:
             return None
-        p_pole = np.asarray(p_pole, dtype=float)
-        p_vehicle = np.asarray(p_vehicle, dtype=float)
-        if not (np.all(np.isfinite(p_pole)) and np.all(np.isfinite(p_vehicle))):
+        (px, py, pz), (vx, vy, vz) = (
+            [float(c) for c in p_pole],
+            [float(c) for c in p_vehicle],
+        )
+        L = self.L
+        gap = math.sqrt((px - L * nx - vx) ** 2 + (py - L * ny - vy) ** 2 + (pz - L * nz - vz) ** 2)
+        if not math.isfinite(gap):
             return None
-        gap = float(np.linalg.norm(p_pole - self.L * n - p_vehicle))
         if gap > self.gap_m:
-            return Violation(self.name, now, f"pole's lower tip {gap:.2f} m off the vehicle")
-        rel = float(p_pole[2] - p_vehicle[2])
-        expected = self.L * math.cos(tilt)
+            return f"pole's lower tip {gap:.2f} m off the vehicle"
+        rel, expected = pz - vz, L * math.cos(tilt)
         if rel < expected - self.low_m:
-            return Violation(
-                self.name, now, f"pole centre {rel:.2f} m above the vehicle, "
-                f"expected {expected:.2f} m"
-            )  # fmt: skip
+            return f"pole centre {rel:.2f} m above the vehicle, expected {expected:.2f} m"
         return None
+
+    def frame(self, t: float, n, p_pole=None, p_vehicle=None) -> None:
+        """One mocap frame (capture time ``t``); a frame with nothing to judge (no pole
+        body) neither breaks a bad run nor extends it."""
+        if not all(math.isfinite(float(c)) for c in n):
+            return
+        reason = self.condition(n, p_pole, p_vehicle)
+        if reason is None:
+            self._since = self._last = None
+            return
+        if self._since is None:
+            self._since = t
+        self._last = (t, reason)
+
+    def check(self, now: float, mode: str | None) -> Violation | None:
+        """The verdict after the frames so far, and the estimator's ``mode``."""
+        if mode == "free":
+            return Violation(self.name, now, "the estimator sees the pole in free flight")
+        last = self._last
+        if last is not None and last[0] - self._since >= self.confirm_s - 1e-9:
+            return Violation(self.name, now, last[1])
+        return None
+
+    def reset(self) -> None:
+        self._since = self._last = None
 
 
 class EstimatorMonitor:
@@ -245,7 +269,9 @@ class Monitors:
         return cls(
             geofence=GeofenceMonitor(cfg.fence_min, cfg.fence_max),
             tilt=TiltMonitor(cfg.tilt_max),
-            pole=PoleLostMonitor(pole, cfg.pole_tilt_max, cfg.pole_low_m, cfg.pole_gap_m),
+            pole=PoleLostMonitor(
+                pole, cfg.pole_tilt_max, cfg.pole_low_m, cfg.pole_gap_m, cfg.pole_confirm_s
+            ),
             estimator=EstimatorMonitor(),
             mocap=MocapSilenceMonitor(cfg.mocap_silence_s),
             link=LinkLossMonitor(heartbeat_timeout_s),

@@ -118,6 +118,14 @@ def quat_to_rotmat(q) -> np.ndarray:
     )
 
 
+def quat_axis_z(q) -> tuple[float, float, float]:
+    """The body z axis in the world frame (:func:`quat_to_rotmat`'s third column), as
+    floats: a pole body's axis, per mocap frame, without a 3x3 matrix."""
+    w, x, y, z = (float(c) for c in q)
+    s = 1.0 / (w * w + x * x + y * y + z * z) if (w or x or y or z) else math.nan
+    return 2 * (x * z + w * y) * s, 2 * (y * z - w * x) * s, 1 - 2 * (x * x + y * y) * s
+
+
 def rotmat_to_quat(R) -> np.ndarray:
     """Unit quaternion (w >= 0) of a rotation matrix (Shepperd's method)."""
     R = np.asarray(R, dtype=float)

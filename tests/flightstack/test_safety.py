@@ -47,22 +47,54 @@ def test_tilt_against_the_thrust_axis_angle(phi):
     assert (v is not None) == (tilt > 0.8)
 
 
+def _one_frame(m: PoleLostMonitor, *frame) -> str | None:
+    """The verdict of one frame alone (confirm_s = 0: at once)."""
+    m.reset()
+    m.frame(0.0, *frame)
+    v = m.check(0.0, "attached")
+    return None if v is None else v.reason
+
+
 def test_pole_lost_by_tilt_gap_height_and_mode():
     m = PoleLostMonitor(POLE, 0.0, low_m=0.15, gap_m=0.1)
     assert m.tilt_max == POLE.cup_tilt_limit  # 0 = the cup's own limit
     pv = np.array([0.0, 0.0, 2.0])
     n = np.array([math.sin(0.3), 0.0, math.cos(0.3)])
-    assert m.check(0.0, "attached", n, pv + POLE.L * n, pv) is None
+    assert _one_frame(m, n, pv + POLE.L * n, pv) is None
     tilted = np.array([math.sin(1.0), 0.0, math.cos(1.0)])
-    assert "tilt" in m.check(0.0, "attached", tilted).reason
-    assert "tip" in m.check(0.0, "attached", n, pv + POLE.L * n + [0.2, 0, 0], pv).reason
+    assert "tilt" in _one_frame(m, tilted)
+    assert "tip" in _one_frame(m, n, pv + POLE.L * n + [0.2, 0, 0], pv)
     low = pv + POLE.L * n - [0, 0, 0.09]
     # 9 cm low with the tip 9 cm off: the gap test (10 cm) passes, the height (15 cm) too
-    assert m.check(0.0, "attached", n, low, pv) is None
+    assert _one_frame(m, n, low, pv) is None
     narrow = PoleLostMonitor(POLE, 0.0, low_m=0.05, gap_m=0.5)
-    assert "above the vehicle" in narrow.check(0.0, "attached", n, low, pv).reason
-    assert "free" in m.check(0.0, "free", n).reason
-    assert m.check(0.0, "attached", [math.nan] * 3) is None
+    assert "above the vehicle" in _one_frame(narrow, n, low, pv)
+    assert "free" in m.check(0.0, "free").reason
+    assert _one_frame(m, [math.nan] * 3) is None
+
+
+def test_pole_lost_needs_every_frame_for_confirm_s():
+    """An outlier frame (or a few) is not a lost pole; a run of bad frames for confirm_s
+    of capture time is, and a good frame in between starts the count again; a frame
+    with nothing to judge neither breaks nor extends the run."""
+    m = PoleLostMonitor(POLE, 0.0, low_m=0.15, gap_m=0.1, confirm_s=0.03)
+    pv = np.array([0.0, 0.0, 2.0])
+    n = np.array([0.0, 0.0, 1.0])
+    good, off = pv + POLE.L * n, pv + POLE.L * n + [0.3, 0, 0]
+    t = [k * 0.005 for k in range(40)]
+    m.frame(t[0], n, off, pv)
+    assert m.check(t[0], "attached") is None  # one outlier
+    m.frame(t[1], n, good, pv)
+    for k in range(2, 8):  # bad from t[2]: 25 ms at t[7], not yet
+        m.frame(t[k], n, off, pv)
+        assert m.check(t[k], "attached") is None
+    m.frame(t[8], [math.nan] * 3)  # no pole body in this frame
+    assert m.check(t[8], "attached") is None
+    m.frame(t[9], n, off, pv)  # 35 ms of bad frames
+    v = m.check(t[9], "attached")
+    assert v is not None and "tip" in v.reason
+    m.frame(t[10], n, good, pv)
+    assert m.check(t[10], "attached") is None
 
 
 def test_estimator_monitor_passes_the_reason_through():

@@ -110,3 +110,12 @@ def test_motive_y_up_is_up():
     assert np.linalg.det(
         np.column_stack([fr.vec_from_motive_yup(e) for e in np.eye(3)])
     ) == pytest.approx(1.0)  # a rotation, not a reflection
+
+
+@given(quats, st.floats(0.2, 5.0))
+@settings(max_examples=300, deadline=None)
+def test_quat_axis_z_is_the_rotation_matrix_third_column(q, scale):
+    """Also for a quaternion that is not of unit norm (quat_to_rotmat normalises)."""
+    np.testing.assert_allclose(
+        fr.quat_axis_z(q * scale), fr.quat_to_rotmat(q)[:, 2], rtol=0, atol=1e-12
+    )
