@@ -1,5 +1,6 @@
-"""A vehicle whose thrust curve is not the configured one (issue 3's thrust mismatch):
-the estimator's thrust scale k corrects the setpoints (``[control] thrust_scale``)."""
+"""An imperfect world, as a lab has: a vehicle whose thrust curve is not the configured
+one (issue 3's thrust mismatch: the estimator's thrust scale k corrects the setpoints,
+``[control] thrust_scale``) and motion capture with outliers."""
 
 from __future__ import annotations
 
@@ -11,10 +12,10 @@ from tests.e2e.conftest import run_demo
 pytestmark = pytest.mark.slow
 
 
-def _config(tmp_path, mismatch: float, compensate: bool = True):
+def _config(tmp_path, mismatch: float = 1.0, compensate: bool = True, mocap: str = ""):
     d = tmp_path / "config"
     d.mkdir()
-    (d / "sitl.toml").write_text(f"[physics]\nthrust_mismatch = {mismatch}\n")
+    (d / "sitl.toml").write_text(f"[physics]\nthrust_mismatch = {mismatch}\n[mocap]\n{mocap}")
     if not compensate:
         (d / "experiment.toml").write_text("[control]\nthrust_scale = false\n")
     return d
@@ -46,3 +47,17 @@ def test_without_the_correction_the_balance_never_settles(tmp_path):
     assert "balance: not settled" in run.stderr, run.stderr[-400:]
     sp = [m for _, m in run.topics()["/setpoint"]]
     assert all(m["thrust_scale"] == 1.0 for m in sp)
+
+
+def test_outlier_frames_neither_lose_the_pole_nor_spoil_the_throw(tmp_path):
+    """2 % of the bodies' positions jump 20 cm for one frame (a marker swap): the
+    estimator gates them and the pole-lost monitor waits for ``pole_confirm_s`` of bad
+    frames, so the throw succeeds."""
+    cfg = _config(tmp_path, mocap="outlier_prob = 0.02\noutlier_size = 0.2\n")
+    run = run_demo(tmp_path / "run", "--config", str(cfg))
+    assert run.returncode == 0, run.stderr[-600:]
+    assert run.summary()["success"] is True, run.summary().get("success_reasons")
+    # the outliers did reach the flight stack: frames far off the vehicle's track
+    p = np.array([m["p"] for _, m in run.topics()["/mocap/vehicle"]])
+    jumps = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    assert np.sum(jumps > 0.1) >= 20
