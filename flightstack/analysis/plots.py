@@ -338,16 +338,16 @@ def plot_timing(a: Analysis, path: Path) -> str:
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.5))
     ax = axes[0]
     if sp is not None and sp.n > 1:
-        ax.hist(np.diff(sp.t) * 1e3, bins=60, color="tab:blue")
+        _hist(ax, np.diff(sp.t) * 1e3, color="tab:blue")
         ax.set_yscale("log")
         ax.set_title(f"setpoint period ({a.run.clock} clock)")
     else:
         ax.text(0.5, 0.5, "not in log: /setpoint", transform=ax.transAxes, ha="center")
     ax.set_xlabel("period [ms]")
     ax = axes[1]
-    for topic, d in sorted(mocap.items()):
+    for i, (topic, d) in enumerate(sorted(mocap.items())):
         tc = np.asarray(d["t_capture"], float) if "t_capture" in d else d.t
-        ax.hist(np.diff(tc) * 1e3, bins=60, alpha=0.5, label=topic)
+        _hist(ax, np.diff(tc) * 1e3, color=f"C{i}", alpha=0.5, label=topic)
     if mocap:
         ax.set_yscale("log")
         ax.legend(fontsize=7)
@@ -357,14 +357,12 @@ def plot_timing(a: Analysis, path: Path) -> str:
     ax.set_xlabel("interval [ms]")
     ax = axes[2]
     if loop is not None and "compute_ms" in loop and loop.n:
-        ax.hist(
-            np.asarray(loop["compute_ms"], float), bins=60, color="tab:green", label="tick compute"
-        )
+        _hist(ax, np.asarray(loop["compute_ms"], float), color="tab:green", label="tick compute")
         f2s = np.asarray(loop.get("frame_to_setpoint_ms", []), dtype=float)
         if np.isfinite(f2s).any():
-            ax.hist(
+            _hist(
+                ax,
                 f2s[np.isfinite(f2s)],
-                bins=60,
                 color="tab:purple",
                 alpha=0.5,
                 label="mocap frame -> setpoint",
@@ -376,6 +374,16 @@ def plot_timing(a: Analysis, path: Path) -> str:
         ax.text(0.5, 0.5, "not in log: /timing/loop", transform=ax.transAxes, ha="center")
     ax.set_xlabel("time [ms]")
     return _save(fig, path)
+
+
+def _hist(ax: plt.Axes, values: np.ndarray, **style: object) -> None:
+    """``ax.hist(values, bins=60, **style)`` drawn as one filled step patch instead of
+    60 bar rectangles: the same bins and look, a quarter less time for the timing plot.
+    The bins are hist's: 60 over the range of the finite (non-NaN) values."""
+    x = np.asarray(values, dtype=float)
+    lo, hi = (np.nanmin(x), np.nanmax(x)) if x.size else (np.inf, -np.inf)
+    counts, edges = np.histogram(x, bins=60, range=(lo, hi) if lo <= hi else None)
+    ax.stairs(counts, edges, fill=True, **style)
 
 
 def plot_xz_path(a: Analysis, path: Path) -> str:
@@ -451,16 +459,17 @@ def _usable_cpus() -> int:
         return os.cpu_count() or 1
 
 
-# Slowest first, so that the pool's greedy order balances the workers (measured on the
-# demo: timing's log-scale histograms ~0.5 s, xz_path ~0.1 s).
+# Slowest first, so that the pool's greedy order balances the workers (CPU seconds
+# on the demo: estimate 0.38, timing 0.34, setpoints and plan_vs_flown 0.24, nis 0.17,
+# xz_path and normal_force 0.09).
 _COST_ORDER = (
-    "timing.png",
-    "plan_vs_flown.png",
     "estimate.png",
-    "nis.png",
+    "timing.png",
     "setpoints.png",
-    "normal_force.png",
+    "plan_vs_flown.png",
+    "nis.png",
     "xz_path.png",
+    "normal_force.png",
 )
 
 # What forked workers draw from: the parent's analysis, inherited through fork()

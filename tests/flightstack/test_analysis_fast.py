@@ -202,3 +202,27 @@ def test_no_matplotlib_without_plots(tmp_path: Path) -> None:
     assert not list((run_dir / "report").glob("*.png"))
     with_plots = analyze_run(run_dir)
     assert set(with_plots["plots"]) == set(plots_module.PLOTS)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(st.floats(-1e6, 1e6) | st.just(float("nan")), min_size=1, max_size=80),
+    st.sampled_from([None, 0.5]),
+)
+def test_hist_has_the_bins_of_matplotlibs_hist(values: list[float], alpha: float | None) -> None:
+    """The timing plot's step-patch histogram counts what ``ax.hist(..., bins=60)`` counts."""
+    import matplotlib.pyplot as plt
+
+    x = np.array(values)
+    if np.isnan(x).all():
+        return  # ax.hist itself refuses (no finite range)
+    fig, (ax_h, ax_s) = plt.subplots(1, 2)
+    try:
+        counts, edges, _ = ax_h.hist(x, bins=60, color="tab:green", alpha=alpha)
+        plots_module._hist(ax_s, x, color="tab:green", alpha=alpha)
+        (patch,) = ax_s.patches
+        got = patch.get_data()
+        assert np.array_equal(got.values, counts) and np.array_equal(got.edges, edges)
+        assert patch.get_facecolor() == ax_h.patches[0].get_facecolor()
+    finally:
+        plt.close(fig)
