@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
+import threading
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -495,10 +496,13 @@ def _draw_in_parallel(a: Analysis, out: Path, workers: int) -> dict[str, str]:
     """{name: status} of the plots forked workers drew; what fails is left out.
 
     Only fork shares the loaded analysis for free (spawn would pickle it and re-import
-    everything), so without fork this draws nothing and the caller goes serial.
+    everything), so without fork this draws nothing and the caller goes serial; so it
+    does while other threads run: a lock one of them holds at the fork would stay held
+    forever in the child.
     """
     global _FORKED
-    if "fork" not in multiprocessing.get_all_start_methods():
+    if "fork" not in multiprocessing.get_all_start_methods() or threading.active_count() > 1:
+        _log.debug("plots drawn serially (no fork, or other threads alive)")
         return {}
     order = [n for n in _COST_ORDER if n in PLOTS] + [n for n in PLOTS if n not in _COST_ORDER]
     statuses: dict[str, str] = {}

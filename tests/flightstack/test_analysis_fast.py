@@ -5,6 +5,7 @@ redrawn), and no matplotlib import when no plot is drawn."""
 from __future__ import annotations
 
 import math
+import multiprocessing
 import os
 import subprocess
 import sys
@@ -25,6 +26,8 @@ from flightstack.analysis.report import load_plan_file
 from flightstack.analysis.summary import chi2_ppf
 
 REPO = Path(__file__).resolve().parents[2]
+HAS_FORK = "fork" in multiprocessing.get_all_start_methods()
+needs_fork = pytest.mark.skipif(not HAS_FORK, reason="no fork() here: plots are always serial")
 
 
 def _reference_columns(rows: list[Any]) -> dict[str, np.ndarray]:
@@ -133,9 +136,7 @@ def _drawn(out: Path) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in sorted(out.glob("*.png"))}
 
 
-@pytest.mark.skipif(
-    "fork" not in __import__("multiprocessing").get_all_start_methods(), reason="fork"
-)
+@needs_fork
 def test_parallel_plots_equal_serial_ones(analysis, tmp_path: Path) -> None:
     serial = plots_module.make_plots(analysis, tmp_path / "serial", workers=1)
     parallel = plots_module.make_plots(analysis, tmp_path / "parallel", workers=3)
@@ -146,9 +147,7 @@ def test_parallel_plots_equal_serial_ones(analysis, tmp_path: Path) -> None:
     assert len(_drawn(tmp_path / "serial")) == len(plots_module.PLOTS)
 
 
-@pytest.mark.skipif(
-    "fork" not in __import__("multiprocessing").get_all_start_methods(), reason="fork"
-)
+@needs_fork
 @pytest.mark.parametrize("failure", ["raise", "die"])
 def test_a_failing_worker_leaves_the_plot_to_the_parent(
     analysis, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, failure: str
@@ -226,3 +225,48 @@ def test_hist_has_the_bins_of_matplotlibs_hist(values: list[float], alpha: float
         assert patch.get_facecolor() == ax_h.patches[0].get_facecolor()
     finally:
         plt.close(fig)
+
+
+@pytest.fixture
+def drawn_by(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """The pids that drew each plot, as the parent sees them (a worker's appends stay
+    in the worker)."""
+    pids: list[int] = []
+    for name, (title, fn) in list(plots_module.PLOTS.items()):
+
+        def tracked(a, path: Path, fn=fn) -> str:
+            pids.append(os.getpid())
+            return fn(a, path)
+
+        monkeypatch.setitem(plots_module.PLOTS, name, (title, tracked))
+    return pids
+
+
+def test_plots_stay_serial_while_other_threads_run(
+    analysis, tmp_path: Path, drawn_by: list[int]
+) -> None:
+    """fork() with another thread alive could inherit a lock held forever: draw here."""
+    import threading
+
+    stop = threading.Event()
+    thread = threading.Thread(target=stop.wait)
+    thread.start()
+    try:
+        result = plots_module.make_plots(analysis, tmp_path / "threads", workers=2)
+    finally:
+        stop.set()
+        thread.join()
+    assert drawn_by == [os.getpid()] * len(plots_module.PLOTS)
+    drawn_by.clear()
+    assert plots_module.make_plots(analysis, tmp_path / "forked", workers=2) == result
+    if HAS_FORK:
+        assert drawn_by == []  # every plot drawn by a worker
+
+
+def test_one_cpu_draws_serially(
+    analysis, tmp_path: Path, drawn_by: list[int], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(plots_module, "_usable_cpus", lambda: 1)
+    result = plots_module.make_plots(analysis, tmp_path / "one")
+    assert drawn_by == [os.getpid()] * len(plots_module.PLOTS)
+    assert all(v["status"] == "ok" for v in result.values())
