@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
+import sys
 import threading
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
@@ -473,6 +474,8 @@ _COST_ORDER = (
     "normal_force.png",
 )
 
+_FORK_SAFE = sys.platform.startswith("linux") and "fork" in multiprocessing.get_all_start_methods()
+
 # What forked workers draw from: the parent's analysis, inherited through fork()
 # (nothing is pickled but the plot's name and its status).
 _FORKED: tuple[Analysis, Path] | None = None
@@ -496,13 +499,14 @@ def _draw_in_parallel(a: Analysis, out: Path, workers: int) -> dict[str, str]:
     """{name: status} of the plots forked workers drew; what fails is left out.
 
     Only fork shares the loaded analysis for free (spawn would pickle it and re-import
-    everything), so without fork this draws nothing and the caller goes serial; so it
-    does while other threads run: a lock one of them holds at the fork would stay held
-    forever in the child.
+    everything), and only on Linux is fork safe with the libraries loaded (macOS's
+    system frameworks are not fork-safe), so elsewhere this draws nothing and the
+    caller goes serial; so it does while other threads run: a lock one of them holds at
+    the fork would stay held forever in the child.
     """
     global _FORKED
-    if "fork" not in multiprocessing.get_all_start_methods() or threading.active_count() > 1:
-        _log.debug("plots drawn serially (no fork, or other threads alive)")
+    if not _FORK_SAFE or threading.active_count() > 1:
+        _log.debug("plots drawn serially (no safe fork here, or other threads alive)")
         return {}
     order = [n for n in _COST_ORDER if n in PLOTS] + [n for n in PLOTS if n not in _COST_ORDER]
     statuses: dict[str, str] = {}

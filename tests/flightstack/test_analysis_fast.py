@@ -5,7 +5,6 @@ redrawn), and no matplotlib import when no plot is drawn."""
 from __future__ import annotations
 
 import math
-import multiprocessing
 import os
 import subprocess
 import sys
@@ -26,8 +25,8 @@ from flightstack.analysis.report import load_plan_file
 from flightstack.analysis.summary import chi2_ppf
 
 REPO = Path(__file__).resolve().parents[2]
-HAS_FORK = "fork" in multiprocessing.get_all_start_methods()
-needs_fork = pytest.mark.skipif(not HAS_FORK, reason="no fork() here: plots are always serial")
+HAS_FORK = plots_module._FORK_SAFE
+needs_fork = pytest.mark.skipif(not HAS_FORK, reason="no safe fork() here: plots are serial")
 
 
 def _reference_columns(rows: list[Any]) -> dict[str, np.ndarray]:
