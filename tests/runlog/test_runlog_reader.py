@@ -168,6 +168,8 @@ TRICKY = [
     b'{"a": 1234567890123456789.5, "b": 1.2345678901234567890123e-5}',
     b'{"a": 0.000044493678238417166, "b": 5e-324, "c": 2.4703282292062328e-324}',
     b'{"a": -0, "b": -0.0, "c": 0e0, "d": 1E2}',
+    b'{"a": 0.1000000000000000055511151231257827, "b": 2e308, "c": 1e-400}',
+    b'{"a": 1e1234567890123456789, "b": 1e-1234567890123456789, "c": 1e0000000000000000000001}',
     b'{"a": "\\ud800", "b": "\\udfff\\ud800"}',  # lone surrogates
     b'{"a": "\\u00e9\\ud83d\\ude00", "b": "\xc3\xa9"}',
     b'{"a": "1234567890123456789012"}',
@@ -212,6 +214,16 @@ def test_decode_equals_json_loads_on_any_json(value: object, indent: int | None)
     expected, got = _decode_both(data)
     assert expected is not ValueError
     assert _same(expected, got), (data, expected, got)
+
+
+@given(
+    st.from_regex(r"-?(0|[1-9][0-9]{0,30})(\.[0-9]{1,40})?([eE][-+]?[0-9]{1,25})?", fullmatch=True)
+)
+def test_decode_equals_json_loads_on_any_number_literal(literal: str) -> None:
+    """Long mantissas and exponents beyond float range: the same float as float(text)."""
+    expected, got = _decode_both(f'{{"x": [{literal}, 1]}}'.encode())
+    assert expected is not ValueError
+    assert _same(expected, got), (literal, expected, got)
 
 
 @given(
