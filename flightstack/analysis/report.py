@@ -177,6 +177,36 @@ def _verdict(s: dict[str, Any]) -> str:
     return "**Throw FAILED** (criterion of issue 4, from SITL truth)."
 
 
+def vehicle_fit_line(s: dict[str, Any]) -> str | None:
+    """One line on the vehicle as flown: fitted rate lag and thrust scale (None if neither)."""
+    lag = _get(s, "vehicle", "rate_lag") or {}
+    k = _get(s, "vehicle", "thrust_scale") or {}
+    parts = []
+    if lag.get("available"):
+        conf = lag.get("configured_tau_s")
+        vs = f" (vehicle.toml rate_tau {conf * 1e3:.0f} ms)" if conf else ""
+        parts.append(
+            f"rate lag {lag['tau_s'] * 1e3:.1f} ms{vs} after {lag['delay_s'] * 1e3:.0f} ms"
+        )
+    if k.get("available"):
+        parts.append(f"thrust scale k {k['k_median']:.3f} (real / configured thrust curve)")
+    return "vehicle as flown: " + ", ".join(parts) if parts else None
+
+
+def lag_warning(s: dict[str, Any]) -> str | None:
+    """When the fitted rate lag is far from the configured one (the throw is sensitive)."""
+    lag = _get(s, "vehicle", "rate_lag") or {}
+    conf = lag.get("configured_tau_s")
+    if not lag.get("available") or not conf or lag["rmse_rad_s"] > 0.5 * lag["rate_rms_rad_s"]:
+        return None
+    if abs(math.log(lag["tau_s"] / conf)) < math.log(1.25):
+        return None
+    return (
+        f"the vehicle's rate lag ({lag['tau_s'] * 1e3:.1f} ms) is not vehicle.toml's rate_tau "
+        f"({conf * 1e3:.0f} ms): set it there, the controllers and the estimator model it"
+    )
+
+
 def key_facts(s: dict[str, Any]) -> list[tuple[str, str]]:
     """The one-glance table: each row says "not in log" when its source is missing."""
     nil = "not in log"
@@ -281,6 +311,12 @@ def key_facts(s: dict[str, Any]) -> list[tuple[str, str]]:
     outcome = s.get("outcome", {})
     if outcome.get("available") is not False:
         rows.append(("flight stack outcome", f"{outcome.get('outcome')}: {outcome.get('reason')}"))
+    fit = vehicle_fit_line(s)
+    if fit is not None:
+        warning = lag_warning(s)
+        rows.append(
+            ("vehicle as flown", fit.split(": ", 1)[1] + (f"; **{warning}**" if warning else ""))
+        )
     return rows
 
 
@@ -369,6 +405,7 @@ def render_report(s: dict[str, Any]) -> str:
         ("mavlink", "MAVLink link"),
         ("mocap", "Motion capture"),
         ("runlog", "Logger"),
+        ("vehicle", "The vehicle as flown (fitted rate lag, thrust scale)"),
     ):
         lines += _section(title, s[key])
     lines += ["## Aborts and failsafes", ""]

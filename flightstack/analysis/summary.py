@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from flightstack.analysis.identify import section_vehicle
 from flightstack.analysis.load import RunData, TopicData
 from flightstack.analysis.throw import (
     STATE_NAMES,
@@ -692,4 +693,5 @@ def build_summary(a: Analysis) -> dict[str, Any]:
         "events": events,
         "aborts": aborts(events),
         "runlog": section_runlog(a),
+        "vehicle": section_vehicle(a.run),
     }

@@ -34,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from flightstack.analysis import analyze_directory, analyze_run
-    from flightstack.analysis.report import RUN_LOG
+    from flightstack.analysis.report import RUN_LOG, lag_warning, vehicle_fit_line
 
     target: Path = args.target
     if not target.exists():
@@ -68,5 +68,11 @@ def run(args: argparse.Namespace) -> int:
         "SUCCESS" if summary["success"] else "FAILED: " + "; ".join(summary["success_reasons"])
     )
     print(f"throw {verdict}")
+    fit = vehicle_fit_line(summary)
+    if fit is not None:
+        print(fit)
+    warning = lag_warning(summary)
+    if warning is not None:
+        print(f"warning: {warning}")
     print(f"report: {out / 'report.md'}")
     return 1 if args.require_success and not summary["success"] else 0

@@ -41,6 +41,18 @@ def test_demo_reports_the_flights_own_real_time_factor(demo_run):
     assert rtf == pytest.approx(sim_s / flight_s, rel=0.1)
 
 
+def test_the_vehicle_as_flown_is_the_sitls(demo_run):
+    """The analysis fits the rate lag from setpoints and telemetry: the SITL's inner loop
+    is vehicle.toml's (first order, rate_tau, plus an acceleration limit the fit does not
+    model), and its thrust curve is the configured one (k = 1)."""
+    v = demo_run.summary()["vehicle"]
+    lag, k = v["rate_lag"], v["thrust_scale"]
+    assert lag["available"] and lag["configured_tau_s"] > 0
+    assert lag["tau_s"] == pytest.approx(lag["configured_tau_s"], rel=0.1), lag
+    assert lag["delay_s"] < 0.003 and lag["rmse_rad_s"] < 0.1 * lag["rate_rms_rad_s"]
+    assert k["available"] and abs(k["k_median"] - 1.0) < 0.02, k
+
+
 def test_demo_throw_meets_the_success_criterion(demo_run):
     s = demo_run.summary()
     assert s["success"] is True, s.get("success_reasons")

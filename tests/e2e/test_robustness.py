@@ -35,6 +35,9 @@ def test_a_thrust_curve_that_is_off_is_estimated_and_compensated(tmp_path, misma
     asked = np.array([m["a_q"] for m in free])
     made = np.array([m["a_q_sent"] * m["thrust_scale"] for m in free])
     np.testing.assert_allclose(made, asked, rtol=1e-12)
+    # the analysis reports the same k as the vehicle as flown
+    k_fit = run.summary()["vehicle"]["thrust_scale"]
+    assert abs(k_fit["k_median"] - mismatch) < 0.02, k_fit
     # held at the start k is not observable: nothing is corrected before the balance
     assert all(m["thrust_scale"] == 1.0 for m in sp if m["phase"] in ("arm", "stream"))
 
