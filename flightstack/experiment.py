@@ -48,6 +48,7 @@ from flightstack.control import (
 from flightstack.control.recover import Quintic
 from flightstack.errors import FlightstackError
 from flightstack.messages import ExperimentResult, LoopTiming, RecoveryPlan, ThrowTracking
+from flightstack.preflight import StillNoiseMeter, noise_warning
 from flightstack.safety import Monitors, Violation
 from flightstack.telemetry import TelemetryAttitude
 from planner import frames
@@ -175,6 +176,8 @@ class Experiment:
         self.compute_ms: list[float] = []
         self.estimator_errors = 0
         self._last_frame = None
+        est_cfg = self.cfg.estimator
+        self.still_noise = StillNoiseMeter((est_cfg.vehicle_body, est_cfg.pole_body))
         self._last_frame_receive: float | None = None
         self._early_frames: list = []
         self._frames_to_log: list = []
@@ -409,6 +412,8 @@ class Experiment:
             self.monitors.mocap.frame(f.t_receive)
             if self.phase_lock is not None:
                 self.phase_lock.frame(f.frame_number, f.t_capture)
+            if self.phase in (ARM, STREAM):  # the vehicle stands still: the mocap's noise
+                self.still_noise.frame(f)
         self._frames_to_log = frames_in
         if frames_in:
             self._last_frame = frames_in[-1]
@@ -767,6 +772,22 @@ class Experiment:
         if veh is not None and getattr(veh, "valid", False):
             self.link.send_odometry(self.now, veh.p, veh.q, veh.v)
 
+    def _report_still_noise(self) -> None:
+        """The mocap's noise while the vehicle stood still, against the estimator's."""
+        noise = self.still_noise.noise()
+        if noise is None:
+            return
+        est = self.cfg.estimator
+        self._event(
+            f"mocap noise while still: {noise.pos * 1000:.2f} mm, "
+            f"{math.degrees(noise.ang):.2f} deg per axis ({noise.frames} frames)"
+        )
+        warning = noise_warning(noise, est.noise_pos, est.noise_ang)
+        if warning is not None:
+            self._event(warning, "WARNING")
+            if self.progress is not None:
+                self.progress(self.phase, self.now - (self.t0 or 0.0), f"warning: {warning}")
+
     def _thrust_scale(self) -> float:
         """The vehicle estimate's thrust scale k while the loop flies the vehicle (1 in
         the other phases: held at the start, k cannot be observed; landing, the
@@ -813,6 +834,7 @@ class Experiment:
                 raise AbortExperiment(f"arm: {res}")
             self._enter(STREAM, f"setpoints for {self.stream_s:g} s before OFFBOARD")
         elif self.phase == STREAM and self.now - self.t_phase >= self.stream_s:
+            self._report_still_noise()
             self._enter(OFFBOARD)
             res = link.set_offboard()
             if not res.ok:

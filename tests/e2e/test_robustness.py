@@ -64,3 +64,25 @@ def test_outlier_frames_neither_lose_the_pole_nor_spoil_the_throw(tmp_path):
     p = np.array([m["p"] for _, m in run.topics()["/mocap/vehicle"]])
     jumps = np.linalg.norm(np.diff(p, axis=0), axis=1)
     assert np.sum(jumps > 0.1) >= 20
+
+
+def test_noisier_mocap_is_measured_before_the_flight_and_configured_away(tmp_path):
+    """3x the estimator's assumed noise: measured while the vehicle is held still and
+    reported as a warning before OFFBOARD (the balance then aborts: the filter takes the
+    balanced pole for a released one); with [estimator] noise set to it, the throw works."""
+    mocap = "noise_pos = 0.003\nnoise_ang = 0.026\n"
+    (tmp_path / "a").mkdir()
+    cfg = _config(tmp_path / "a", mocap=mocap)
+    run = run_demo(tmp_path / "a" / "run", "--config", str(cfg))
+    assert run.returncode == 3, run.stderr[-400:]
+    warned = [(t, text) for t, text in run.events() if "the estimator assumes" in text]
+    assert warned and "noise_pos 1.0 mm" in warned[0][1], run.events()[:12]
+    assert warned[0][0] <= run.event_time("phase offboard")
+    (tmp_path / "b").mkdir()
+    cfg = _config(tmp_path / "b", mocap=mocap)
+    (cfg / "experiment.toml").write_text("[estimator]\nnoise_pos = 0.003\nnoise_ang = 0.026\n")
+    run = run_demo(tmp_path / "b" / "run", "--config", str(cfg))
+    assert run.returncode == 0, run.stderr[-600:]
+    assert run.summary()["success"] is True
+    assert not [text for _, text in run.events() if "the estimator assumes" in text]
+    assert run.event_time("mocap noise while still: 3.") is not None  # measured, no warning
