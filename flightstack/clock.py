@@ -235,4 +235,5 @@ class MocapPhaseLock:
         assert fp is not None
         e = deadline - last_arrival - self.lag_s
         e = (e + 0.5 * fp) % fp - 0.5 * fp
-        return float(np.clip(-self.gain * e, -self.max_step_s, self.max_step_s))
+        step = self.max_step_s  # plain floats: np.clip of a scalar costs ~10 us a tick
+        return min(step, max(-step, -self.gain * e))

@@ -65,6 +65,9 @@ FLYING = (BALANCE, THROW, RECOVER)
 #: exit status of ``flightstack fly`` after an abort
 EXIT_ABORT = 3
 
+#: progress lines of WARNING events start so (the commands show them even with --quiet)
+WARNING_PREFIX = "warning: "
+
 #: [timing] busy_wait: frames are taken as they arrive until this long before a tick
 _BUSY_MARGIN_S = 0.0002
 
@@ -179,7 +182,7 @@ class Experiment:
         est_cfg = self.cfg.estimator
         self.still_noise = StillNoiseMeter((est_cfg.vehicle_body, est_cfg.pole_body))
         self._last_frame_receive: float | None = None
-        self._early_frames: list = []
+        self._tick_frames: list = []  # ingested since the last tick
         self._frames_to_log: list = []
         self._t_sent = 0.0  # monotonic time this tick's setpoint went out
         self._w_sent = 0.0  # the same on perf_counter
@@ -207,6 +210,8 @@ class Experiment:
         if self.logger is not None:
             self.logger.event(text, self._ns(self.now), level=level, name="flightstack")
         log.debug("t=%.3f %s", self.now, text)  # the run log has it; no console noise
+        if level == "WARNING" and self.progress is not None:  # the operator sees these
+            self.progress(self.phase, self.now - (self.t0 or 0.0), WARNING_PREFIX + text)
 
     def _enter(self, phase: str, text: str = "") -> None:
         self.phase = phase
@@ -272,12 +277,14 @@ class Experiment:
             raise AbortExperiment(f"connect: {exc}") from None
 
     def _wait_for_tick(self) -> None:
-        """Real time: take mocap frames off the socket as they arrive until the tick.
+        """Real time: take mocap frames (and telemetry) as they arrive until the tick.
 
         Their receive time (and so the capture time the estimator works with)
         is then the arrival, not the next tick; at 5 m/s a frame left waiting
-        half a tick would look 2.5 cm off. Lockstep needs none of this: frames
-        are due by the tick's marker.
+        half a tick would look 2.5 cm off. Each frame goes into the estimator on
+        arrival, so the tick after it starts with the estimate (frame to setpoint:
+        the tick's own work only). Lockstep needs none of this: frames are due by
+        the tick's marker.
         """
         clock = self.clock
         if getattr(clock, "lockstep", True) or clock.t0 is None:
@@ -292,23 +299,29 @@ class Experiment:
         self._take_frames_until(fileno(), deadline - margin, first_only=False)
 
     def _take_frames_until(self, fd: int, limit: float, first_only: bool) -> bool:
-        """Poll the mocap socket as frames arrive until monotonic ``limit`` (or the
-        first frame); True if one came. They wait in ``_early_frames`` for the tick."""
+        """Until monotonic ``limit`` (or the first frame), ingest mocap frames as they
+        arrive, and telemetry between them; True if a frame came."""
         got = False
         busy = self.cfg.timing.polls()
         write_pending = getattr(self.logger, "write_pending", None)
         work = (lambda: write_pending(1)) if busy and write_pending is not None else None
+        link_fileno = getattr(self.link, "fileno", None)
+        fds = [fd] if link_fileno is None else [fd, link_fileno()]
         while (remaining := limit - time.monotonic()) > 0.0:
             if busy:  # [timing] busy_wait: poll, the run log written meanwhile
-                ready = spinwait.poll([fd], limit, work)
+                ready = fds if spinwait.poll(fds, limit, work) else []
             else:
-                ready = bool(select.select([fd], [], [], remaining)[0])
-            if ready:
-                frames_in = self.mocap.poll()
-                self._early_frames.extend(frames_in)
-                got = got or bool(frames_in)
-                if got and first_only:
+                ready = select.select(fds, [], [], remaining)[0]
+            if not ready:
+                continue
+            frames_in = self.mocap.poll()
+            if frames_in:
+                self._ingest(frames_in)
+                got = True
+                if first_only:
                     break
+            if link_fileno is not None:
+                self._take_records(self.link.poll(), None)
         return got
 
     def _wait_for_late_frame(self) -> None:
@@ -327,8 +340,7 @@ class Experiment:
         deadline = clock.last_deadline
         if fileno is None or deadline is None or clock.last_late > wait:
             return
-        newest = max((f.t_receive for f in self._early_frames), default=self._last_frame_receive)
-        if not lock.frame_missing(deadline, newest):
+        if not lock.frame_missing(deadline, self._last_frame_receive):
             return
         self.late_frame_waits += 1
         if self._take_frames_until(fileno(), deadline + wait, first_only=True):
@@ -388,36 +400,12 @@ class Experiment:
     # ------------------------------------------------------------------ receive
 
     def _receive(self) -> int:
-        for rec in self.link.poll():
-            topic = getattr(rec, "TOPIC", None)
-            if topic:
-                self._write(topic, rec, self.now)
-            if isinstance(rec, TelemetryAttitude):
-                # rec.t: the tick it arrived at (a blocking command may have run ticks)
-                delay = rec.t - rec.time_boot_ms / 1000.0
-                if 0.0 <= delay <= self.cfg.control.max_delay_s:
-                    self._delay_samples.append(delay)
-                    self._delay_new = True
-        frames_in, self._early_frames = self._early_frames + self.mocap.poll(), []
-        for f in frames_in:
-            try:
-                self.est.update_mocap(f)
-            except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
-                # A numerical failure inside the estimator must not take the loop
-                # down (an abort still has to land the vehicle); it counts as
-                # divergence while flying.
-                self.estimator_errors += 1
-                if self.estimator_errors == 1:
-                    self._event(f"estimator error: {exc}", "WARNING")
-            self.monitors.mocap.frame(f.t_receive)
-            if self.phase_lock is not None:
-                self.phase_lock.frame(f.frame_number, f.t_capture)
-            if self.phase in (ARM, STREAM):  # the vehicle stands still: the mocap's noise
-                self.still_noise.frame(f)
+        """This tick's telemetry and mocap frames (those that arrived during the
+        real-time wait are in already); the estimate for the control time."""
+        self._take_records(self.link.poll(), self.now)
+        self._ingest(self.mocap.poll())
+        frames_in, self._tick_frames = self._tick_frames, []
         self._frames_to_log = frames_in
-        if frames_in:
-            self._last_frame = frames_in[-1]
-            self._last_frame_receive = frames_in[-1].t_receive
         for ev in self.est.pop_events():
             self._event(f"estimator: {ev.message}", ev.level)
         self._update_delay()
@@ -432,6 +420,45 @@ class Experiment:
         self._veh, self._pole = veh, pole
         self._state = self._control_state(veh, pole)
         return len(frames_in)
+
+    def _take_records(self, records: list, stamp: float | None) -> None:
+        """Telemetry records to the log (at ``stamp``, else their arrival) and the
+        delay samples."""
+        for rec in records:
+            topic = getattr(rec, "TOPIC", None)
+            if topic:
+                self._write(topic, rec, rec.t if stamp is None else stamp)
+            if isinstance(rec, TelemetryAttitude):
+                # rec.t: the tick it arrived at (a blocking command may have run ticks)
+                delay = rec.t - rec.time_boot_ms / 1000.0
+                if 0.0 <= delay <= self.cfg.control.max_delay_s:
+                    self._delay_samples.append(delay)
+                    self._delay_new = True
+
+    def _ingest(self, frames_in: list) -> None:
+        """Mocap frames into the estimator and the monitors (kept for the tick)."""
+        if not frames_in:
+            return
+        est, monitor, lock = self.est, self.monitors.mocap, self.phase_lock
+        still = self.phase in (ARM, STREAM)  # the vehicle stands still: the mocap's noise
+        for f in frames_in:
+            try:
+                est.update_mocap(f)
+            except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+                # A numerical failure inside the estimator must not take the loop
+                # down (an abort still has to land the vehicle); it counts as
+                # divergence while flying.
+                self.estimator_errors += 1
+                if self.estimator_errors == 1:
+                    self._event(f"estimator error: {exc}", "WARNING")
+            monitor.frame(f.t_receive)
+            if lock is not None:
+                lock.frame(f.frame_number, f.t_capture)
+            if still:
+                self.still_noise.frame(f)
+        self._tick_frames.extend(frames_in)
+        self._last_frame = frames_in[-1]
+        self._last_frame_receive = frames_in[-1].t_receive
 
     def _log_inputs(self) -> None:
         """This tick's mocap frames, estimates and throw tracking to the log (after the
@@ -785,8 +812,6 @@ class Experiment:
         warning = noise_warning(noise, est.noise_pos, est.noise_ang)
         if warning is not None:
             self._event(warning, "WARNING")
-            if self.progress is not None:
-                self.progress(self.phase, self.now - (self.t0 or 0.0), f"warning: {warning}")
 
     def _thrust_scale(self) -> float:
         """The vehicle estimate's thrust scale k while the loop flies the vehicle (1 in

@@ -488,6 +488,10 @@ class MavlinkLink:
                 rec.t = 0.0
         self._lockstep = True
 
+    def fileno(self) -> int:
+        """A descriptor that turns readable when telemetry arrives (for select)."""
+        return self._transport.fileno()
+
     def now(self) -> float:
         """The link's clock: latest tick time (lockstep) or ``time.monotonic()``."""
         return self._sim_time if self._lockstep else time.monotonic()

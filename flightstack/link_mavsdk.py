@@ -237,6 +237,9 @@ class MavsdkLink(MavlinkLink):
 
     # ------------------------------------------------------------------ receive
 
+    def fileno(self) -> int:
+        return self._wake.fileno()
+
     def _wait_readable(self, timeout_s: float) -> None:
         if self._decoded or self._inbox:
             return

@@ -381,11 +381,17 @@ def plot_timing(a: Analysis, path: Path) -> str:
 def _hist(ax: plt.Axes, values: np.ndarray, **style: object) -> None:
     """``ax.hist(values, bins=60, **style)`` drawn as one filled step patch instead of
     60 bar rectangles: the same bins and look, a quarter less time for the timing plot.
-    The bins are hist's: 60 over the range of the finite (non-NaN) values."""
+    The bins are hist's: 60 over the range of the finite (non-NaN) values, widened to at
+    least 1 % of their size (lockstep's periods are one value give or take rounding, which
+    would put the axis in offset notation: "1e-12 + 5")."""
     x = np.asarray(values, dtype=float)
     lo, hi = (np.nanmin(x), np.nanmax(x)) if x.size else (np.inf, -np.inf)
+    if lo <= hi:
+        pad = max(0.0, 0.005 * max(abs(lo), abs(hi), 1e-9) - 0.5 * (hi - lo))
+        lo, hi = lo - pad, hi + pad
     counts, edges = np.histogram(x, bins=60, range=(lo, hi) if lo <= hi else None)
     ax.stairs(counts, edges, fill=True, **style)
+    ax.ticklabel_format(axis="x", useOffset=False)
 
 
 def plot_xz_path(a: Analysis, path: Path) -> str:

@@ -160,8 +160,14 @@ def run(args: argparse.Namespace) -> int:
             quiet=args.quiet,
         )
 
+        from flightstack.experiment import WARNING_PREFIX
+
         def progress(phase: str, now: float, text: str) -> None:
-            say(f"demo: t = {now:6.2f} s  {phase:<9} {text}")
+            line = f"demo: t = {now:6.2f} s  {phase:<9} {text}"
+            if text.startswith(WARNING_PREFIX):  # shown even with --quiet
+                print(line, file=sys.stderr, flush=True)
+            else:
+                say(line)
 
         t_fly = time.monotonic()
         link_owner, link = link, None  # fly() closes it from here on

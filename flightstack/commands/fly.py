@@ -185,8 +185,10 @@ def _first_compile() -> bool:
 
 
 def _progress_printer(quiet: bool):
+    from flightstack.experiment import WARNING_PREFIX
+
     def show(phase: str, now: float, text: str) -> None:
-        if not quiet:
+        if not quiet or text.startswith(WARNING_PREFIX):  # warnings even with --quiet
             print(f"fly: t = {now:7.2f} s  {phase:<9} {text}", file=sys.stderr, flush=True)
 
     return show

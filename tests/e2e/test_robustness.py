@@ -68,8 +68,9 @@ def test_outlier_frames_neither_lose_the_pole_nor_spoil_the_throw(tmp_path):
 
 def test_noisier_mocap_is_measured_before_the_flight_and_configured_away(tmp_path):
     """3x the estimator's assumed noise: measured while the vehicle is held still and
-    reported as a warning before OFFBOARD (the balance then aborts: the filter takes the
-    balanced pole for a released one); with [estimator] noise set to it, the throw works."""
+    reported as a warning before OFFBOARD, in the log and on the console even with
+    --quiet (the balance then aborts: the filter takes the balanced pole for a released
+    one); with [estimator] noise set to it, the throw works."""
     mocap = "noise_pos = 0.003\nnoise_ang = 0.026\n"
     (tmp_path / "a").mkdir()
     cfg = _config(tmp_path / "a", mocap=mocap)
@@ -78,6 +79,10 @@ def test_noisier_mocap_is_measured_before_the_flight_and_configured_away(tmp_pat
     warned = [(t, text) for t, text in run.events() if "the estimator assumes" in text]
     assert warned and "noise_pos 1.0 mm" in warned[0][1], run.events()[:12]
     assert warned[0][0] <= run.event_time("phase offboard")
+    # on the console too, though --quiet: a warning is not progress chatter
+    lines = [ln for ln in run.stderr.splitlines() if ln.startswith("demo: t =")]
+    assert any("warning: " in ln and "the estimator assumes" in ln for ln in lines), lines
+    assert all("warning: " in ln for ln in lines), lines
     (tmp_path / "b").mkdir()
     cfg = _config(tmp_path / "b", mocap=mocap)
     (cfg / "experiment.toml").write_text("[estimator]\nnoise_pos = 0.003\nnoise_ang = 0.026\n")

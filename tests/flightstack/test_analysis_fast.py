@@ -208,20 +208,47 @@ def test_no_matplotlib_without_plots(tmp_path: Path) -> None:
     st.sampled_from([None, 0.5]),
 )
 def test_hist_has_the_bins_of_matplotlibs_hist(values: list[float], alpha: float | None) -> None:
-    """The timing plot's step-patch histogram counts what ``ax.hist(..., bins=60)`` counts."""
+    """The timing plot's step-patch histogram counts what ``ax.hist(..., bins=60)`` counts
+    (over a range widened to 1 % of the values' size where they are nearly one value)."""
     import matplotlib.pyplot as plt
 
     x = np.array(values)
     if np.isnan(x).all():
         return  # ax.hist itself refuses (no finite range)
+    finite = x[np.isfinite(x)]
+    lo, hi = finite.min(), finite.max()
+    size = max(abs(lo), abs(hi), 1e-9)
     fig, (ax_h, ax_s) = plt.subplots(1, 2)
     try:
         counts, edges, _ = ax_h.hist(x, bins=60, color="tab:green", alpha=alpha)
         plots_module._hist(ax_s, x, color="tab:green", alpha=alpha)
         (patch,) = ax_s.patches
         got = patch.get_data()
-        assert np.array_equal(got.values, counts) and np.array_equal(got.edges, edges)
+        if hi - lo >= 0.01 * size:
+            assert np.array_equal(got.values, counts) and np.array_equal(got.edges, edges)
+        else:
+            assert got.edges[0] <= lo and got.edges[-1] >= hi
+            assert got.edges[-1] - got.edges[0] >= 0.01 * size * (1 - 1e-9)
+            assert got.values.sum() == finite.size
+            assert np.array_equal(got.values, np.histogram(finite, bins=got.edges)[0])
         assert patch.get_facecolor() == ax_h.patches[0].get_facecolor()
+    finally:
+        plt.close(fig)
+
+
+def test_hist_of_lockstep_periods_has_no_offset_axis() -> None:
+    """Lockstep's mocap intervals are 5 ms give or take float rounding: the axis reads
+    in plain milliseconds, not "1e-12 + 5"."""
+    import matplotlib.pyplot as plt
+
+    x = 5.0 + np.array([0.0, 1e-12, -1e-12, 2e-12] * 50)
+    fig, ax = plt.subplots()
+    try:
+        plots_module._hist(ax, x)
+        fig.canvas.draw()
+        assert ax.xaxis.get_major_formatter().get_offset() == ""
+        labels = [float(t.get_text().replace("\u2212", "-")) for t in ax.get_xticklabels()]
+        assert labels and all(4.9 < v < 5.1 for v in labels), labels
     finally:
         plt.close(fig)
 

@@ -199,9 +199,10 @@ def test_realtime_priority_is_fifo_when_granted_and_unchanged_when_not():
 
 @pytest.mark.parametrize("busy", [False, True])
 def test_real_time_wait_takes_frames_as_they_arrive(busy):
-    """Between ticks the loop takes mocap frames off the socket when they arrive (their
-    receive time is the arrival), sleeping in select or, with [timing] busy_wait,
-    polling; a real UDP socket and the experiment's own wait."""
+    """Between ticks the loop ingests mocap frames (estimator, monitors) when they
+    arrive -- their receive time is the arrival, and the tick after starts with them
+    in -- and takes telemetry off the link's socket meanwhile, sleeping in select or,
+    with [timing] busy_wait, polling; real UDP sockets and the experiment's own wait."""
     import dataclasses
     import socket
     import threading
@@ -214,29 +215,38 @@ def test_real_time_wait_takes_frames_as_they_arrive(busy):
     if busy and spinwait.available_cpus() < 2:
         pytest.skip("one CPU: busy_wait sleeps anyway")
 
-    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    rx.bind(("127.0.0.1", 0))
-    rx.setblocking(False)
+    def udp():
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        s.setblocking(False)
+        return s
+
+    rx, link_rx = udp(), udp()
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 
-    class Mocap:  # the NatNet client's socket side: a frame per datagram, stamped on receipt
+    class Socketed:  # one record per datagram, stamped on receipt
+        def __init__(self, sock):
+            self.sock = sock
+
         def fileno(self):
-            return rx.fileno()
+            return self.sock.fileno()
 
         def poll(self):
             out = []
             while True:
                 try:
-                    rx.recv(64)
+                    self.sock.recv(64)
                 except BlockingIOError:
                     return out
                 out.append(time.monotonic())
 
     clock = RealTimeClock(20.0, spin_s=0.1 if busy else 0.0005)
     timing = dataclasses.replace(TimingConfig(), busy_wait=busy)
+    ingested, records = [], []
     loop = SimpleNamespace(
-        clock=clock, mocap=Mocap(), cfg=SimpleNamespace(timing=timing), _early_frames=[],
-        logger=None,
+        clock=clock, mocap=Socketed(rx), link=Socketed(link_rx),
+        cfg=SimpleNamespace(timing=timing), logger=None, _ingest=ingested.extend,
+        _take_records=lambda recs, stamp: records.extend((r, stamp) for r in recs),
     )  # fmt: skip
     loop._take_frames_until = lambda *a, **k: Experiment._take_frames_until(loop, *a, **k)
     clock.next_tick()
@@ -244,6 +254,7 @@ def test_real_time_wait_takes_frames_as_they_arrive(busy):
 
     def send():
         sent.append(time.monotonic())
+        tx.sendto(b"telemetry", link_rx.getsockname())
         tx.sendto(b"frame", rx.getsockname())
 
     timer = threading.Timer(0.02, send)
@@ -253,8 +264,11 @@ def test_real_time_wait_takes_frames_as_they_arrive(busy):
         start = clock.next_tick()
     finally:
         timer.cancel()
-        rx.close()
-        tx.close()
-    assert len(loop._early_frames) == 1
-    # taken when it came (well before the tick), not at the tick
-    assert loop._early_frames[0] - sent[0] < start - sent[0] - 0.01
+        for s in (rx, link_rx, tx):
+            s.close()
+    assert len(ingested) == 1
+    # ingested when it came (well before the tick), not at the tick
+    assert ingested[0] - sent[0] < start - sent[0] - 0.01
+    # the telemetry too, logged at its arrival (stamp None), not the tick's
+    assert [stamp for _r, stamp in records] == [None]
+    assert records[0][0] - sent[0] < start - sent[0] - 0.01

@@ -115,12 +115,14 @@ class LockstepClient:
         script: Callable[[float, LockstepClient], None] | None = None,
         keep: tuple[str, ...] = (),
         wall_timeout: float = 60.0,
+        done: Callable[[LockstepClient], bool] | None = None,
     ) -> None:
+        """Until sim time ``until_t`` (or, with ``done``, until ``done(self)``)."""
         deadline = time.monotonic() + wall_timeout
         if self.markers == 0:  # udpin learns where to answer from the first datagram
             wait_for(self.conn, "HEARTBEAT", timeout=10)
         self.conn.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_ONBOARD_CONTROLLER, 8, 0, 0, 0)
-        while self.t < until_t - 1e-9:
+        while self.t < until_t - 1e-9 and not (done is not None and done(self)):
             if time.monotonic() > deadline:
                 raise AssertionError(f"lockstep client stuck at t = {self.t}")
             m = self.conn.recv_match(blocking=True, timeout=0.5)

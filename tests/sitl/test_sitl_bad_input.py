@@ -69,8 +69,11 @@ def test_garbage_is_counted_and_the_vehicle_still_answers():
             if not c.received:  # until acknowledged
                 c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
 
+        # The SITL ran on meanwhile (no setpoints: 2 ms a tick): the telemetry queued in
+        # our socket is older than the answer, on a slow machine by more than a second
         t_now = wait_for(conn, "SYSTEM_TIME").time_boot_ms / 1000
-        c.run(t_now + 0.5, lambda t: ((0.0, 0.0, 0.0), HOVER), script, keep=("COMMAND_ACK",))
+        c.run(t_now + 30.0, lambda t: ((0.0, 0.0, 0.0), HOVER), script, keep=("COMMAND_ACK",),
+              done=lambda c: bool(c.received))  # fmt: skip
         assert c.received and c.received[0].result == M.MAV_RESULT_ACCEPTED
         ep = srv.vehicles[0].endpoints[0]
         st = ep.stats
