@@ -24,6 +24,7 @@ from planner.errors import PlannerError
 COMMANDS = {
     "plan": "plan the throw (problem (65)) and write plan.json",
     "sitl": "run the SITL emulator (PX4-style MAVLink vehicle + NatNet mocap server)",
+    "check": "check the vehicle link, its parameters and the motion capture before a flight",
     "fly": "fly a planned throw on a vehicle over MAVLink",
     "demo": "plan, start the SITL, fly, analyze: one complete simulated experiment",
     "analyze": "analyze a run directory or run.mcap: summary, plots, report",

@@ -37,6 +37,7 @@ import math
 import os
 import select
 import socket
+import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -464,7 +465,13 @@ class MavlinkLink:
             "SYS_STATUS": self._on_sys_status,
             "COMMAND_ACK": self._on_command_ack,
             "STATUSTEXT": self._on_statustext,
+            "PARAM_VALUE": self._on_param_value,
+            "TIMESYNC": self._on_timesync,
         }
+        #: parameters the vehicle sent (PARAM_VALUE), by name
+        self.params: dict[str, float | int] = {}
+        self._timesync_sent: dict[int, float] = {}  # our ts1 (ns) -> monotonic send time
+        self.round_trips: list[float] = []  # TIMESYNC round trips answered (s)
         self.poll_budget = spinwait.PollBudget(self.cfg.lockstep_spin_s)
 
     def _open(self, url: str) -> _Transport:
@@ -821,6 +828,24 @@ class MavlinkLink:
         rec = TelemetryCommandAck(t, sysid, compid, seq, msg.command, msg.result, name)
         self._on_ack(msg.command, msg.result)
         return rec
+
+    def _on_param_value(self, msg: Any, t: float, sysid: int, compid: int, seq: int) -> None:
+        name = msg.param_id
+        if not isinstance(name, str):
+            name = bytes(name).decode(errors="replace")
+        name = name.rstrip("\x00")
+        value = float(msg.param_value)
+        if msg.param_type != mavlink2.MAV_PARAM_TYPE_REAL32:
+            # PX4 carries integers byte-wise in the float field (PARAM_ENCODE_BYTEWISE)
+            value = struct.unpack("<i", struct.pack("<f", value))[0]
+        self.params[name] = value
+        return None
+
+    def _on_timesync(self, msg: Any, t: float, sysid: int, compid: int, seq: int) -> None:
+        sent = self._timesync_sent.pop(int(msg.ts1), None) if msg.tc1 != 0 else None
+        if sent is not None:
+            self.round_trips.append(time.monotonic() - sent)
+        return None
 
     def _on_statustext(self, msg: Any, t: float, sysid: int, compid: int, seq: int) -> Telemetry:
         text = msg.text
@@ -1182,6 +1207,39 @@ class MavlinkLink:
     def command(self, name: str, command: int, *params: float) -> CommandResult:
         """Send a COMMAND_LONG and wait for its result (see :meth:`wait`)."""
         return self.wait(self.send_command(name, command, *params))
+
+    def read_param(self, name: str, timeout_s: float = 3.0) -> float | int | None:
+        """The vehicle's parameter ``name`` (PARAM_REQUEST_READ, re-sent each command
+        timeout), or None if it does not answer within ``timeout_s`` (wall)."""
+        self.params.pop(name, None)
+        wall_limit = time.monotonic() + timeout_s
+        while name not in self.params and time.monotonic() < wall_limit:
+            self._send(
+                mavlink2.MAVLink_param_request_read_message(
+                    self.target_system, self.target_component, name.encode(), -1
+                )
+            )
+            resend = min(wall_limit, time.monotonic() + self.cfg.command_timeout_s)
+            self._block_until(lambda: name in self.params, resend)
+        return self.params.get(name)
+
+    def round_trip(self, n: int = 5, timeout_s: float = 2.0) -> list[float]:
+        """Round trips (s) of ``n`` TIMESYNC requests answered within ``timeout_s`` (wall)."""
+        start = len(self.round_trips)
+        wall_limit = time.monotonic() + timeout_s
+        for _ in range(n):
+            ts1 = time.monotonic_ns()
+            self._timesync_sent[ts1] = time.monotonic()
+            self._send(mavlink2.MAVLink_timesync_message(0, ts1))
+            done = len(self.round_trips) + 1
+            self._block_until(
+                lambda done=done: len(self.round_trips) >= done,
+                min(wall_limit, time.monotonic() + 0.5),
+            )
+            if time.monotonic() >= wall_limit:
+                break
+        self._timesync_sent.clear()
+        return self.round_trips[start:]
 
     #: The vehicle actions: name -> (label, command, params).
     ACTIONS: dict[str, tuple[str, int, tuple[float, ...]]] = {

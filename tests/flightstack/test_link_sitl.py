@@ -263,3 +263,32 @@ def test_lockstep_runs_are_deterministic_through_the_link(tmp_path):
     xs = [d["p"][0] for _, _, d in logs[0]]
     assert max(xs) - min(xs) > 0.01  # the vehicle flew: equality is not vacuous
     assert logs[0] == logs[1]
+
+
+def test_parameters_and_round_trips_over_a_lossy_link():
+    """``read_param`` re-sends PARAM_REQUEST_READ until the value comes (30 % loss each
+    way), decodes integer parameters byte-wise (PX4's PARAM_ENCODE_BYTEWISE) and gives
+    None for a parameter the vehicle lacks; ``round_trip`` times TIMESYNC requests,
+    leaving the lost ones out (``flightstack check`` uses both)."""
+    import time
+
+    cfg = LinkConfig(command_timeout_s=0.05)
+    with MavlinkLink("udpin:127.0.0.1:0", VEHICLE, link_cfg=cfg) as link:
+        with sitl(
+            link.local_address[1], "--realtime", "--duration", "6", "--link-loss", "0.3",
+            "--seed", "3",
+        ) as summary:  # fmt: skip
+            link.connect(timeout_s=20)
+            hover = [link.read_param("MPC_THR_HOVER") for _ in range(5)]
+            sysid = link.read_param("MAV_SYS_ID")
+            autostart = link.read_param("SYS_AUTOSTART")
+            t0 = time.monotonic()
+            missing = link.read_param("NO_SUCH_PARAM", timeout_s=0.3)
+            waited = time.monotonic() - t0
+            rtts = link.round_trip(n=20, timeout_s=2.0)
+    assert summary.get("returncode") == 0, summary.get("stderr")
+    assert hover == [pytest.approx(VEHICLE.hover_thrust, abs=1e-6)] * 5
+    assert sysid == 1 and autostart == 10016 and isinstance(autostart, int)
+    assert missing is None and waited >= 0.3
+    assert 3 <= len(rtts) < 20, rtts  # about half come back through 30 % loss each way
+    assert all(0.0 < r < 0.5 for r in rtts)

@@ -1,0 +1,65 @@
+"""``flightstack check``: the link, the vehicle's parameters and the motion capture,
+checked on the ground before a flight (nothing armed, nothing commanded).
+
+Exit status 0 when nothing failed (warnings allowed), 1 when a check failed.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from flightstack.commands.fly import parse_host_port
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", help="config directory or experiment.toml (default configs/)")
+    parser.add_argument(
+        "--connect",
+        default="udpin:127.0.0.1:14540",
+        metavar="URL",
+        help="vehicle link, as for fly (default udpin:127.0.0.1:14540)",
+    )
+    parser.add_argument(
+        "--natnet", metavar="HOST:PORT", help="NatNet server (default [mocap] server)"
+    )
+    parser.add_argument("--sysid", type=int, default=1, help="vehicle system id (default 1)")
+    parser.add_argument(
+        "--listen",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="seconds of frames and telemetry to judge (default 2; keep the vehicle still)",
+    )
+    parser.add_argument(
+        "--timeout", type=float, default=5.0, metavar="S", help="connect timeouts (default 5)"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from flightstack.checks import WARN, check_all, failed
+    from flightstack.config import load_experiment_config
+    from flightstack.link import MavlinkLink
+    from flightstack.mocap import MocapClient
+
+    cfgs = load_experiment_config(args.config)
+    exp = cfgs.experiment
+    natnet = parse_host_port(args.natnet or exp.mocap.server, "--natnet")
+    link = MavlinkLink(args.connect, cfgs.vehicle, args.sysid, exp.link)
+    mocap = None
+    try:
+        mocap = MocapClient(server=natnet, now=link.now, up_axis=exp.mocap.up_axis)
+        checks = check_all(cfgs, link, mocap, listen_s=args.listen, timeout_s=args.timeout)
+    finally:
+        if mocap is not None:
+            mocap.close()
+        link.close()
+    for c in checks:
+        print(c.line())
+    bad = failed(checks)
+    warnings = sum(c.status == WARN for c in checks)
+    if bad:
+        names = ", ".join(c.name for c in bad)
+        print(f"check: NOT ready to fly: {len(bad)} failed ({names})")
+        return 1
+    print(f"check: ready to fly ({warnings} warning{'s' * (warnings != 1)})")
+    return 0

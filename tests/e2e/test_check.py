@@ -1,0 +1,108 @@
+"""``flightstack check`` against the SITL as a lab would run it: the console script, a
+real-time SITL process, real MAVLink (PARAM_REQUEST_READ, TIMESYNC, ODOMETRY) and NatNet."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from flightstack.commands.demo import SitlProcess, free_udp_port
+from tests.conftest import FLIGHTSTACK
+
+pytestmark = pytest.mark.slow
+
+
+def _check(tmp: Path, config: Path | None = None, sitl_config: Path | None = None,
+           sitl_args: tuple[str, ...] = (), listen: float = 1.0):  # fmt: skip
+    """Start a real-time SITL, run ``flightstack check`` at it: (exit code, {name: line})."""
+    port = free_udp_port()
+    argv = ["--mavlink", f"udpout:127.0.0.1:{port}", "--natnet", "127.0.0.1:0", "--realtime",
+            *sitl_args]  # fmt: skip
+    if sitl_config is not None:
+        argv += ["--config", str(sitl_config)]
+    sitl = SitlProcess(argv, tmp / "sitl.log")
+    try:
+        host, natnet = sitl.wait_ready(60.0)
+        cmd = [FLIGHTSTACK, "check", "--connect", f"udpin:127.0.0.1:{port}",
+               "--natnet", f"{host}:{natnet}", "--listen", str(listen)]  # fmt: skip
+        if config is not None:
+            cmd += ["--config", str(config)]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    finally:
+        sitl.stop()
+    return proc.returncode, _lines(proc), proc
+
+
+def _lines(proc) -> dict[str, str]:
+    out = {}
+    for line in proc.stdout.splitlines():
+        status, _, rest = line.partition("  ")
+        if status in ("PASS", "WARN", "FAIL", "SKIP"):
+            name = rest[:18].strip()
+            out[name] = f"{status} {rest[18:].strip()}"
+    return out
+
+
+def _config(tmp: Path, name: str, files: dict[str, str]) -> Path:
+    d = tmp / name
+    d.mkdir()
+    for fname, text in files.items():
+        (d / fname).write_text(text)
+    return d
+
+
+def test_check_passes_on_the_simulated_lab(tmp_path):
+    rc, lines, proc = _check(tmp_path)
+    assert rc == 0, proc.stdout + proc.stderr
+    assert proc.stdout.splitlines()[-1].startswith("check: ready to fly")
+    for name in ("vehicle", "MPC_THR_HOVER", "COM_OF_LOSS_T", "link round trip",
+                 "motion capture", "rigid bodies", "mocap frames", "tracking", "mocap latency",
+                 "mocap noise", "vehicle position", "pole on vehicle", "external vision",
+                 "ATTITUDE rate"):  # fmt: skip
+        assert lines.get(name, "").startswith("PASS"), (name, proc.stdout)
+    assert "disarmed" in lines["vehicle"]
+    # the SITL's parameters as read over MAVLink, the int one decoded byte-wise
+    assert "1 s without setpoints, then holds" in lines["COM_OF_LOSS_T"]
+    assert "200 Hz" in lines["mocap frames"]
+    latency_ms = float(lines["mocap latency"].split()[1])
+    assert 29.5 <= latency_ms <= 40.0  # the SITL's configured 30 ms, plus the hop here
+
+
+def test_check_fails_on_a_body_motive_does_not_stream(tmp_path):
+    cfg = _config(tmp_path, "cfg", {"experiment.toml": '[estimator]\npole_body = "stick"\n'})
+    rc, lines, proc = _check(tmp_path, config=cfg)
+    assert rc == 1, proc.stdout + proc.stderr
+    assert lines["rigid bodies"].startswith("FAIL")
+    assert "'stick'" in lines["rigid bodies"] and "seen: pole, vehicle" in lines["rigid bodies"]
+    assert lines["pole on vehicle"].startswith("SKIP")
+    assert lines["vehicle"].startswith("PASS")  # the vehicle's side is judged all the same
+    assert "NOT ready to fly: 1 failed (rigid bodies)" in proc.stdout
+
+
+def test_check_warns_of_a_wrong_thrust_mapping_and_noisy_mocap(tmp_path):
+    """vehicle.toml's thrust curve is not the vehicle's (MPC_THR_HOVER says so), and the
+    mocap is 3x noisier than the estimator assumes: flyable, with two warnings."""
+    cfg = _config(tmp_path, "cfg", {"vehicle.toml": "thrust_full = 26.0\n"})
+    noisy = _config(tmp_path, "noisy", {"sitl.toml": "[mocap]\nnoise_pos = 0.003\n"})
+    rc, lines, proc = _check(tmp_path, config=cfg, sitl_config=noisy)
+    assert rc == 0, proc.stdout + proc.stderr
+    assert lines["MPC_THR_HOVER"].startswith("WARN"), lines["MPC_THR_HOVER"]
+    assert "0.521 on the vehicle" in lines["MPC_THR_HOVER"]
+    assert lines["mocap noise"].startswith("WARN") and "3." in lines["mocap noise"]
+    assert "2 warnings" in proc.stdout.splitlines()[-1]
+
+
+def test_check_fails_without_vehicle_or_motion_capture(tmp_path):
+    """Nothing listening: both connects fail after --timeout, everything else is skipped."""
+    cmd = [FLIGHTSTACK, "check", "--connect", f"udpin:127.0.0.1:{free_udp_port()}",
+           "--natnet", f"127.0.0.1:{free_udp_port()}", "--timeout", "0.5"]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    lines = _lines(proc)
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert lines["vehicle"].startswith("FAIL") and "no vehicle heartbeat" in lines["vehicle"]
+    assert lines["motion capture"].startswith("FAIL")
+    assert all(v.startswith("SKIP") for k, v in lines.items()
+               if k not in ("vehicle", "motion capture")), lines  # fmt: skip
+    assert "2 failed (vehicle, motion capture)" in proc.stdout
