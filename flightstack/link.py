@@ -842,7 +842,17 @@ class MavlinkLink:
         return None
 
     def _on_timesync(self, msg: Any, t: float, sysid: int, compid: int, seq: int) -> None:
-        sent = self._timesync_sent.pop(int(msg.ts1), None) if msg.tc1 != 0 else None
+        if msg.tc1 == 0:
+            # The vehicle's request (PX4 sends them): answer in the clock of our
+            # ODOMETRY time_usec, so PX4 can put our vision samples on its own clock
+            # (unsynchronised it stamps them on arrival).
+            base = 0.0 if self._lockstep else self._boot
+            now = self._sim_time if self._lockstep else time.monotonic()
+            tc1 = max(1, round((now - base) * 1e9))
+            self._send(mavlink2.MAVLink_timesync_message(tc1, int(msg.ts1)))
+            self.stats.timesync_answered += 1
+            return None
+        sent = self._timesync_sent.pop(int(msg.ts1), None)
         if sent is not None:
             self.round_trips.append(time.monotonic() - sent)
         return None

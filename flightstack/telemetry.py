@@ -334,6 +334,7 @@ class LinkStats(Message):
     ticks: int = 0
     ticks_unanswered: int = 0
     send_errors: int = 0
+    timesync_answered: int = 0  # the vehicle's TIMESYNC requests we answered
 
     def count_sent(self, name: str) -> None:
         self.sent[name] = self.sent.get(name, 0) + 1

@@ -63,6 +63,7 @@ class ScriptedVehicle:
         self.commands: list[object] = []
         self.command_arrivals: list[tuple[int, int]] = []  # (markers sent, setpoints got)
         self.odometry: list[object] = []
+        self.timesyncs: list[object] = []  # the client's TIMESYNC messages
         self.client_heartbeats: list[object] = []
         self.markers_sent: list[int] = []
         self.acks_dropped = 0
@@ -128,6 +129,8 @@ class ScriptedVehicle:
             self.client_heartbeats.append(msg)
         elif mtype == "ODOMETRY":
             self.odometry.append(msg)
+        elif mtype == "TIMESYNC":
+            self.timesyncs.append(msg)
         elif mtype == "PARAM_REQUEST_READ":
             name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
             if name.rstrip("\x00") == "MPC_THR_HOVER":

@@ -230,6 +230,29 @@ def test_odometry_is_frd_rate_limited_and_body_velocity():
         assert m.estimator_type == mavlink2.MAV_ESTIMATOR_TYPE_MOCAP
 
 
+def test_vehicle_timesync_requests_are_answered_in_the_odometry_clock():
+    """PX4 sends TIMESYNC requests (tc1 = 0) and converts our ODOMETRY time_usec to its
+    own clock with the answers: tc1 is our time in ns on the clock of time_usec."""
+    with _link() as link, ScriptedVehicle(_port(link)) as veh:
+        link.connect(timeout_s=3.0)
+        veh.send(mavlink2.MAVLink_timesync_message(0, 123_456_789))
+        _poll_until(link, lambda: link.stats.timesync_answered == 1)
+        t = link.now()
+        assert link.send_odometry(t, [0.0, 0.0, 1.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+        _poll_until(link, lambda: veh.timesyncs and veh.odometry)
+        (answer,) = veh.timesyncs
+        assert answer.ts1 == 123_456_789 and answer.tc1 > 0
+        # answered just before the ODOMETRY went out, on the same clock
+        lag_us = veh.odometry[0].time_usec - answer.tc1 / 1000.0
+        assert 0.0 <= lag_us < 50_000.0, lag_us
+        # an answer to one of ours (tc1 != 0) is a round trip, not a request
+        veh.send(mavlink2.MAVLink_timesync_message(5, 1))
+        link.poll()
+        time.sleep(0.05)
+        link.poll()
+        assert link.stats.timesync_answered == 1 and len(veh.timesyncs) == 1
+
+
 def test_malformed_datagrams_are_counted_and_dropped():
     rng = np.random.default_rng(4)
     with _link() as link, ScriptedVehicle(_port(link)) as veh:
