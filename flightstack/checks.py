@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flightstack.clock import MocapPhaseLock
+from flightstack.control.footprint import fence_problems, throw_origin, throw_sweep
 from flightstack.errors import FlightstackError
 from flightstack.preflight import StillNoiseMeter, noise_warning
 from planner import frames
@@ -54,9 +55,12 @@ def failed(checks: list[Check]) -> list[Check]:
     return [c for c in checks if c.status == FAIL]
 
 
-def check_all(cfgs, link, mocap, listen_s: float = 2.0, timeout_s: float = 5.0) -> list[Check]:
+def check_all(
+    cfgs, link, mocap, listen_s: float = 2.0, timeout_s: float = 5.0, plan=None
+) -> list[Check]:
     """Every check, in the order an experimenter reads them. ``link`` (pymavlink
-    backend) and ``mocap`` are unconnected; both are left open (the caller closes)."""
+    backend) and ``mocap`` are unconnected; both are left open (the caller closes).
+    With ``plan``: whether its throw from where the vehicle stands fits the geofence."""
     out: list[Check] = []
     vehicle_ok = _check_vehicle(link, timeout_s, out)
     if vehicle_ok:
@@ -72,8 +76,9 @@ def check_all(cfgs, link, mocap, listen_s: float = 2.0, timeout_s: float = 5.0) 
     if mocap_ok:
         mocap_ok = _check_body_names(mocap, bodies, out)
     if not mocap_ok:
-        for name in ("mocap frames", "tracking", "mocap latency", "mocap noise", "vehicle position",
-                     "pole on vehicle", "external vision"):  # fmt: skip
+        names = ["mocap frames", "tracking", "mocap latency", "mocap noise", "vehicle position",
+                 "pole on vehicle"] + ["throw in geofence"] * (plan is not None)  # fmt: skip
+        for name in [*names, "external vision"]:
             out.append(Check(name, SKIP, "no motion capture bodies"))
         if vehicle_ok:
             _check_attitude_rate(link, link.stats.received.get("ATTITUDE", 0), 0.0, out)
@@ -83,7 +88,9 @@ def check_all(cfgs, link, mocap, listen_s: float = 2.0, timeout_s: float = 5.0) 
     _check_tracking(bodies, listened, out)
     _check_latency(listened, out)
     _check_noise(cfgs, listened, out)
-    _check_position(cfgs, listened, out)
+    p_vehicle = _check_position(cfgs, listened, out)
+    if plan is not None:
+        _check_throw_room(cfgs, plan, p_vehicle, out)
     if vehicle_ok:
         if link.state.vision_ok:
             out.append(Check("external vision", PASS, "SYS_STATUS: the vehicle fuses our ODOMETRY"))
@@ -309,7 +316,8 @@ def _check_noise(cfgs, listened: _Listened, out: list[Check]) -> None:
     )
 
 
-def _check_position(cfgs, listened: _Listened, out: list[Check]) -> None:
+def _check_position(cfgs, listened: _Listened, out: list[Check]) -> np.ndarray | None:
+    """The vehicle in the geofence, the pole on the vehicle; the vehicle's position."""
     est, safety, pole = cfgs.experiment.estimator, cfgs.experiment.safety, cfgs.pole
     last = None
     for f in reversed(listened.frames):
@@ -320,7 +328,7 @@ def _check_position(cfgs, listened: _Listened, out: list[Check]) -> None:
     if last is None:
         out.append(Check("vehicle position", SKIP, "vehicle not tracked"))
         out.append(Check("pole on vehicle", SKIP, "vehicle not tracked"))
-        return
+        return None
     vb, pb = last
     p = np.asarray(vb.p, dtype=float)
     lo, hi = np.asarray(safety.fence_min), np.asarray(safety.fence_max)
@@ -338,7 +346,7 @@ def _check_position(cfgs, listened: _Listened, out: list[Check]) -> None:
         )
     if pb is None:
         out.append(Check("pole on vehicle", WARN, f"pole body {est.pole_body!r} not tracked"))
-        return
+        return p
     n = np.array(frames.quat_axis_z(pb.q))
     gap = float(np.linalg.norm(np.asarray(pb.p, dtype=float) - pole.L * n - p))
     tilt = math.degrees(math.acos(max(-1.0, min(1.0, float(n[2])))))
@@ -355,3 +363,31 @@ def _check_position(cfgs, listened: _Listened, out: list[Check]) -> None:
         )
     else:
         out.append(Check("pole on vehicle", PASS, detail))
+    return p
+
+
+def _check_throw_room(cfgs, plan, p_vehicle, out: list[Check]) -> None:
+    """The plan's throw from where the balance would start it, against the geofence
+    (as ``fly`` judges it at the balance's start)."""
+    if p_vehicle is None:
+        out.append(Check("throw in geofence", SKIP, "vehicle not tracked"))
+        return
+    exp = cfgs.experiment
+    origin = throw_origin(p_vehicle, float(np.min(plan.state[:, 1])), exp.balance)
+    sweep = throw_sweep(plan, cfgs.vehicle, cfgs.pole, exp.recover)
+    fp = sweep.footprint(origin, exp.balance.ground_z)
+    vehicle, pole = fence_problems(fp, exp.safety.fence_min, exp.safety.fence_max)
+    where = "from (" + ", ".join(f"{x:.2f}" for x in origin) + ") m"
+    if vehicle:
+        out.append(Check("throw in geofence", FAIL, f"{where}: " + "; ".join(vehicle + pole)))
+    elif pole:
+        out.append(Check("throw in geofence", WARN, f"{where}: " + "; ".join(pole)))
+    else:
+        top = max(fp.vehicle_hi[2], fp.pole_hi[2])
+        out.append(
+            Check(
+                "throw in geofence",
+                PASS,
+                f"{where}: up to z = {top:.2f} m, the pole lands at x = {fp.pole_landing[0]:.2f} m",
+            )
+        )

@@ -254,6 +254,12 @@ class SafetyConfig:
     fence_max: tuple[float, ...] = param(
         (8.0, 5.0, 12.0), unit="m", doc="geofence box upper corner (x, y, z), mocap frame"
     )
+    fence_precheck: bool = param(
+        True,
+        unit="-",
+        doc="at the balance's start, abort if the throw's path (recovery included) from "
+        "there leaves the geofence (else the monitor aborts it in flight, pole in the air)",
+    )
     tilt_max: float = param(
         1.2, unit="rad", lo=0.1, hi=3.2, doc="largest vehicle tilt (thrust axis from vertical)"
     )

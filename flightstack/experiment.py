@@ -45,6 +45,7 @@ from flightstack.control import (
     plan_recovery,
     plan_to_2d,
 )
+from flightstack.control.footprint import fence_problems, throw_origin, throw_sweep
 from flightstack.control.recover import Quintic
 from flightstack.errors import FlightstackError
 from flightstack.messages import ExperimentResult, LoopTiming, RecoveryPlan, ThrowTracking
@@ -152,6 +153,13 @@ class Experiment:
             release_lead=None if exp.throw.release_lead_s < 0 else exp.throw.release_lead_s,
         )
         self.recovery = RecoveryController(self.vehicle, c.recover)
+        # Where the throw goes relative to its origin (judged against the geofence at
+        # the balance's start); made here, as it takes a few ticks' time.
+        b = exp.balance
+        self.sweep = throw_sweep(
+            plan, self.vehicle, self.pole, exp.recover,
+            height=b.ground_clearance_m - float(np.min(self.throw.s_ref[:, 1])),
+        )  # fmt: skip
         self.lag = InputLag(self.vehicle.rate_tau, self.vehicle.thrust_tau)
         self.monitors = Monitors.from_config(exp.safety, self.pole, exp.link.heartbeat_timeout_s)
         self.phase = CONNECT
@@ -556,9 +564,7 @@ class Experiment:
             raise AbortExperiment("balance: no valid vehicle estimate at OFFBOARD")
         b = self.cfg.balance
         # The plan dips below its start (it swings the pole up); start high enough.
-        z_low = float(np.min(self.throw.s_ref[:, 1]))
-        target = s.p.copy()
-        target[2] = max(target[2], b.ground_z + b.ground_clearance_m - z_low)
+        target = throw_origin(s.p, float(np.min(self.throw.s_ref[:, 1])), b)
         self.balance_target = target
         self._t_arrived = self.now
         self.balance.set_reference(s.p, s.yaw)
@@ -567,6 +573,24 @@ class Experiment:
             f"hover with the pole until settled at ({target[0]:.2f}, {target[1]:.2f}, "
             f"{target[2]:.2f}) m",
         )
+        # in BALANCE already: an abort lands the vehicle we now fly
+        self._check_room(target)
+
+    def _check_room(self, origin: np.ndarray) -> None:
+        """The throw from ``origin`` (its vehicle path, recovery included) must stay in
+        the geofence, or the monitor would abort it with the pole in the air: abort now,
+        saying by how much. A pole flying out of the fence is a warning."""
+        safety = self.cfg.safety
+        if not safety.fence_precheck:
+            return
+        fp = self.sweep.footprint(origin, self.cfg.balance.ground_z)
+        vehicle, pole = fence_problems(fp, safety.fence_min, safety.fence_max)
+        where = f"the throw from ({origin[0]:.2f}, {origin[1]:.2f}, {origin[2]:.2f}) m"
+        for line in pole:
+            self._event(f"{where}: {line}", "WARNING")
+        if vehicle:
+            problems = "; ".join(vehicle)
+            raise AbortExperiment(f"balance: {where} does not fit the geofence: {problems}")
 
     def _move_reference(self) -> bool:
         """Move the hover reference toward the balance target; True once there."""

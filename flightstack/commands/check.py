@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 
 from flightstack.commands.fly import parse_host_port
+from flightstack.errors import FlightstackError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -21,6 +22,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--natnet", metavar="HOST:PORT", help="NatNet server (default [mocap] server)"
+    )
+    parser.add_argument(
+        "--plan",
+        metavar="PATH",
+        help="also judge this plan's throw, from where the vehicle is, against the geofence",
     )
     parser.add_argument("--sysid", type=int, default=1, help="vehicle system id (default 1)")
     parser.add_argument(
@@ -43,12 +49,24 @@ def run(args: argparse.Namespace) -> int:
 
     cfgs = load_experiment_config(args.config)
     exp = cfgs.experiment
+    plan = None
+    if args.plan:
+        from planner.plan import load_plan
+
+        plan = load_plan(args.plan)
+        if abs(plan.L - cfgs.pole.L) > 1e-6:
+            raise FlightstackError(
+                f"{args.plan}: the plan was made for L = {plan.L:g} m but pole.toml has "
+                f"L = {cfgs.pole.L:g} m"
+            )
     natnet = parse_host_port(args.natnet or exp.mocap.server, "--natnet")
     link = MavlinkLink(args.connect, cfgs.vehicle, args.sysid, exp.link)
     mocap = None
     try:
         mocap = MocapClient(server=natnet, now=link.now, up_axis=exp.mocap.up_axis)
-        checks = check_all(cfgs, link, mocap, listen_s=args.listen, timeout_s=args.timeout)
+        checks = check_all(
+            cfgs, link, mocap, listen_s=args.listen, timeout_s=args.timeout, plan=plan
+        )
     finally:
         if mocap is not None:
             mocap.close()

@@ -15,7 +15,8 @@ pytestmark = pytest.mark.slow
 
 
 def _check(tmp: Path, config: Path | None = None, sitl_config: Path | None = None,
-           sitl_args: tuple[str, ...] = (), listen: float = 1.0):  # fmt: skip
+           sitl_args: tuple[str, ...] = (), listen: float = 1.0,
+           extra: tuple[str, ...] = ()):  # fmt: skip
     """Start a real-time SITL, run ``flightstack check`` at it: (exit code, {name: line})."""
     port = free_udp_port()
     argv = ["--mavlink", f"udpout:127.0.0.1:{port}", "--natnet", "127.0.0.1:0", "--realtime",
@@ -29,6 +30,7 @@ def _check(tmp: Path, config: Path | None = None, sitl_config: Path | None = Non
                "--natnet", f"{host}:{natnet}", "--listen", str(listen)]  # fmt: skip
         if config is not None:
             cmd += ["--config", str(config)]
+        cmd += list(extra)
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     finally:
         sitl.stop()
@@ -53,21 +55,44 @@ def _config(tmp: Path, name: str, files: dict[str, str]) -> Path:
     return d
 
 
+def _plan(tmp: Path) -> Path:
+    from planner.config import load_planner_configs
+    from planner.plan import save_plan
+    from planner.throw import plan_throw
+
+    pc = load_planner_configs(None)
+    return save_plan(plan_throw(pc.vehicle, pc.pole, pc.throw), tmp / "plan.json")
+
+
 def test_check_passes_on_the_simulated_lab(tmp_path):
-    rc, lines, proc = _check(tmp_path)
+    rc, lines, proc = _check(tmp_path, extra=("--plan", str(_plan(tmp_path))))
     assert rc == 0, proc.stdout + proc.stderr
     assert proc.stdout.splitlines()[-1].startswith("check: ready to fly")
     for name in ("vehicle", "MPC_THR_HOVER", "COM_OF_LOSS_T", "link round trip",
                  "motion capture", "rigid bodies", "mocap frames", "tracking", "mocap latency",
-                 "mocap noise", "vehicle position", "pole on vehicle", "external vision",
-                 "ATTITUDE rate"):  # fmt: skip
+                 "mocap noise", "vehicle position", "pole on vehicle", "throw in geofence",
+                 "external vision", "ATTITUDE rate"):  # fmt: skip
         assert lines.get(name, "").startswith("PASS"), (name, proc.stdout)
     assert "disarmed" in lines["vehicle"]
     # the SITL's parameters as read over MAVLink, the int one decoded byte-wise
     assert "1 s without setpoints, then holds" in lines["COM_OF_LOSS_T"]
     assert "200 Hz" in lines["mocap frames"]
+    # the balance starts the throw from the SITL's hover at 2 m: up past 6 m
+    room = lines["throw in geofence"].replace("-0.00", "0.00")
+    assert "from (0.00, 0.00, 2.00) m: up to z = 6." in room, room
     latency_ms = float(lines["mocap latency"].split()[1])
     assert 29.5 <= latency_ms <= 40.0  # the SITL's configured 30 ms, plus the hop here
+
+
+def test_check_fails_a_throw_that_leaves_the_geofence(tmp_path):
+    """A 3.5 m ceiling: fly would abort at the balance's start; check says so first."""
+    cfg = _config(tmp_path, "cfg", {"experiment.toml": "[safety]\nfence_max = [8.0, 5.0, 3.5]\n"})
+    rc, lines, proc = _check(tmp_path, config=cfg, extra=("--plan", str(_plan(tmp_path))))
+    assert rc == 1, proc.stdout + proc.stderr
+    room = lines["throw in geofence"]
+    assert room.startswith("FAIL") and "the vehicle reaches z = " in room, room
+    assert "beyond fence_max 3.50 m" in room and "the pole reaches z = " in room
+    assert lines["vehicle position"].startswith("PASS")  # it stands inside the fence
 
 
 def test_check_fails_on_a_body_motive_does_not_stream(tmp_path):

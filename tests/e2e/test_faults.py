@@ -61,7 +61,9 @@ def test_mavsdk_backend_flies_the_demo(tmp_path):
 
 
 SAFETY = {
-    "geofence": ("[safety]\nfence_max = [8.0, 5.0, 3.5]\n", []),
+    # the monitor in flight: the pre-check (which would abort before the balance,
+    # test_a_throw_that_leaves_the_geofence_is_not_flown) off
+    "geofence": ("[safety]\nfence_max = [8.0, 5.0, 3.5]\nfence_precheck = false\n", []),
     "tilt": ("[safety]\ntilt_max = 0.3\n", []),
     # the plan tilts the pole to 0.1 rad 1 s into the throw: a narrower "cup" trips
     # the monitor (an injected push makes the estimator reset first, see below)
@@ -75,6 +77,22 @@ SAFETY = {
     "link loss": (None, ["--sitl-arg=--inject=link_loss@6.3:3.0"]),
     "saturation": (None, ["--sitl-arg=--inject=thrust_loss@1.0:3.0:0.4"]),
 }
+
+
+def test_a_throw_that_leaves_the_geofence_is_not_flown(tmp_path):
+    """A 3.5 m ceiling: the throw's recovery would climb to about 6 m. At the balance's
+    start the run aborts, saying by how much, and lands: no throw with the pole in the
+    air to be cut short by the geofence monitor."""
+    cfg = config_dir(tmp_path, "[safety]\nfence_max = [8.0, 5.0, 3.5]\n")
+    run = run_demo(tmp_path / "run", "--config", str(cfg))
+    _aborted_and_landed(run, "balance: the throw from")
+    (line,) = [ln for ln in run.stderr.splitlines() if ln.startswith("flightstack demo:")]
+    assert "ABORT in balance" in line and "does not fit the geofence" in line, line
+    assert "the vehicle reaches z = " in line, line
+    assert "beyond fence_max 3.50 m" in line, line
+    assert run.event_time("phase throw") is None  # never thrown
+    # the pole would fly out of the box too: a warning beside the abort
+    assert any("the pole reaches z = " in text for _, text in run.events())
 
 
 @pytest.mark.parametrize("monitor", list(SAFETY))
