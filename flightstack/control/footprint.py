@@ -67,7 +67,7 @@ def throw_sweep(
     pole: PoleConfig,
     recover: RecoverConfig,
     height: float = 2.0,
-    depth: float = 30.0,
+    depth: float = 12.0,
 ) -> ThrowSweep:
     """The paths of the throw of ``plan`` (in the xz-plane) relative to its origin.
 
