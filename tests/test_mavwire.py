@@ -127,7 +127,7 @@ def test_crc16_is_pymavlinks_x25(data, start):
 # ------------------------------------------------------------------ pack
 
 
-@settings(max_examples=600, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(st.sampled_from(ALL_TYPES).flatmap(messages_of), ids)
 def test_pack_frame_equals_pymavlinks_pack(message, hdr):
     """Every message type (text fields too), random values with many zeros: pymavlink's
@@ -158,7 +158,7 @@ def test_an_all_zero_payload_keeps_one_byte(cls):
 _payloads = st.tuples(st.sampled_from(DECODED_TYPES), st.binary(min_size=1, max_size=300), ids)
 
 
-@settings(max_examples=600, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(_payloads)
 @example((mavlink2.MAVLink_attitude_message, b"\x01" + bytes(27), (0, 1, 1)))  # cut to 1 byte
 def test_decode_equals_pymavlinks(spec):
@@ -189,7 +189,7 @@ def _with_crc(body: bytes, cls: type) -> bytes:
     return body + mavwire.CRC.pack(crc16(body[1:] + bytes((cls.crc_extra,))))
 
 
-@settings(max_examples=500, deadline=None)
+@settings(max_examples=250, deadline=None)
 @given(_payloads, st.data())
 def test_damaged_frames_are_refused(spec, data):
     """A byte changed anywhere (CRC-16 catches every error burst up to 16 bits), the

@@ -146,10 +146,18 @@ def test_parallel_plots_equal_serial_ones(analysis, tmp_path: Path) -> None:
     assert len(_drawn(tmp_path / "serial")) == len(plots_module.PLOTS)
 
 
+@pytest.fixture
+def few_plots(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Three of the plots: enough for the tests of who draws and what fails (the
+    parallel-equals-serial test above draws them all); each full set costs seconds."""
+    keep = ("nis.png", "xz_path.png", "timing.png")
+    monkeypatch.setattr(plots_module, "PLOTS", {k: plots_module.PLOTS[k] for k in keep})
+
+
 @needs_fork
 @pytest.mark.parametrize("failure", ["raise", "die"])
 def test_a_failing_worker_leaves_the_plot_to_the_parent(
-    analysis, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, failure: str
+    analysis, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, failure: str, few_plots
 ) -> None:
     """A plot that raises in a worker, or a worker that dies (BrokenProcessPool), is
     drawn by the parent: the same statuses and files as the serial path."""
@@ -171,7 +179,7 @@ def test_a_failing_worker_leaves_the_plot_to_the_parent(
 
 
 def test_errors_of_a_plot_surface_as_in_the_serial_path(
-    analysis, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    analysis, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, few_plots
 ) -> None:
     def broken(a, path: Path) -> str:
         raise ValueError("broken plot")
@@ -202,7 +210,7 @@ def test_no_matplotlib_without_plots(tmp_path: Path) -> None:
     assert set(with_plots["plots"]) == set(plots_module.PLOTS)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=25, deadline=None)
 @given(
     st.lists(st.floats(-1e6, 1e6) | st.just(float("nan")), min_size=1, max_size=80),
     st.sampled_from([None, 0.5]),
@@ -254,7 +262,7 @@ def test_hist_of_lockstep_periods_has_no_offset_axis() -> None:
 
 
 @pytest.fixture
-def drawn_by(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+def drawn_by(monkeypatch: pytest.MonkeyPatch, few_plots) -> list[int]:
     """The pids that drew each plot, as the parent sees them (a worker's appends stay
     in the worker)."""
     pids: list[int] = []

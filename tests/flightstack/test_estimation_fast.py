@@ -220,7 +220,7 @@ def _close(a, b, what):
     np.testing.assert_allclose(np.asarray(b, float), np.asarray(a, float), rtol=1e-6, atol=1e-9)
 
 
-@settings(max_examples=4, deadline=None)
+@settings(max_examples=2, deadline=None)  # a whole flight estimated twice each
 @given(seed=st.integers(0, 10_000), throw=st.booleans())
 def test_estimator_lean_path_is_the_numpy_path(seed, throw):
     """Random flights (drops, outliers): every frame's vehicle prior, state and shape

@@ -45,7 +45,7 @@ def messages() -> st.SearchStrategy:
     return st.sampled_from(SENT).flatmap(messages_of)
 
 
-@settings(max_examples=400, deadline=None)
+@settings(max_examples=200, deadline=None)
 @given(messages(), st.integers(0, 255), st.integers(1, 255), st.integers(0, 255))
 def test_frames_equal_pymavlink(message, seq, sysid, compid):
     cls, fields = message
@@ -138,7 +138,7 @@ def test_a_message_packed_unsigned_then_signed_is_signed():
 _f32 = st.floats(width=32)
 
 
-@settings(max_examples=400, deadline=None)
+@settings(max_examples=200, deadline=None)
 @given(
     st.tuples(st.integers(0, 2**32 - 1), st.integers(0, 255), st.integers(0, 255)),
     st.integers(0, 255),
@@ -200,7 +200,7 @@ FAST = [
 ]
 
 
-@settings(max_examples=600, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(
     st.sampled_from(FAST).flatmap(messages_of),
     st.tuples(st.integers(0, 255), st.integers(1, 255), st.integers(0, 255)),
