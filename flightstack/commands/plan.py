@@ -15,9 +15,6 @@ from planner.config import (
     load_spec,
     resolve_file,
 )
-from planner.flight import plan_release_state, predict_flight
-from planner.plan import STATE_NAMES, save_plan
-from planner.throw import plan_throw
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -54,6 +51,12 @@ def _overrides(args: argparse.Namespace) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    # here, not at the top: every command's parser is built at start-up, and the
+    # planner's solver and scipy take ~1 s to import that the other commands do not need
+    from planner.flight import plan_release_state, predict_flight
+    from planner.plan import save_plan
+    from planner.throw import plan_throw
+
     vehicle = load_spec(VehicleConfig, resolve_file(args.config, "vehicle.toml"))
     pole = load_spec(PoleConfig, resolve_file(args.config, "pole.toml"))
     throw = load_spec(ThrowConfig, resolve_file(args.config, "throw.toml"), _overrides(args))
@@ -81,6 +84,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _summary(plan, flight, vehicle, throw, total: float) -> None:
+    from planner.plan import STATE_NAMES
+
     s = plan.solver
     print(
         f"throw (65): {s['status']}, {s['iterations']} iterations, solve "

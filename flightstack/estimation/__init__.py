@@ -9,17 +9,38 @@
   compiled call each (``[estimator] jit``).
 """
 
-from flightstack.estimation.config import EstimatorConfig
-from flightstack.estimation.estimator import (
-    ATTACHED,
-    FREE,
-    Divergence,
-    EstimatorEvent,
-    PoleVehicleEstimator,
-)
-from flightstack.estimation.pole_ekf import TOPIC_POLE, PoleEstimate, PoleEstimateMsg
-from flightstack.estimation.prediction import PolePrediction, predict_pole
-from flightstack.estimation.vehicle import TOPIC_VEHICLE, VehicleEstimate, VehicleEstimateMsg
+import importlib
+from typing import Any
+
+# Loaded on first use (PEP 562): the configs import ``estimation.config``, and the
+# estimator pulls in filterpy and scipy.stats (~2 s on a slow machine) that the
+# commands which only read configs (check, analyze, plan) do not need.
+_WHERE = {
+    "EstimatorConfig": "config",
+    "ATTACHED": "estimator",
+    "FREE": "estimator",
+    "Divergence": "estimator",
+    "EstimatorEvent": "estimator",
+    "PoleVehicleEstimator": "estimator",
+    "TOPIC_POLE": "pole_ekf",
+    "PoleEstimate": "pole_ekf",
+    "PoleEstimateMsg": "pole_ekf",
+    "PolePrediction": "prediction",
+    "predict_pole": "prediction",
+    "TOPIC_VEHICLE": "vehicle",
+    "VehicleEstimate": "vehicle",
+    "VehicleEstimateMsg": "vehicle",
+}
+
+
+def __getattr__(name: str) -> Any:
+    module = _WHERE.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value
+
 
 __all__ = [
     "ATTACHED",

@@ -14,26 +14,39 @@ from tests.conftest import FLIGHTSTACK
 pytestmark = pytest.mark.slow
 
 
-def _check(tmp: Path, config: Path | None = None, sitl_config: Path | None = None,
-           sitl_args: tuple[str, ...] = (), listen: float = 1.0,
-           extra: tuple[str, ...] = ()):  # fmt: skip
-    """Start a real-time SITL, run ``flightstack check`` at it: (exit code, {name: line})."""
+def _sitl(tmp: Path, sitl_config: Path | None = None) -> tuple[SitlProcess, int, str]:
+    """A real-time SITL sending MAVLink to a free port: (process, port, NatNet address)."""
     port = free_udp_port()
-    argv = ["--mavlink", f"udpout:127.0.0.1:{port}", "--natnet", "127.0.0.1:0", "--realtime",
-            *sitl_args]  # fmt: skip
+    argv = ["--mavlink", f"udpout:127.0.0.1:{port}", "--natnet", "127.0.0.1:0", "--realtime"]
     if sitl_config is not None:
         argv += ["--config", str(sitl_config)]
     sitl = SitlProcess(argv, tmp / "sitl.log")
     try:
         host, natnet = sitl.wait_ready(60.0)
-        cmd = [FLIGHTSTACK, "check", "--connect", f"udpin:127.0.0.1:{port}",
-               "--natnet", f"{host}:{natnet}", "--listen", str(listen)]  # fmt: skip
-        if config is not None:
-            cmd += ["--config", str(config)]
-        cmd += list(extra)
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-    finally:
+    except BaseException:
         sitl.stop()
+        raise
+    return sitl, port, f"{host}:{natnet}"
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    """One default real-time SITL for the checks that need no SITL config of their own
+    (each ``check`` binds the port it sends to in turn)."""
+    sitl, port, natnet = _sitl(tmp_path_factory.mktemp("lab"))
+    yield port, natnet
+    sitl.stop()
+
+
+def _run_check(port: int, natnet: str, config: Path | None = None, listen: float = 1.0,
+               extra: tuple[str, ...] = ()):  # fmt: skip
+    """``flightstack check`` at a SITL: (exit code, {name: line}, process)."""
+    cmd = [FLIGHTSTACK, "check", "--connect", f"udpin:127.0.0.1:{port}", "--natnet", natnet,
+           "--listen", str(listen)]  # fmt: skip
+    if config is not None:
+        cmd += ["--config", str(config)]
+    cmd += list(extra)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     return proc.returncode, _lines(proc), proc
 
 
@@ -64,8 +77,8 @@ def _plan(tmp: Path) -> Path:
     return save_plan(plan_throw(pc.vehicle, pc.pole, pc.throw), tmp / "plan.json")
 
 
-def test_check_passes_on_the_simulated_lab(tmp_path):
-    rc, lines, proc = _check(tmp_path, extra=("--plan", str(_plan(tmp_path))))
+def test_check_passes_on_the_simulated_lab(tmp_path, lab):
+    rc, lines, proc = _run_check(*lab, extra=("--plan", str(_plan(tmp_path))))
     assert rc == 0, proc.stdout + proc.stderr
     assert proc.stdout.splitlines()[-1].startswith("check: ready to fly")
     for name in ("vehicle", "MPC_THR_HOVER", "COM_OF_LOSS_T", "link round trip",
@@ -84,10 +97,10 @@ def test_check_passes_on_the_simulated_lab(tmp_path):
     assert 29.5 <= latency_ms <= 40.0  # the SITL's configured 30 ms, plus the hop here
 
 
-def test_check_fails_a_throw_that_leaves_the_geofence(tmp_path):
+def test_check_fails_a_throw_that_leaves_the_geofence(tmp_path, lab):
     """A 3.5 m ceiling: fly would abort at the balance's start; check says so first."""
     cfg = _config(tmp_path, "cfg", {"experiment.toml": "[safety]\nfence_max = [8.0, 5.0, 3.5]\n"})
-    rc, lines, proc = _check(tmp_path, config=cfg, extra=("--plan", str(_plan(tmp_path))))
+    rc, lines, proc = _run_check(*lab, config=cfg, extra=("--plan", str(_plan(tmp_path))))
     assert rc == 1, proc.stdout + proc.stderr
     room = lines["throw in geofence"]
     assert room.startswith("FAIL") and "the vehicle reaches z = " in room, room
@@ -95,9 +108,9 @@ def test_check_fails_a_throw_that_leaves_the_geofence(tmp_path):
     assert lines["vehicle position"].startswith("PASS")  # it stands inside the fence
 
 
-def test_check_fails_on_a_body_motive_does_not_stream(tmp_path):
+def test_check_fails_on_a_body_motive_does_not_stream(tmp_path, lab):
     cfg = _config(tmp_path, "cfg", {"experiment.toml": '[estimator]\npole_body = "stick"\n'})
-    rc, lines, proc = _check(tmp_path, config=cfg)
+    rc, lines, proc = _run_check(*lab, config=cfg)
     assert rc == 1, proc.stdout + proc.stderr
     assert lines["rigid bodies"].startswith("FAIL")
     assert "'stick'" in lines["rigid bodies"] and "seen: pole, vehicle" in lines["rigid bodies"]
@@ -111,7 +124,11 @@ def test_check_warns_of_a_wrong_thrust_mapping_and_noisy_mocap(tmp_path):
     mocap is 3x noisier than the estimator assumes: flyable, with two warnings."""
     cfg = _config(tmp_path, "cfg", {"vehicle.toml": "thrust_full = 26.0\n"})
     noisy = _config(tmp_path, "noisy", {"sitl.toml": "[mocap]\nnoise_pos = 0.003\n"})
-    rc, lines, proc = _check(tmp_path, config=cfg, sitl_config=noisy)
+    sitl, port, natnet = _sitl(tmp_path, noisy)
+    try:
+        rc, lines, proc = _run_check(port, natnet, config=cfg)
+    finally:
+        sitl.stop()
     assert rc == 0, proc.stdout + proc.stderr
     assert lines["MPC_THR_HOVER"].startswith("WARN"), lines["MPC_THR_HOVER"]
     assert "0.521 on the vehicle" in lines["MPC_THR_HOVER"]

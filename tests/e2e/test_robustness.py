@@ -45,9 +45,12 @@ def test_a_thrust_curve_that_is_off_is_estimated_and_compensated(tmp_path, misma
 def test_without_the_correction_the_balance_never_settles(tmp_path):
     """Why the correction is on by default: 15 % less thrust than configured leaves the
     hover LQR (no integral action) a steady height error beyond the settle tolerance."""
-    run = run_demo(tmp_path / "run", "--config", str(_config(tmp_path, 0.85, compensate=False)))
+    cfg = _config(tmp_path, 0.85, compensate=False)
+    with (cfg / "experiment.toml").open("a") as f:  # the steady error is there within 6 s
+        f.write("[balance]\ntimeout_s = 6.0\n")
+    run = run_demo(tmp_path / "run", "--config", str(cfg))
     assert run.returncode == 3, run.stderr[-400:]
-    assert "balance: not settled" in run.stderr, run.stderr[-400:]
+    assert "balance: not settled within 6 s" in run.stderr, run.stderr[-400:]
     sp = [m for _, m in run.topics()["/setpoint"]]
     assert all(m["thrust_scale"] == 1.0 for m in sp)
 

@@ -190,7 +190,7 @@ def test_errors_of_a_plot_surface_as_in_the_serial_path(
             plots_module.make_plots(analysis, tmp_path / str(workers), workers=workers)
 
 
-def test_no_matplotlib_without_plots(tmp_path: Path) -> None:
+def test_no_matplotlib_without_plots(tmp_path: Path, few_plots) -> None:
     run_dir = make_run(tmp_path / "run")
     code = (
         "import sys\n"

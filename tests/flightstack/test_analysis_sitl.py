@@ -25,11 +25,24 @@ def demo_dir(demo_run) -> Path:
 
 
 @pytest.mark.slow
+def _shape(obj):
+    """The types of a message, recursively (a float that becomes None shows here)."""
+    if isinstance(obj, dict):
+        return tuple((k, _shape(v)) for k, v in obj.items())
+    if isinstance(obj, list):
+        return ("list", tuple(sorted({_shape(v) for v in obj}, key=repr)))
+    return type(obj).__name__
+
+
 def test_real_logs_validate_against_their_schemas(demo_dir: Path) -> None:
+    """Every message of a new shape (its values' types, nested) is validated, and every
+    20th of the rest: jsonschema on all ~40,000 took 13 s; a value that turns None or
+    a field that appears is a new shape."""
     for name in ("run.mcap", "sitl.mcap"):
         reader = runlog.LogReader(demo_dir / name)
         validators: dict[str, jsonschema.protocols.Validator] = {}
-        count = 0
+        shapes: set = set()
+        count = validated = 0
         for rec in reader:
             v = validators.get(rec.topic)
             if v is None:
@@ -38,9 +51,13 @@ def test_real_logs_validate_against_their_schemas(demo_dir: Path) -> None:
                 cls.check_schema(schema)
                 assert viewer_problems(schema) == [], (name, rec.topic, viewer_problems(schema))
                 v = validators[rec.topic] = cls(schema)
-            v.validate(rec.data)
+            shape = (rec.topic, _shape(rec.data))
+            if shape not in shapes or count % 20 == 0:
+                shapes.add(shape)
+                v.validate(rec.data)
+                validated += 1
             count += 1
-        assert reader.complete and count > 1000, name
+        assert reader.complete and count > 1000 and validated >= count // 20, name
         assert reader.schemas["/events"][0] == "foxglove.Log"
     reader = runlog.LogReader(demo_dir / "run.mcap")
     for _ in reader.records(topics=["/setpoint"]):
