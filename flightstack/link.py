@@ -1242,9 +1242,11 @@ class MavlinkLink:
             self._timesync_sent[ts1] = time.monotonic()
             self._send(mavlink2.MAVLink_timesync_message(0, ts1))
             done = len(self.round_trips) + 1
+            # a lost request or answer costs one command timeout (a late answer still
+            # counts while the others go out)
             self._block_until(
                 lambda done=done: len(self.round_trips) >= done,
-                min(wall_limit, time.monotonic() + 0.5),
+                min(wall_limit, time.monotonic() + self.cfg.command_timeout_s),
             )
             if time.monotonic() >= wall_limit:
                 break
