@@ -21,7 +21,9 @@ def _config(tmp_path, mismatch: float = 1.0, compensate: bool = True, mocap: str
     return d
 
 
-@pytest.mark.parametrize("mismatch", [0.85, 1.2])
+# 15 % weak (the side where the thrust limit bites); the estimator's tests take k > 1
+# too (tests/flightstack/test_estimation.py), and each demo here costs ~10 s of the suite
+@pytest.mark.parametrize("mismatch", [0.85])
 def test_a_thrust_curve_that_is_off_is_estimated_and_compensated(tmp_path, mismatch):
     run = run_demo(tmp_path / "run", "--config", str(_config(tmp_path, mismatch)))
     assert run.returncode == 0, run.stderr[-600:]
@@ -77,6 +79,7 @@ def test_noisier_mocap_is_measured_before_the_flight_and_configured_away(tmp_pat
     mocap = "noise_pos = 0.003\nnoise_ang = 0.026\n"
     (tmp_path / "a").mkdir()
     cfg = _config(tmp_path / "a", mocap=mocap)
+    (cfg / "experiment.toml").write_text("[balance]\ntimeout_s = 8.0\n")  # it never settles
     run = run_demo(tmp_path / "a" / "run", "--config", str(cfg))
     assert run.returncode == 3, run.stderr[-400:]
     warned = [(t, text) for t, text in run.events() if "the estimator assumes" in text]

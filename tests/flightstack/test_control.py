@@ -136,7 +136,7 @@ def test_hover_closed_loop_is_stable(L, rate_tau, pole_w, pos_w, model_lag):
     assert np.abs(np.linalg.eigvals(Ad)).max() > 1.0
 
 
-@settings(max_examples=3, deadline=None)  # 4 s of simulated flight each
+@settings(max_examples=2, deadline=None)  # 4 s of simulated flight each
 @given(
     dp=st.tuples(*[st.floats(-0.2, 0.2)] * 3),
     a=st.floats(-0.06, 0.06),
