@@ -8,27 +8,17 @@ from __future__ import annotations
 
 import argparse
 
-from flightstack.commands.fly import parse_host_port
+from flightstack.commands.fly import add_lab_arguments, parse_host_port
 from flightstack.errors import FlightstackError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", help="config directory or experiment.toml (default configs/)")
-    parser.add_argument(
-        "--connect",
-        default="udpin:127.0.0.1:14540",
-        metavar="URL",
-        help="vehicle link, as for fly (default udpin:127.0.0.1:14540)",
-    )
-    parser.add_argument(
-        "--natnet", metavar="HOST:PORT", help="NatNet server (default [mocap] server)"
-    )
+    add_lab_arguments(parser)
     parser.add_argument(
         "--plan",
         metavar="PATH",
         help="also judge this plan's throw, from where the vehicle is, against the geofence",
     )
-    parser.add_argument("--sysid", type=int, default=1, help="vehicle system id (default 1)")
     parser.add_argument(
         "--listen",
         type=float,

@@ -21,7 +21,8 @@ from flightstack.errors import FlightstackError
 log = logging.getLogger(__name__)
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
+def add_lab_arguments(parser: argparse.ArgumentParser) -> None:
+    """--config, --connect, --natnet, --sysid: the vehicle and the mocap (fly, check)."""
     parser.add_argument("--config", help="config directory or experiment.toml (default configs/)")
     parser.add_argument(
         "--connect",
@@ -33,6 +34,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--natnet", metavar="HOST:PORT", help="NatNet server (default [mocap] server)"
     )
+    parser.add_argument("--sysid", type=int, default=1, help="vehicle system id (default 1)")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_lab_arguments(parser)
     parser.add_argument(
         "--plan", metavar="PATH", help="plan file (default: plan the throw from the configs now)"
     )
@@ -43,7 +49,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--lockstep", action="store_true", help="time from the SITL's tick markers (SITL only)"
     )
-    parser.add_argument("--sysid", type=int, default=1, help="vehicle system id (default 1)")
     parser.add_argument("--quiet", action="store_true", help="print only the result")
 
 
