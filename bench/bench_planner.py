@@ -96,7 +96,7 @@ def main() -> None:
 
     def cold():
         t0 = time.perf_counter()
-        tr = ThrowTranscription(throw.nodes)
+        tr = ThrowTranscription(throw.nodes, lag=throw.input_lag)
         t1 = time.perf_counter()
         sol = tr.solve(vehicle, pole, throw)
         t2 = time.perf_counter()

@@ -70,6 +70,8 @@ def check_all(
     else:
         for name in ("MPC_THR_HOVER", "COM_OF_LOSS_T", "link round trip"):
             out.append(Check(name, SKIP, "no vehicle"))
+    if plan is not None:
+        out.append(_check_plan_inner_loop(cfgs.vehicle, plan))
     mocap_ok = _check_mocap_server(mocap, timeout_s, out)
     est = cfgs.experiment.estimator
     bodies = (est.vehicle_body, est.pole_body)
@@ -364,6 +366,20 @@ def _check_position(cfgs, listened: _Listened, out: list[Check]) -> np.ndarray |
     else:
         out.append(Check("pole on vehicle", PASS, detail))
     return p
+
+
+def _check_plan_inner_loop(vehicle, plan) -> Check:
+    """The inner loop the plan was made for against vehicle.toml's (the throw's
+    commands are within the bounds for that one only)."""
+    mismatch = plan.inner_loop_mismatch(vehicle)
+    if mismatch is not None:
+        return Check("plan inner loop", WARN, mismatch)
+    return Check(
+        "plan inner loop",
+        PASS,
+        f"made for rate_tau {vehicle.rate_tau * 1e3:g} ms, thrust_tau "
+        f"{vehicle.thrust_tau * 1e3:g} ms, as vehicle.toml",
+    )
 
 
 def _check_throw_room(cfgs, plan, p_vehicle, out: list[Check]) -> None:

@@ -264,6 +264,9 @@ class Experiment:
     def _connect(self) -> None:
         self.now = self.t_ctl = self.t0 = self.clock.now()
         self._enter(CONNECT, getattr(self.link, "url", ""))
+        mismatch = self.plan.inner_loop_mismatch(self.vehicle)
+        if mismatch is not None:  # flyable maybe, but not what the tracking expects
+            self._event(mismatch, "WARNING")
         prio = self.cfg.timing.realtime_priority
         if prio > 0 and not getattr(self.clock, "lockstep", True):
             if request_realtime_priority(prio):

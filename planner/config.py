@@ -398,6 +398,15 @@ class ThrowConfig:
     max_final_error_ang: float = param(
         0.01, unit="rad", lo=1e-5, hi=1.0, doc="re-integration: largest angle error at T"
     )
+    input_lag: bool = param(
+        True,
+        unit="-",
+        doc="plan within what the vehicle's inner loop can follow: the commands that make "
+        "the lagged thrust and rates (thrust_tau, rate_tau) fly the plan stay within the "
+        "input bounds, and |dOmega_y/dt| <= ang_accel_max; false: the seed's problem "
+        "(65) alone, whose end asks for more than a 20 ms inner loop can do",
+        source="vehicle.toml inner-loop model (Hehn & D'Andrea 2011)",
+    )
     weights: ThrowWeights = section(ThrowWeights)
 
 

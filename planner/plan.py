@@ -28,6 +28,10 @@ REQUIRED_PARAMS = ("L", "m_p", "g", "T")
 SOLVER_FIELDS = ("status", "iterations", "solve_time_s", "cost")
 
 
+def _num(v, scale: float) -> str:
+    return f"{v * scale:g}" if isinstance(v, int | float) else repr(v)
+
+
 @dataclass
 class Plan:
     """A throw plan: states and inputs at the nodes ``t`` (0..T).
@@ -56,6 +60,26 @@ class Plan:
     def L(self) -> float:
         """Pole half-length the plan was made for, m."""
         return float(self.params["L"])
+
+    def inner_loop_mismatch(self, vehicle) -> str | None:
+        """How the inner loop this plan was made for (``params.input_lag``) differs
+        from ``vehicle`` (a :class:`planner.config.VehicleConfig`), or None. A plan
+        made without one (the seed's problem, or a file from before) says so."""
+        lag = self.params.get("input_lag")
+        if lag is None:
+            return (
+                "the plan was made without the vehicle's inner-loop lag (input_lag = false): "
+                "its commands may exceed the bounds at the end of the throw"
+            )
+        diffs = []
+        for key, unit, scale in (("thrust_tau", "ms", 1e3), ("rate_tau", "ms", 1e3),
+                                 ("ang_accel_max", "rad/s^2", 1.0)):  # fmt: skip
+            planned, have = lag.get(key), getattr(vehicle, key)
+            if not isinstance(planned, int | float) or abs(planned - have) > 1e-9 * max(1, have):
+                diffs.append(f"{key} {_num(planned, scale)} {unit} (vehicle.toml {have * scale:g})")
+        if not diffs:
+            return None
+        return "the plan was made for another inner loop: " + ", ".join(diffs)
 
     def input_at(self, t: float) -> np.ndarray:
         """(a_q, Omega_y) at time t: linear between nodes, held outside [0, T]."""

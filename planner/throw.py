@@ -73,7 +73,10 @@ __all__ = [
 NX, NU = 7, 2
 NZ = NX + NU  # decision values per node
 NY = NX + 2 * NU  # local variables of one interval: X_k, U_k, U_{k+1}
-NP = 5  # parameters: T, L, w_alpha, w_a, w_omega
+NP = 7  # parameters: T, L, w_alpha, w_a, w_omega, thrust_tau, rate_tau
+#: Per interval with the input lag (``ThrowConfig.input_lag``): the commands at its two
+#: ends that make the lagged inputs follow the plan (a_q, Omega_y each), and dOmega_y/dt.
+N_LAG = 5
 
 #: RK4 substeps per interval. One is enough for the Fig. 5 problem at 100 nodes
 #: (re-integration error ~1e-5 m, see tests/planner/test_throw.py); more for few nodes.
@@ -107,7 +110,7 @@ def _rk4_interval(substeps: int, nodes: int) -> ca.Function:
     y = ca.SX.sym("y", NY)
     p = ca.SX.sym("p", NP)
     x0, u0, u1 = y[:NX], y[NX:NZ], y[NZ:]
-    T, L, w_alpha, w_a, w_omega = (p[i] for i in range(NP))
+    T, L, w_alpha, w_a, w_omega = (p[i] for i in range(5))
     dt = T / nodes / substeps
 
     def rhs(x, tau):
@@ -125,6 +128,24 @@ def _rk4_interval(substeps: int, nodes: int) -> ca.Function:
         x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         J = J + dt / 6 * (l1 + 2 * l2 + 2 * l3 + l4)
     return ca.Function("interval", [y, p], [x, J])
+
+
+def _lag_commands(y, p, nodes: int):
+    """What one interval asks of the vehicle's lagged inputs: (N_LAG,) values.
+
+    The vehicle's thrust and body rates follow their commands c with first-order lags
+    (``vehicle.thrust_tau``, ``rate_tau``). They fly the plan's input u exactly when
+    c = u + tau du/dt; on an interval u is linear, so c is too, and it is within the
+    input bounds on the whole interval when it is at both ends. The vehicle's
+    angular acceleration is then du/dt of Omega_y, bounded by ``ang_accel_max``.
+    Without these the plan's last interval asks for ~300 m/s^3 and ~275 rad/s^2:
+    commands beyond the bounds a vehicle with a slower inner loop cannot make.
+    """
+    u0, u1 = y[NX:NZ], y[NZ:]
+    slope = (u1 - u0) * nodes / p[0]
+    tau = ca.vertcat(p[5], p[6])
+    c0, c1 = u0 + tau * slope, u1 + tau * slope
+    return ca.vertcat(c0[0], c1[0], c0[1], c1[1], slope[1])
 
 
 def _scatter(rows, cols, shape, triu=False):
@@ -150,22 +171,26 @@ def _scatter(rows, cols, shape, triu=False):
 class ThrowTranscription:
     """The NLP of problem (65) for a fixed node count, built once and solved many times."""
 
-    def __init__(self, nodes: int, substeps: int = RK4_SUBSTEPS) -> None:
+    def __init__(self, nodes: int, substeps: int = RK4_SUBSTEPS, lag: bool = False) -> None:
         if nodes < 2:
             raise PlannerError(f"nodes = {nodes}: need at least 2 intervals")
-        self.nodes, self.substeps = nodes, substeps
+        self.nodes, self.substeps, self.lag = nodes, substeps, lag
         N = nodes
+        # per interval: continuity (7), F_N at its first node (1), with the lag N_LAG more
+        self.n_c = NC = NX + 1 + (N_LAG if lag else 0)
         self.n_w = NZ * (N + 1)
-        self.n_g = (NX + 1) * N  # per interval: continuity (7), F_N at its first node (1)
+        self.n_g = NC * N
 
         interval = _rk4_interval(substeps, N)
         y = ca.SX.sym("y", NY)
         p = ca.SX.sym("p", NP)
         lam_f = ca.SX.sym("lam_f")
-        lam_c = ca.SX.sym("lam_c", NX + 1)
+        lam_c = ca.SX.sym("lam_c", NC)
         x_next, J = interval(y, p)
         fn = normal_force_2d(y[:NX], y[NX:NZ], p[1])  # (64) / m_p
         c = ca.vertcat(x_next, fn)
+        if lag:
+            c = ca.vertcat(c, _lag_commands(y, p, N))
         jac_c = ca.jacobian(c, y)
         grad_J = ca.gradient(J, y)
         hess = ca.triu(ca.hessian(lam_f * J + ca.dot(lam_c, c), y)[0])
@@ -182,9 +207,9 @@ class ThrowTranscription:
 
         # Jacobian of g: local blocks plus the -I of the continuity on X_{k+1}.
         jr, jc = np.array(jsp.get_triplet())
-        rows = [(NX + 1) * k + jr[None, :]]
+        rows = [NC * k + jr[None, :]]
         cols = [gidx[:, jc]]
-        rows.append((NX + 1) * k + np.arange(NX)[None, :])
+        rows.append(NC * k + np.arange(NX)[None, :])
         cols.append(NZ * (k + 1) + np.arange(NX)[None, :])
         self._jac_sp, S_jac = _scatter(
             np.concatenate([r.ravel() for r in rows]),
@@ -209,7 +234,7 @@ class ThrowTranscription:
         P = ca.repmat(pm, 1, N)
 
         def g_of(C):
-            return ca.vec(C - ca.vertcat(W[:NX, 1:], ca.MX.zeros(1, N)))
+            return ca.vec(C - ca.vertcat(W[:NX, 1:], ca.MX.zeros(NC - NX, N)))
 
         C, Js = local_fg.map(N)(Y, P)
         f = ca.sum2(Js)
@@ -228,7 +253,7 @@ class ThrowTranscription:
             "jac_g", [w, pm], [g_of(C2), ca.MX(self._jac_sp, jac_nz)],
             ["x", "p"], ["g", "jac_g_x"],
         )  # fmt: skip
-        hnz = local_h.map(N)(Y, P, ca.repmat(lf, 1, N), ca.reshape(lg, NX + 1, N))
+        hnz = local_h.map(N)(Y, P, ca.repmat(lf, 1, N), ca.reshape(lg, NC, N))
         hess_lag = ca.Function(
             "hess_lag", [w, pm, lf, lg], [ca.MX(self._hess_sp, ca.mtimes(S_hess, ca.vec(hnz)))],
             ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"],
@@ -257,9 +282,16 @@ class ThrowTranscription:
         end = np.r_[np.asarray(throw.s_T, float), np.asarray(throw.u_T, float)]
         lo[:NZ] = hi[:NZ] = start
         lo[-NZ:] = hi[-NZ:] = end
+        NC = self.n_c
         lbg = np.zeros(self.n_g)
         ubg = np.zeros(self.n_g)
-        ubg[NX :: NX + 1] = np.inf  # F_N >= 0
+        ubg[NX::NC] = np.inf  # F_N >= 0
+        if self.lag:
+            a = (vehicle.a_q_min, vehicle.a_q_max)
+            w, acc = vehicle.omega_max, vehicle.ang_accel_max
+            for j, (lo_j, hi_j) in enumerate([a, a, (-w, w), (-w, w), (-acc, acc)]):  # N_LAG
+                lbg[NX + 1 + j :: NC] = lo_j
+                ubg[NX + 1 + j :: NC] = hi_j
         return lo, hi, lbg, ubg
 
     def initial_guess(self, throw: ThrowConfig) -> np.ndarray:
@@ -282,9 +314,13 @@ class ThrowTranscription:
         if throw.substeps != self.substeps:
             throw = dataclasses.replace(throw, substeps=self.substeps)
         _check_request(vehicle, throw)
+        if throw.input_lag != self.lag:
+            raise PlannerError(
+                f"input_lag = {throw.input_lag} but this transcription was built with {self.lag}"
+            )
         lbx, ubx, lbg, ubg = self.bounds(vehicle, throw)
         wts = throw.weights
-        p = [throw.T, pole.L, wts.alpha, wts.a_q, wts.omega_y]
+        p = [throw.T, pole.L, wts.alpha, wts.a_q, wts.omega_y, vehicle.thrust_tau, vehicle.rate_tau]
         args = {"p": p, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
         if warm is None:
             solver = self.solver("cold")
@@ -345,9 +381,12 @@ class ThrowSolution:
 
 
 @functools.lru_cache(maxsize=8)
-def transcription(nodes: int, substeps: int = RK4_SUBSTEPS) -> ThrowTranscription:
-    """A built (cached) transcription for ``nodes`` intervals."""
-    return ThrowTranscription(nodes, substeps)
+def transcription(
+    nodes: int, substeps: int = RK4_SUBSTEPS, lag: bool = False
+) -> ThrowTranscription:
+    """A built (cached) transcription for ``nodes`` intervals (``lag``: the input lag's
+    constraints, :func:`_lag_commands`)."""
+    return ThrowTranscription(nodes, substeps, lag)
 
 
 # --------------------------------------------------------------------------- checks
@@ -457,6 +496,14 @@ def build_plan(
             "a_q_max": vehicle.a_q_max,
             "omega_max": vehicle.omega_max,
         },
+        # the inner loop the plan was made for (None: the seed's (65) without it)
+        "input_lag": {
+            "thrust_tau": vehicle.thrust_tau,
+            "rate_tau": vehicle.rate_tau,
+            "ang_accel_max": vehicle.ang_accel_max,
+        }
+        if throw.input_lag
+        else None,
         "transcription": f"multiple shooting, RK4 x{sol.substeps} per interval, "
         "inputs piecewise linear",
         "state_names": list(STATE_NAMES),
@@ -484,7 +531,7 @@ def plan_throw(
     Raises DesignConditionError, InfeasibleProblemError or VerificationError.
     """
     check_design_condition(pole, throw)
-    trans = trans or transcription(throw.nodes, throw.substeps)
+    trans = trans or transcription(throw.nodes, throw.substeps, throw.input_lag)
     sol = trans.solve(vehicle, pole, throw, warm=warm)
     plan = build_plan(sol, vehicle, pole, throw)
     check_verification(plan)

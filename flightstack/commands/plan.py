@@ -34,6 +34,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="cost weights of (65)",
     )  # fmt: skip
     parser.add_argument(
+        "--no-input-lag", action="store_true",
+        help="the seed's problem (65) alone, not limited to what the vehicle's inner loop "
+        "can follow (throw.toml input_lag)",
+    )  # fmt: skip
+    parser.add_argument(
         "--catch-height", type=float, metavar="Z",
         help="also report when and where the pole's lower tip descends through Z (m)",
     )  # fmt: skip
@@ -45,6 +50,8 @@ def _overrides(args: argparse.Namespace) -> dict:
                        ("s_T", args.s_T), ("u_T", args.u_T)):  # fmt: skip
         if value is not None:
             over[key] = list(value) if isinstance(value, list) else value
+    if args.no_input_lag:
+        over["input_lag"] = False
     if args.weights is not None:
         over["weights"] = dict(zip(("alpha", "a_q", "omega_y"), args.weights, strict=True))
     return over
@@ -103,6 +110,14 @@ def _summary(plan, flight, vehicle, throw, total: float) -> None:
         f"{vehicle.a_q_max:g}]) m/s^2, max |omega_y| {np.abs(w).max():.2f} "
         f"(bound {vehicle.omega_max:g}) rad/s"
     )
+    lag = plan.params.get("input_lag")
+    if lag:
+        print(
+            f"  within the inner loop: thrust_tau {1e3 * lag['thrust_tau']:g} ms, rate_tau "
+            f"{1e3 * lag['rate_tau']:g} ms, |dOmega_y/dt| <= {lag['ang_accel_max']:g} rad/s^2"
+        )
+    else:
+        print("  without the inner loop's lag (input_lag = false): the seed's (65) alone")
     fn = plan.F_N_per_mass
     print(f"  F_N/m_p: min {fn.min():.4f} m/s^2, at T {fn[-1]:.4f} m/s^2 (release when 0)")
     v = plan.verification

@@ -83,8 +83,8 @@ def test_check_passes_on_the_simulated_lab(tmp_path, lab):
     assert proc.stdout.splitlines()[-1].startswith("check: ready to fly")
     for name in ("vehicle", "MPC_THR_HOVER", "COM_OF_LOSS_T", "link round trip",
                  "motion capture", "rigid bodies", "mocap frames", "tracking", "mocap latency",
-                 "mocap noise", "vehicle position", "pole on vehicle", "throw in geofence",
-                 "external vision", "ATTITUDE rate"):  # fmt: skip
+                 "mocap noise", "vehicle position", "pole on vehicle", "plan inner loop",
+                 "throw in geofence", "external vision", "ATTITUDE rate"):  # fmt: skip
         assert lines.get(name, "").startswith("PASS"), (name, proc.stdout)
     assert "disarmed" in lines["vehicle"]
     # the SITL's parameters as read over MAVLink, the int one decoded byte-wise
@@ -98,14 +98,18 @@ def test_check_passes_on_the_simulated_lab(tmp_path, lab):
 
 
 def test_check_fails_a_throw_that_leaves_the_geofence(tmp_path, lab):
-    """A 3.5 m ceiling: fly would abort at the balance's start; check says so first."""
-    cfg = _config(tmp_path, "cfg", {"experiment.toml": "[safety]\nfence_max = [8.0, 5.0, 3.5]\n"})
+    """A 3.5 m ceiling: fly would abort at the balance's start; check says so first. And
+    vehicle.toml's rate loop is not the one the plan was made for: a warning."""
+    cfg = _config(tmp_path, "cfg", {"experiment.toml": "[safety]\nfence_max = [8.0, 5.0, 3.5]\n",
+                                    "vehicle.toml": "rate_tau = 0.05\n"})  # fmt: skip
     rc, lines, proc = _run_check(*lab, config=cfg, extra=("--plan", str(_plan(tmp_path))))
     assert rc == 1, proc.stdout + proc.stderr
     room = lines["throw in geofence"]
     assert room.startswith("FAIL") and "the vehicle reaches z = " in room, room
     assert "beyond fence_max 3.50 m" in room and "the pole reaches z = " in room
     assert lines["vehicle position"].startswith("PASS")  # it stands inside the fence
+    loop = lines["plan inner loop"]
+    assert loop.startswith("WARN") and "rate_tau 20 ms (vehicle.toml 50)" in loop, loop
 
 
 def test_check_fails_on_a_body_motive_does_not_stream(tmp_path, lab):

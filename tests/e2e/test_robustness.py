@@ -4,6 +4,8 @@ one (issue 3's thrust mismatch: the estimator's thrust scale k corrects the setp
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -97,3 +99,21 @@ def test_noisier_mocap_is_measured_before_the_flight_and_configured_away(tmp_pat
     assert run.summary()["success"] is True
     assert not [text for _, text in run.events() if "the estimator assumes" in text]
     assert run.event_time("mocap noise while still: 3.") is not None  # measured, no warning
+
+
+def test_a_slow_inner_loop_flies_the_plan_made_for_it(tmp_path):
+    """Thrust and rate loops 3x slower than the default 20 ms (vehicle.toml, read by the
+    SITL and the flight stack alike): the plan keeps the commands that make them follow
+    it within the bounds (throw.toml input_lag), so the throw succeeds. The seed's plan
+    alone asks such a vehicle for thrust below a_q_min and 275 rad/s^2 at its end
+    (tests/planner/test_throw_lag.py) and missed the release by 7.5 cm here."""
+    d = tmp_path / "config"
+    d.mkdir()
+    (d / "vehicle.toml").write_text("rate_tau = 0.06\nthrust_tau = 0.06\n")
+    run = run_demo(tmp_path / "run", "--config", str(d))
+    assert run.returncode == 0, run.stderr[-600:]
+    assert run.summary()["success"] is True, run.summary().get("success_reasons")
+    plan = json.loads((run.dir / "plan.json").read_text())
+    assert plan["params"]["input_lag"]["rate_tau"] == 0.06
+    throw = [m for _, m in run.topics()["/setpoint"] if m["phase"] == "throw"]
+    assert len(throw) > 200 and sum(m["saturated"] for m in throw) <= 2  # the seed's plan: 7

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -37,6 +38,7 @@ def test_file_has_exactly_the_design_format(plan_file):
     p = data["params"]
     assert p["L"] == 0.62 and p["m_p"] == 0.02 and p["g"] == 9.81 and p["T"] == 2.5
     assert set(p["bounds"]) == {"a_q_min", "a_q_max", "omega_max"}
+    assert p["input_lag"] == {"thrust_tau": 0.02, "rate_tau": 0.02, "ang_accel_max": 200.0}
     assert set(p["weights"]) == {"alpha", "a_q", "omega_y"}
     assert data["t"][0] == 0.0 and data["t"][-1] == 2.5
     assert len(data["F_N_per_mass"]) == len(data["t"]) == len(data["state"]["theta"])
@@ -118,3 +120,16 @@ def test_state_at_matches_nodes_and_the_model_between_them(plan):
         t = t0 + s * (t1 - t0)
         np.testing.assert_allclose(plan.state_at(t), sol.sol(t), atol=1e-5)
     np.testing.assert_allclose(plan.state_at(plan.T + 5), plan.state[-1])
+
+
+def test_a_plan_says_which_inner_loop_it_was_made_for(plan):
+    from planner.config import VehicleConfig
+
+    vehicle = VehicleConfig()  # the shipped defaults, which the fixture's plan was made for
+    assert plan.inner_loop_mismatch(vehicle) is None
+    slow = dataclasses.replace(vehicle, rate_tau=0.06, ang_accel_max=150.0)
+    text = plan.inner_loop_mismatch(slow)
+    assert "rate_tau 20 ms (vehicle.toml 60)" in text and "ang_accel_max 200" in text
+    assert "thrust_tau" not in text
+    seed = dataclasses.replace(plan, params={**plan.params, "input_lag": None})
+    assert "without the vehicle's inner-loop lag" in seed.inner_loop_mismatch(vehicle)

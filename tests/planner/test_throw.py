@@ -132,7 +132,7 @@ def test_coarse_plan_fails_verification_and_is_not_written(cfg, tmp_path):
     """10 intervals, 1 RK4 step each: the shooting error exceeds 1 cm / 0.01 rad."""
     throw = dataclasses.replace(cfg.throw, nodes=10, substeps=1)
     with pytest.raises(VerificationError, match="plan not written"):
-        plan_throw(cfg.vehicle, cfg.pole, throw, ThrowTranscription(10, 1))
+        plan_throw(cfg.vehicle, cfg.pole, throw, ThrowTranscription(10, 1, throw.input_lag))
 
 
 def test_corrupted_input_is_refused_by_save_plan(plan, cfg, tmp_path):
@@ -150,7 +150,7 @@ def test_corrupted_input_is_refused_by_save_plan(plan, cfg, tmp_path):
 
 
 def test_warm_start_reaches_the_cold_solution_in_fewer_iterations(cfg):
-    trans = transcription(cfg.throw.nodes)
+    trans = transcription(cfg.throw.nodes, lag=cfg.throw.input_lag)
     base = trans.solve(cfg.vehicle, cfg.pole, cfg.throw)
     s_T = np.array(cfg.throw.s_T) + [0.03, -0.04, 0.0, 0.0, 0.02, -0.02, 0.0]
     throw = dataclasses.replace(cfg.throw, s_T=tuple(s_T))
@@ -183,12 +183,13 @@ def test_flightstack_plan_command_writes_plan_and_figure(tmp_path):
     assert "apex z =" in text and "lands" in text and "lower tip through z = 1.5 m" in text
 
 
-def test_hand_assembled_derivatives_equal_casadi_ad():
+@pytest.mark.parametrize("lag", [False, True], ids=["seed", "input lag"])
+def test_hand_assembled_derivatives_equal_casadi_ad(lag):
     """grad_f, jac_g and the Lagrangian Hessian given to Ipopt equal CasADi's own AD of the
     NLP (the scatter of overlapping interval blocks is where a bug would hide)."""
     import casadi as ca
 
-    tr = ThrowTranscription(6, 2)
+    tr = ThrowTranscription(6, 2, lag)
     nlp = tr._nlp
     x, p = nlp["x"], nlp["p"]
     lam_f, lam_g = ca.MX.sym("lf"), ca.MX.sym("lg", tr.n_g)
@@ -200,7 +201,7 @@ def test_hand_assembled_derivatives_equal_casadi_ad():
     rng = np.random.default_rng(3)
     for _ in range(3):
         xv = rng.normal(size=tr.n_w)
-        pv = [2.5, 0.62, 1.5, 1.0, 8.0]
+        pv = [2.5, 0.62, 1.5, 1.0, 8.0, 0.03, 0.05]
         lf, lg = rng.normal(), rng.normal(size=tr.n_g)
         g_ref, J_ref, H_ref = (np.asarray(ca.densify(v)) for v in ref(xv, pv, lf, lg))
         _, grad = tr._derivs["grad_f"](xv, pv)
