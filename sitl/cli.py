@@ -138,6 +138,7 @@ def run(args: argparse.Namespace) -> int:
         "t": round(s["t"], 3),
         "ticks": s["ticks"],
         "lockstep_timeouts": s["lockstep_timeouts"],
+        "poll_pauses": s["poll_pauses"],
     }
     print(f"sitl: stopped {json.dumps(brief)}", file=sys.stderr)
     return 0

@@ -230,6 +230,8 @@ class SitlServer:
             "t": self.world.t,
             "ticks": self.ticks,
             "lockstep_timeouts": self.waiter.timeouts,
+            # lockstep: waits that stopped polling for the client (spinwait.PollBudget)
+            "poll_pauses": getattr(getattr(self.waiter, "poll_budget", None), "pauses", 0),
             **self.stats,
             "vehicles": [],
             "natnet": self.mocap.stats if self.mocap else {},

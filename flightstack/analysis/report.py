@@ -203,7 +203,8 @@ def lag_warning(s: dict[str, Any]) -> str | None:
         return None
     return (
         f"the vehicle's rate lag ({lag['tau_s'] * 1e3:.1f} ms) is not vehicle.toml's rate_tau "
-        f"({conf * 1e3:.0f} ms): set it there, the controllers and the estimator model it"
+        f"({conf * 1e3:.0f} ms): set it there and plan again; the plan, the controllers and "
+        "the estimator model it"
     )
 
 
