@@ -14,6 +14,16 @@ import numpy as np  # noqa: E402
 from planner.plan import Plan  # noqa: E402
 
 
+def _lag_commands(t, u, taus) -> tuple[np.ndarray, np.ndarray]:
+    """Per interval c = u + tau du/dt from its start to its end (NaN between, for plot)."""
+    slope = np.diff(u, axis=0) / np.diff(t)[:, None]
+    c0, c1 = u[:-1] + np.asarray(taus) * slope, u[1:] + np.asarray(taus) * slope
+    n = len(t) - 1
+    tt = np.column_stack([t[:-1], t[1:], np.full(n, np.nan)]).ravel()
+    c = np.stack([c0, c1, np.full_like(c0, np.nan)], axis=1).reshape(3 * n, 2)
+    return tt, c
+
+
 def plot_plan(plan: Plan, path: Path | str, flight=None) -> Path:
     """Write the figure of ``plan`` to ``path`` (PNG/PDF/SVG by suffix).
 
@@ -50,6 +60,12 @@ def plot_plan(plan: Plan, path: Path | str, flight=None) -> Path:
         if w is not None:
             for y in (-w, w):
                 ax[1, 2].axhline(y, color="k", ls="--", lw=0.8)
+    lag = plan.params.get("input_lag")
+    if lag:  # what the vehicle is commanded so that its lagged inputs fly the plan
+        tt, c = _lag_commands(t, u, (lag["thrust_tau"], lag["rate_tau"]))
+        for i, a in ((0, ax[1, 1]), (1, ax[1, 2])):
+            a.plot(tt, c[:, i], "C3:", lw=1.0, label="command (lag)")
+            a.legend(loc="best", fontsize=8)
     ax[2, 0].axhline(0.0, color="k", lw=0.8)
     s_T = plan.params.get("s_T")
     if s_T:

@@ -90,3 +90,16 @@ def test_the_seeds_plan_asks_a_slow_inner_loop_for_more_than_it_has(cfg):
     assert miss["seed"] > 0.02 and miss["aware"] < 0.005, miss
     # The price: a little more of the cost (65) for the same release.
     assert seed.solver["cost"] < aware.solver["cost"] < 1.1 * seed.solver["cost"]
+
+
+def test_the_figure_draws_the_commands_the_plan_was_checked_with(cfg):
+    from planner.plot import _lag_commands
+
+    plan = plan_throw(cfg.vehicle, cfg.pole, cfg.throw)
+    taus = np.array([cfg.vehicle.thrust_tau, cfg.vehicle.rate_tau])
+    tt, c = _lag_commands(np.asarray(plan.t), np.asarray(plan.input), taus)
+    c0, c1, _ = _commands(plan, taus)
+    np.testing.assert_array_equal(c[0::3], c0)
+    np.testing.assert_array_equal(c[1::3], c1)
+    assert np.isnan(c[2::3]).all() and np.isnan(tt[2::3]).all()
+    np.testing.assert_array_equal(tt[0::3], plan.t[:-1])
