@@ -89,7 +89,10 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=7)
     args = ap.parse_args()
     c = load_planner_configs()
-    vehicle, pole, throw = c.vehicle, c.pole, c.throw
+    vehicle, pole, shipped = c.vehicle, c.pole, c.throw
+    # The seed's problem (65) alone, as the Opti formulation states it; the shipped
+    # configs' plan (input_lag: the inner loop's rows as well) is timed after it.
+    throw = dataclasses.replace(shipped, input_lag=False)
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     print(f"machine: {platform.processor() or platform.machine()}, {platform.python_version()}, "
           f"casadi {ca.__version__}, nodes {throw.nodes}, RK4 substeps {RK4_SUBSTEPS}")  # fmt: skip
@@ -157,6 +160,24 @@ def main() -> None:
         pt.append(time.perf_counter() - t0)
     print(f"predict_flight (apex, tip at 1.5 m, landing after {f.landing_time:.2f} s): "
           f"median {ms(statistics.median(pt))}  max {ms(max(pt))}")  # fmt: skip
+    lag_cold, lag_warm = [], []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        tl = ThrowTranscription(shipped.nodes, lag=True)
+        lsol = tl.solve(vehicle, pole, shipped)
+        lag_cold.append(time.perf_counter() - t0)
+    tl.solver("warm")
+    for _ in range(args.repeats * 3):
+        d = np.zeros(7)
+        d[0:2] = rng.uniform(-0.05, 0.05, 2)
+        d[4:6] = rng.uniform(-0.03, 0.03, 2)
+        pert = dataclasses.replace(shipped, s_T=tuple(np.array(shipped.s_T) + d))
+        t0 = time.perf_counter()
+        tl.solve(vehicle, pole, pert, warm=lsol)
+        lag_warm.append(time.perf_counter() - t0)
+    print(f"with the inner loop (throw.toml input_lag, the shipped default): cold "
+          f"{ms(statistics.median(lag_cold))}  warm {ms(statistics.median(lag_warm))} "
+          f"(medians; {lsol.iterations} it, cost {lsol.cost:.6f})")  # fmt: skip
     ok = cold_med <= 0.1 and warm_med <= 0.015 and o_total / cold_med >= 10
     print(f"targets (cold <= 100 ms, warm <= 15 ms, >= 10x Opti): {'met' if ok else 'MISSED'}")
 
