@@ -170,6 +170,15 @@ class BalanceConfig:
         0.015, unit="rad", lo=0.001, hi=0.5, doc="pole tilt from the vertical"
     )
     pole_rate_tol: float = param(0.1, unit="rad/s", lo=0.001, hi=5.0, doc="pole tilt rate")
+    yaw_rate: float = param(
+        0.5,
+        unit="rad/s",
+        lo=0.05,
+        hi=3.0,
+        doc="speed of the hover reference's heading turning to the throw's (yaw 0: the "
+        "plan's x is the mocap frame's +x), from wherever the vehicle faced",
+    )
+    yaw_tol: float = param(0.03, unit="rad", lo=0.001, hi=0.5, doc="heading error to the throw's")
     filter_s: float = param(
         0.2,
         unit="s",

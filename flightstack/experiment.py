@@ -66,6 +66,10 @@ FLYING = (BALANCE, THROW, RECOVER)
 #: exit status of ``flightstack fly`` after an abort
 EXIT_ABORT = 3
 
+#: the throw's heading: the plan's x axis is the mocap frame's +x (the footprint, the
+#: recovery's back-off and the analysis take it so); the balance turns the vehicle to it
+THROW_YAW = 0.0
+
 #: progress lines of WARNING events start so (the commands show them even with --quiet)
 WARNING_PREFIX = "warning: "
 
@@ -596,15 +600,21 @@ class Experiment:
             raise AbortExperiment(f"balance: {where} does not fit the geofence: {problems}")
 
     def _move_reference(self) -> bool:
-        """Move the hover reference toward the balance target; True once there."""
+        """Move the hover reference toward the balance target and turn its heading to
+        the throw's; True once both are there."""
+        b = self.cfg.balance
+        turn = math.remainder(THROW_YAW - self.balance.yaw_ref, 2.0 * math.pi)
+        yaw_step = b.yaw_rate * self.dt
+        turned = abs(turn) <= yaw_step
+        yaw = THROW_YAW if turned else self.balance.yaw_ref + math.copysign(yaw_step, turn)
         d = self.balance_target - self.balance.p_ref
         dist = float(np.linalg.norm(d))
-        step = self.cfg.balance.climb_speed * self.dt
+        step = b.climb_speed * self.dt
         if dist <= step:
-            self.balance.set_reference(self.balance_target, self.balance.yaw_ref)
-            return True
-        v = d / dist * self.cfg.balance.climb_speed
-        self.balance.set_reference(self.balance.p_ref + v * self.dt, self.balance.yaw_ref, v)
+            self.balance.set_reference(self.balance_target, yaw)
+            return turned
+        v = d / dist * b.climb_speed
+        self.balance.set_reference(self.balance.p_ref + v * self.dt, yaw, v)
         return False
 
     def _step_balance(self, s: ControlState | None) -> Command:
@@ -623,11 +633,12 @@ class Experiment:
                 np.linalg.norm(s.v),
                 math.hypot(s.a, s.b) / self.pole.L,
                 math.hypot(s.a_dot, s.b_dot) / self.pole.L,
+                abs(math.remainder(s.yaw - THROW_YAW, 2.0 * math.pi)),
             ]
         )
         k = min(1.0, self.dt / b.filter_s) if b.filter_s > 0 else 1.0
         self._settle = raw if self._settle is None else self._settle + k * (raw - self._settle)
-        tol = np.array([b.pos_tol_m, b.vel_tol, b.pole_tilt_tol, b.pole_rate_tol])
+        tol = np.array([b.pos_tol_m, b.vel_tol, b.pole_tilt_tol, b.pole_rate_tol, b.yaw_tol])
         settled = s.pole_attached and bool(np.all(self._settle <= tol))
         if not settled:
             self.settled_since = None
@@ -645,7 +656,8 @@ class Experiment:
             f = self._settle
             raise AbortExperiment(
                 f"balance: not settled within {b.timeout_s:g} s (position error {f[0]:.3f} m, "
-                f"speed {f[1]:.3f} m/s, pole tilt {f[2]:.3f} rad, tilt rate {f[3]:.3f} rad/s)"
+                f"speed {f[1]:.3f} m/s, pole tilt {f[2]:.3f} rad, tilt rate {f[3]:.3f} rad/s, "
+                f"heading {f[4]:.3f} rad)"
             )
         return self.balance.compute(s, self.lag.a_q, self.lag.omega)
 

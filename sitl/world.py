@@ -73,6 +73,14 @@ class PhysicsConfig:
         doc="start point of vehicle 1 (z ignored for start = ground); the seed's throw dips "
         "1.0 m below where it starts",
     )
+    start_yaw: float = param(
+        0.0,
+        unit="deg",
+        lo=-180.0,
+        hi=180.0,
+        doc="heading of the vehicles at the start, from +x toward +y (a vehicle set down "
+        "by hand never faces exactly +x)",
+    )
     vehicle_spacing: float = param(
         2.0, unit="m", lo=0.0, hi=50.0, doc="vehicles 2..N start this far apart along +y"
     )
@@ -274,7 +282,8 @@ class World:
         for i in range(n_vehicles):
             x = np.zeros(dyn.NV)
             x[0:3] = (x0, y0 + i * physics.vehicle_spacing, z0 if hover else physics.ground_z)
-            x[6] = 1.0
+            half = math.radians(physics.start_yaw) / 2.0
+            x[6], x[9] = math.cos(half), math.sin(half)  # (w, x, y, z) about +z
             veh = _Vehicle(x=x, armed=hover, held=hover, on_ground=not hover)
             if hover:
                 x[13] = models.G

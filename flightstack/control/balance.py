@@ -91,11 +91,19 @@ class BalanceController:
         """The LQR state: deviation from hover at the reference (with pole if attached)."""
         if self._yaw_rot[0] != self.yaw_ref:  # yaw_ref is a plain attribute: set any time
             self._yaw_rot = (self.yaw_ref, yaw_rotation(self.yaw_ref))
-        phi = rotation_error(s.R, self._yaw_rot[1])
-        # One array from floats (the same differences as the numpy expressions)
-        x = [*(s.p - self.p_ref).tolist(), *(s.v - self.v_ref).tolist(), *phi.tolist()]
+        Rz = self._yaw_rot[1]
+        phi = rotation_error(s.R, Rz)
+        # The hover model is linearised at yaw 0 and the same for every yaw: the world
+        # errors go into the reference's yaw frame (x along its heading), as the
+        # attitude error already is; at yaw_ref = 0 the very same numbers.
+        c, si = Rz[0, 0], Rz[1, 0]
+        ex, ey, ez = (s.p - self.p_ref).tolist()
+        vx, vy, vz = (s.v - self.v_ref).tolist()
+        x = [c * ex + si * ey, c * ey - si * ex, ez, c * vx + si * vy, c * vy - si * vx, vz,
+             *phi.tolist()]  # fmt: skip
         if s.pole_attached:
-            x += (s.a, s.b, s.a_dot, s.b_dot)
+            a, b, ad, bd = s.a, s.b, s.a_dot, s.b_dot
+            x += (c * a + si * b, c * b - si * a, c * ad + si * bd, c * bd - si * ad)
         if self.lagged:
             w = (0.0, 0.0, 0.0) if lag_omega is None else lag_omega
             x += (lag_a_q - G, *w)

@@ -5,6 +5,7 @@ one (issue 3's thrust mismatch: the estimator's thrust scale k corrects the setp
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -117,3 +118,26 @@ def test_a_slow_inner_loop_flies_the_plan_made_for_it(tmp_path):
     assert plan["params"]["input_lag"]["rate_tau"] == 0.06
     throw = [m for _, m in run.topics()["/setpoint"] if m["phase"] == "throw"]
     assert len(throw) > 200 and sum(m["saturated"] for m in throw) <= 2  # the seed's plan: 7
+
+
+def test_a_vehicle_set_down_facing_away_is_turned_to_the_throw(tmp_path):
+    """The SITL's vehicle starts yawed 150 deg (a vehicle is set down by hand facing
+    anywhere): the balance holds the pole at that heading, turns the vehicle to the
+    throw's (+x of the mocap frame) and throws to success. (The balance diverged at 60
+    deg while it took world errors for body ones.)"""
+    d = tmp_path / "config"
+    d.mkdir()
+    (d / "sitl.toml").write_text("[physics]\nstart_yaw = 150.0\n")
+    run = run_demo(tmp_path / "run", "--config", str(d))
+    assert run.returncode == 0, run.stderr[-600:]
+    assert run.summary()["success"] is True, run.summary().get("success_reasons")
+    truth = run.topics("sitl.mcap")["/truth/vehicle"]
+
+    def heading(q):
+        w, x, y, z = q
+        return math.degrees(math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+    assert abs(heading(truth[0][1]["q"]) - 150.0) < 1.0
+    t_throw = run.event_time("phase throw")
+    at_throw = next(m for t, m in truth if t >= t_throw)
+    assert abs(heading(at_throw["q"])) < 2.0  # within [balance] yaw_tol, 0.03 rad

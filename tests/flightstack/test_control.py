@@ -23,6 +23,7 @@ from flightstack.control import (
     saturate,
 )
 from flightstack.control.recover import predict_pole, segment_distance, stop_offset
+from flightstack.control.state import yaw_rotation
 from planner.config import PoleConfig, ThrowConfig, VehicleConfig
 from planner.models import (
     G,
@@ -160,6 +161,63 @@ def test_lqr_reduces_perturbation_on_nonlinear_model(balance, dp, a, b, a_dot):
     x1 = np.linalg.norm(balance.deviation(sim.state())[:13])
     assert x1 < 0.1 * x0 + 1e-3
     assert tilt_max < POLE.cup_tilt_limit
+
+
+def _yawed(s: ControlState, psi: float) -> ControlState:
+    """``s`` turned by ``psi`` about the world z axis (vehicle, velocity, pole offsets)."""
+    Rz = yaw_rotation(psi)
+    c, si = math.cos(psi), math.sin(psi)
+    return ControlState(
+        s.t, Rz @ s.p, Rz @ s.v, Rz @ s.R, c * s.a - si * s.b, si * s.a + c * s.b,
+        c * s.a_dot - si * s.b_dot, si * s.a_dot + c * s.b_dot, s.pole_attached,
+    )  # fmt: skip
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    psi=st.floats(-math.pi, math.pi),
+    dp=st.tuples(*[st.floats(-0.3, 0.3)] * 3),
+    dv=st.tuples(*[st.floats(-0.5, 0.5)] * 3),
+    phi=st.tuples(*[st.floats(-0.2, 0.2)] * 3),
+    ab=st.tuples(*[st.floats(-0.05, 0.05)] * 4),
+    yaw_ref=st.floats(-0.3, 0.3),
+)
+def test_balance_is_the_same_at_every_heading(balance, psi, dp, dv, phi, ab, yaw_ref):
+    """Symmetry: the vehicle, its pole and the reference all turned about z by psi get
+    the same body rates and thrust (the hover model is linearised at yaw 0)."""
+    from planner.models import rotation_from_vector
+
+    p_ref = np.array([0.4, -0.2, 2.0])
+    s = ControlState(0.0, p_ref + np.array(dp), np.array(dv), rotation_from_vector(phi), *ab)
+    s.R = yaw_rotation(yaw_ref) @ s.R
+    balance.set_reference(p_ref, yaw_ref)
+    cmd = balance.compute(s)
+    balance.set_reference(yaw_rotation(psi) @ p_ref, yaw_ref + psi)
+    turned = balance.compute(_yawed(s, psi))
+    assert turned.a_q == pytest.approx(cmd.a_q, abs=1e-9)
+    np.testing.assert_allclose(turned.omega, cmd.omega, atol=1e-9)
+
+
+def test_balance_holds_the_pole_facing_any_way(balance):
+    """Nonlinear model, vehicle yawed 120 deg (set down by hand facing anywhere), pole
+    and position perturbed: the balance settles it (it diverged with the world errors
+    taken as body ones)."""
+    psi = math.radians(120.0)
+    p_ref = np.array([0.0, 0.0, 1.0])
+    x0 = hover_state(p_ref + np.array([0.1, -0.05, 0.0]), a=0.03, b=-0.02)
+    x0[6:15] = yaw_rotation(psi).ravel()
+    sim = QuadPoleSim(x0)
+    balance.set_reference(p_ref, psi)
+    lag = InputLag(VEHICLE.rate_tau, VEHICLE.thrust_tau)
+    for _ in range(int(4.0 / DT)):
+        s = sim.state()
+        lag.advance(s.t)
+        cmd = balance.compute(s, lag.a_q, lag.omega)
+        lag.command(s.t, cmd)
+        sim.step(cmd.a_q, cmd.omega)
+    s = sim.state()
+    assert np.linalg.norm(s.p - p_ref) < 0.01 and math.hypot(s.a, s.b) < 0.005
+    assert abs(math.remainder(s.yaw - psi, 2 * math.pi)) < 0.01
 
 
 @settings(max_examples=50, deadline=None)
