@@ -390,7 +390,9 @@ def _check_throw_room(cfgs, plan, p_vehicle, out: list[Check]) -> None:
         return
     exp = cfgs.experiment
     origin = throw_origin(p_vehicle, float(np.min(plan.state[:, 1])), exp.balance)
-    sweep = throw_sweep(plan, cfgs.vehicle, cfgs.pole, exp.recover)
+    sweep = throw_sweep(
+        plan, cfgs.vehicle, cfgs.pole, exp.recover, heading=math.radians(exp.throw.heading_deg)
+    )
     fp = sweep.footprint(origin, exp.balance.ground_z)
     vehicle, pole = fence_problems(fp, exp.safety.fence_min, exp.safety.fence_max)
     where = "from (" + ", ".join(f"{x:.2f}" for x in origin) + ") m"

@@ -175,8 +175,8 @@ class BalanceConfig:
         unit="rad/s",
         lo=0.05,
         hi=3.0,
-        doc="speed of the hover reference's heading turning to the throw's (yaw 0: the "
-        "plan's x is the mocap frame's +x), from wherever the vehicle faced",
+        doc="speed of the hover reference's heading turning to the throw's ([throw] "
+        "heading_deg), from wherever the vehicle faced",
     )
     yaw_tol: float = param(0.03, unit="rad", lo=0.001, hi=0.5, doc="heading error to the throw's")
     filter_s: float = param(
@@ -210,6 +210,14 @@ class ThrowPhaseConfig:
     release_earliest_s: float = param(
         0.5, unit="s", lo=0.0, hi=20.0, doc="releases are not accepted before T minus this"
     )
+    heading_deg: float = param(
+        0.0,
+        unit="deg",
+        lo=-180.0,
+        hi=180.0,
+        doc="direction of the throw in the mocap frame, from +x toward +y: the plan's x axis "
+        "(the balance turns the vehicle to face it)",
+    )
 
 
 @dataclass(frozen=True)
@@ -217,7 +225,7 @@ class RecoverConfig:
     """[recover]: get away from the free pole, decelerate to hover, then land."""
 
     back_off_m: float = param(
-        1.0, unit="m", lo=0.0, hi=5.0, doc="move this far against the throw direction (-x)"
+        1.0, unit="m", lo=0.0, hi=5.0, doc="move this far against the throw's heading"
     )
     clearance_m: float = param(
         0.5, unit="m", lo=0.05, hi=5.0, doc="least distance kept to the predicted pole path"

@@ -66,10 +66,6 @@ FLYING = (BALANCE, THROW, RECOVER)
 #: exit status of ``flightstack fly`` after an abort
 EXIT_ABORT = 3
 
-#: the throw's heading: the plan's x axis is the mocap frame's +x (the footprint, the
-#: recovery's back-off and the analysis take it so); the balance turns the vehicle to it
-THROW_YAW = 0.0
-
 #: progress lines of WARNING events start so (the commands show them even with --quiet)
 WARNING_PREFIX = "warning: "
 
@@ -155,6 +151,7 @@ class Experiment:
             self.balance,
             c.model_lag,
             release_lead=None if exp.throw.release_lead_s < 0 else exp.throw.release_lead_s,
+            heading=math.radians(exp.throw.heading_deg),
         )
         self.recovery = RecoveryController(self.vehicle, c.recover)
         # Where the throw goes relative to its origin (judged against the geofence at
@@ -163,6 +160,7 @@ class Experiment:
         self.sweep = throw_sweep(
             plan, self.vehicle, self.pole, exp.recover,
             height=b.ground_clearance_m - float(np.min(self.throw.s_ref[:, 1])),
+            heading=self.throw.heading,
         )  # fmt: skip
         self.lag = InputLag(self.vehicle.rate_tau, self.vehicle.thrust_tau)
         self.monitors = Monitors.from_config(exp.safety, self.pole, exp.link.heartbeat_timeout_s)
@@ -603,10 +601,11 @@ class Experiment:
         """Move the hover reference toward the balance target and turn its heading to
         the throw's; True once both are there."""
         b = self.cfg.balance
-        turn = math.remainder(THROW_YAW - self.balance.yaw_ref, 2.0 * math.pi)
+        heading = self.throw.heading  # [throw] heading_deg: the plan's x axis
+        turn = math.remainder(heading - self.balance.yaw_ref, 2.0 * math.pi)
         yaw_step = b.yaw_rate * self.dt
         turned = abs(turn) <= yaw_step
-        yaw = THROW_YAW if turned else self.balance.yaw_ref + math.copysign(yaw_step, turn)
+        yaw = heading if turned else self.balance.yaw_ref + math.copysign(yaw_step, turn)
         d = self.balance_target - self.balance.p_ref
         dist = float(np.linalg.norm(d))
         step = b.climb_speed * self.dt
@@ -633,7 +632,7 @@ class Experiment:
                 np.linalg.norm(s.v),
                 math.hypot(s.a, s.b) / self.pole.L,
                 math.hypot(s.a_dot, s.b_dot) / self.pole.L,
-                abs(math.remainder(s.yaw - THROW_YAW, 2.0 * math.pi)),
+                abs(math.remainder(s.yaw - self.throw.heading, 2.0 * math.pi)),
             ]
         )
         k = min(1.0, self.dt / b.filter_s) if b.filter_s > 0 else 1.0
@@ -691,7 +690,10 @@ class Experiment:
         self._tracking = None
         k = self.throw.index(t_rel)
         ref = self.throw.reference(t_rel)
-        flown = plan_to_2d(s, self.throw.origin, self.pole.L) if s.pole_attached else ref * np.nan
+        if s.pole_attached:
+            flown = plan_to_2d(s, self.throw.origin, self.pole.L, self.throw.heading)
+        else:
+            flown = ref * np.nan
         self._write(
             ThrowTracking.TOPIC,
             ThrowTracking(
@@ -711,7 +713,9 @@ class Experiment:
         veh, pole = self._veh, self._pole
         acc = np.asarray(getattr(veh, "acc", np.zeros(3)), dtype=float)
         s_p = np.asarray(pole.s_p, dtype=float) if np.all(np.isfinite(pole.s_p)) else None
-        traj, clearance = plan_recovery(s.p, s.v, acc, s_p, self.cfg.recover, self.pole)
+        traj, clearance = plan_recovery(
+            s.p, s.v, acc, s_p, self.cfg.recover, self.pole, self.throw.heading
+        )
         self.traj = traj
         self.recovery.yaw_ref = self.throw.yaw_ref
         self._write(

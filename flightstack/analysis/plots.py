@@ -9,6 +9,7 @@ the first message), on the run log's clock.
 from __future__ import annotations
 
 import logging
+import math
 import multiprocessing
 import os
 import sys
@@ -32,6 +33,7 @@ from flightstack.analysis.summary import (  # noqa: E402
 )
 from flightstack.analysis.throw import (  # noqa: E402
     STATE_NAMES,
+    along,
     alpha_dot_of,
     alpha_of_axis,
     theta_of_quaternions,
@@ -97,15 +99,16 @@ def plot_plan_vs_flown(a: Analysis, path: Path) -> str:
         t_start = a.throw.t_throw_start
         m = (veh.t >= t_start + span[0]) & (veh.t <= t_start + span[1])
         origin = veh.interp("p", t_start)
+        h = a.throw.heading_rad  # the plan's x: along the throw's heading
         flown = {
-            "x_q": veh["p"][m, 0] - origin[0],
+            "x_q": along(veh["p"][m], h) - along(origin, h),
             "z_q": veh["p"][m, 2] - origin[2],
-            "theta": theta_of_quaternions(veh["q"][m]),
+            "theta": theta_of_quaternions(veh["q"][m], h),
         }
         mp = (pole.t >= t_start + span[0]) & (pole.t <= t_start + span[1])
         flown_pole = {
-            "alpha": alpha_of_axis(pole["n"][mp]),
-            "alpha_dot": alpha_dot_of(pole["n"][mp], pole["omega"][mp]),
+            "alpha": alpha_of_axis(pole["n"][mp], h),
+            "alpha_dot": alpha_dot_of(pole["n"][mp], pole["omega"][mp], h),
         }
         for ax, n in zip(axes, names, strict=True):
             if n in flown:
@@ -402,12 +405,17 @@ def plot_xz_path(a: Analysis, path: Path) -> str:
     if veh is None and est is None:
         return _placeholder(path, title, "not in log: /truth/vehicle, /estimate/pole")
     fig, ax = plt.subplots(figsize=(7, 6))
+    h = a.throw.heading_rad  # horizontal: along the throw's heading (x at 0)
     if veh is not None:
-        ax.plot(veh["p"][:, 0], veh["p"][:, 2], color="tab:blue", lw=1, label="vehicle (truth)")
+        ax.plot(along(veh["p"], h), veh["p"][:, 2], c="tab:blue", lw=1, label="vehicle (truth)")
     if pole is not None:
-        ax.plot(pole["p"][:, 0], pole["p"][:, 2], color="tab:orange", lw=1, label="pole (truth)")
+        ax.plot(
+            along(pole["p"], h), pole["p"][:, 2], color="tab:orange", lw=1, label="pole (truth)"
+        )
     if est is not None and "p" in est and np.ndim(est["p"]) == 2:
-        ax.plot(est["p"][:, 0], est["p"][:, 2], ":", color="tab:red", lw=1, label="pole estimate")
+        ax.plot(
+            along(est["p"], h), est["p"][:, 2], ":", color="tab:red", lw=1, label="pole estimate"
+        )
     if a.plan is not None and a.throw.origin_xz is not None:
         ox, oz = a.throw.origin_xz
         ax.plot(
@@ -421,12 +429,12 @@ def plot_xz_path(a: Analysis, path: Path) -> str:
     r = a.throw
     if r.t_release is not None and veh is not None:
         pv = veh.interp("p", r.t_release)
-        ax.plot(pv[0], pv[2], "k*", ms=12, label="release")
+        ax.plot(along(pv, h), pv[2], "k*", ms=12, label="release")
         if pole is not None:
             pp = pole.interp("p", r.t_release)
-            ax.plot(pp[0], pp[2], "r*", ms=12)
+            ax.plot(along(pp, h), pp[2], "r*", ms=12)
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x [m]")
+    ax.set_xlabel("x [m]" if h == 0.0 else f"along the throw, {math.degrees(h):g} deg from x [m]")
     ax.set_ylabel("z [m]")
     ax.set_title(title)
     ax.legend(loc="best", fontsize=8)

@@ -23,6 +23,7 @@ from flightstack.analysis.throw import (
     alpha_of_axis,
     evaluate_throw,
     flown_states,
+    throw_origin_xz,
     throw_start,
 )
 from runlog import decode_metadata
@@ -227,6 +228,7 @@ def section_release(a: Analysis) -> dict[str, Any]:
         "tolerance": r.tolerance,
         "within": r.within,
         "origin_xz": r.origin_xz,
+        "heading_deg": math.degrees(r.heading_rad),
     }
 
 
@@ -278,8 +280,9 @@ def section_tracking(a: Analysis) -> dict[str, Any]:
         t_end = throw.t_release if throw.t_release is not None else throw.t_throw_start + a.plan.T
         tt = veh.t[(veh.t >= throw.t_throw_start) & (veh.t <= t_end)]
         if tt.size:
-            origin = veh.interp("p", throw.t_throw_start)[[0, 2]]
-            flown = flown_states(a.truth, tt, origin)
+            heading = throw.heading_rad
+            origin = throw_origin_xz(a.truth, throw.t_throw_start, heading)
+            flown = flown_states(a.truth, tt, origin, heading)
             planned = np.array([a.plan.state_at(t - throw.t_throw_start) for t in tt])
             err = flown - planned
             out["throw_vs_plan"] = {

@@ -18,6 +18,8 @@ is compared with the plan's ``s_T``, positions relative to where the throw began
 
 From truth: theta = atan2(R_13, R_33) (thrust axis (sin theta, cos theta) in xz,
 (59)-(60)), alpha = atan2(n_x, n_z) ((52)-(53)), alpha_dot from n' = Omega x n (25).
+The plane is the vertical one along the throw's heading (``[throw] heading_deg`` of
+the run's config; the xz-plane at 0): "x" is the horizontal coordinate along it.
 """
 
 from __future__ import annotations
@@ -71,7 +73,8 @@ class ThrowResult:
     release_source: str | None = None
     release_after_start_s: float | None = None
     plan_T: float | None = None
-    origin_xz: list[float] | None = None
+    origin_xz: list[float] | None = None  # (along the heading, z) where the throw began
+    heading_rad: float = 0.0
     flown: dict[str, float] = field(default_factory=dict)
     plan: dict[str, float] = field(default_factory=dict)
     delta: dict[str, float] = field(default_factory=dict)
@@ -82,30 +85,46 @@ class ThrowResult:
         return asdict(self)
 
 
-def theta_of_quaternions(q: np.ndarray) -> np.ndarray:
+def throw_heading(run: RunData) -> float:
+    """The throw's heading (rad) from the run's config (0 for logs without one)."""
+    cfg = (run.run.get("config") or {}).get("experiment") or {}
+    deg = (cfg.get("throw") or {}).get("heading_deg", 0.0)
+    return math.radians(float(deg)) if isinstance(deg, int | float) else 0.0
+
+
+def along(v: np.ndarray, heading: float = 0.0) -> np.ndarray:
+    """The horizontal component of vectors (..., 3) along ``heading`` (x at 0)."""
+    v = np.asarray(v, dtype=float)
+    if heading == 0.0:
+        return v[..., 0]
+    return math.cos(heading) * v[..., 0] + math.sin(heading) * v[..., 1]
+
+
+def theta_of_quaternions(q: np.ndarray, heading: float = 0.0) -> np.ndarray:
     """Pitch angle of the 2D model: the thrust axis R e_z is (sin theta, ., cos theta)."""
     q = np.atleast_2d(np.asarray(q, dtype=float))
     out = np.full(len(q), np.nan)
     for i, qi in enumerate(q):
         if np.all(np.isfinite(qi)) and np.linalg.norm(qi) > 0:
             R = quat_to_rotmat(qi)
-            out[i] = math.atan2(R[0, 2], R[2, 2])
+            out[i] = math.atan2(float(along(R[:, 2], heading)), R[2, 2])
     return out
 
 
-def alpha_of_axis(n: np.ndarray) -> np.ndarray:
+def alpha_of_axis(n: np.ndarray, heading: float = 0.0) -> np.ndarray:
     """Pole tilt alpha of (52)-(53): n = (sin alpha, ., cos alpha)."""
     n = np.atleast_2d(np.asarray(n, dtype=float))
-    return np.arctan2(n[:, 0], n[:, 2])
+    return np.arctan2(along(n, heading), n[:, 2])
 
 
-def alpha_dot_of(n: np.ndarray, omega: np.ndarray) -> np.ndarray:
+def alpha_dot_of(n: np.ndarray, omega: np.ndarray, heading: float = 0.0) -> np.ndarray:
     """d/dt atan2(n_x, n_z) with n' = Omega x n (25)."""
     n = np.atleast_2d(np.asarray(n, dtype=float))
     n_dot = np.cross(np.atleast_2d(np.asarray(omega, dtype=float)), n)
-    denom = n[:, 0] ** 2 + n[:, 2] ** 2
+    na, na_dot = along(n, heading), along(n_dot, heading)
+    denom = na**2 + n[:, 2] ** 2
     with np.errstate(invalid="ignore", divide="ignore"):
-        return (n[:, 2] * n_dot[:, 0] - n[:, 0] * n_dot[:, 2]) / denom
+        return (n[:, 2] * na_dot - na * n_dot[:, 2]) / denom
 
 
 def throw_start(run: RunData) -> float | None:
@@ -185,18 +204,28 @@ def release_time(truth: RunData, t_start: float) -> float | None:
     return None if r is None else r.t
 
 
-def flown_states(truth: RunData, t: np.ndarray, origin_xz: np.ndarray) -> np.ndarray:
-    """The 2D state (K, 7) from truth at times t, positions relative to origin_xz."""
+def throw_origin_xz(truth: RunData, t_start: float, heading: float = 0.0) -> np.ndarray:
+    """(along the heading, z) of the vehicle where the throw began."""
+    p = truth.topics["/truth/vehicle"].interp("p", t_start)
+    return np.array([float(along(p, heading)), float(p[2])])
+
+
+def flown_states(
+    truth: RunData, t: np.ndarray, origin_xz: np.ndarray, heading: float = 0.0
+) -> np.ndarray:
+    """The 2D state (K, 7) from truth at times t, positions relative to origin_xz,
+    in the vertical plane along ``heading``."""
     veh, pole = truth.topics["/truth/vehicle"], truth.topics["/truth/pole"]
     t = np.atleast_1d(np.asarray(t, dtype=float))
     p = veh.interp("p", t)
     v = veh.interp("v", t)
-    theta = np.interp(t, veh.t, np.unwrap(theta_of_quaternions(veh["q"])))
-    alpha = np.interp(t, pole.t, np.unwrap(alpha_of_axis(pole["n"])))
-    alpha_dot = np.interp(t, pole.t, alpha_dot_of(pole["n"], pole["omega"]))
+    theta = np.interp(t, veh.t, np.unwrap(theta_of_quaternions(veh["q"], heading)))
+    alpha = np.interp(t, pole.t, np.unwrap(alpha_of_axis(pole["n"], heading)))
+    alpha_dot = np.interp(t, pole.t, alpha_dot_of(pole["n"], pole["omega"], heading))
     return np.column_stack(
-        [p[:, 0] - origin_xz[0], p[:, 2] - origin_xz[1], v[:, 0], v[:, 2], theta, alpha, alpha_dot]
-    )
+        [along(p, heading) - origin_xz[0], p[:, 2] - origin_xz[1], along(v, heading), v[:, 2],
+         theta, alpha, alpha_dot]
+    )  # fmt: skip
 
 
 def evaluate_throw(
@@ -232,13 +261,14 @@ def evaluate_throw(
         return result
     t_rel = release.t
     result.release_source = release.source
-    veh = truth.topics["/truth/vehicle"]
-    origin = veh.interp("p", t_start)[[0, 2]]
-    flown = flown_states(truth, np.array([t_rel]), origin)[0]
+    heading = throw_heading(run)
+    origin = throw_origin_xz(truth, t_start, heading)
+    flown = flown_states(truth, np.array([t_rel]), origin, heading)[0]
     planned = np.asarray(plan.state[-1], dtype=float) - np.r_[plan.state[0][:2], np.zeros(5)]
     result.t_release = t_rel
     result.release_after_start_s = t_rel - t_start
     result.origin_xz = [float(x) for x in origin]
+    result.heading_rad = heading
     result.flown = {n: float(x) for n, x in zip(STATE_NAMES, flown, strict=True)}
     result.plan = {n: float(x) for n, x in zip(STATE_NAMES, planned, strict=True)}
     delta = {n: float(flown[i] - planned[i]) for i, n in enumerate(STATE_NAMES)}

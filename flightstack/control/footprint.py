@@ -68,8 +68,10 @@ def throw_sweep(
     recover: RecoverConfig,
     height: float = 2.0,
     depth: float = 12.0,
+    heading: float = 0.0,
 ) -> ThrowSweep:
-    """The paths of the throw of ``plan`` (in the xz-plane) relative to its origin.
+    """The paths of the throw of ``plan`` relative to its origin, in the vertical plane
+    along ``heading`` (rad, from +x toward +y; the xz-plane at 0).
 
     The recovery is planned as from an origin ``height`` above the ground (its pole
     prediction stops at the ground; the sides and the top of its path do not depend
@@ -89,10 +91,12 @@ def throw_sweep(
     traj, _ = plan_recovery(p_rel, v_rel, a_rel, s_p, recover, pole)
     rec = np.array([traj.at(t)[0] for t in np.linspace(0.0, traj.T, 60)]) - o
     flight = predict_flight(s_p, pole, ground=height - depth, max_time=10.0)
+    Rz = np.array([[math.cos(heading), -math.sin(heading), 0.0],
+                   [math.sin(heading), math.cos(heading), 0.0], [0.0, 0.0, 1.0]])  # fmt: skip
     return ThrowSweep(
-        np.vstack([path, rec]),
-        flight.states[:, 0:3] - o,
-        flight.states[:, 6:9].copy(),
+        np.vstack([path, rec]) @ Rz.T,
+        (flight.states[:, 0:3] - o) @ Rz.T,
+        flight.states[:, 6:9] @ Rz.T,
         float(pole.L),
     )
 
@@ -104,10 +108,13 @@ def throw_footprint(
     pole: PoleConfig,
     recover: RecoverConfig,
     ground: float = 0.0,
+    heading: float = 0.0,
 ) -> Footprint:
     """What the throw of ``plan`` from ``origin`` sweeps (one-off: the sweep, placed)."""
     o = np.asarray(origin, dtype=float).reshape(3)
-    sweep = throw_sweep(plan, vehicle, pole, recover, height=max(o[2] - ground, 0.0))
+    sweep = throw_sweep(
+        plan, vehicle, pole, recover, height=max(o[2] - ground, 0.0), heading=heading
+    )
     return sweep.footprint(o, ground)
 
 

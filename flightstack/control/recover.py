@@ -137,8 +137,10 @@ def plan_recovery(
     pole_state: np.ndarray | None,
     cfg: RecoverConfig,
     pole: PoleConfig,
+    heading: float = 0.0,
 ) -> tuple[Quintic, float]:
-    """The recovery reference and its clearance to the predicted pole (inf without one)."""
+    """The recovery reference and its clearance to the predicted pole (inf without one).
+    The back-off is against the throw's ``heading`` (rad, from +x toward +y)."""
     # Duration: a rest-to-rest quintic decelerating from v0 peaks at about
     # 1.9 |v0| / T (and more with a0); size T so that stays below decel_max.
     speed = float(np.linalg.norm(v0))
@@ -151,13 +153,17 @@ def plan_recovery(
     # further up, which cost ~2 m of climb after the default throw.
     drift = stop_offset(np.asarray(v0, dtype=float), np.asarray(a0, dtype=float), T)
     back = -cfg.back_off_m
-    candidates = [
-        (back, 0.0),
-        (back, cfg.back_off_m),
-        (back, -cfg.back_off_m),
-        (2 * back, 0.0),
-        (2 * back, 2 * cfg.back_off_m),
-        (2 * back, -2 * cfg.back_off_m),
+    c, si = math.cos(heading), math.sin(heading)
+    candidates = [  # (behind, aside) in the throw's frame, then turned to the world's
+        (c * dx - si * dy, si * dx + c * dy)
+        for dx, dy in (
+            (back, 0.0),
+            (back, cfg.back_off_m),
+            (back, -cfg.back_off_m),
+            (2 * back, 0.0),
+            (2 * back, 2 * cfg.back_off_m),
+            (2 * back, -2 * cfg.back_off_m),
+        )
     ]
     if pole_state is None:
         dx, dy = candidates[0]

@@ -9,8 +9,9 @@ command that makes the *lagged* inputs follow the plan exactly at the ticks
 (``u_k = (u(t_{k+1}) - e u(t_k)) / (1 - e)``, ``e = exp(-dt / tau)``), so the
 vehicle flies the plan's inputs and not a delayed copy.
 
-The throw lives in the xz-plane; lateral position (y), roll and yaw are held
-by the balance (hover) controller's gains on those states.
+The throw lives in the vertical plane along ``heading`` (the xz-plane at 0); the
+lateral position, roll and yaw are held by the balance (hover) controller's gains
+on those states, all taken in that plane's frame.
 """
 
 from __future__ import annotations
@@ -28,17 +29,20 @@ from planner.config import VehicleConfig
 from planner.models import G, throw_dynamics_2d
 
 
-def plan_to_2d(s: ControlState, origin: np.ndarray, L: float) -> np.ndarray:
-    """The 2D throw state (51)-(60) of a 3D state, positions relative to ``origin``."""
-    b3 = s.R[:, 2]
-    theta = math.atan2(b3[0], b3[2])
-    alpha = math.asin(max(-1.0, min(1.0, s.a / L)))  # (51)
-    alpha_dot = s.a_dot / (L * math.cos(alpha))  # a = L sin(alpha)
+def plan_to_2d(s: ControlState, origin: np.ndarray, L: float, heading: float = 0.0) -> np.ndarray:
+    """The 2D throw state (51)-(60) of a 3D state, positions relative to ``origin``;
+    the plan's x axis points along ``heading`` (rad, from the world's +x toward +y)."""
+    c, si = math.cos(heading), math.sin(heading)
+    b1, b2, b3 = s.R[:, 2].tolist()
+    theta = math.atan2(c * b1 + si * b2, b3)
+    a = c * s.a + si * s.b  # the pole's offset along the heading
+    alpha = math.asin(max(-1.0, min(1.0, a / L)))  # (51)
+    alpha_dot = (c * s.a_dot + si * s.b_dot) / (L * math.cos(alpha))  # a = L sin(alpha)
     return np.array(
         [
-            s.p[0] - origin[0],
+            c * (s.p[0] - origin[0]) + si * (s.p[1] - origin[1]),
             s.p[2] - origin[2],
-            s.v[0],
+            c * s.v[0] + si * s.v[1],
             s.v[2],
             theta,
             alpha,
@@ -65,8 +69,11 @@ class ThrowController:
         hover: BalanceController,
         model_lag: bool = True,
         release_lead: float | None = None,
+        heading: float = 0.0,
     ) -> None:
         self.vehicle = vehicle
+        self.heading = float(heading)
+        self._cs = (math.cos(self.heading), math.sin(self.heading))
         self.release_lead = release_lead
         self.L = L
         self.dt = dt
@@ -88,7 +95,6 @@ class ThrowController:
         self._Rz: tuple[float, np.ndarray] = (math.nan, np.eye(3))  # (yaw_ref, its rotation)
         self.origin = np.zeros(3)
         self.releasing = False
-        self.y_ref = 0.0
         self.yaw_ref = 0.0
 
     # ------------------------------------------------------------------ design
@@ -134,7 +140,6 @@ class ThrowController:
         """Begin the throw here: the plan's origin is the current position."""
         self.origin = s.p.copy()
         self.releasing = False
-        self.y_ref = float(s.p[1])
         self.yaw_ref = s.yaw
 
     def index(self, t_rel: float) -> int:
@@ -155,7 +160,7 @@ class ThrowController:
 
     def deviation(self, t_rel: float, s: ControlState, lag_a_q: float, lag_omega_y: float):
         k = self.index(t_rel)
-        x = plan_to_2d(s, self.origin, self.L) - self.reference(t_rel)
+        x = plan_to_2d(s, self.origin, self.L, self.heading) - self.reference(t_rel)
         if self.lagged:
             u = self._u_ref[k]
             x = np.array([*x.tolist(), lag_a_q - u[0], lag_omega_y - u[1]])
@@ -211,7 +216,7 @@ class ThrowController:
             # for h -> 0 cannot shape the thrust at T, and solving for one divides
             # by 1 - exp(-h / tau) -> 0. Cut now.
             return v.a_q_min
-        dev = plan_to_2d(s, self.origin, self.L) - self.reference(t_rel)
+        dev = plan_to_2d(s, self.origin, self.L, self.heading) - self.reference(t_rel)
         theta, alpha, alpha_dot = self.s_ref[self.N][4:7] + dev[4:7]
         d = alpha - theta
         a_rel = self.L * alpha_dot**2 * math.cos(d) / (1.0 - 0.75 * math.sin(d) ** 2)
@@ -227,16 +232,17 @@ class ThrowController:
 
     def _lateral(self, s: ControlState, lag_omega: np.ndarray) -> tuple[float, float]:
         """Roll and yaw rates from the hover gains on (y, vy, roll, yaw, b, b')."""
-        b3 = s.R[:, 2]
-        R_ref = self._yawed(pitch_rotation(math.atan2(b3[0], b3[2])))
+        c, si = self._cs  # lateral: the throw plane's y, (-sin, cos) of the heading
+        b1, b2, b3 = s.R[:, 2].tolist()
+        R_ref = self._yawed(pitch_rotation(math.atan2(c * b1 + si * b2, b3)))
         phi = rotation_error(s.R, R_ref).tolist()
         x = [0.0] * self._neg_hover_K.shape[1]
-        x[1] = s.p[1] - self.y_ref
-        x[4] = s.v[1]
+        x[1] = c * (s.p[1] - self.origin[1]) - si * (s.p[0] - self.origin[0])
+        x[4] = c * s.v[1] - si * s.v[0]
         x[6] = phi[0]
         x[8] = phi[2]
-        x[10] = s.b
-        x[12] = s.b_dot
+        x[10] = c * s.b - si * s.a
+        x[12] = c * s.b_dot - si * s.a_dot
         if len(x) > 13:
             x[14] = lag_omega[0]
             x[16] = lag_omega[2]

@@ -141,3 +141,29 @@ def test_a_vehicle_set_down_facing_away_is_turned_to_the_throw(tmp_path):
     t_throw = run.event_time("phase throw")
     at_throw = next(m for t, m in truth if t >= t_throw)
     assert abs(heading(at_throw["q"])) < 2.0  # within [balance] yaw_tol, 0.03 rad
+
+
+def test_a_throw_along_the_rooms_y_axis(tmp_path):
+    """[throw] heading_deg = 90 (the room is long along y): the vehicle, started facing
+    +x, is turned to +y in the balance, the throw goes up along +y, the analysis judges
+    it in that plane, and the pole comes down metres along +y, not x."""
+    d = tmp_path / "config"
+    d.mkdir()
+    (d / "experiment.toml").write_text(
+        "[throw]\nheading_deg = 90.0\n[safety]\nfence_min = [-5.0, -5.0, -0.5]\n"
+        "fence_max = [5.0, 9.0, 12.0]\n"
+    )
+    run = run_demo(tmp_path / "run", "--config", str(d))
+    assert run.returncode == 0, run.stderr[-600:]
+    assert "warning: the throw from" not in run.stderr  # the pole fits the fence along +y
+    assert "the pole reaches" not in " ".join(text for _, text in run.events())
+    summary = run.summary()
+    assert summary["success"] is True, summary.get("success_reasons")
+    assert summary["release"]["heading_deg"] == pytest.approx(90.0)
+    truth = run.topics("sitl.mcap")
+    t_throw = run.event_time("phase throw")
+    veh = [m for t, m in truth["/truth/vehicle"] if t >= t_throw]
+    w, x, y, z = veh[0]["q"]
+    assert abs(math.degrees(math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))) - 90) < 2
+    start, pole_end = veh[0]["p"], truth["/truth/pole"][-1][1]["p"]
+    assert pole_end[1] - start[1] > 4.0 and abs(pole_end[0] - start[0]) < 0.3

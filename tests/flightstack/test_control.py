@@ -512,3 +512,64 @@ def test_recovery_after_the_throw_stops_lower_without_flying_back(plan):
     assert acc[2] < 0 and climb < 0.5 * v_q[2] * traj.T - 0.3  # below the old v0 T / 2
     vz = np.array([traj.at(t)[1][2] for t in np.linspace(0.0, traj.T, 200)])
     assert np.all(vz >= -1e-6)  # up to rest, never back down
+
+
+# --------------------------------------------------------------------------- heading
+
+
+def _turn_pole(s_p: np.ndarray, psi: float) -> np.ndarray:
+    """A free pole state (p, v, n, Omega) turned by psi about the world z axis."""
+    Rz = yaw_rotation(psi)
+    return np.concatenate([Rz @ np.asarray(s_p[i : i + 3]) for i in range(0, 12, 3)])
+
+
+@settings(max_examples=20, deadline=None)
+@given(
+    psi=st.floats(-math.pi, math.pi),
+    k=st.integers(0, 240),
+    dp=st.tuples(*[st.floats(-0.1, 0.1)] * 3),
+    phi=st.tuples(*[st.floats(-0.1, 0.1)] * 3),
+    ab=st.tuples(*[st.floats(-0.03, 0.03)] * 4),
+)
+def test_a_throw_along_any_heading_is_the_same_throw(plan, balance, psi, k, dp, phi, ab):
+    """Symmetry: the world turned by psi about z, the origin with it, and a throw
+    controller made for the heading psi see the same 2D state and command the same
+    body rates and thrust as the throw along +x."""
+    from planner.models import rotation_from_vector
+
+    origin = np.array([0.5, -1.0, 2.0])
+    t_rel = k * DT
+    ref = plan.state_at(t_rel)
+    th = ref[4]
+    R = rotation_from_vector(phi) @ np.array(
+        [[math.cos(th), 0, math.sin(th)], [0, 1, 0], [-math.sin(th), 0, math.cos(th)]]
+    )
+    p = origin + np.array([ref[0], 0.0, ref[1]]) + np.array(dp)
+    s = ControlState(0.0, p, np.array([ref[2], 0.0, ref[3]]), R, *ab)
+    turned = _yawed(s, psi)
+    Rz = yaw_rotation(psi)
+    along_x = ThrowController(plan, VEHICLE, POLE.L, CONTROL.throw, DT, balance)
+    along_psi = ThrowController(plan, VEHICLE, POLE.L, CONTROL.throw, DT, balance, heading=psi)
+    start = ControlState(0.0, origin, np.zeros(3), np.eye(3))
+    along_x.start(start)
+    along_psi.start(_yawed(start, psi))
+    np.testing.assert_allclose(along_psi.origin, Rz @ origin, atol=1e-12)
+    np.testing.assert_allclose(
+        plan_to_2d(turned, Rz @ origin, POLE.L, psi), plan_to_2d(s, origin, POLE.L), atol=1e-9
+    )
+    a, b = along_x.compute(t_rel, s), along_psi.compute(t_rel, turned)
+    assert b.a_q == pytest.approx(a.a_q, abs=1e-9)
+    np.testing.assert_allclose(b.omega, a.omega, atol=1e-9)
+
+
+@pytest.mark.parametrize("deg", [90.0, -135.0])
+def test_the_recovery_backs_off_against_the_heading(plan, deg):
+    psi = math.radians(deg)
+    Rz = yaw_rotation(psi)
+    p_q, v_q, acc, s_p = _release_of_plan(plan, np.array([0.0, 0.0, 1.5]))
+    ref, c_ref = plan_recovery(p_q, v_q, acc, s_p, RecoverConfig(), POLE)
+    traj, c = plan_recovery(
+        Rz @ p_q, Rz @ v_q, Rz @ acc, _turn_pole(s_p, psi), RecoverConfig(), POLE, psi
+    )
+    assert c == pytest.approx(c_ref, abs=1e-6)
+    np.testing.assert_allclose(traj.p1, Rz @ ref.p1, atol=1e-9)

@@ -96,3 +96,22 @@ def test_fence_problems_name_the_face_and_the_excess(sweep):
     wall = fp.vehicle_hi[0] + 0.5
     vehicle, pole = fence_problems(fp, lo, [wall, hi[1], hi[2]])
     assert vehicle == [] and len(pole) == 1 and "x = " in pole[0] and "fence_max" in pole[0]
+
+
+def test_a_throw_along_y_sweeps_the_room_along_y(plan, sweep):
+    """[throw] heading_deg = 90: the sweep is the +x one turned a quarter about z: its
+    x extent is the +x sweep's y extent and its y extent the +x sweep's x extent."""
+    turned = throw_sweep(plan, VEHICLE, POLE, RECOVER, height=2.0, heading=np.pi / 2)
+    o = np.array([1.0, -0.5, 2.0])
+    a, b = sweep.footprint(o, 0.0), turned.footprint(o, 0.0)
+    for lo, hi, lo_t, hi_t in ((a.vehicle_lo, a.vehicle_hi, b.vehicle_lo, b.vehicle_hi),
+                               (a.pole_lo, a.pole_hi, b.pole_lo, b.pole_hi)):  # fmt: skip
+        # (x, y) -> (-y, x) about the origin
+        np.testing.assert_allclose(hi_t[1] - o[1], hi[0] - o[0], atol=1e-9)
+        np.testing.assert_allclose(lo_t[1] - o[1], lo[0] - o[0], atol=1e-9)
+        np.testing.assert_allclose(hi_t[0] - o[0], -(lo[1] - o[1]), atol=1e-9)
+        np.testing.assert_allclose(lo_t[2], lo[2], atol=1e-9)
+        np.testing.assert_allclose(hi_t[2], hi[2], atol=1e-9)
+    land, land_t = a.pole_landing - o, b.pole_landing - o
+    np.testing.assert_allclose(land_t, [-land[1], land[0], land[2]], atol=1e-9)
+    assert land_t[1] > 3.0  # the pole comes down metres along +y
