@@ -270,7 +270,7 @@ def section_tracking(a: Analysis) -> dict[str, Any]:
         if veh is not None and pole is not None:
             tt = sp.t[mask] - a.truth_offset_s
             p = veh.interp("p", tt)
-            alpha = np.interp(tt, pole.t, alpha_of_axis(pole["n"]))
+            alpha = np.interp(tt, pole.t, alpha_of_axis(pole["n"], a.throw.heading_rad))
             entry["truth_position_std_m"] = [float(x) for x in np.std(p, axis=0)]
             entry["truth_alpha_rms_rad"] = _rms(alpha)
             entry["truth_alpha_max_rad"] = float(np.max(np.abs(alpha))) if alpha.size else None

@@ -573,3 +573,62 @@ def test_release_instant_stays_between_the_samples(f, event_at) -> None:
         assert rel.t == t_a + event_at and rel.source.startswith("SITL release event")
     else:
         assert not rel.source.startswith("SITL")
+
+
+@settings(max_examples=25, deadline=None)
+@given(deltas, st.floats(-180.0, 180.0))
+def test_a_throw_along_any_heading_is_judged_as_along_x(d: tuple[float, ...], deg: float):
+    """Symmetry: the truth turned by [throw] heading_deg about z (the run's config says
+    so) gives the deltas of the same throw along +x."""
+    psi = math.radians(deg)
+    c, s = math.cos(psi), math.sin(psi)
+    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    qz = np.array([math.cos(psi / 2), 0.0, 0.0, math.sin(psi / 2)])
+
+    def qmul(a, b):
+        w1, x1, y1, z1 = a
+        w2, x2, y2, z2 = b
+        return [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ]
+
+    dt, dx, dz, dvx, dvz, dth, dal, dad = d
+    s_T = np.array([1.5, 2.0, 0.3, 5.5, -0.48, 0.48, 2.5])
+    plan = Plan(
+        t=np.array([0.0, 2.5]), state=np.vstack([np.zeros(7), s_T]), input=np.zeros((2, 2)),
+        F_N_per_mass=np.zeros(2), params={"L": L, "m_p": M_P, "g": G, "T": 2.5}, solver={},
+    )  # fmt: skip
+    t0, origin = 10.0, np.array([0.2, -0.1, 1.0])
+    t_rel = t0 + 2.5 + dt
+    x, z, vx, vz, th, al, ad = s_T + [dx, dz, dvx, dvz, dth, dal, dad]
+    q1 = [math.cos(th / 2), 0, math.sin(th / 2), 0]
+    truth = _run_data(
+        {
+            "/truth/vehicle": _topic(
+                "/truth/vehicle", [t0, t_rel],
+                p=[Rz @ origin, Rz @ (origin + [x, 0.0, z])], v=[[0, 0, 0], Rz @ [vx, 0, vz]],
+                q=[qz, qmul(qz, q1)],
+            ),
+            "/truth/pole": _topic(
+                "/truth/pole", [t0, t_rel],
+                n=[[0, 0, 1], Rz @ [math.sin(al), 0, math.cos(al)]],
+                omega=[[0, 0, 0], Rz @ [0, ad, 0]],
+            ),
+            "/truth/contact": _topic("/truth/contact", [t0, t_rel], attached=[True, False]),
+        },
+        [],
+    )  # fmt: skip
+    run = RunData(
+        Path("mem"), {}, {}, {"config": {"experiment": {"throw": {"heading_deg": deg}}}}, "sim",
+        True, events=[{"t": t0, "level": 2, "name": "x", "message": "phase throw"}],
+    )  # fmt: skip
+    result = evaluate_throw(run, truth, plan, ThrowCriteria())
+    assert result.heading_rad == pytest.approx(psi)
+    got = [
+        result.delta[k]
+        for k in ("t_release", "x_q", "z_q", "vx_q", "vz_q", "theta", "alpha", "alpha_dot")
+    ]
+    assert np.allclose(got, d, atol=1e-6)
