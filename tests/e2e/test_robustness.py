@@ -120,39 +120,19 @@ def test_a_slow_inner_loop_flies_the_plan_made_for_it(tmp_path):
     assert len(throw) > 200 and sum(m["saturated"] for m in throw) <= 2  # the seed's plan: 7
 
 
-def test_a_vehicle_set_down_facing_away_is_turned_to_the_throw(tmp_path):
-    """The SITL's vehicle starts yawed 150 deg (a vehicle is set down by hand facing
-    anywhere): the balance holds the pole at that heading, turns the vehicle to the
-    throw's (+x of the mocap frame) and throws to success. (The balance diverged at 60
-    deg while it took world errors for body ones.)"""
-    d = tmp_path / "config"
-    d.mkdir()
-    (d / "sitl.toml").write_text("[physics]\nstart_yaw = 150.0\n")
-    run = run_demo(tmp_path / "run", "--config", str(d))
-    assert run.returncode == 0, run.stderr[-600:]
-    assert run.summary()["success"] is True, run.summary().get("success_reasons")
-    truth = run.topics("sitl.mcap")["/truth/vehicle"]
-
-    def heading(q):
-        w, x, y, z = q
-        return math.degrees(math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
-
-    assert abs(heading(truth[0][1]["q"]) - 150.0) < 1.0
-    t_throw = run.event_time("phase throw")
-    at_throw = next(m for t, m in truth if t >= t_throw)
-    assert abs(heading(at_throw["q"])) < 2.0  # within [balance] yaw_tol, 0.03 rad
-
-
-def test_a_throw_along_the_rooms_y_axis(tmp_path):
-    """[throw] heading_deg = 90 (the room is long along y): the vehicle, started facing
-    +x, is turned to +y in the balance, the throw goes up along +y, the analysis judges
-    it in that plane, and the pole comes down metres along +y, not x."""
+def test_a_throw_along_the_rooms_y_axis_by_a_vehicle_set_down_facing_away(tmp_path):
+    """[throw] heading_deg = 90 (the room is long along y), and the SITL's vehicle starts
+    yawed -60 deg (set down by hand facing anywhere): the balance holds the pole at that
+    heading, turns the vehicle 150 deg to +y, the throw goes up along +y, the analysis
+    judges it in that plane, and the pole comes down metres along +y, not x. (The
+    balance diverged beyond ~45 deg of yaw while it took world errors for body ones.)"""
     d = tmp_path / "config"
     d.mkdir()
     (d / "experiment.toml").write_text(
         "[throw]\nheading_deg = 90.0\n[safety]\nfence_min = [-5.0, -5.0, -0.5]\n"
         "fence_max = [5.0, 9.0, 12.0]\n"
     )
+    (d / "sitl.toml").write_text("[physics]\nstart_yaw = -60.0\n")
     run = run_demo(tmp_path / "run", "--config", str(d))
     assert run.returncode == 0, run.stderr[-600:]
     assert "warning: the throw from" not in run.stderr  # the pole fits the fence along +y
@@ -161,9 +141,14 @@ def test_a_throw_along_the_rooms_y_axis(tmp_path):
     assert summary["success"] is True, summary.get("success_reasons")
     assert summary["release"]["heading_deg"] == pytest.approx(90.0)
     truth = run.topics("sitl.mcap")
+
+    def heading(q):
+        w, x, y, z = q
+        return math.degrees(math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+    assert abs(heading(truth["/truth/vehicle"][0][1]["q"]) + 60.0) < 1.0
     t_throw = run.event_time("phase throw")
     veh = [m for t, m in truth["/truth/vehicle"] if t >= t_throw]
-    w, x, y, z = veh[0]["q"]
-    assert abs(math.degrees(math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))) - 90) < 2
+    assert abs(heading(veh[0]["q"]) - 90.0) < 2.0  # within [balance] yaw_tol, 0.03 rad
     start, pole_end = veh[0]["p"], truth["/truth/pole"][-1][1]["p"]
     assert pole_end[1] - start[1] > 4.0 and abs(pole_end[0] - start[0]) < 0.3

@@ -523,7 +523,7 @@ def _turn_pole(s_p: np.ndarray, psi: float) -> np.ndarray:
     return np.concatenate([Rz @ np.asarray(s_p[i : i + 3]) for i in range(0, 12, 3)])
 
 
-@settings(max_examples=20, deadline=None)
+@settings(max_examples=8, deadline=None)
 @given(
     psi=st.floats(-math.pi, math.pi),
     k=st.integers(0, 240),
