@@ -8,6 +8,7 @@ The SITL is reached only over MAVLink and NatNet, as a real vehicle would be.
 
 Exit 0 when the throw met the success criterion and the vehicle landed; 3
 after an abort, 1 when the flight ended but the throw missed the criterion.
+With ``--no-analysis`` the throw is not judged: 0 once the vehicle landed.
 """
 
 from __future__ import annotations
@@ -46,6 +47,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--sitl-arg=--link-loss=0.02 (repeatable)",
     )
     parser.add_argument("--no-plots", action="store_true", help="summary.json only, no PNGs")
+    parser.add_argument(
+        "--no-analysis",
+        action="store_true",
+        help="the logs only (plan.json, run.mcap, sitl.mcap): no report, the throw not "
+        "judged (later: flightstack analyze DIR); for batches of runs",
+    )
     parser.add_argument("--quiet", action="store_true", help="print only the summary")
 
 
@@ -180,6 +187,20 @@ def run(args: argparse.Namespace) -> int:
     sim_s = outcome.t_end
     wall_s = time.monotonic() - t_wall
 
+    if args.no_analysis:
+        print(
+            f"{sim_s:.1f} s simulated in {fly_s:.2f} s of flight wall time; "
+            f"{'landed and disarmed' if outcome.success else 'ABORT: ' + outcome.reason}; "
+            f"the throw not judged (--no-analysis: flightstack analyze {out})"
+        )
+        print(f"run directory: {out}")
+        if not outcome.success:
+            print(
+                f"flightstack demo: ABORT in {outcome.last_phase}: {outcome.reason}",
+                file=sys.stderr,
+            )
+            return outcome.exit_code
+        return 0
     say("demo: analyzing")
     from flightstack.analysis import analyze_run
 

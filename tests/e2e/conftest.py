@@ -13,9 +13,14 @@ from pathlib import Path
 from tests.conftest import DEMO_TIMEOUT_S, FLIGHTSTACK, DemoRun
 
 
-def run_demo(out: Path, *extra: str, timeout: float = DEMO_TIMEOUT_S) -> DemoRun:
-    """``flightstack demo --out OUT --quiet --no-plots EXTRA...`` as a subprocess."""
+def run_demo(
+    out: Path, *extra: str, timeout: float = DEMO_TIMEOUT_S, analysis: bool = True
+) -> DemoRun:
+    """``flightstack demo --out OUT --quiet --no-plots EXTRA...`` as a subprocess
+    (``analysis=False``: ``--no-analysis``, for tests that read only the logs)."""
     cmd = [FLIGHTSTACK, "demo", "--out", str(out), "--quiet", *extra]
+    if not analysis:
+        cmd.append("--no-analysis")
     if "--plots" in extra:
         cmd.remove("--plots")
     else:

@@ -24,6 +24,8 @@ def _aborted_and_landed(run, *monitors: str) -> None:
     sitl = run.events("sitl.mcap")
     assert any(t >= t_abort and "disarm" in text for t, text in sitl), sitl[-5:]
     assert run.topics("sitl.mcap")["/truth/vehicle"][-1][1]["p"][2] < 0.2
+    # (these runs are flown --no-analysis: the logs, no report, the throw not judged)
+    assert not (run.dir / "report").exists() and "the throw not judged" in run.stdout
 
 
 def test_lossy_delayed_link_still_succeeds(tmp_path):
@@ -41,7 +43,7 @@ def test_lossy_delayed_link_still_succeeds(tmp_path):
 def test_total_link_loss_during_throw_hands_over_to_the_failsafe(tmp_path):
     com_of_loss_t = load_sitl_config(find_sitl_config(None)).autopilot.com_of_loss_t
     # T counts from the first OFFBOARD entry; the throw starts about 2 s later.
-    run = run_demo(tmp_path / "run", "--sitl-arg=--inject=link_loss@2.8:2.0")
+    run = run_demo(tmp_path / "run", "--sitl-arg=--inject=link_loss@2.8:2.0", analysis=False)
     sitl = run.events("sitl.mcap")
     t_loss = next(t for t, text in sitl if text.startswith("injection link_loss"))
     t_throw = run.event_time("phase throw")
@@ -84,7 +86,7 @@ def test_a_throw_that_leaves_the_geofence_is_not_flown(tmp_path):
     start the run aborts, saying by how much, and lands: no throw with the pole in the
     air to be cut short by the geofence monitor."""
     cfg = config_dir(tmp_path, "[safety]\nfence_max = [8.0, 5.0, 3.5]\n")
-    run = run_demo(tmp_path / "run", "--config", str(cfg))
+    run = run_demo(tmp_path / "run", "--config", str(cfg), analysis=False)
     _aborted_and_landed(run, "balance: the throw from")
     (line,) = [ln for ln in run.stderr.splitlines() if ln.startswith("flightstack demo:")]
     assert "ABORT in balance" in line and "does not fit the geofence" in line, line
@@ -101,5 +103,5 @@ def test_safety_monitor_aborts_and_lands(tmp_path, monitor):
     args = list(extra)
     if toml is not None:
         args += ["--config", str(config_dir(tmp_path, toml))]
-    run = run_demo(tmp_path / "run", *args)
+    run = run_demo(tmp_path / "run", *args, analysis=False)
     _aborted_and_landed(run, monitor.split(" (")[0])

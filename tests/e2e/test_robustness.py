@@ -53,7 +53,7 @@ def test_without_the_correction_the_balance_never_settles(tmp_path):
     cfg = _config(tmp_path, 0.85, compensate=False)
     with (cfg / "experiment.toml").open("a") as f:  # the steady error is there within 6 s
         f.write("[balance]\ntimeout_s = 6.0\n")
-    run = run_demo(tmp_path / "run", "--config", str(cfg))
+    run = run_demo(tmp_path / "run", "--config", str(cfg), analysis=False)
     assert run.returncode == 3, run.stderr[-400:]
     assert "balance: not settled within 6 s" in run.stderr, run.stderr[-400:]
     sp = [m for _, m in run.topics()["/setpoint"]]
@@ -83,7 +83,7 @@ def test_noisier_mocap_is_measured_before_the_flight_and_configured_away(tmp_pat
     (tmp_path / "a").mkdir()
     cfg = _config(tmp_path / "a", mocap=mocap)
     (cfg / "experiment.toml").write_text("[balance]\ntimeout_s = 8.0\n")  # it never settles
-    run = run_demo(tmp_path / "a" / "run", "--config", str(cfg))
+    run = run_demo(tmp_path / "a" / "run", "--config", str(cfg), analysis=False)
     assert run.returncode == 3, run.stderr[-400:]
     warned = [(t, text) for t, text in run.events() if "the estimator assumes" in text]
     assert warned and "noise_pos 1.0 mm" in warned[0][1], run.events()[:12]
@@ -102,32 +102,22 @@ def test_noisier_mocap_is_measured_before_the_flight_and_configured_away(tmp_pat
     assert run.event_time("mocap noise while still: 3.") is not None  # measured, no warning
 
 
-def test_a_slow_inner_loop_flies_the_plan_made_for_it(tmp_path):
-    """Thrust and rate loops 3x slower than the default 20 ms (vehicle.toml, read by the
-    SITL and the flight stack alike): the plan keeps the commands that make them follow
-    it within the bounds (throw.toml input_lag), so the throw succeeds. The seed's plan
-    alone asks such a vehicle for thrust below a_q_min and 275 rad/s^2 at its end
-    (tests/planner/test_throw_lag.py) and missed the release by 7.5 cm here."""
+def test_a_slow_vehicle_set_down_facing_away_throws_along_the_rooms_y_axis(tmp_path):
+    """A lab's vehicle: thrust and rate loops 3x slower than the default 20 ms
+    (vehicle.toml, read by the SITL and the flight stack alike), set down by hand facing
+    -60 deg, in a room long along y ([throw] heading_deg = 90).
+
+    - The plan keeps the commands that make the slow loops follow it within the bounds
+      (throw.toml input_lag): no saturated throw setpoints. The seed's plan alone asks
+      such a vehicle for thrust below a_q_min and 275 rad/s^2 at its end
+      (tests/planner/test_throw_lag.py) and missed the release by 7.5 cm here.
+    - The balance holds the pole at -60 deg and turns the vehicle 150 deg to +y (it
+      diverged beyond ~45 deg of yaw while it took world errors for body ones).
+    - The throw goes up along +y, the analysis judges it in that plane, and the pole
+      comes down metres along +y, not x."""
     d = tmp_path / "config"
     d.mkdir()
     (d / "vehicle.toml").write_text("rate_tau = 0.06\nthrust_tau = 0.06\n")
-    run = run_demo(tmp_path / "run", "--config", str(d))
-    assert run.returncode == 0, run.stderr[-600:]
-    assert run.summary()["success"] is True, run.summary().get("success_reasons")
-    plan = json.loads((run.dir / "plan.json").read_text())
-    assert plan["params"]["input_lag"]["rate_tau"] == 0.06
-    throw = [m for _, m in run.topics()["/setpoint"] if m["phase"] == "throw"]
-    assert len(throw) > 200 and sum(m["saturated"] for m in throw) <= 2  # the seed's plan: 7
-
-
-def test_a_throw_along_the_rooms_y_axis_by_a_vehicle_set_down_facing_away(tmp_path):
-    """[throw] heading_deg = 90 (the room is long along y), and the SITL's vehicle starts
-    yawed -60 deg (set down by hand facing anywhere): the balance holds the pole at that
-    heading, turns the vehicle 150 deg to +y, the throw goes up along +y, the analysis
-    judges it in that plane, and the pole comes down metres along +y, not x. (The
-    balance diverged beyond ~45 deg of yaw while it took world errors for body ones.)"""
-    d = tmp_path / "config"
-    d.mkdir()
     (d / "experiment.toml").write_text(
         "[throw]\nheading_deg = 90.0\n[safety]\nfence_min = [-5.0, -5.0, -0.5]\n"
         "fence_max = [5.0, 9.0, 12.0]\n"
@@ -135,10 +125,14 @@ def test_a_throw_along_the_rooms_y_axis_by_a_vehicle_set_down_facing_away(tmp_pa
     (d / "sitl.toml").write_text("[physics]\nstart_yaw = -60.0\n")
     run = run_demo(tmp_path / "run", "--config", str(d))
     assert run.returncode == 0, run.stderr[-600:]
-    assert "warning: the throw from" not in run.stderr  # the pole fits the fence along +y
-    assert "the pole reaches" not in " ".join(text for _, text in run.events())
     summary = run.summary()
     assert summary["success"] is True, summary.get("success_reasons")
+    plan = json.loads((run.dir / "plan.json").read_text())
+    assert plan["params"]["input_lag"]["rate_tau"] == 0.06
+    throw = [m for _, m in run.topics()["/setpoint"] if m["phase"] == "throw"]
+    assert len(throw) > 200 and sum(m["saturated"] for m in throw) <= 2  # the seed's plan: 7
+    assert "warning: the throw from" not in run.stderr  # the pole fits the fence along +y
+    assert "the pole reaches" not in " ".join(text for _, text in run.events())
     assert summary["release"]["heading_deg"] == pytest.approx(90.0)
     truth = run.topics("sitl.mcap")
 
