@@ -335,8 +335,15 @@ def _check_position(cfgs, listened: _Listened, out: list[Check]) -> np.ndarray |
     p = np.asarray(vb.p, dtype=float)
     lo, hi = np.asarray(safety.fence_min), np.asarray(safety.fence_max)
     where = "(" + ", ".join(f"{x:.2f}" for x in p) + ") m"
+    # the balance turns the vehicle to the throw's heading before the throw
+    yaw = frames.euler_zyx_from_rotmat(frames.quat_to_rotmat(vb.q))[2]
+    heading = cfgs.experiment.throw.heading_deg
+    turn = math.degrees(math.remainder(math.radians(heading) - yaw, 2.0 * math.pi))
+    facing = f"facing {math.degrees(yaw):.0f} deg, the throw's heading {heading:g} deg"
+    if abs(turn) >= 1.0:
+        facing += f" (the balance turns it {turn:+.0f} deg first)"
     if np.all(p >= lo) and np.all(p <= hi):
-        out.append(Check("vehicle position", PASS, f"{where}, inside the geofence"))
+        out.append(Check("vehicle position", PASS, f"{where}, inside the geofence; {facing}"))
     else:
         out.append(
             Check(

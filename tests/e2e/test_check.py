@@ -90,6 +90,11 @@ def test_check_passes_on_the_simulated_lab(tmp_path, lab):
     # the SITL's parameters as read over MAVLink, the int one decoded byte-wise
     assert "1 s without setpoints, then holds" in lines["COM_OF_LOSS_T"]
     assert "200 Hz" in lines["mocap frames"]
+    # the SITL's vehicle faces +x, the default throw's heading: no turn
+    assert "facing 0 deg, the throw's heading 0 deg" in lines["vehicle position"].replace(
+        "-0 ", "0 "
+    )
+    assert "turns it" not in lines["vehicle position"]
     # the balance starts the throw from the SITL's hover at 2 m: up past 6 m
     room = lines["throw in geofence"].replace("-0.00", "0.00")
     assert "from (0.00, 0.00, 2.00) m: up to z = 6." in room, room
@@ -100,7 +105,8 @@ def test_check_passes_on_the_simulated_lab(tmp_path, lab):
 def test_check_fails_a_throw_that_leaves_the_geofence(tmp_path, lab):
     """A 3.5 m ceiling: fly would abort at the balance's start; check says so first. And
     vehicle.toml's rate loop is not the one the plan was made for: a warning."""
-    cfg = _config(tmp_path, "cfg", {"experiment.toml": "[safety]\nfence_max = [8.0, 5.0, 3.5]\n",
+    cfg = _config(tmp_path, "cfg", {"experiment.toml": "[safety]\nfence_max = [8.0, 5.0, 3.5]\n"
+                                                      "[throw]\nheading_deg = -90.0\n",
                                     "vehicle.toml": "rate_tau = 0.05\n"})  # fmt: skip
     rc, lines, proc = _run_check(*lab, config=cfg, extra=("--plan", str(_plan(tmp_path))))
     assert rc == 1, proc.stdout + proc.stderr
@@ -108,6 +114,7 @@ def test_check_fails_a_throw_that_leaves_the_geofence(tmp_path, lab):
     assert room.startswith("FAIL") and "the vehicle reaches z = " in room, room
     assert "beyond fence_max 3.50 m" in room and "the pole reaches z = " in room
     assert lines["vehicle position"].startswith("PASS")  # it stands inside the fence
+    assert "the balance turns it -90 deg first" in lines["vehicle position"]
     loop = lines["plan inner loop"]
     assert loop.startswith("WARN") and "rate_tau 20 ms (vehicle.toml 50)" in loop, loop
 
