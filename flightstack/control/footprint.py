@@ -18,6 +18,7 @@ import numpy as np
 
 from flightstack.config import RecoverConfig
 from flightstack.control.recover import plan_recovery
+from flightstack.control.state import yaw_rotation
 from planner.config import PoleConfig, VehicleConfig
 from planner.flight import plan_release_state, predict_flight
 from planner.models import G
@@ -91,8 +92,7 @@ def throw_sweep(
     traj, _ = plan_recovery(p_rel, v_rel, a_rel, s_p, recover, pole)
     rec = np.array([traj.at(t)[0] for t in np.linspace(0.0, traj.T, 60)]) - o
     flight = predict_flight(s_p, pole, ground=height - depth, max_time=10.0)
-    Rz = np.array([[math.cos(heading), -math.sin(heading), 0.0],
-                   [math.sin(heading), math.cos(heading), 0.0], [0.0, 0.0, 1.0]])  # fmt: skip
+    Rz = yaw_rotation(heading)
     return ThrowSweep(
         np.vstack([path, rec]) @ Rz.T,
         (flight.states[:, 0:3] - o) @ Rz.T,

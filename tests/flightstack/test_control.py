@@ -113,6 +113,21 @@ def hover_state(p=(0.0, 0.0, 1.0), a=0.0, b=0.0, a_dot=0.0, b_dot=0.0, v=(0.0, 0
     return x
 
 
+def fly_balance(balance: BalanceController, sim: QuadPoleSim, seconds: float) -> float:
+    """The balance in closed loop on the nonlinear model with the vehicle's lags, from
+    the sim's state; returns the largest pole tilt from the vertical (rad)."""
+    lag = InputLag(VEHICLE.rate_tau, VEHICLE.thrust_tau)
+    tilt_max = 0.0
+    for _ in range(int(seconds / DT)):
+        s = sim.state()
+        lag.advance(s.t)
+        cmd = balance.compute(s, lag.a_q, lag.omega)
+        lag.command(s.t, cmd)
+        sim.step(cmd.a_q, cmd.omega)
+        tilt_max = max(tilt_max, math.asin(min(1.0, math.hypot(sim.x[15], sim.x[16]) / POLE.L)))
+    return tilt_max
+
+
 # --------------------------------------------------------------------------- balance
 
 
@@ -148,16 +163,8 @@ def test_lqr_reduces_perturbation_on_nonlinear_model(balance, dp, a, b, a_dot):
     p_ref = np.array([0.0, 0.0, 1.0])
     balance.set_reference(p_ref)
     sim = QuadPoleSim(hover_state(p_ref + np.array(dp), a=a, b=b, a_dot=a_dot))
-    lag = InputLag(VEHICLE.rate_tau, VEHICLE.thrust_tau)
     x0 = np.linalg.norm(balance.deviation(sim.state())[:13])
-    tilt_max = 0.0
-    for _ in range(int(4.0 / DT)):
-        s = sim.state()
-        lag.advance(s.t)
-        cmd = balance.compute(s, lag.a_q, lag.omega)
-        lag.command(s.t, cmd)
-        sim.step(cmd.a_q, cmd.omega)
-        tilt_max = max(tilt_max, math.asin(min(1.0, math.hypot(sim.x[15], sim.x[16]) / POLE.L)))
+    tilt_max = fly_balance(balance, sim, 4.0)
     x1 = np.linalg.norm(balance.deviation(sim.state())[:13])
     assert x1 < 0.1 * x0 + 1e-3
     assert tilt_max < POLE.cup_tilt_limit
@@ -208,13 +215,7 @@ def test_balance_holds_the_pole_facing_any_way(balance):
     x0[6:15] = yaw_rotation(psi).ravel()
     sim = QuadPoleSim(x0)
     balance.set_reference(p_ref, psi)
-    lag = InputLag(VEHICLE.rate_tau, VEHICLE.thrust_tau)
-    for _ in range(int(4.0 / DT)):
-        s = sim.state()
-        lag.advance(s.t)
-        cmd = balance.compute(s, lag.a_q, lag.omega)
-        lag.command(s.t, cmd)
-        sim.step(cmd.a_q, cmd.omega)
+    fly_balance(balance, sim, 4.0)
     s = sim.state()
     assert np.linalg.norm(s.p - p_ref) < 0.01 and math.hypot(s.a, s.b) < 0.005
     assert abs(math.remainder(s.yaw - psi, 2 * math.pi)) < 0.01
