@@ -340,7 +340,7 @@ def _check_position(cfgs, listened: _Listened, out: list[Check]) -> np.ndarray |
     heading = cfgs.experiment.throw.heading_deg
     turn = math.degrees(math.remainder(math.radians(heading) - yaw, 2.0 * math.pi))
     facing = f"facing {math.degrees(yaw):.0f} deg, the throw's heading {heading:g} deg"
-    if abs(turn) >= 1.0:
+    if abs(turn) >= 5.0:  # not the mocap's noise (~0.5 deg)
         facing += f" (the balance turns it {turn:+.0f} deg first)"
     if np.all(p >= lo) and np.all(p <= hi):
         out.append(Check("vehicle position", PASS, f"{where}, inside the geofence; {facing}"))

@@ -3,6 +3,7 @@ real-time SITL process, real MAVLink (PARAM_REQUEST_READ, TIMESYNC, ODOMETRY) an
 
 from __future__ import annotations
 
+import re
 import subprocess
 from pathlib import Path
 
@@ -91,10 +92,10 @@ def test_check_passes_on_the_simulated_lab(tmp_path, lab):
     assert "1 s without setpoints, then holds" in lines["COM_OF_LOSS_T"]
     assert "200 Hz" in lines["mocap frames"]
     # the SITL's vehicle faces +x, the default throw's heading: no turn
-    assert "facing 0 deg, the throw's heading 0 deg" in lines["vehicle position"].replace(
-        "-0 ", "0 "
-    )
-    assert "turns it" not in lines["vehicle position"]
+    position = lines["vehicle position"]
+    facing = re.search(r"facing (-?\d+) deg, the throw's heading 0 deg", position)
+    assert facing and abs(int(facing[1])) <= 3, position  # 0, give or take the mocap's noise
+    assert "turns it" not in position
     # the balance starts the throw from the SITL's hover at 2 m: up past 6 m
     room = lines["throw in geofence"].replace("-0.00", "0.00")
     assert "from (0.00, 0.00, 2.00) m: up to z = 6." in room, room
@@ -114,7 +115,8 @@ def test_check_fails_a_throw_that_leaves_the_geofence(tmp_path, lab):
     assert room.startswith("FAIL") and "the vehicle reaches z = " in room, room
     assert "beyond fence_max 3.50 m" in room and "the pole reaches z = " in room
     assert lines["vehicle position"].startswith("PASS")  # it stands inside the fence
-    assert "the balance turns it -90 deg first" in lines["vehicle position"]
+    turn = re.search(r"the balance turns it ([+-]\d+) deg first", lines["vehicle position"])
+    assert turn and abs(int(turn[1]) + 90) <= 3, lines["vehicle position"]
     loop = lines["plan inner loop"]
     assert loop.startswith("WARN") and "rate_tau 20 ms (vehicle.toml 50)" in loop, loop
 
