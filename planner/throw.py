@@ -30,6 +30,9 @@ Constraints: s(0) = 0 and u(0) = (g, 0) (hover at the origin, pole upright),
 s(T) = s_T and u(T) = u_T as fixed variables; a_q in [a_q_min, a_q_max] and
 |Omega_y| <= omega_max as variable bounds; F_N >= 0 (64) at the nodes 0..N-1
 (at node N the inputs and state are fixed to the release, F_N(s_T, u_T) = 0).
+With ``ThrowConfig.input_lag`` (the default) also, per interval, the commands that
+make the vehicle's lagged thrust and rate fly the plan within the input bounds and
+|dOmega_y/dt| <= ang_accel_max (:func:`_lag_commands`): linear rows, no Hessian.
 """
 
 from __future__ import annotations
