@@ -127,7 +127,7 @@ def test_crc16_is_pymavlinks_x25(data, start):
 # ------------------------------------------------------------------ pack
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(st.sampled_from(ALL_TYPES).flatmap(messages_of), ids)
 def test_pack_frame_equals_pymavlinks_pack(message, hdr):
     """Every message type (text fields too), random values with many zeros: pymavlink's

@@ -25,10 +25,16 @@ def _config(tmp_path, mismatch: float = 1.0, compensate: bool = True, mocap: str
 
 
 # 15 % weak (the side where the thrust limit bites); the estimator's tests take k > 1
-# too (tests/flightstack/test_estimation.py), and each demo here costs ~10 s of the suite
-@pytest.mark.parametrize("mismatch", [0.85])
-def test_a_thrust_curve_that_is_off_is_estimated_and_compensated(tmp_path, mismatch):
-    run = run_demo(tmp_path / "run", "--config", str(_config(tmp_path, mismatch)))
+# too (tests/flightstack/test_estimation.py). With marker swaps in the same flight: each
+# demo costs ~10 s of the suite.
+def test_a_thrust_curve_that_is_off_and_outlier_frames_neither_spoil_the_throw(tmp_path):
+    """The vehicle makes 15 % less thrust than vehicle.toml says: the estimator's k finds
+    it and the loop divides by it. And 2 % of the bodies' positions jump 20 cm for one
+    frame (a marker swap): the estimator gates them and the pole-lost monitor waits for
+    ``pole_confirm_s`` of bad frames. The throw succeeds."""
+    mismatch = 0.85
+    mocap = "outlier_prob = 0.02\noutlier_size = 0.2\n"
+    run = run_demo(tmp_path / "run", "--config", str(_config(tmp_path, mismatch, mocap=mocap)))
     assert run.returncode == 0, run.stderr[-600:]
     assert run.summary()["success"] is True, run.summary().get("success_reasons")
     sp = [m for _, m in run.topics()["/setpoint"]]
@@ -45,6 +51,10 @@ def test_a_thrust_curve_that_is_off_is_estimated_and_compensated(tmp_path, misma
     assert abs(k_fit["k_median"] - mismatch) < 0.02, k_fit
     # held at the start k is not observable: nothing is corrected before the balance
     assert all(m["thrust_scale"] == 1.0 for m in sp if m["phase"] in ("arm", "stream"))
+    # the outliers did reach the flight stack: frames far off the vehicle's track
+    p = np.array([m["p"] for _, m in run.topics()["/mocap/vehicle"]])
+    jumps = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    assert np.sum(jumps > 0.1) >= 20
 
 
 def test_without_the_correction_the_balance_never_settles(tmp_path):
@@ -58,20 +68,6 @@ def test_without_the_correction_the_balance_never_settles(tmp_path):
     assert "balance: not settled within 6 s" in run.stderr, run.stderr[-400:]
     sp = [m for _, m in run.topics()["/setpoint"]]
     assert all(m["thrust_scale"] == 1.0 for m in sp)
-
-
-def test_outlier_frames_neither_lose_the_pole_nor_spoil_the_throw(tmp_path):
-    """2 % of the bodies' positions jump 20 cm for one frame (a marker swap): the
-    estimator gates them and the pole-lost monitor waits for ``pole_confirm_s`` of bad
-    frames, so the throw succeeds."""
-    cfg = _config(tmp_path, mocap="outlier_prob = 0.02\noutlier_size = 0.2\n")
-    run = run_demo(tmp_path / "run", "--config", str(cfg))
-    assert run.returncode == 0, run.stderr[-600:]
-    assert run.summary()["success"] is True, run.summary().get("success_reasons")
-    # the outliers did reach the flight stack: frames far off the vehicle's track
-    p = np.array([m["p"] for _, m in run.topics()["/mocap/vehicle"]])
-    jumps = np.linalg.norm(np.diff(p, axis=0), axis=1)
-    assert np.sum(jumps > 0.1) >= 20
 
 
 def test_noisier_mocap_is_measured_before_the_flight_and_configured_away(tmp_path):

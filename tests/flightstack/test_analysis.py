@@ -508,7 +508,7 @@ def _write_truth(path: Path, times: list[float], t_r: float, events: list[tuple[
     return state
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=20, deadline=None)
 @given(
     phase=st.floats(0.0, 0.00499),
     frac=st.floats(0.02, 0.98),

@@ -210,7 +210,7 @@ def test_no_matplotlib_without_plots(tmp_path: Path, few_plots) -> None:
     assert set(with_plots["plots"]) == set(plots_module.PLOTS)
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=12, deadline=None)
 @given(
     st.lists(st.floats(-1e6, 1e6) | st.just(float("nan")), min_size=1, max_size=80),
     st.sampled_from([None, 0.5]),

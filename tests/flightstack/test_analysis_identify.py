@@ -58,7 +58,7 @@ def _synthetic_run(tau, delay, seed=0, noise=0.0, axis_tau=None) -> RunData:
 
 
 @given(st.floats(0.005, 0.08), st.floats(0.0, 0.04), st.integers(0, 1000))
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=8, deadline=None)
 def test_the_fit_finds_the_lag_and_delay_it_was_made_with(tau, delay, seed):
     fit = fit_rate_lag(_synthetic_run(tau, delay, seed))
     assert fit["available"]

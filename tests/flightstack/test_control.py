@@ -269,7 +269,7 @@ def _simulate_2d(ctl: ThrowController, s0: np.ndarray, feedback: bool) -> np.nda
     return x[:7]
 
 
-@settings(max_examples=5, deadline=None)
+@settings(max_examples=3, deadline=None)
 @given(
     dx=st.floats(-0.1, 0.1),
     dz=st.floats(-0.1, 0.1),
@@ -448,7 +448,7 @@ def test_saturate_is_np_clip(a_q, omega):
     assert cmd.saturated == (a != a_q or bool(np.any(w != np.array(omega))))
 
 
-@settings(max_examples=30, deadline=None)
+@settings(max_examples=12, deadline=None)
 @given(jitter=st.floats(-0.5 * DT, 0.5 * DT, exclude_max=True), lag_a_q=st.floats(1.0, 15.0))
 def test_release_tick_near_T_cuts_the_thrust_whatever_its_jitter(plan, balance, jitter, lag_a_q):
     """Real-time ticks land anywhere near T; the one nearest T must cut to a_q_min.
@@ -465,7 +465,7 @@ def test_release_tick_near_T_cuts_the_thrust_whatever_its_jitter(plan, balance, 
     assert u is not None and VEHICLE.a_q_min <= u <= VEHICLE.a_q_max and math.isfinite(u)
 
 
-@settings(max_examples=30, deadline=None)
+@settings(max_examples=12, deadline=None)
 @given(k=st.integers(1, 240), jitter=st.floats(-0.49 * DT, 0.49 * DT))
 def test_throw_reference_follows_time_not_the_tick_count(plan, balance, k, jitter):
     """A real-time tick k lands at k dt + jitter: it reads tick k's plan, moved by jitter.

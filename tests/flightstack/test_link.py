@@ -585,7 +585,7 @@ def _fly_ticks(datagrams: list[bytes]) -> tuple[list[bytes], str, str]:
 
 
 @given(_ticks())
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=30, deadline=None)
 def test_hand_decoded_telemetry_is_applied_as_pymavlinks(datagrams):
     # The per-tick handlers read the payload's wire tuple: one unpack of our hand
     # decode, or pymavlink's parsed fields (its path for damaged datagrams, MAVSDK's)

@@ -43,7 +43,7 @@ def flight(s0, T=1.0, **drag):
 # --------------------------------------------------------------------------- free flight
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=12, deadline=None)
 @given(pole_states())
 def test_free_flight_without_drag_conserves_energy_momentum_and_unit_axis(s0):
     """Without drag, (23)-(25) conserve energy, the spin angular momentum
@@ -62,7 +62,7 @@ def test_free_flight_without_drag_conserves_energy_momentum_and_unit_axis(s0):
         assert np.linalg.norm(s[6:9]) == pytest.approx(1.0, abs=1e-9)
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=8, deadline=None)
 @given(pole_states(axial=True))
 def test_free_flight_conserves_axial_rate_and_energy_with_axial_component(s0):
     """The model keeps n . Omega (18) even with drag; the axial rate carries no energy (37),

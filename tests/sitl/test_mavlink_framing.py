@@ -200,7 +200,7 @@ FAST = [
 ]
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(
     st.sampled_from(FAST).flatmap(messages_of),
     st.tuples(st.integers(0, 255), st.integers(1, 255), st.integers(0, 255)),

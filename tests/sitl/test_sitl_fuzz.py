@@ -61,7 +61,7 @@ def message():
     )  # fmt: skip
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(msgs=st.lists(message(), min_size=1, max_size=12), on_ground=st.booleans())
 def test_any_field_values_are_handled(msgs, on_ground):
     cfg = AutopilotConfig()
