@@ -108,7 +108,8 @@ def test_a_slow_vehicle_set_down_facing_away_throws_along_the_rooms_y_axis(tmp_p
       such a vehicle for thrust below a_q_min and 275 rad/s^2 at its end
       (tests/planner/test_throw_lag.py) and missed the release by 7.5 cm here.
     - The balance holds the pole at -60 deg and turns the vehicle 150 deg to +y (it
-      diverged beyond ~45 deg of yaw while it took world errors for body ones).
+      diverged at 60 deg of yaw, 25 deg still flew, while it took world errors for body
+      ones).
     - The throw goes up along +y, the analysis judges it in that plane, and the pole
       comes down metres along +y, not x."""
     d = tmp_path / "config"
