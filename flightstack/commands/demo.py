@@ -187,6 +187,7 @@ def run(args: argparse.Namespace) -> int:
     sim_s = outcome.t_end
     wall_s = time.monotonic() - t_wall
 
+    summary = None
     if args.no_analysis:
         print(
             f"{sim_s:.1f} s simulated in {fly_s:.2f} s of flight wall time; "
@@ -194,22 +195,16 @@ def run(args: argparse.Namespace) -> int:
             f"the throw not judged (--no-analysis: flightstack analyze {out})"
         )
         print(f"run directory: {out}")
-        if not outcome.success:
-            print(
-                f"flightstack demo: ABORT in {outcome.last_phase}: {outcome.reason}",
-                file=sys.stderr,
-            )
-            return outcome.exit_code
-        return 0
-    say("demo: analyzing")
-    from flightstack.analysis import analyze_run
+    else:
+        say("demo: analyzing")
+        from flightstack.analysis import analyze_run
 
-    summary = analyze_run(out, plots=not args.no_plots)
-    print(format_summary(summary, outcome, out, sim_s, wall_s, fly_s))
+        summary = analyze_run(out, plots=not args.no_plots)
+        print(format_summary(summary, outcome, out, sim_s, wall_s, fly_s))
     if not outcome.success:
         print(f"flightstack demo: ABORT in {outcome.last_phase}: {outcome.reason}", file=sys.stderr)
         return outcome.exit_code
-    if not summary.get("success"):
+    if summary is not None and not summary.get("success"):
         reasons = "; ".join(summary.get("success_reasons", [])) or "criterion not met"
         print(f"flightstack demo: throw failed: {reasons}", file=sys.stderr)
         return 1

@@ -18,7 +18,14 @@ import numpy as np
 
 from flightstack.config import BalanceWeights
 from flightstack.control.lqr import augment_input_lag, c2d, dlqr
-from flightstack.control.state import Command, ControlState, rotation_error, saturate, yaw_rotation
+from flightstack.control.state import (
+    Command,
+    ControlState,
+    in_heading,
+    rotation_error,
+    saturate,
+    yaw_rotation,
+)
 from planner.config import PoleConfig, VehicleConfig
 from planner.models import G, hover_linearization
 
@@ -99,11 +106,9 @@ class BalanceController:
         c, si = Rz[0, 0], Rz[1, 0]
         ex, ey, ez = (s.p - self.p_ref).tolist()
         vx, vy, vz = (s.v - self.v_ref).tolist()
-        x = [c * ex + si * ey, c * ey - si * ex, ez, c * vx + si * vy, c * vy - si * vx, vz,
-             *phi.tolist()]  # fmt: skip
+        x = [*in_heading(c, si, ex, ey), ez, *in_heading(c, si, vx, vy), vz, *phi.tolist()]
         if s.pole_attached:
-            a, b, ad, bd = s.a, s.b, s.a_dot, s.b_dot
-            x += (c * a + si * b, c * b - si * a, c * ad + si * bd, c * bd - si * ad)
+            x += (*in_heading(c, si, s.a, s.b), *in_heading(c, si, s.a_dot, s.b_dot))
         if self.lagged:
             w = (0.0, 0.0, 0.0) if lag_omega is None else lag_omega
             x += (lag_a_q - G, *w)

@@ -52,6 +52,12 @@ class Command:
     saturated: bool = False
 
 
+def in_heading(c: float, s: float, x: float, y: float) -> tuple[float, float]:
+    """(along, aside) of the horizontal vector (x, y) in the frame of a heading with
+    cosine ``c`` and sine ``s``: x along the heading, y to its left (floats: per tick)."""
+    return c * x + s * y, c * y - s * x
+
+
 def yaw_rotation(yaw: float) -> np.ndarray:
     c, s = math.cos(yaw), math.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])

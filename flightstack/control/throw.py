@@ -24,7 +24,13 @@ import numpy as np
 from flightstack.config import TrackingWeights
 from flightstack.control.balance import BalanceController
 from flightstack.control.lqr import c2d, tvlqr
-from flightstack.control.state import Command, ControlState, rotation_error, saturate
+from flightstack.control.state import (
+    Command,
+    ControlState,
+    in_heading,
+    rotation_error,
+    saturate,
+)
 from planner.config import VehicleConfig
 from planner.models import G, throw_dynamics_2d
 
@@ -34,15 +40,15 @@ def plan_to_2d(s: ControlState, origin: np.ndarray, L: float, heading: float = 0
     the plan's x axis points along ``heading`` (rad, from the world's +x toward +y)."""
     c, si = math.cos(heading), math.sin(heading)
     b1, b2, b3 = s.R[:, 2].tolist()
-    theta = math.atan2(c * b1 + si * b2, b3)
-    a = c * s.a + si * s.b  # the pole's offset along the heading
+    theta = math.atan2(in_heading(c, si, b1, b2)[0], b3)
+    a = in_heading(c, si, s.a, s.b)[0]  # the pole's offset along the heading
     alpha = math.asin(max(-1.0, min(1.0, a / L)))  # (51)
-    alpha_dot = (c * s.a_dot + si * s.b_dot) / (L * math.cos(alpha))  # a = L sin(alpha)
+    alpha_dot = in_heading(c, si, s.a_dot, s.b_dot)[0] / (L * math.cos(alpha))  # a = L sin
     return np.array(
         [
-            c * (s.p[0] - origin[0]) + si * (s.p[1] - origin[1]),
+            in_heading(c, si, s.p[0] - origin[0], s.p[1] - origin[1])[0],
             s.p[2] - origin[2],
-            c * s.v[0] + si * s.v[1],
+            in_heading(c, si, s.v[0], s.v[1])[0],
             s.v[2],
             theta,
             alpha,
@@ -234,15 +240,15 @@ class ThrowController:
         """Roll and yaw rates from the hover gains on (y, vy, roll, yaw, b, b')."""
         c, si = self._cs  # lateral: the throw plane's y, (-sin, cos) of the heading
         b1, b2, b3 = s.R[:, 2].tolist()
-        R_ref = self._yawed(pitch_rotation(math.atan2(c * b1 + si * b2, b3)))
+        R_ref = self._yawed(pitch_rotation(math.atan2(in_heading(c, si, b1, b2)[0], b3)))
         phi = rotation_error(s.R, R_ref).tolist()
         x = [0.0] * self._neg_hover_K.shape[1]
-        x[1] = c * (s.p[1] - self.origin[1]) - si * (s.p[0] - self.origin[0])
-        x[4] = c * s.v[1] - si * s.v[0]
+        x[1] = in_heading(c, si, s.p[0] - self.origin[0], s.p[1] - self.origin[1])[1]
+        x[4] = in_heading(c, si, s.v[0], s.v[1])[1]
         x[6] = phi[0]
         x[8] = phi[2]
-        x[10] = c * s.b - si * s.a
-        x[12] = c * s.b_dot - si * s.a_dot
+        x[10] = in_heading(c, si, s.a, s.b)[1]
+        x[12] = in_heading(c, si, s.a_dot, s.b_dot)[1]
         if len(x) > 13:
             x[14] = lag_omega[0]
             x[16] = lag_omega[2]
