@@ -74,7 +74,15 @@ _BUSY_MARGIN_S = 0.0002
 
 
 class AbortExperiment(FlightstackError):
-    """Raised inside the loop to end in ABORT with a one-line reason."""
+    """Raised inside the loop to end in ABORT with a one-line reason.
+
+    ``hands_off``: a pilot (or the kill switch) has the vehicle; the abort commands
+    nothing, it logs until the vehicle is down.
+    """
+
+    def __init__(self, reason: str, hands_off: bool = False) -> None:
+        super().__init__(reason)
+        self.hands_off = hands_off
 
 
 @dataclass
@@ -256,7 +264,7 @@ class Experiment:
                 self._tick()
             return self._finish(True, "throw flown, vehicle landed and disarmed")
         except AbortExperiment as exc:
-            return self._abort(str(exc))
+            return self._abort(str(exc), exc.hands_off)
         except FlightstackError as exc:  # the link or mocap gave up mid-flight
             return self._abort(f"{self.phase}: {exc}")
         except KeyboardInterrupt:
@@ -381,7 +389,7 @@ class Experiment:
         violation = self._check_safety(s, cmd)
         self._log_inputs()
         if violation is not None:
-            raise AbortExperiment(str(violation))
+            raise AbortExperiment(str(violation), violation.hands_off)
         self._after_send(w0, frames_n)
         self._blocking_actions()
 
@@ -771,6 +779,8 @@ class Experiment:
         st = self.link.state
         telemetry_age = now - max(st.attitude_time, st.position_time)
         v = m.link.check(now, self.link.heartbeat_age(now), telemetry_age)
+        if v is None and self.phase in FLYING:
+            v = m.mode.check(now, st.flight_mode, st.armed, st.last_heartbeat_time)
         if v is None:
             v = m.mocap.check(now)
         if v is not None or self.phase not in FLYING or s is None:
@@ -907,6 +917,7 @@ class Experiment:
             res = link.set_offboard()
             if not res.ok:
                 raise AbortExperiment(f"offboard: {res}")
+            self.monitors.mode.expect(self.now, "OFFBOARD")
             self.lag.reset()
             self._begin_balance()
         elif self.phase == RECOVER and self._pending_land:
@@ -915,7 +926,9 @@ class Experiment:
             res = link.land()
             if not res.ok:
                 raise AbortExperiment(f"land: {res}")
+            self.monitors.mode.expect(self.now, "AUTO.LAND")
         elif self.phase == LAND:
+            self._check_landing_mode()
             if self._landed():
                 self._enter(DISARM)
             elif self.now - self.t_phase > self.cfg.recover.land_timeout_s:
@@ -929,20 +942,36 @@ class Experiment:
                     raise AbortExperiment(f"disarm: {res}")
             self._enter(DONE)
 
+    def _check_landing_mode(self) -> None:
+        """LAND: a pilot may take the landing over (the throw is done: wait for the
+        touchdown); any other mode than AUTO.LAND (a hold) lands again, as an abort."""
+        st, m = self.link.state, self.monitors.mode
+        if m.expected != "AUTO.LAND":
+            return  # the pilot's already
+        v = m.check(self.now, st.flight_mode, st.armed, st.last_heartbeat_time)
+        if v is None or not st.armed:
+            return  # a disarm: landed (or killed), _landed() says
+        if not v.hands_off:
+            raise AbortExperiment(str(v))
+        m.expected = None
+        self._event(f"land: {st.flight_mode}: the pilot lands it; waiting for the touchdown")
+
     def _landed(self) -> bool:
         st = self.link.state
         return (not st.armed) or st.landed_state == "ON_GROUND"
 
     # ------------------------------------------------------------------ end
 
-    def _abort(self, reason: str) -> Outcome:
+    def _abort(self, reason: str, hands_off: bool = False) -> Outcome:
         self.abort_reason = reason
         self._log_inputs()  # the aborted tick's frames and estimates
         self._event(f"abort: {reason}", "ERROR")
         was = self.phase
         self._enter(ABORT, reason)
         landed = False
-        if was in (ARM, STREAM, OFFBOARD):
+        if hands_off:
+            landed = self._hands_off()
+        elif was in (ARM, STREAM, OFFBOARD):
             landed = self._stand_down()
         elif was != CONNECT:
             landed = self._land_after_abort()
@@ -968,7 +997,7 @@ class Experiment:
     def _land_after_abort(self) -> bool:
         """Command AUTO.LAND (again each second while refused or unanswered), keep the
         setpoint stream, wait until on the ground, then disarm."""
-        link = self.link
+        link, mode = self.link, self.monitors.mode
         t0 = self.now
         last_try = -math.inf
         try:
@@ -977,10 +1006,16 @@ class Experiment:
                     self._event("abort: vehicle not seen on the ground", "WARNING")
                     return False
                 st = link.state
+                v = mode.check(self.now, st.flight_mode, st.armed, st.last_heartbeat_time)
+                if v is not None and v.hands_off:  # never fight the pilot for the vehicle
+                    self._event(f"abort: {v}", "WARNING")
+                    return self._hands_off(self._land_timeout_left(t0))
                 if st.armed and st.flight_mode != "AUTO.LAND" and self.now - last_try >= 1.0:
                     res = link.land()
                     last_try = self.now
                     self._event(f"abort: land command {res}", "INFO" if res.ok else "WARNING")
+                    if res.ok:
+                        mode.expect(self.now, "AUTO.LAND")
                 self.now = self.clock.next_tick()
                 self._receive()
                 self._send(self._hover_command(self._state))
@@ -989,6 +1024,35 @@ class Experiment:
             return True
         except FlightstackError as exc:
             self._event(f"abort: landing not confirmed: {exc}", "WARNING")
+            return False
+
+    def _land_timeout_left(self, t0: float) -> float:
+        return max(0.0, self.cfg.recover.land_timeout_s - (self.now - t0))
+
+    def _hands_off(self, timeout_s: float | None = None) -> bool:
+        """A pilot (or the kill switch) has the vehicle: no command, no mode, no
+        disarm; log until it is disarmed on the ground (or ``[recover]
+        land_timeout_s``). The setpoint stream goes on as a hold where the vehicle
+        is: it is what PX4 flies if the pilot hands back to OFFBOARD (and what
+        keeps a lockstep SITL's clock going)."""
+        self._event("abort: hands off: no more commands; logging until the vehicle is down")
+        timeout = self.cfg.recover.land_timeout_s if timeout_s is None else timeout_s
+        t0, link = self.now, self.link
+        try:
+            while link.state.armed or link.state.landed_state not in ("ON_GROUND", "UNDEFINED"):
+                if self.now - t0 > timeout:
+                    self._event("abort: vehicle not seen down and disarmed", "WARNING")
+                    return False
+                self.now = self.clock.next_tick()
+                self._receive()
+                s = self._state
+                if s is not None:
+                    self.balance.set_reference(s.p, s.yaw)
+                self._send(self._hover_command(s))
+            self._event(f"abort: the vehicle is down and disarmed ({link.state.flight_mode})")
+            return True
+        except FlightstackError as exc:
+            self._event(f"abort: hands off, the end not seen: {exc}", "WARNING")
             return False
 
     def _finish(self, success: bool, reason: str, last_phase: str | None = None) -> Outcome:

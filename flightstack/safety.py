@@ -10,7 +10,7 @@ setpoints); they never talk to the vehicle themselves.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -25,6 +25,8 @@ class Violation:
     monitor: str
     t: float
     reason: str
+    #: a pilot (or the kill switch) has the vehicle: end without commanding it
+    hands_off: bool = False
 
     def __str__(self) -> str:
         return f"{self.monitor}: {self.reason}"
@@ -225,6 +227,66 @@ class LinkLossMonitor:
         )
 
 
+#: PX4 modes a safety pilot's RC switch selects: the pilot flies, we must not.
+PILOT_MODES = frozenset({"MANUAL", "STABILIZED", "ACRO", "ALTCTL", "POSCTL"})
+
+
+class ModeMonitor:
+    """The vehicle must stay in the mode we put it in, and armed.
+
+    ``expect(now, mode)`` after the vehicle acknowledged our switch. Its HEARTBEAT
+    confirms the mode at most a second later (PX4 sends it at 1 Hz); until then an
+    older heartbeat may still show the mode before (a late or reordered one), so
+    only a heartbeat *after* the confirmation can show that someone else changed it:
+    a safety pilot's RC switch (:data:`PILOT_MODES`: hands off, the pilot flies),
+    the autopilot's own failsafe or a ground station (AUTO modes), the kill switch
+    (disarmed in flight). An acknowledged switch never confirmed within
+    ``confirm_s`` is a violation too: the vehicle is not flying what we send.
+    """
+
+    name = "mode"
+
+    def __init__(self, confirm_s: float = 3.0) -> None:
+        self.confirm_s = confirm_s
+        self.expected: str | None = None
+        self.since = -math.inf
+        self.confirmed = False
+
+    def expect(self, now: float, mode: str) -> None:
+        self.expected, self.since, self.confirmed = mode, now, False
+
+    def check(self, now: float, mode: str, armed: bool, heartbeat_t: float) -> Violation | None:
+        if self.expected is None:
+            return None
+        if not self.confirmed:
+            if heartbeat_t >= self.since and mode == self.expected and armed:
+                self.confirmed = True
+            elif now - self.since > self.confirm_s:
+                return Violation(
+                    self.name, now, f"the vehicle acknowledged {self.expected} but reports "
+                    f"{mode}{'' if armed else ', disarmed'} {now - self.since:.1f} s later"
+                )  # fmt: skip
+            return None
+        if not armed:
+            return Violation(
+                self.name, now, "the vehicle was disarmed in flight (a kill switch or its "
+                "autopilot): hands off", hands_off=True
+            )  # fmt: skip
+        if mode == self.expected:
+            return None
+        if mode in PILOT_MODES:
+            return Violation(
+                self.name,
+                now,
+                f"a pilot took over ({self.expected} -> {mode}): hands off",
+                hands_off=True,
+            )
+        return Violation(
+            self.name, now, f"the vehicle left {self.expected} for {mode} (its failsafe or "
+            "a ground station)"
+        )  # fmt: skip
+
+
 class SaturationMonitor:
     """Setpoints may saturate briefly, not for longer than ``max_duration``."""
 
@@ -262,6 +324,7 @@ class Monitors:
     mocap: MocapSilenceMonitor
     link: LinkLossMonitor
     saturation: SaturationMonitor
+    mode: ModeMonitor = field(default_factory=ModeMonitor)
     divergence_checks: bool = True
 
     @classmethod

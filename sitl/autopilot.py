@@ -231,6 +231,21 @@ class Autopilot:
         self._set_mode(t, key, truth, "requested")
         return mav.MAV_RESULT_ACCEPTED
 
+    def pilot_switch(self, t: float, main: int | None, truth: Any) -> None:
+        """A safety pilot's RC mode switch (main mode ``main``; None: AUTO.LAND, the
+        pilot bringing it down). It needs no stream and no client: it simply wins."""
+        key = (MAIN_AUTO, SUB_AUTO_LAND) if main is None else (main, 0)
+        if key not in MODE_NAMES:
+            raise ValueError(f"pilot switch: PX4 main mode {main} not emulated")
+        if key != self.mode:
+            self.in_failsafe = False
+            self._set_mode(t, key, truth, "pilot's RC switch")
+
+    def kill(self, t: float) -> None:
+        """The kill switch: motors off at once, in the air or not."""
+        if self.armed:
+            self._disarm(t, "disarmed by the kill switch")
+
     def _stream_long_enough(self, t: float) -> bool:
         if not self.stream_ok(t) or self.stream_start_t is None:
             return False

@@ -23,7 +23,10 @@ from planner.errors import ConfigError
 from sitl.mocap import MocapConfig
 from sitl.world import PhysicsConfig
 
-INJECT_KINDS = ("link_loss", "mocap_silence", "pole_push", "mocap_offset", "thrust_loss")
+INJECT_KINDS = (
+    "link_loss", "mocap_silence", "pole_push", "mocap_offset", "thrust_loss",
+    "pilot_takeover", "kill",
+)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -281,7 +284,8 @@ class InjectConfig:
     value: float = param(
         math.nan,
         unit="kind's",
-        doc="pole_push: rad/s; mocap_offset: m in x; thrust_loss: thrust scale (NaN: default)",
+        doc="pole_push: rad/s; mocap_offset: m in x; thrust_loss: thrust scale; "
+        "pilot_takeover: the PX4 main mode switched to (NaN: default)",
     )
     vehicle: int = param(1, unit="-", lo=1, hi=32, doc="system id the injection acts on")
 
@@ -292,6 +296,15 @@ class InjectConfig:
             and not (0.0 <= self.value <= 2.0)
         ):
             raise ConfigError(f"thrust_loss value = {self.value} must be a scale in [0, 2]")
+        if (
+            self.kind == "pilot_takeover"
+            and not math.isnan(self.value)
+            and self.value not in PILOT_MODES
+        ):
+            raise ConfigError(
+                f"pilot_takeover value = {self.value:g} is not a pilot's PX4 main mode "
+                f"({', '.join(f'{k} {v}' for k, v in PILOT_MODES.items())})"
+            )
 
 
 #: Values used when an injection gives none.
@@ -301,7 +314,11 @@ INJECT_DEFAULT_VALUE = {
     "pole_push": 0.5,
     "mocap_offset": 0.1,
     "thrust_loss": 0.5,
+    "pilot_takeover": 3.0,  # POSCTL
+    "kill": 0.0,
 }
+#: PX4 main modes a pilot's RC switch selects (``pilot_takeover`` value).
+PILOT_MODES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 7: "STABILIZED"}
 
 
 @dataclass(frozen=True)

@@ -5,7 +5,10 @@ Entries come from ``[[inject]]`` tables of ``sitl.toml`` and from
 the first vehicle enters OFFBOARD. Kinds: ``link_loss`` (MAVLink both ways, DUR s),
 ``mocap_silence`` (DUR s), ``pole_push`` (adds VALUE rad/s to the pole's tilt rate
 about y, instantaneous), ``mocap_offset`` (pole body reported VALUE m off in x for
-DUR s), ``thrust_loss`` (real thrust scaled by VALUE for DUR s).
+DUR s), ``thrust_loss`` (real thrust scaled by VALUE for DUR s), ``pilot_takeover``
+(a safety pilot's RC switch to PX4 main mode VALUE, POSCTL by default: the vehicle
+flies the autopilot's own controller; after DUR s the pilot lands it, AUTO.LAND),
+``kill`` (the kill switch: disarmed where it is, instantaneous).
 
 :class:`InjectionSchedule` only decides *when*; the server applies the actions and
 logs each start and end as an ``/events`` entry.
@@ -19,7 +22,8 @@ from dataclasses import dataclass
 from planner.errors import ConfigError
 from sitl.config import INJECT_DEFAULT_VALUE, INJECT_KINDS, InjectConfig
 
-INSTANT_KINDS = ("pole_push",)
+INSTANT_KINDS = ("pole_push", "kill")
+VALUELESS_KINDS = ("link_loss", "mocap_silence", "kill")
 
 
 def parse_inject(spec: str) -> dict:
@@ -57,7 +61,8 @@ class Action:
         if self.phase == "end":
             return f"injection {i.kind} ended (vehicle {i.vehicle})"
         dur = "" if i.kind in INSTANT_KINDS else f" for {i.dur:g} s"
-        return f"injection {i.kind} value {self.value:g}{dur} (vehicle {i.vehicle})"
+        value = "" if i.kind in VALUELESS_KINDS else f" value {self.value:g}"
+        return f"injection {i.kind}{value}{dur} (vehicle {i.vehicle})"
 
 
 class InjectionSchedule:

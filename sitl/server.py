@@ -511,10 +511,10 @@ class SitlServer:
     def _injections(self, t: float) -> None:
         starts = [v.ap.ever_offboard_t for v in self.vehicles if v.ap.ever_offboard_t is not None]
         for action in self.injections.due(t, min(starts) if starts else None):
-            self._apply(action)
+            self._apply(action, t)
             self._event(t, action.text, "WARNING")
 
-    def _apply(self, a: Action) -> None:
+    def _apply(self, a: Action, t: float) -> None:
         i = a.inject.vehicle - 1
         on = a.phase == "start"
         kind = a.inject.kind
@@ -528,6 +528,13 @@ class SitlServer:
             self.mocap.set_offset("pole", [a.value if on else 0.0, 0.0, 0.0])
         elif kind == "thrust_loss":
             self.world.set_thrust_scale(i, a.value if on else 1.0)
+        elif kind in ("pilot_takeover", "kill"):
+            ap = self.vehicles[i].ap
+            if kind == "kill":
+                ap.kill(t)
+            else:  # the pilot holds for DUR s, then lands
+                ap.pilot_switch(t, int(a.value) if on else None, self._truth(i))
+            self._sync(i)
 
     # ------------------------------------------------------------------ lockstep waits
 

@@ -105,3 +105,60 @@ def test_safety_monitor_aborts_and_lands(tmp_path, monitor):
         args += ["--config", str(config_dir(tmp_path, toml))]
     run = run_demo(tmp_path / "run", *args, analysis=False)
     _aborted_and_landed(run, monitor.split(" (")[0])
+
+
+def _mode_requests(run, after: float) -> list[str]:
+    """Mode changes our side asked the SITL for after sim time ``after``."""
+    return [text for t, text in run.events("sitl.mcap") if t > after and "(requested)" in text]
+
+
+def test_a_pilot_who_takes_over_in_the_throw_is_left_alone(tmp_path):
+    """The safety pilot flips the RC switch to POSCTL mid-throw, holds, then lands: the
+    flight stack notices at once, commands nothing more (no AUTO.LAND over the pilot,
+    no disarm) and logs until the vehicle is down."""
+    run = run_demo(tmp_path / "run", "--sitl-arg=--inject=pilot_takeover@2.8:2.0", analysis=False)
+    t_switch = next(t for t, x in run.events("sitl.mcap") if "(pilot's RC switch)" in x)
+    t_throw = run.event_time("phase throw")
+    assert t_throw is not None and t_throw < t_switch  # it hit the throw
+    t_abort = run.event_time("abort: mode: a pilot took over (OFFBOARD -> POSCTL)")
+    assert t_abort is not None and t_abort - t_switch <= 0.05
+    assert _mode_requests(run, t_switch) == []
+    assert not any("disarmed (" in x for t, x in run.events("sitl.mcap") if t > t_switch)
+    assert run.returncode == 3
+    (line,) = [ln for ln in run.stderr.splitlines() if ln.startswith("flightstack demo:")]
+    assert line.startswith("flightstack demo: ABORT in throw: mode: a pilot took over"), line
+    # logged until the pilot's landing ended in the autopilot's own disarm
+    t_down = run.event_time("abort: the vehicle is down and disarmed")
+    t_disarm = next(t for t, x in run.events("sitl.mcap") if "auto-disarm" in x)
+    assert t_down is not None and 0.0 <= t_down - t_disarm <= 0.1
+    assert run.topics()["/experiment/result"][-1][1]["outcome"] == "abort"
+
+
+def test_a_pilot_who_takes_over_our_landing_is_left_alone(tmp_path):
+    """After an abort (mocap silence) our AUTO.LAND is under way when the pilot takes
+    the vehicle: no more land commands; and a pilot who lands it after the throw leaves
+    a run that ended well."""
+    run = run_demo(
+        tmp_path / "abort",
+        "--sitl-arg=--inject=mocap_silence@1.0:0.3",
+        "--sitl-arg=--inject=pilot_takeover@2.5:1.0",
+        analysis=False,
+    )
+    _aborted_and_landed(run, "mocap silence")
+    t_switch = next(t for t, x in run.events("sitl.mcap") if "(pilot's RC switch)" in x)
+    assert run.event_time("abort: mode: a pilot took over (AUTO.LAND -> POSCTL)") is not None
+    assert _mode_requests(run, t_switch) == []
+    assert [x for x in _mode_requests(run, 0.0) if "AUTO.LAND" in x]  # ours, before
+
+    # LAND starts ~9.8 s after OFFBOARD and touches down ~2.2 s later
+    run = run_demo(tmp_path / "land", "--sitl-arg=--inject=pilot_takeover@10.5:0.5", analysis=False)
+    t_switch = next(t for t, x in run.events("sitl.mcap") if "(pilot's RC switch)" in x)
+    t_land = run.event_time("phase land")
+    assert t_land is not None and t_land < t_switch
+    assert run.returncode == 0, run.stderr[-400:]
+    assert run.event_time("land: POSCTL: the pilot lands it") is not None
+    assert _mode_requests(run, t_switch) == []
+    assert run.topics()["/experiment/result"][-1][1]["outcome"] == "success"
+    # --no-analysis on a run that ended well: exit 0, no report, the throw not judged
+    assert "landed and disarmed" in run.stdout and "the throw not judged" in run.stdout
+    assert not (run.dir / "report").exists()

@@ -11,10 +11,12 @@ from hypothesis import strategies as st
 from flightstack.config import SafetyConfig
 from flightstack.estimation.estimator import Divergence
 from flightstack.safety import (
+    PILOT_MODES,
     EstimatorMonitor,
     GeofenceMonitor,
     LinkLossMonitor,
     MocapSilenceMonitor,
+    ModeMonitor,
     Monitors,
     PoleLostMonitor,
     SaturationMonitor,
@@ -156,3 +158,48 @@ def test_mocap_silence_restarts_after_a_stall_of_the_loop():
     m.frame(0.27)
     m.resume(0.1)  # a resume never moves the window back
     assert m.check(0.31) is None and m.check(0.33) is not None
+
+
+MODES = sorted(PILOT_MODES | {"OFFBOARD", "AUTO.LOITER", "AUTO.LAND", "AUTO.RTL"})
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    before=st.lists(st.tuples(st.sampled_from(MODES), st.booleans()), max_size=4),
+    after=st.tuples(st.sampled_from(MODES), st.booleans()),
+)
+def test_mode_monitor_judges_only_heartbeats_after_the_confirmation(before, after):
+    """Heartbeats between our switch and its confirmation may be older than the switch
+    (PX4 sends one a second; a late one shows the mode before): they never count as a
+    takeover. After OFFBOARD is confirmed, every other report does, each as what it is."""
+    m = ModeMonitor(confirm_s=3.0)
+    assert m.check(0.0, "MANUAL", False, 0.0) is None  # nothing expected yet
+    m.expect(1.0, "OFFBOARD")
+    t = 1.0
+    for mode, armed in before:
+        if mode == "OFFBOARD" and armed:
+            continue  # that one would confirm (below)
+        t += 0.5
+        assert m.check(t, mode, armed, t) is None or t - 1.0 > 3.0
+    assert m.check(1.9, "OFFBOARD", True, 0.5) is None and not m.confirmed  # sent before
+    assert m.check(2.0, "OFFBOARD", True, 2.0) is None and m.confirmed
+    mode, armed = after
+    v = m.check(2.5, mode, armed, 2.5)
+    if armed and mode == "OFFBOARD":
+        assert v is None
+        return
+    assert v is not None and v.monitor == "mode" and v.t == 2.5
+    # hands off exactly when a pilot (or the kill switch) has the vehicle
+    assert v.hands_off == ((not armed) or mode in PILOT_MODES)
+    assert ("disarmed" in v.reason) if not armed else (mode in v.reason)
+
+
+def test_mode_monitor_flags_a_switch_the_vehicle_never_confirms():
+    m = ModeMonitor(confirm_s=3.0)
+    m.expect(10.0, "OFFBOARD")
+    assert m.check(12.9, "POSCTL", True, 12.5) is None  # not yet: heartbeats may be late
+    v = m.check(13.1, "POSCTL", True, 13.0)
+    assert v is not None and not v.hands_off
+    assert "acknowledged OFFBOARD but reports POSCTL 3.1 s later" in v.reason
+    m.expect(20.0, "AUTO.LAND")  # a new expectation starts over
+    assert m.check(20.5, "OFFBOARD", True, 20.4) is None and not m.confirmed

@@ -55,6 +55,12 @@ def test_inject_grammar():
     assert inj.kind == "thrust_loss" and inj.vehicle == 1 and math.isnan(inj.value)
     with pytest.raises(ConfigError, match="thrust_loss value"):
         load_sitl_config(None, inject=[parse_inject("thrust_loss@1:0.5:7")])
+    # a pilot switches to a mode a pilot flies (not OFFBOARD 6, not AUTO 4)
+    for main in (6, 4, 3.5):
+        with pytest.raises(ConfigError, match=r"pilot_takeover value = .* MANUAL.*POSCTL"):
+            load_sitl_config(None, inject=[parse_inject(f"pilot_takeover@1:2:{main}")])
+    (inj,) = load_sitl_config(None, inject=[parse_inject("pilot_takeover@1:2:7")]).inject
+    assert inj.value == 7
 
 
 def test_schedule_counts_from_the_first_offboard_entry():

@@ -89,3 +89,37 @@ def test_pole_push_tilts_the_pole(tmp_path):
 
     assert max(abs(x) for x in tilt_x(calm)) < 1e-3
     assert tilt_x(pushed)[0] > 0.01  # +omega_y tips the pole toward +x
+
+
+def test_a_pilot_takeover_ignores_the_offboard_stream_then_lands(tmp_path):
+    """The RC switch to POSCTL wins over a streaming client; after DUR the pilot lands."""
+    inject = [{"kind": "pilot_takeover", "t": 0.3, "dur": 0.5}]
+
+    def climb_after_takeover(t):  # full thrust: flown only if OFFBOARD still ruled
+        return ((0.0, 0.0, 0.0), 1.0 if t > T_OFF + 0.3 else HOVER)
+
+    conn = client()
+    path = tmp_path / "takeover.mcap"
+    with running_sitl([client_port(conn)], inject=inject, duration=T_OFF + 1.6, log_path=path):
+        c = LockstepClient(conn)
+        c.run(T_OFF + 1.6, climb_after_takeover, script, keep=("HEARTBEAT",))
+    records = list(runlog.read(path))
+    events = [(t / 1e9, d["message"]) for topic, t, d in records if topic == "/events"]
+    t_switch = next(t for t, e in events if "OFFBOARD -> POSCTL (pilot's RC switch)" in e)
+    t_land = next(t for t, e in events if "POSCTL -> AUTO.LAND (pilot's RC switch)" in e)
+    assert t_switch == pytest.approx(T_OFF + 0.3, abs=0.006)
+    assert t_land == pytest.approx(t_switch + 0.5, abs=0.006)
+    # the hold flew, not the client's full thrust (which climbs ~2 m in 0.5 s)
+    assert abs(z_at(records, t_land) - z_at(records, t_switch)) < 0.05
+    assert z_at(records, T_OFF + 1.6) < z_at(records, t_land) - 0.1  # descending
+    modes = [(m.custom_mode >> 16) & 0xFF for m in c.received if m.get_type() == "HEARTBEAT"]
+    assert 3 in modes and modes[-1] == 4  # POSCTL reported, then AUTO (LAND)
+
+
+def test_the_kill_switch_disarms_in_the_air(tmp_path):
+    summary, records, events = fly(tmp_path, [{"kind": "kill", "t": 0.3}], T_OFF + 0.8)
+    t_kill = next(t for t, e in events if "disarmed by the kill switch" in e)
+    assert t_kill == pytest.approx(T_OFF + 0.3, abs=0.006)
+    assert summary["vehicles"][0]["armed"] is False
+    fall = z_at(records, t_kill) - z_at(records, t_kill + 0.4)
+    assert fall == pytest.approx(0.5 * 9.81 * 0.4**2, rel=0.15)  # motors off: free fall
