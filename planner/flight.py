@@ -181,8 +181,10 @@ def predict_flight(
         found["apex"] = (0.0, x.copy())
     if z_low(x) <= 0:
         found["land"] = (0.0, x.copy())
-    if tip_height is not None and events["tip"](x) <= 0:
-        found["tip"] = (math.nan, x.copy())  # starts below: no downward crossing
+    # The tip's crossing counts from the apex of the centre on (the pole coming
+    # down, where it is caught): a spinning pole's lower end can dip through the
+    # height on the way up, and one that starts below it (a catch above the
+    # release height) rises through it first.
 
     pieces = [x[None, :]]
     t = 0.0
@@ -191,24 +193,37 @@ def predict_flight(
         traj = np.vstack([x[None, :], np.asarray(chunk(x, prm, DT)).T])  # (_CHUNK + 1, 12)
         n_keep = _CHUNK
         for name, ev in events.items():
-            if name in found:
+            if name in found or (name == "tip" and "apex" not in found):
                 continue
             g = ev(traj)
             hits = np.flatnonzero((g[:-1] > 0) & (g[1:] <= 0))
-            if hits.size:
+            if not hits.size:
+                continue
+            j = int(hits[0])
+            t_j, x_j, g_j, dt = t + j * DT, traj[j], g[j], DT
+            if name == "tip" and found["apex"][0] > t:
+                # the apex is in this chunk: only crossings after it count
+                t_a, x_a = found["apex"]
+                k = min(int((t_a - t) / DT), _CHUNK - 1)
+                hits = hits[hits >= k]
+                if hits.size and hits[0] == k and ev(x_a) <= 0:
+                    hits = hits[1:]  # the crossing of the apex's interval came before it
+                if not hits.size:
+                    continue
                 j = int(hits[0])
-                tau, xe = _refine(step, prm, traj[j], g[j], g[j + 1], DT, ev)
-                found[name] = (t + j * DT + tau, xe)
-                if name == "land":
-                    n_keep = j + 1
+                t_j, x_j, g_j, dt = t + j * DT, traj[j], g[j], DT
+                if j == k:  # from the apex to the interval's end
+                    t_j, x_j, g_j, dt = t_a, x_a, ev(x_a), t + (k + 1) * DT - t_a
+            tau, xe = _refine(step, prm, x_j, g_j, g[j + 1], dt, ev)
+            found[name] = (t_j + tau, xe)
+            if name == "land":
+                n_keep = j + 1
         pieces.append(traj[1 : n_keep + 1])
         t += _CHUNK * DT
         x = traj[-1]
     xs = np.vstack(pieces)
     ts = DT * np.arange(len(xs))
     tip_found = found.get("tip")
-    if tip_found is not None and math.isnan(tip_found[0]):
-        tip_found = None
     land = found.get("land")
     apex = found.get("apex", (float(ts[-1]), xs[-1]))
     return FlightPrediction(

@@ -442,6 +442,33 @@ def plot_xz_path(a: Analysis, path: Path) -> str:
     return _save(fig, path)
 
 
+def plot_prediction(a: Analysis, path: Path) -> str:
+    """The catch point predicted from each free-flight estimate, against the crossing."""
+    title = "Catch-point prediction against the crossing"
+    sec = a.prediction
+    pred = sec.get("predictions")
+    if not sec.get("available") or not pred or not pred["n"]:
+        return _placeholder(path, title, sec.get("note", "no prediction before the crossing"))
+    lead = np.asarray(pred["lead_s"])
+    fig, (ax_p, ax_t) = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+    ax_p.plot(lead, 100 * np.asarray(pred["position_error_m"]), ".-", ms=3, label="estimate")
+    ax_t.plot(lead, pred["time_error_ms"], ".-", ms=3, label="estimate")
+    plan = sec.get("plan")
+    if plan is not None:
+        ax_p.axhline(100 * plan["position_error_m"], color="tab:gray", ls="--", label="plan")
+        ax_t.axhline(plan["time_error_ms"], color="tab:gray", ls="--", label="plan")
+    ax_t.axhline(0.0, color="k", lw=0.5)
+    ax_p.set_ylabel("catch point error [cm]")
+    ax_t.set_ylabel("crossing time error [ms]")
+    ax_t.set_xlabel(f"lead: time before the crossing [s] ({sec['reference']})")
+    ax_t.invert_xaxis()  # time runs left to right
+    ax_p.set_title(f"{title} at z = {sec['catch_height_m']:.2f} m")
+    for ax in (ax_p, ax_t):
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+    return _save(fig, path)
+
+
 PLOTS: dict[str, tuple[str, Callable[[Analysis, Path], str]]] = {
     "plan_vs_flown.png": ("Plan against flown (x, z, θ, α, α̇)", plot_plan_vs_flown),
     "setpoints.png": ("Setpoint rates and thrust against the vehicle's", plot_setpoints),
@@ -450,6 +477,7 @@ PLOTS: dict[str, tuple[str, Callable[[Analysis, Path], str]]] = {
     "nis.png": ("NIS with its gate", plot_nis),
     "timing.png": ("Timing: setpoint period, mocap inter-arrival", plot_timing),
     "xz_path.png": ("xz path of vehicle and pole", plot_xz_path),
+    "prediction.png": ("Catch-point prediction from the estimates", plot_prediction),
 }
 
 

@@ -261,6 +261,7 @@ def key_facts(s: dict[str, Any]) -> list[tuple[str, str]]:
             nil if est.get("available") is False else f"{_mm(att)} / {_mm(free)}",
         )
     )
+    rows.append(("catch point predicted (lead: error)", prediction_line(s.get("prediction"))))
     nis = s["nis"]
     rows.append(
         (
@@ -319,6 +320,26 @@ def key_facts(s: dict[str, Any]) -> list[tuple[str, str]]:
             ("vehicle as flown", fit.split(": ", 1)[1] + (f"; **{warning}**" if warning else ""))
         )
     return rows
+
+
+def prediction_line(sec: dict[str, Any] | None) -> str:
+    """How early the catch point was known: the errors at a few leads, the plan's."""
+    if not sec:
+        return "not in log"
+    if not sec.get("available"):
+        return sec.get("note", "not available")
+    parts = [
+        f"{k} s: {100 * v['position_error_m']:.1f} cm, {v['time_error_ms']:+.0f} ms"
+        for k, v in (sec.get("at_lead") or {}).items()
+        if v is not None
+    ]
+    plan = sec.get("plan")
+    if plan is not None:
+        parts.append(f"plan: {100 * plan['position_error_m']:.1f} cm")
+    within = (sec.get("within") or {}).get("0.02")
+    if within is not None:
+        parts.append(f"within 2 cm from {within:.2f} s ahead")
+    return "; ".join(parts) + f" ({sec['reference']})"
 
 
 def _nis_means(nis: dict[str, Any]) -> str:
@@ -400,6 +421,7 @@ def render_report(s: dict[str, Any]) -> str:
         ("outcome", "Experiment outcome (flight stack)"),
         ("tracking", "Tracking per phase"),
         ("estimator", "Estimator against truth"),
+        ("prediction", "Catch-point prediction (the pole's lower tip at the catch height)"),
         ("nis", "NIS"),
         ("setpoints", "Setpoint rate and jitter"),
         ("timing", "Loop timing"),

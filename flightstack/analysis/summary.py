@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +17,7 @@ import numpy as np
 
 from flightstack.analysis.identify import section_vehicle
 from flightstack.analysis.load import RunData, TopicData
+from flightstack.analysis.prediction import section_prediction
 from flightstack.analysis.throw import (
     STATE_NAMES,
     ThrowCriteria,
@@ -80,6 +82,11 @@ class Analysis:
             return self.t_throw
         starts = [d.t[0] for d in self.run.topics.values() if d.n]
         return float(min(starts)) if starts else 0.0
+
+    @cached_property
+    def prediction(self) -> dict[str, Any]:
+        """The catch-point prediction section (once: its ~50 predictions take a while)."""
+        return section_prediction(self.run, self.truth, self.plan, self.truth_offset_s)
 
     def truth_topic(self, topic: str) -> TopicData | None:
         return self.truth.get(topic) if self.truth is not None else None
@@ -687,6 +694,7 @@ def build_summary(a: Analysis) -> dict[str, Any]:
         "release_estimated": section_release_estimated(a),
         "tracking": section_tracking(a),
         "estimator": section_estimator(a),
+        "prediction": a.prediction,
         "nis": section_nis(a),
         "outcome": section_outcome(a),
         "setpoints": section_setpoints(a),

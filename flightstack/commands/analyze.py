@@ -34,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from flightstack.analysis import analyze_directory, analyze_run
-    from flightstack.analysis.report import RUN_LOG, lag_warning, vehicle_fit_line
+    from flightstack.analysis.report import RUN_LOG, lag_warning, prediction_line, vehicle_fit_line
 
     target: Path = args.target
     if not target.exists():
@@ -68,6 +68,8 @@ def run(args: argparse.Namespace) -> int:
         "SUCCESS" if summary["success"] else "FAILED: " + "; ".join(summary["success_reasons"])
     )
     print(f"throw {verdict}")
+    if summary["prediction"].get("available"):
+        print(f"catch point predicted (lead: error): {prediction_line(summary['prediction'])}")
     fit = vehicle_fit_line(summary)
     if fit is not None:
         print(fit)

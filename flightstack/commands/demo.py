@@ -242,6 +242,12 @@ def format_summary(
     verdict = "SUCCESS" if summary.get("success") else "FAILED"
     flight = "landed and disarmed" if outcome.success else f"ABORT: {outcome.reason}"
     lines.append(f"throw {verdict}; flight: {flight}")
+    if (summary.get("prediction") or {}).get("available"):
+        from flightstack.analysis.report import prediction_line  # (analysis loads lazily)
+
+        lines.append(
+            f"catch point predicted (lead: error): {prediction_line(summary['prediction'])}"
+        )
     flight_s = getattr(outcome, "wall_s", None)
     if flight_s and fly_s is not None:
         lines.append(

@@ -299,6 +299,9 @@ def test_plots_are_nonempty_pngs_and_report_links_them(good_run) -> None:
     for name, info in s["plots"].items():
         data = (report / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000, name
+        if name == "prediction.png":  # the synthetic pole stays where it was released
+            assert "never came down through" in info["status"], info
+            continue
         assert info["status"] == "ok", (name, info)
     md = (report / "report.md").read_text()
     assert "succeeded" in md and "(summary.json)" in md

@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 import jsonschema
+import numpy as np
 import pytest
 
 import runlog
@@ -105,6 +106,17 @@ def test_analysis_release_matches_raw_truth(demo_dir: Path, tmp_path: Path) -> N
         assert info["status"] == "ok", name
         assert (tmp_path / "report" / name).stat().st_size > 5000
     assert json.loads((tmp_path / "report" / "summary.json").read_text())["release"]
+    # The catch point, predicted from the flight stack's own free-flight estimates,
+    # against the crossing in the truth: known to ~2 cm 0.1 s ahead, better as the
+    # flight goes on, and better than the plan's open-loop prediction by the end.
+    pred = s["prediction"]
+    assert pred["available"] and pred["reference"] == "truth"
+    assert 0.5 < pred["crossing"]["after_release_s"] < 2.0
+    near = pred["at_lead"]["0.1"]
+    assert near["position_error_m"] < 0.02 and abs(near["time_error_ms"]) < 10.0
+    err = np.asarray(pred["predictions"]["position_error_m"])
+    assert len(err) >= 30 and np.median(err[-10:]) < np.median(err[:10])
+    assert pred["plan"] is not None and np.median(err[-10:]) < pred["plan"]["position_error_m"]
 
 
 @pytest.mark.slow

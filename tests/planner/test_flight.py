@@ -58,7 +58,7 @@ def test_no_drag_apex_matches_the_ballistic_formula(s0):
 
 
 @settings(max_examples=15, deadline=None)
-@given(throws(), st.floats(0.3, 1.5))
+@given(throws(), st.floats(0.3, 3.5))  # catch heights below and above the release
 def test_no_drag_tip_crossing_and_landing_match_the_exact_motion(s0, h):
     f = predict_flight(s0, POLE, tip_height=h, drag=False)
     L = POLE.L
@@ -70,8 +70,16 @@ def test_no_drag_tip_crossing_and_landing_match_the_exact_motion(s0, h):
     t_land = brentq(lambda t: lowest(t, 0.0), f.apex_time, 10.0, xtol=1e-13)
     assert f.landing_time == pytest.approx(t_land, abs=1e-7)
     assert f.landing_position[2] == pytest.approx(0.0, abs=1e-8)
-    if lowest(0.0, h) > 0:
-        t_tip = brentq(lambda t: lowest(t, h), f.apex_time, t_land, xtol=1e-13)
+    # the first downward crossing of h after the apex (the pole coming down), also
+    # by a tip that starts below h and rises through it first
+    ts = np.linspace(f.apex_time, t_land, 4001)
+    g = np.array([lowest(t, h) for t in ts])
+    down = np.flatnonzero((g[:-1] > 0) & (g[1:] <= 0))
+    if not down.size:
+        assert f.tip_time is None
+    else:
+        j = int(down[0])
+        t_tip = brentq(lambda t: lowest(t, h), ts[j], ts[j + 1], xtol=1e-13)
         assert f.tip_time == pytest.approx(t_tip, abs=1e-7)
         assert f.tip_position[2] == pytest.approx(h, abs=1e-8)
         p, n = ballistic(s0, t_tip)
