@@ -84,6 +84,7 @@ def check_all(
             out.append(Check(name, SKIP, "no motion capture bodies"))
         if vehicle_ok:
             _check_attitude_rate(link, link.stats.received.get("ATTITUDE", 0), 0.0, out)
+            _check_battery(cfgs, link, out)
         return out
     listened = _listen(cfgs, link if vehicle_ok else None, mocap, bodies, listen_s)
     _check_frames(cfgs, mocap, listened, out)
@@ -106,9 +107,27 @@ def check_all(
                 )
             )
         _check_attitude_rate(link, listened.attitudes, listened.seconds, out)
+        _check_battery(cfgs, link, out)
     else:
         out.append(Check("external vision", SKIP, "no vehicle"))
     return out
+
+
+def _check_battery(cfgs, link, out: list[Check]) -> None:
+    """SYS_STATUS's charge against ``[safety] battery_min_pct`` (the run checks it again
+    before OFFBOARD and before the throw)."""
+    link.poll()
+    st, least = link.state, cfgs.experiment.safety.battery_min_pct
+    if st.battery_pct is None:
+        why = "not reported (SYS_STATUS battery_remaining): the run cannot check it"
+        out.append(Check("battery", WARN, why))
+        return
+    volts = "" if st.battery_v is None else f", {st.battery_v:.2f} V"
+    if st.battery_pct < least:
+        why = f"below [safety] battery_min_pct = {least:g} %: the run would not take OFFBOARD"
+        out.append(Check("battery", FAIL, f"{st.battery_pct} %{volts}: {why}"))
+        return
+    out.append(Check("battery", PASS, f"{st.battery_pct} %{volts} (least {least:g} %)"))
 
 
 # --------------------------------------------------------------------------- vehicle

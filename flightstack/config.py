@@ -280,6 +280,14 @@ class SafetyConfig:
     tilt_max: float = param(
         1.2, unit="rad", lo=0.1, hi=3.2, doc="largest vehicle tilt (thrust axis from vertical)"
     )
+    battery_min_pct: float = param(
+        30.0,
+        unit="%",
+        lo=0.0,
+        hi=100.0,
+        doc="least battery charge (SYS_STATUS) to take OFFBOARD and to start the throw with "
+        "(the throw asks for full thrust); 0 = not checked",
+    )
     pole_tilt_max: float = param(
         0.0,
         unit="rad",

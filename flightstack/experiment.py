@@ -207,6 +207,7 @@ class Experiment:
         self.phase_lock = (
             MocapPhaseLock(self.dt, exp.mocap.phase_lag_s) if exp.mocap.phase_lock else None
         )
+        self._battery_unknown_said = False
         self.stalls = 0  # real-time ticks that started more than a period late
         self.late_frame_waits = 0  # real-time ticks that waited for their frame
         self.late_frames_caught = 0  # ... and got it within late_frame_wait_s
@@ -669,6 +670,7 @@ class Experiment:
         return self.balance.compute(s, self.lag.a_q, self.lag.omega)
 
     def _start_throw(self, s: ControlState) -> None:
+        self._check_battery("throw")
         self.throw.start(s)
         self.t_throw = self.t_ctl
         self.monitors.saturation.reset()
@@ -913,6 +915,7 @@ class Experiment:
             self._enter(STREAM, f"setpoints for {self.stream_s:g} s before OFFBOARD")
         elif self.phase == STREAM and self.now - self.t_phase >= self.stream_s:
             self._report_still_noise()
+            self._check_battery("offboard")
             self._enter(OFFBOARD)
             res = link.set_offboard()
             if not res.ok:
@@ -955,6 +958,26 @@ class Experiment:
             raise AbortExperiment(str(v))
         m.expected = None
         self._event(f"land: {st.flight_mode}: the pilot lands it; waiting for the touchdown")
+
+    def _check_battery(self, phase: str) -> None:
+        """Enough charge to go on (``[safety] battery_min_pct``)? A battery the vehicle
+        does not report is said once, not judged."""
+        least = self.cfg.safety.battery_min_pct
+        if least <= 0.0:
+            return
+        st = self.link.state
+        if st.battery_pct is None:
+            if not self._battery_unknown_said:
+                self._battery_unknown_said = True
+                self._event("battery: not reported (SYS_STATUS): not checked", "WARNING")
+            return
+        volts = "" if st.battery_v is None else f", {st.battery_v:.1f} V"
+        if st.battery_pct < least:
+            raise AbortExperiment(
+                f"{phase}: battery {st.battery_pct} %{volts} is below [safety] "
+                f"battery_min_pct = {least:g} %"
+            )
+        self._event(f"battery {st.battery_pct} %{volts} before {phase}")
 
     def _landed(self) -> bool:
         st = self.link.state

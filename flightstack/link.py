@@ -820,7 +820,10 @@ class MavlinkLink:
             msg.onboard_control_sensors_enabled, msg.onboard_control_sensors_health,
             msg.load, msg.voltage_battery, msg.battery_remaining, ok,
         )  # fmt: skip
-        self.state.vision_ok = ok
+        st = self.state
+        st.vision_ok = ok
+        st.battery_pct = msg.battery_remaining if 0 <= msg.battery_remaining <= 100 else None
+        st.battery_v = msg.voltage_battery / 1000.0 if msg.voltage_battery != 0xFFFF else None
         return rec
 
     def _on_command_ack(self, msg: Any, t: float, sysid: int, compid: int, seq: int) -> Telemetry:

@@ -379,6 +379,10 @@ class VehicleLinkState:
     landed_state: str = "UNDEFINED"
     #: SYS_STATUS says the vehicle's estimator gets our external vision (ODOMETRY).
     vision_ok: bool = False
+    #: SYS_STATUS battery: remaining (%) and voltage (V); None: not reported (PX4 sends
+    #: -1 and UINT16_MAX without a battery monitor) or no SYS_STATUS yet
+    battery_pct: int | None = None
+    battery_v: float | None = None
     time_boot_s: float = 0.0
 
     @property

@@ -149,6 +149,8 @@ class Autopilot:
         # hover thrust estimate: real / configured thrust curve, and the command in force
         self.thrust_scale = 1.0
         self._thrust_cmd: float | None = None
+        # battery: charge in % (drains with the thrust while armed)
+        self.battery_pct = float(config.battery_start_pct)
 
     # ------------------------------------------------------------------ state, as MAVLink shows it
 
@@ -287,7 +289,18 @@ class Autopilot:
         else:
             cmd = self._internal(t, dt, truth)
         self._thrust_cmd = cmd.thrust
+        self._drain_battery(dt, cmd.thrust)
         return cmd
+
+    @property
+    def battery_mv(self) -> int:
+        """The pack's voltage (mV): linear from 3.5 V (empty) to 4.2 V (full) per cell."""
+        return round(1000 * self.config.battery_cells * (3.5 + 0.7 * self.battery_pct / 100))
+
+    def _drain_battery(self, dt: float, thrust: float) -> None:
+        hover_s = 60.0 * self.config.battery_hover_min
+        use = max(thrust, 0.0) / self.vehicle.hover_thrust
+        self.battery_pct = max(0.0, self.battery_pct - 100.0 * use * dt / hover_s)
 
     def _estimate_thrust_scale(self, dt: float, truth: Any) -> None:
         """PX4's hover thrust estimate (MPC_USE_HTE), in every mode: the thrust the

@@ -181,6 +181,19 @@ class AutopilotConfig:
         hi=10.0,
         doc="ODOMETRY / VISION_POSITION_ESTIMATE silence after which vision is reported lost",
     )
+    battery_start_pct: float = param(
+        100.0, unit="%", lo=0.0, hi=100.0, doc="battery charge at start (SYS_STATUS)"
+    )
+    battery_hover_min: float = param(
+        10.0,
+        unit="min",
+        lo=0.1,
+        hi=600.0,
+        doc="hover time on a full battery; it drains in proportion to the thrust while armed",
+    )
+    battery_cells: int = param(
+        4, unit="-", lo=1, hi=14, doc="LiPo cells: 4.2 V each full, 3.5 V empty (SYS_STATUS)"
+    )
 
 
 @dataclass(frozen=True)

@@ -478,7 +478,8 @@ class MavlinkVehicle:
             onboard_control_sensors_present=present,
             onboard_control_sensors_enabled=enabled,
             onboard_control_sensors_health=health,
-            load=100, voltage_battery=16200, current_battery=-1, battery_remaining=100,
+            load=100, voltage_battery=self.ap.battery_mv, current_battery=-1,
+            battery_remaining=math.floor(self.ap.battery_pct),
             drop_rate_comm=0, errors_comm=0, errors_count1=0, errors_count2=0,
             errors_count3=0, errors_count4=0,
         )  # fmt: skip

@@ -85,9 +85,10 @@ def test_check_passes_on_the_simulated_lab(tmp_path, lab):
     for name in ("vehicle", "MPC_THR_HOVER", "COM_OF_LOSS_T", "link round trip",
                  "motion capture", "rigid bodies", "mocap frames", "tracking", "mocap latency",
                  "mocap noise", "vehicle position", "pole on vehicle", "plan inner loop",
-                 "throw in geofence", "external vision", "ATTITUDE rate"):  # fmt: skip
+                 "throw in geofence", "external vision", "ATTITUDE rate", "battery"):  # fmt: skip
         assert lines.get(name, "").startswith("PASS"), (name, proc.stdout)
     assert "disarmed" in lines["vehicle"]
+    assert lines["battery"] == "PASS 100 %, 16.80 V (least 30 %)"  # the SITL's full 4S pack
     # the SITL's parameters as read over MAVLink, the int one decoded byte-wise
     assert "1 s without setpoints, then holds" in lines["COM_OF_LOSS_T"]
     assert "200 Hz" in lines["mocap frames"]
@@ -132,21 +133,30 @@ def test_check_fails_on_a_body_motive_does_not_stream(tmp_path, lab):
     assert "NOT ready to fly: 1 failed (rigid bodies)" in proc.stdout
 
 
-def test_check_warns_of_a_wrong_thrust_mapping_and_noisy_mocap(tmp_path):
+def test_check_warns_of_a_wrong_thrust_mapping_and_noisy_mocap_and_fails_a_low_battery(
+    tmp_path,
+):
     """vehicle.toml's thrust curve is not the vehicle's (MPC_THR_HOVER says so), and the
-    mocap is 3x noisier than the estimator assumes: flyable, with two warnings."""
+    mocap is 3x noisier than the estimator assumes: two warnings; and the pack is at 25 %,
+    below [safety] battery_min_pct: not ready."""
     cfg = _config(tmp_path, "cfg", {"vehicle.toml": "thrust_full = 26.0\n"})
-    noisy = _config(tmp_path, "noisy", {"sitl.toml": "[mocap]\nnoise_pos = 0.003\n"})
+    sitl_toml = "[mocap]\nnoise_pos = 0.003\n[autopilot]\nbattery_start_pct = 25.0\n"
+    noisy = _config(tmp_path, "noisy", {"sitl.toml": sitl_toml})
     sitl, port, natnet = _sitl(tmp_path, noisy)
     try:
         rc, lines, proc = _run_check(port, natnet, config=cfg)
     finally:
         sitl.stop()
-    assert rc == 0, proc.stdout + proc.stderr
+    assert rc == 1, proc.stdout + proc.stderr
     assert lines["MPC_THR_HOVER"].startswith("WARN"), lines["MPC_THR_HOVER"]
     assert "0.521 on the vehicle" in lines["MPC_THR_HOVER"]
     assert lines["mocap noise"].startswith("WARN") and "3." in lines["mocap noise"]
-    assert "2 warnings" in proc.stdout.splitlines()[-1]
+    assert sum(v.startswith("WARN") for v in lines.values()) == 2, lines
+    battery = lines["battery"]
+    volts = 4 * (3.5 + 0.7 * 0.25)  # the SITL's 4S pack, linear from 3.5 V to 4.2 V a cell
+    expect = f"FAIL 25 %, {volts:.2f} V: below [safety] battery_min_pct = 30 %"
+    assert battery.startswith(expect), battery
+    assert proc.stdout.splitlines()[-1] == "check: NOT ready to fly: 1 failed (battery)"
 
 
 def test_check_fails_without_vehicle_or_motion_capture(tmp_path):

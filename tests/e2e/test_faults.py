@@ -162,3 +162,19 @@ def test_a_pilot_who_takes_over_our_landing_is_left_alone(tmp_path):
     # --no-analysis on a run that ended well: exit 0, no report, the throw not judged
     assert "landed and disarmed" in run.stdout and "the throw not judged" in run.stdout
     assert not (run.dir / "report").exists()
+
+
+def test_a_battery_that_runs_low_stops_the_run_before_the_throw(tmp_path):
+    """A pack at 40 % that empties in 30 s of hover: past OFFBOARD (~35 %), below
+    [safety] battery_min_pct (30 %) by the balance's end: no throw, the vehicle lands."""
+    cfg = config_dir(tmp_path, "")
+    (cfg / "sitl.toml").write_text(
+        "[autopilot]\nbattery_start_pct = 40.0\nbattery_hover_min = 0.5\n"
+    )
+    run = run_demo(tmp_path / "run", "--config", str(cfg), analysis=False)
+    _aborted_and_landed(run, "throw: battery")
+    assert run.event_time("phase throw") is None  # never thrown
+    (line,) = [ln for ln in run.stderr.splitlines() if ln.startswith("flightstack demo:")]
+    assert "below [safety] battery_min_pct = 30 %" in line, line
+    before = [x for _, x in run.events() if x.startswith("battery ") and "before offboard" in x]
+    assert before and 30 <= int(before[0].split()[1]) < 40, before  # drained, still enough

@@ -248,3 +248,33 @@ def test_clip_is_numpy_clip(x, lo, hi):
     lo, hi = min(lo, hi), max(lo, hi)
     ours, ref = _clip(x, lo, hi), float(np.clip(x, lo, hi))
     assert ours == ref or (math.isnan(ours) and math.isnan(ref))
+
+
+def test_the_battery_drains_with_the_thrust_while_armed():
+    """battery_hover_min of hover empties it; 1.5x the hover thrust, 1.5x as fast;
+    disarmed, nothing. SYS_STATUS's voltage follows the charge."""
+    cfg = AutopilotConfig(battery_start_pct=80.0, battery_hover_min=10.0, battery_cells=4)
+    ap = autopilot(cfg)
+    truth = WORLD.vehicle(0)
+    for k in range(600):  # 6 s disarmed
+        ap.update(k * 0.01, truth)
+    assert ap.battery_pct == 80.0
+    ap.request_arm(6.0, True, False, True)
+    hover = VEH.hover_thrust
+    for k in range(101):  # 1 s of setpoints, then OFFBOARD
+        ap.on_setpoint(6.0 + k * 0.01, np.zeros(3), hover)
+    assert ap.request_mode(7.0, MAIN_OFFBOARD, 0) == mav.MAV_RESULT_ACCEPTED
+    ap.update(7.0, truth)
+    start = ap.battery_pct
+    for k in range(1, 6001):  # 60 s at hover thrust: a tenth of 10 min
+        t = 7.0 + k * 0.01
+        ap.on_setpoint(t, np.zeros(3), hover)
+        ap.update(t, truth)
+    assert start - ap.battery_pct == pytest.approx(10.0, rel=1e-6)
+    mid = ap.battery_pct
+    for k in range(1, 4001):  # 40 s at 1.5x the hover thrust: another tenth
+        t = 67.0 + k * 0.01
+        ap.on_setpoint(t, np.zeros(3), 1.5 * hover)
+        ap.update(t, truth)
+    assert mid - ap.battery_pct == pytest.approx(10.0, rel=1e-6)
+    assert ap.battery_mv == round(4000 * (3.5 + 0.7 * ap.battery_pct / 100))
