@@ -241,7 +241,8 @@ class ModeMonitor:
     a safety pilot's RC switch (:data:`PILOT_MODES`: hands off, the pilot flies),
     the autopilot's own failsafe or a ground station (AUTO modes), the kill switch
     (disarmed in flight). An acknowledged switch never confirmed within
-    ``confirm_s`` is a violation too: the vehicle is not flying what we send.
+    ``confirm_s`` is a violation too: the vehicle is not flying what we send (hands off
+    if it reports a pilot's mode).
     """
 
     name = "mode"
@@ -262,9 +263,12 @@ class ModeMonitor:
             if heartbeat_t >= self.since and mode == self.expected and armed:
                 self.confirmed = True
             elif now - self.since > self.confirm_s:
+                # a pilot's mode (or a disarm) is the pilot's vehicle, confirmed or not
+                pilot = mode in PILOT_MODES or not armed
                 return Violation(
                     self.name, now, f"the vehicle acknowledged {self.expected} but reports "
                     f"{mode}{'' if armed else ', disarmed'} {now - self.since:.1f} s later"
+                    + (": hands off" if pilot else ""), hands_off=pilot,
                 )  # fmt: skip
             return None
         if not armed:

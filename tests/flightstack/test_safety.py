@@ -197,9 +197,13 @@ def test_mode_monitor_judges_only_heartbeats_after_the_confirmation(before, afte
 def test_mode_monitor_flags_a_switch_the_vehicle_never_confirms():
     m = ModeMonitor(confirm_s=3.0)
     m.expect(10.0, "OFFBOARD")
-    assert m.check(12.9, "POSCTL", True, 12.5) is None  # not yet: heartbeats may be late
-    v = m.check(13.1, "POSCTL", True, 13.0)
+    assert m.check(12.9, "AUTO.LOITER", True, 12.5) is None  # not yet: heartbeats may be late
+    v = m.check(13.1, "AUTO.LOITER", True, 13.0)
     assert v is not None and not v.hands_off
-    assert "acknowledged OFFBOARD but reports POSCTL 3.1 s later" in v.reason
+    assert "acknowledged OFFBOARD but reports AUTO.LOITER 3.1 s later" in v.reason
+    # a pilot's mode is the pilot's vehicle, whether we ever saw OFFBOARD or not
+    v = m.check(13.1, "POSCTL", True, 13.0)
+    assert v.hands_off and v.reason.endswith("reports POSCTL 3.1 s later: hands off")
+    assert m.check(13.1, "OFFBOARD", False, 13.0).hands_off  # disarmed
     m.expect(20.0, "AUTO.LAND")  # a new expectation starts over
     assert m.check(20.5, "OFFBOARD", True, 20.4) is None and not m.confirmed
