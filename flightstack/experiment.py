@@ -51,7 +51,7 @@ from flightstack.errors import FlightstackError
 from flightstack.messages import ExperimentResult, LoopTiming, RecoveryPlan, ThrowTracking
 from flightstack.preflight import StillNoiseMeter, noise_warning
 from flightstack.safety import Monitors, Violation
-from flightstack.telemetry import TelemetryAttitude
+from flightstack.telemetry import TelemetryAttitude, TelemetryStatusText
 from planner import frames
 from planner.models import G
 from runlog import foxglove, to_ns
@@ -208,6 +208,7 @@ class Experiment:
             MocapPhaseLock(self.dt, exp.mocap.phase_lag_s) if exp.mocap.phase_lock else None
         )
         self._battery_unknown_said = False
+        self._complaint: tuple[float, str] | None = None  # the vehicle's last warning
         self.stalls = 0  # real-time ticks that started more than a period late
         self.late_frame_waits = 0  # real-time ticks that waited for their frame
         self.late_frames_caught = 0  # ... and got it within late_frame_wait_s
@@ -450,12 +451,31 @@ class Experiment:
             topic = getattr(rec, "TOPIC", None)
             if topic:
                 self._write(topic, rec, rec.t if stamp is None else stamp)
-            if isinstance(rec, TelemetryAttitude):
+            if isinstance(rec, TelemetryStatusText):
+                self._vehicle_says(rec)
+            elif isinstance(rec, TelemetryAttitude):
                 # rec.t: the tick it arrived at (a blocking command may have run ticks)
                 delay = rec.t - rec.time_boot_ms / 1000.0
                 if 0.0 <= delay <= self.cfg.control.max_delay_s:
                     self._delay_samples.append(delay)
                     self._delay_new = True
+
+    def _vehicle_says(self, rec: TelemetryStatusText) -> None:
+        """The vehicle's STATUSTEXT into the events (warnings reach the operator); its
+        last complaint explains a refused command."""
+        level = "ERROR" if rec.severity <= 3 else "WARNING" if rec.severity == 4 else "INFO"
+        self._event(f"vehicle: {rec.text}", level)
+        if rec.severity <= 4:
+            self._complaint = (self.now, rec.text)
+
+    def _refused(self, what: str, res) -> AbortExperiment:
+        """The abort of a refused command, with what the vehicle said about it (PX4
+        explains a denied arm or mode switch in a STATUSTEXT next to the ACK)."""
+        self._take_records(self.link.poll(), None)
+        said = ""
+        if self._complaint is not None and self.now - self._complaint[0] <= 3.0:
+            said = f" (the vehicle: {self._complaint[1]!r})"
+        return AbortExperiment(f"{what}: {res}{said}")
 
     def _ingest(self, frames_in: list) -> None:
         """Mocap frames into the estimator and the monitors (kept for the tick)."""
@@ -911,7 +931,7 @@ class Experiment:
         if self.phase == ARM:
             res = link.arm()
             if not res.ok:
-                raise AbortExperiment(f"arm: {res}")
+                raise self._refused("arm", res)
             self._enter(STREAM, f"setpoints for {self.stream_s:g} s before OFFBOARD")
         elif self.phase == STREAM and self.now - self.t_phase >= self.stream_s:
             self._report_still_noise()
@@ -919,7 +939,7 @@ class Experiment:
             self._enter(OFFBOARD)
             res = link.set_offboard()
             if not res.ok:
-                raise AbortExperiment(f"offboard: {res}")
+                raise self._refused("offboard", res)
             self.monitors.mode.expect(self.now, "OFFBOARD")
             self.lag.reset()
             self._begin_balance()
@@ -928,7 +948,7 @@ class Experiment:
             self._enter(LAND)
             res = link.land()
             if not res.ok:
-                raise AbortExperiment(f"land: {res}")
+                raise self._refused("land", res)
             self.monitors.mode.expect(self.now, "AUTO.LAND")
         elif self.phase == LAND:
             self._check_landing_mode()
@@ -942,7 +962,7 @@ class Experiment:
             if link.state.armed:
                 res = link.disarm()
                 if not res.ok:
-                    raise AbortExperiment(f"disarm: {res}")
+                    raise self._refused("disarm", res)
             self._enter(DONE)
 
     def _check_landing_mode(self) -> None:

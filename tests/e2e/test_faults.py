@@ -178,3 +178,20 @@ def test_a_battery_that_runs_low_stops_the_run_before_the_throw(tmp_path):
     assert "below [safety] battery_min_pct = 30 %" in line, line
     before = [x for _, x in run.events() if x.startswith("battery ") and "before offboard" in x]
     assert before and 30 <= int(before[0].split()[1]) < 40, before  # drained, still enough
+
+
+def test_a_refused_command_says_what_the_vehicle_said(tmp_path):
+    """The vehicle wants 3 s of setpoints before OFFBOARD, we stream 1.5 s: its DENIED
+    comes with a STATUSTEXT, which the abort quotes; the vehicle's messages are events."""
+    cfg = config_dir(tmp_path, "")
+    (cfg / "sitl.toml").write_text("[autopilot]\noffboard_min_stream_s = 3.0\n")
+    run = run_demo(tmp_path / "run", "--config", str(cfg), analysis=False)
+    assert run.returncode == 3, run.stderr[-400:]
+    (line,) = [ln for ln in run.stderr.splitlines() if ln.startswith("flightstack demo:")]
+    assert line.startswith("flightstack demo: ABORT in offboard: offboard: set_mode OFFBOARD: "
+                           "DENIED"), line  # fmt: skip
+    assert line.endswith("(the vehicle: 'OFFBOARD refused: no setpoint stream')"), line
+    # never flown: stood down (the SITL's hover start holds it up: handed AUTO.LAND)
+    assert any("AUTO.LAND (requested)" in x for _, x in run.events("sitl.mcap"))
+    said = [x for _, x in run.events() if x.startswith("vehicle: ")]
+    assert "vehicle: armed" in said and "vehicle: OFFBOARD refused: no setpoint stream" in said
