@@ -22,6 +22,10 @@ def test_demo_writes_the_run_directory(demo_run):
     assert len(list((d / "report").glob("*.png"))) >= 6
     assert "throw SUCCESS" in demo_run.stdout
     assert f"run directory: {d.relative_to(d.parent.parent)}" in demo_run.stdout
+    # how early the catch point was known, 0.1 s ahead in cm, against the truth
+    m = re.search(r"catch point predicted \(lead: error\): .*0\.1 s: ([\d.]+) cm", demo_run.stdout)
+    assert m is not None and float(m[1]) < 2.0, demo_run.stdout
+    assert "(truth)" in m.string[m.end() :].splitlines()[0]
 
 
 def test_demo_reports_the_flights_own_real_time_factor(demo_run):
