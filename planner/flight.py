@@ -144,6 +144,7 @@ def predict_flight(
     tip: str = "lower",
     max_time: float = 10.0,
     drag: bool = True,
+    stop_at_tip: bool = False,
 ) -> FlightPrediction:
     """Predict the pole's free flight from ``s_p = (p, v, n, Omega)`` (24).
 
@@ -152,7 +153,8 @@ def predict_flight(
     the seed's throw turns the pole by ~1.6 rad in flight, so the end that was
     on the vehicle ends on top and ``"lower"`` is the catch end), and landing
     (the lowest point of the pole reaches ``ground``). ``drag=False`` uses
-    c = 0 (ballistic).
+    c = 0 (ballistic). ``stop_at_tip``: integrate no further than the tip's crossing
+    (the landing is then not predicted, unless it came first).
     """
     if tip not in TIPS:
         raise PlannerError(f"tip = {tip!r}: expected one of {', '.join(TIPS)}")
@@ -189,7 +191,7 @@ def predict_flight(
     pieces = [x[None, :]]
     t = 0.0
     n_keep = 1
-    while "land" not in found and t < max_time:
+    while "land" not in found and t < max_time and not (stop_at_tip and "tip" in found):
         traj = np.vstack([x[None, :], np.asarray(chunk(x, prm, DT)).T])  # (_CHUNK + 1, 12)
         n_keep = _CHUNK
         for name, ev in events.items():

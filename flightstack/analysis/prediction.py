@@ -129,7 +129,7 @@ def _plan_prediction(run, plan, pole, t_throw, height, ground, horizon) -> tuple
     rot = np.array([[c, -si, 0.0], [si, c, 0.0], [0.0, 0.0, 1.0]])
     s3 = np.concatenate([rot @ s[0:3] + origin, rot @ s[3:6], rot @ s[6:9], rot @ s[9:12]])
     t_release = t_throw + float(plan.T)
-    pred = predict_pole(t_release, s3, pole, height, ground, horizon)
+    pred = predict_pole(t_release, s3, pole, height, ground, horizon, stop_at_tip=True)
     if pred.tip_time is None:
         return None
     return pred.tip_time, np.asarray(pred.tip_position, float)
@@ -184,7 +184,8 @@ def section_prediction(run: RunData, truth: RunData | None, plan: Any, offset: f
         if t < next_t - 1e-6:
             continue  # the estimator's own cadence
         next_t = t + 1.0 / rate
-        pred = predict_pole(t, s, pole, height, ground, horizon)
+        # the catch point only: the flight after it (to the landing) is not needed
+        pred = predict_pole(t, s, pole, height, ground, horizon, stop_at_tip=True)
         if pred.tip_time is None:
             missed += 1
             continue

@@ -60,9 +60,12 @@ def predict_pole(
     tip_height: float | None,
     ground: float = 0.0,
     horizon: float = 3.0,
+    stop_at_tip: bool = False,
 ) -> PolePrediction:
-    """Predict the flight of the pole whose state at time ``t`` is ``s_p`` (24)."""
+    """Predict the flight of the pole whose state at time ``t`` is ``s_p`` (24)
+    (``stop_at_tip``: up to the tip's crossing only, see :func:`predict_flight`)."""
     flight = predict_flight(
-        s_p, pole, tip_height=tip_height, ground=ground, tip="lower", max_time=horizon
-    )
+        s_p, pole, tip_height=tip_height, ground=ground, tip="lower", max_time=horizon,
+        stop_at_tip=stop_at_tip,
+    )  # fmt: skip
     return PolePrediction(t=t, tip_height=tip_height, flight=flight)

@@ -153,3 +153,16 @@ def test_plan_release_state_is_where_the_plan_leaves_the_pole():
     np.testing.assert_allclose(s_p[9:12], [0, ald, 0])
     f = predict_flight(s_p, c.pole)
     assert 3.0 < f.apex_position[2] < 4.5 and f.landing_position[0] > x
+
+
+@settings(max_examples=10, deadline=None)
+@given(throws(), st.floats(0.3, 3.5))
+def test_stopping_at_the_tip_predicts_the_same_crossing(s0, h):
+    full = predict_flight(s0, POLE, tip_height=h)
+    short = predict_flight(s0, POLE, tip_height=h, stop_at_tip=True)
+    assert short.tip_time == full.tip_time and short.apex_time == full.apex_time
+    if full.tip_time is not None:
+        np.testing.assert_array_equal(short.tip_position, full.tip_position)
+        assert short.t[-1] <= full.t[-1]
+        if full.landing_time is not None and full.landing_time > short.t[-1]:
+            assert short.landing_time is None  # not integrated that far
