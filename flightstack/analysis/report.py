@@ -505,6 +505,7 @@ def run_row(name: str, summary: dict[str, Any]) -> dict[str, Any]:
         "dtheta_rad": delta.get("theta"),
         "dalpha_rad": delta.get("alpha"),
         "dalpha_dot_radps": delta.get("alpha_dot"),
+        "catch_0.2s_m": _get(summary, "prediction", "at_lead", "0.2", "position_error_m"),
         "aborts": len(summary["aborts"]),
         "seed": summary["logs"]["run"]["seed"],
         "complete": summary["logs"]["run"]["complete"],
@@ -561,6 +562,7 @@ DELTA_COLUMNS = (
     "dtheta_rad",
     "dalpha_rad",
     "dalpha_dot_radps",
+    "catch_0.2s_m",  # the catch point predicted 0.2 s ahead: its error
 )
 
 
@@ -596,6 +598,7 @@ def render_table(rows: list[dict[str, Any]]) -> str:
         "dtheta_rad",
         "dalpha_rad",
         "dalpha_dot_radps",
+        "catch_0.2s_m",
         "aborts",
         "reasons",
     ]
@@ -608,7 +611,8 @@ def render_table(rows: list[dict[str, Any]]) -> str:
         "",
     ]
     if st["deltas"]:
-        lines += ["| release error | mean | std | n |", "|---|---|---|---|"]
+        lines += ["| release error (catch: the catch point 0.2 s ahead) | mean | std | n |",
+                  "|---|---|---|---|"]  # fmt: skip
         lines += [
             f"| {c} | {_fmt(d['mean'])} | {_fmt(d['std'])} | {d['n']} |"
             for c, d in st["deltas"].items()

@@ -22,6 +22,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 from flightstack.errors import FlightstackError
 
@@ -54,6 +55,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "judged (later: flightstack analyze DIR); for batches of runs",
     )
     parser.add_argument("--quiet", action="store_true", help="print only the summary")
+    parser.add_argument(
+        "--runs",
+        type=int,
+        default=1,
+        metavar="N",
+        help="a campaign: N runs with seeds SEED..SEED+N-1 in DIR/seed-NNN, then their "
+        "table (DIR/report/runs.md: success rate with its 95 %% interval, release errors)",
+    )
 
 
 class SitlProcess:
@@ -118,17 +127,52 @@ def default_out() -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.runs < 1:
+        raise FlightstackError(f"--runs {args.runs}: expected 1 or more")
+    out: Path = args.out or default_out()
+    out.mkdir(parents=True, exist_ok=True)
+    if args.runs > 1:
+        return _campaign(args, out)
+    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))
+    t_wall = time.monotonic()
+    outcome, _plan, fly_s = _fly_once(args, out, args.seed, None)
+    sim_s = outcome.t_end
+    wall_s = time.monotonic() - t_wall
+
+    summary = None
+    if args.no_analysis:
+        print(
+            f"{sim_s:.1f} s simulated in {fly_s:.2f} s of flight wall time; "
+            f"{'landed and disarmed' if outcome.success else 'ABORT: ' + outcome.reason}; "
+            f"the throw not judged (--no-analysis: flightstack analyze {out})"
+        )
+        print(f"run directory: {out}")
+    else:
+        say("demo: analyzing")
+        from flightstack.analysis import analyze_run
+
+        summary = analyze_run(out, plots=not args.no_plots)
+        print(format_summary(summary, outcome, out, sim_s, wall_s, fly_s))
+    if not outcome.success:
+        print(f"flightstack demo: ABORT in {outcome.last_phase}: {outcome.reason}", file=sys.stderr)
+        return outcome.exit_code
+    if summary is not None and not summary.get("success"):
+        reasons = "; ".join(summary.get("success_reasons", [])) or "criterion not met"
+        print(f"flightstack demo: throw failed: {reasons}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _fly_once(args: argparse.Namespace, out: Path, seed: int, plan: Any) -> tuple:
+    """Start the SITL with ``seed``, plan (unless ``plan`` is given), fly into ``out``:
+    (outcome, plan, flight wall seconds including its set-up)."""
     from flightstack.commands.fly import fly, make_link
     from flightstack.config import load_experiment_config
     from planner.config import load_planner_configs
     from planner.plan import save_plan
     from planner.throw import plan_throw
 
-    out: Path = args.out or default_out()
-    out.mkdir(parents=True, exist_ok=True)
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))
-    t_wall = time.monotonic()
-
     cfgs = load_experiment_config(args.config)
     # Our end of the link first, on a free port; the SITL sends to it.
     if args.backend == "pymavlink":
@@ -140,19 +184,20 @@ def run(args: argparse.Namespace) -> int:
     mode = "--realtime" if args.realtime else "--lockstep"
     sitl_argv = [
         "--mavlink", f"udpout:127.0.0.1:{port}", "--natnet", "127.0.0.1:0", mode,
-        "--seed", str(args.seed), "--log", str(out / "sitl.mcap"),
+        "--seed", str(seed), "--log", str(out / "sitl.mcap"),
     ]  # fmt: skip
     if args.config:
         sitl_argv += ["--config", str(args.config)]
     sitl_argv += args.sitl_arg
     # The SITL starts up (a new Python process) while the throw is planned here; in
     # lockstep its clock waits for our first message, in real time it hovers held.
-    say(f"demo: starting the SITL ({mode[2:]}, seed {args.seed})")
+    say(f"demo: starting the SITL ({mode[2:]}, seed {seed})")
     sitl = SitlProcess(sitl_argv, out / "sitl.log")
     try:
-        say(f"demo: planning the throw -> {out / 'plan.json'}")
-        pc = load_planner_configs(args.config)
-        plan = plan_throw(pc.vehicle, pc.pole, pc.throw)
+        if plan is None:
+            say(f"demo: planning the throw -> {out / 'plan.json'}")
+            pc = load_planner_configs(args.config)
+            plan = plan_throw(pc.vehicle, pc.pole, pc.throw)
         save_plan(plan, out / "plan.json")
         natnet = sitl.wait_ready(SITL_START_TIMEOUT_S)
         fly_args = argparse.Namespace(
@@ -184,29 +229,38 @@ def run(args: argparse.Namespace) -> int:
         if link is not None:  # planning or the SITL's start-up failed
             link.close()
         sitl.stop()
-    sim_s = outcome.t_end
-    wall_s = time.monotonic() - t_wall
+    return outcome, plan, fly_s
 
-    summary = None
+
+def _campaign(args: argparse.Namespace, out: Path) -> int:
+    """``--runs N``: N flights, one plan, seeds SEED.., then the table of them all."""
+    plan = None
+    flown = 0
+    for k in range(args.runs):
+        seed = args.seed + k
+        run_dir = out / f"seed-{seed:03d}"
+        run_dir.mkdir(parents=True, exist_ok=True)
+        outcome, plan, fly_s = _fly_once(args, run_dir, seed, plan)
+        flown += outcome.success
+        end = "landed and disarmed" if outcome.success else f"ABORT: {outcome.reason}"
+        print(f"run {k + 1} of {args.runs} ({run_dir.name}): {outcome.t_end:.1f} s simulated "
+              f"in {fly_s:.1f} s, {end}", flush=True)  # fmt: skip
     if args.no_analysis:
-        print(
-            f"{sim_s:.1f} s simulated in {fly_s:.2f} s of flight wall time; "
-            f"{'landed and disarmed' if outcome.success else 'ABORT: ' + outcome.reason}; "
-            f"the throw not judged (--no-analysis: flightstack analyze {out})"
-        )
-        print(f"run directory: {out}")
-    else:
-        say("demo: analyzing")
-        from flightstack.analysis import analyze_run
+        print(f"{flown} of {args.runs} flights ended landed and disarmed; the throws not "
+              f"judged (--no-analysis: flightstack analyze {out})")  # fmt: skip
+        return 0 if flown == args.runs else 1
+    from flightstack.analysis import analyze_directory
+    from flightstack.analysis.report import campaign_stats
 
-        summary = analyze_run(out, plots=not args.no_plots)
-        print(format_summary(summary, outcome, out, sim_s, wall_s, fly_s))
-    if not outcome.success:
-        print(f"flightstack demo: ABORT in {outcome.last_phase}: {outcome.reason}", file=sys.stderr)
-        return outcome.exit_code
-    if summary is not None and not summary.get("success"):
-        reasons = "; ".join(summary.get("success_reasons", [])) or "criterion not met"
-        print(f"flightstack demo: throw failed: {reasons}", file=sys.stderr)
+    rows = analyze_directory(out, plots=not args.no_plots)
+    st = campaign_stats(rows)
+    lo, hi = st["success_rate_95ci"]
+    print(f"{st['successes']} of {st['runs']} throws succeeded (95 % interval "
+          f"{100 * lo:.0f}-{100 * hi:.0f} %); table: {out / 'report' / 'runs.md'}")  # fmt: skip
+    print(f"run directory: {out}")
+    if st["successes"] < st["runs"]:
+        print(f"flightstack demo: {st['runs'] - st['successes']} of {st['runs']} throws did "
+              "not succeed (see runs.md)", file=sys.stderr)  # fmt: skip
         return 1
     return 0
 

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
+from flightstack.analysis.report import wilson_interval
 from sitl.config import find_sitl_config, load_sitl_config
 from tests.e2e.conftest import config_dir, run_demo
 
@@ -29,15 +32,30 @@ def _aborted_and_landed(run, *monitors: str) -> None:
 
 
 def test_lossy_delayed_link_still_succeeds(tmp_path):
-    """2 % loss and 10 +- 5 ms delay, both directions (the SITL's link faults)."""
+    """2 % loss and 10 +- 5 ms delay, both directions (the SITL's link faults), for two
+    seeds: a campaign (``demo --runs 2``), one plan, a run directory per seed, a table."""
     run = run_demo(
-        tmp_path / "run",
+        tmp_path / "camp",
+        "--runs", "2", "--seed", "7",
         "--sitl-arg=--link-loss=0.02",
         "--sitl-arg=--link-delay=0.01",
         "--sitl-arg=--link-jitter=0.005",
-    )
+    )  # fmt: skip
     assert run.returncode == 0, run.stderr[-400:]
-    assert run.summary()["success"] is True
+    table = json.loads((run.dir / "report" / "runs.json").read_text())
+    assert [(r["run"], r["seed"], r["success"]) for r in table["runs"]] == [
+        ("seed-007", 7, True), ("seed-008", 8, True),
+    ]  # fmt: skip
+    assert table["stats"]["successes"] == 2
+    assert all(0.0 < r["catch_0.2s_m"] < 0.05 for r in table["runs"])
+    plans = {(run.dir / r["run"] / "plan.json").read_bytes() for r in table["runs"]}
+    assert len(plans) == 1  # planned once
+    truths = {(run.dir / r["run"] / "sitl.mcap").stat().st_size for r in table["runs"]}
+    assert len(truths) == 2  # the seeds made different flights
+    lines = run.stdout.splitlines()
+    assert lines[0].startswith("run 1 of 2 (seed-007): ") and "landed and disarmed" in lines[0]
+    lo, hi = wilson_interval(2, 2)
+    assert f"2 of 2 throws succeeded (95 % interval {100 * lo:.0f}-{100 * hi:.0f} %)" in run.stdout
 
 
 def test_total_link_loss_during_throw_hands_over_to_the_failsafe(tmp_path):

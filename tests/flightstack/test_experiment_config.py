@@ -72,3 +72,12 @@ def test_cli_reports_a_bad_config_in_one_line(tmp_path, capsys):
     code = main(["fly", "--config", str(tmp_path), "--plan", str(Path("nonexistent.json"))])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "tilt_max" in err[0]
+
+
+def test_cli_refuses_an_empty_campaign_in_one_line(tmp_path, capsys):
+    from flightstack.cli import main
+
+    code = main(["demo", "--runs", "0", "--out", str(tmp_path / "camp")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and err == ["flightstack demo: --runs 0: expected 1 or more"]
+    assert not (tmp_path / "camp").exists()  # refused before anything was made
