@@ -70,8 +70,10 @@ from flightstack.telemetry import (
     px4_custom_mode,
     px4_mode_name,
 )
+from mavwire import SIGNING_EPOCH
 from planner import frames
 from planner.config import VehicleConfig, param
+from planner.errors import ConfigError
 from planner.models import G
 
 log = logging.getLogger(__name__)
@@ -150,6 +152,13 @@ class LinkConfig:
         hi=600.0,
         doc="lockstep: wall time without a SYSTEM_TIME tick marker before the link gives up",
     )
+    signing_key: str = param(
+        "",
+        unit="-",
+        doc="MAVLink 2 signing secret, 64 hex digits (the vehicle's, e.g. the SITL's "
+        "[mavlink] signing_key); empty: unsigned. Signed, every frame we send is signed "
+        "and every unsigned or badly signed frame we get is dropped and counted",
+    )
     lockstep_spin_s: float = param(
         0.002,
         unit="s",
@@ -160,6 +169,13 @@ class LinkConfig:
         "only with 2 or more CPUs; 0 = always sleep",
         source="bench/README.md: lockstep demo",
     )
+
+    def validate(self) -> None:
+        key = self.signing_key
+        if key and (len(key) != 64 or any(c not in "0123456789abcdefABCDEF" for c in key)):
+            raise ConfigError(
+                f"signing_key must be 64 hex digits (32 bytes), got {len(key)} characters"
+            )
 
 
 # --------------------------------------------------------------------------- transports
@@ -422,9 +438,18 @@ class MavlinkLink:
             _Sink(), srcSystem=self.cfg.sysid, srcComponent=self.cfg.compid
         )
         self._mav.robust_parsing = True
+        self._signed = bool(self.cfg.signing_key)
+        if self._signed:
+            # pymavlink signs what it packs and drops (as BAD_DATA) what is unsigned or
+            # badly signed; the hand-made codec (mavcodec) knows no signatures
+            sg = self._mav.signing
+            sg.secret_key = bytes.fromhex(self.cfg.signing_key)
+            sg.sign_outgoing = True
+            sg.link_id = 1
+            sg.timestamp = int((time.time() - SIGNING_EPOCH) * 1e5)
         # A backend that sends message objects its own way (MAVSDK) overrides _send_now
         # and gets pymavlink messages; ours sends the per-tick ones hand-packed (mavcodec).
-        self._hand_packed = type(self)._send_now is MavlinkLink._send_now
+        self._hand_packed = type(self)._send_now is MavlinkLink._send_now and not self._signed
         self._transport = self._open(url)
         self._coalesce = self._hand_packed and self._transport.datagram
         self._boot = time.monotonic()
@@ -536,6 +561,9 @@ class MavlinkLink:
             remaining = wall_deadline - time.monotonic()
             if remaining <= 0:
                 why = f" ({other})" if other else ""
+                if not other and self._signed and self.stats.bad_packets:
+                    why = (f" ({self.stats.bad_packets} frames dropped as unsigned or badly "
+                           "signed: is [link] signing_key the vehicle's?)")  # fmt: skip
                 raise LinkError(f"no vehicle heartbeat on {self.url} within {timeout_s:g} s{why}")
             self._wait_readable(min(remaining, 0.1))
         self._send_heartbeat()
@@ -627,7 +655,7 @@ class MavlinkLink:
         data, addr = got
         if not data:
             return True
-        if self._transport.datagram and self._mav.buf_len() == 0:
+        if self._transport.datagram and self._mav.buf_len() == 0 and not self._signed:
             fast = mavcodec.decode_datagram(data)
             if fast is not None:
                 self._decoded.extend([(m, addr) for m in fast])

@@ -143,6 +143,11 @@ class MavsdkLink(MavlinkLink):
         target_component: int = 1,
     ) -> None:
         self._mavsdk_url = mavsdk_url(url)  # a bad URL fails before any thread starts
+        if link_cfg is not None and link_cfg.signing_key:
+            raise LinkError(
+                "--backend mavsdk cannot sign (MAVSDK has no MAVLink 2 signing): "
+                "[link] signing_key must be empty, or fly with --backend pymavlink"
+            )
         self._inbox: collections.deque = collections.deque()
         self._wake = _Wakeup()
         self._loop = asyncio.new_event_loop()

@@ -29,13 +29,12 @@ from functools import partial
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from mavwire import LAYOUTS, MAGIC_V1, MAGIC_V2, decode_frame, pack_frame
+from mavwire import LAYOUTS, MAGIC_V1, MAGIC_V2, SIGNING_EPOCH, decode_frame, pack_frame
 from sitl.errors import SitlError
 from sitl.link_faults import FaultyLink
 
 log = logging.getLogger(__name__)
 
-_SIGNING_EPOCH = 1420070400  # 2015-01-01, MAVLink signing timestamps count 10 us from here
 MSG_ID_SET_ATTITUDE_TARGET = mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET
 MAX_DATAGRAM = 1400  # bytes of frames packed into one outgoing datagram (one Ethernet MTU)
 
@@ -156,7 +155,7 @@ class MavlinkEndpoint:
             self.mav.signing.secret_key = signing_key
             self.mav.signing.sign_outgoing = True
             self.mav.signing.link_id = 0
-            self.mav.signing.timestamp = int((time.time() - _SIGNING_EPOCH) * 1e5)
+            self.mav.signing.timestamp = int((time.time() - SIGNING_EPOCH) * 1e5)
             # unsigned HEARTBEATs are harmless and let a client be discovered
             self.mav.signing.allow_unsigned_callback = lambda _mav, msgid: (
                 msgid == mavlink2.MAVLINK_MSG_ID_HEARTBEAT

@@ -53,6 +53,8 @@ def test_shipped_file_loads_and_sets_every_field_with_a_comment():
         ("control", "model_lag = 1", r"model_lag.*true or false"),
         ("recover", "clearence_m = 1.0", r"unknown field 'clearence_m'"),
         ("link", "setpoint_rate_hz = 5000.0", r"setpoint_rate_hz.*outside"),
+        ("link", "signing_key = 'abc'", r"signing_key must be 64 hex digits .* got 3 char"),
+        ("safety", "battery_min_pct = 120.0", r"battery_min_pct.*outside the allowed range"),
     ],
 )
 def test_bad_values_fail_with_one_line_naming_file_and_field(tmp_path, table, body, expect):

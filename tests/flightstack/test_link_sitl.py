@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from flightstack.clock import LockstepClock, RealTimeClock
-from flightstack.link import LinkConfig, MavlinkLink
+from flightstack.link import LinkConfig, LinkError, MavlinkLink
 from flightstack.link_mavsdk import MavsdkLink
 from planner.config import VehicleConfig
 
@@ -292,3 +292,39 @@ def test_parameters_and_round_trips_over_a_lossy_link():
     assert missing is None and waited >= 0.3
     assert 3 <= len(rtts) < 20, rtts  # about half come back through 30 % loss each way
     assert all(0.0 < r < 0.5 for r in rtts)
+
+
+KEY = "5a" * 32  # a MAVLink 2 signing secret (32 bytes)
+
+
+def test_a_signed_link_flies_a_signing_sitl_and_a_wrong_key_is_named():
+    """With the vehicle's key the link signs every frame (the SITL drops unsigned
+    commands) and accepts the vehicle's signed frames; with another key it hears
+    nothing it may believe, and says why. MAVSDK cannot sign: refused up front."""
+    cfg = LinkConfig(signing_key=KEY)
+    with MavlinkLink("udpin:127.0.0.1:0", VEHICLE, link_cfg=cfg) as link:
+        with sitl(
+            link.local_address[1], "--lockstep", "--duration", "2", "--signing-key", KEY
+        ) as summary:
+            link.connect(timeout_s=20)
+            clock = LockstepClock(link)
+            seen: dict = {}
+            script = {
+                5: lambda t: seen.update(arm=link.arm()),
+                120: lambda t: seen.update(offboard=link.set_offboard()),
+                190: lambda t: seen.update(mode=link.state.flight_mode),
+                "odometry": True,
+            }
+            _fly(link, clock, 2.0, script)
+        assert summary.get("returncode") == 0, summary.get("stderr")
+        assert seen["arm"].ok and seen["offboard"].ok and seen["mode"] == "OFFBOARD", seen
+        assert link.stats.bad_packets == 0 and link.state.vision_ok  # signed ODOMETRY too
+        assert link.stats.sent["SET_ATTITUDE_TARGET"] >= 190
+    other = LinkConfig(signing_key="c3" * 32)
+    with MavlinkLink("udpin:127.0.0.1:0", VEHICLE, link_cfg=other) as link:
+        with sitl(link.local_address[1], "--realtime", "--duration", "2", "--signing-key", KEY):
+            with pytest.raises(LinkError, match="dropped as unsigned or badly signed"):
+                link.connect(timeout_s=1.5)
+        assert link.stats.bad_packets > 0 and not link.state.connected
+    with pytest.raises(LinkError, match="mavsdk cannot sign"):
+        MavsdkLink("udpin:127.0.0.1:0", VEHICLE, link_cfg=cfg)
