@@ -976,7 +976,7 @@ class Experiment:
             return  # a disarm: landed (or killed), _landed() says
         if not v.hands_off:
             raise AbortExperiment(str(v))
-        m.expected = None
+        m.stop()
         self._event(f"land: {st.flight_mode}: the pilot lands it; waiting for the touchdown")
 
     def _check_battery(self, phase: str) -> None:

@@ -256,6 +256,10 @@ class ModeMonitor:
     def expect(self, now: float, mode: str) -> None:
         self.expected, self.since, self.confirmed = mode, now, False
 
+    def stop(self) -> None:
+        """Expect nothing more (someone else flies the vehicle now)."""
+        self.expected = None
+
     def check(self, now: float, mode: str, armed: bool, heartbeat_t: float) -> Violation | None:
         if self.expected is None:
             return None

@@ -250,6 +250,30 @@ def attached_to_free(p_q, v_q, a, b, a_dot, b_dot, L):
     return _vec(p_q + L * n, v_p, n, _cross(n, n_dot))
 
 
+def free_to_attached(s_p, v_q, L, mass):
+    """The free pole caught by its lower end in a vehicle's cup: (a, b, a_dot, b_dot).
+
+    The inverse of :func:`attached_to_free` for an impact: plastic at the end, the
+    vehicle unaffected (the seed's assumption). The contact impulse acts at the end,
+    so the angular momentum about it is kept, Theta Omega + m L n x v_p (n from the
+    end to the centre, (1)); afterwards the pole turns about the end, v_p' = v_q +
+    L Omega' x n, which gives (Theta + m L^2) Omega' = Theta Omega_perp + m L n x
+    (v_p - v_q) for the components across the pole (a thin pole's spin about its
+    axis has no inertia). The end goes to the cup centre (the vehicle's position),
+    the axis keeps its direction. Numeric only.
+    """
+    s = np.asarray(s_p, dtype=float)
+    v, n, omega = s[3:6], s[6:9], s[9:12]
+    up = n if n[2] >= 0.0 else -n  # from the lower end to the centre
+    theta = pole_inertia(mass, L)
+    w_perp = omega - np.dot(omega, up) * up
+    w_new = (theta * w_perp + mass * L * np.cross(up, v - np.asarray(v_q, dtype=float))) / (
+        theta + mass * L * L
+    )
+    n_dot = np.cross(w_new, up)
+    return np.array([L * up[0], L * up[1], L * n_dot[0], L * n_dot[1]])
+
+
 # --------------------------------------------------------------------------- vehicle
 
 

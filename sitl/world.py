@@ -18,8 +18,15 @@ rest of the step run from there.
 Ground contact: a vehicle below ``ground_z`` stops (no penetration), settles
 level with its yaw kept and rests (no sliding) until its thrust exceeds its
 weight. Not modelled: the pole acting on the vehicle (the seed's assumption),
-contact between the free pole and a vehicle (catching), tipping over on a hard
-landing, and an impulse on the pole when its carrier touches down.
+tipping over on a hard landing, and an impulse on the pole when its carrier
+touches down.
+
+Catching: a free pole whose lower end comes down into a vehicle's cup (within
+``catch_radius`` of its centre, moving into it along the vehicle's thrust axis, not
+tilted beyond the cup's limit) sits on that vehicle from the substep it happens:
+a plastic impact at the end (:func:`planner.models.free_to_attached`), the vehicle
+unaffected. The vehicle that released the pole does not catch it back within
+``catch_holdoff_s``.
 """
 
 from __future__ import annotations
@@ -92,6 +99,21 @@ class PhysicsConfig:
     hard_landing_speed: float = param(
         1.0, unit="m/s", lo=0.1, hi=10.0, doc="touchdown speed above which a landing is hard"
     )
+    catch_radius: float = param(
+        0.03,
+        unit="m",
+        lo=0.0,
+        hi=0.5,
+        doc="a free pole whose lower end comes down into a vehicle's cup within this of its "
+        "centre is caught (0: never)",
+    )
+    catch_holdoff_s: float = param(
+        0.2,
+        unit="s",
+        lo=0.0,
+        hi=10.0,
+        doc="a vehicle does not catch the pole it released this soon",
+    )
     jit: bool = param(
         True,
         unit="-",
@@ -114,8 +136,9 @@ class WorldEvent:
     (tilt from the vertical beyond ``PoleConfig.cup_tilt_limit``), ``pole_ground``
     (the free pole's lower tip reached the ground; it rests), ``vehicle_ground``
     (touchdown; ``hard`` in the text above ``hard_landing_speed``),
-    ``vehicle_liftoff``. ``vehicle`` is the 0-based index, or None. ``truth``:
-    for the pole leaving its carrier (``release``, ``fell_off``), the
+    ``vehicle_liftoff``, ``catch`` (a vehicle caught the free pole). ``vehicle`` is the
+    0-based index, or None. ``truth``: for the pole leaving its carrier (``release``,
+    ``fell_off``) or a vehicle catching it, the
     :meth:`World.truth_messages` at that substep, so that the truth log can carry
     the exact release state (issue 4's criterion), not the next sample's.
     """
@@ -218,7 +241,13 @@ def real_thrust_accel(
 
 
 _ATTACHED, _FREE, _RESTING = "attached", "free", "resting"
-_DETACH = ("release", "fell_off")  # events with the truth at their substep
+_DETACH = ("release", "fell_off", "catch")  # events with the truth at their substep
+
+
+def _body_z(q: np.ndarray) -> np.ndarray:
+    """The body z axes (3, K) of the unit quaternions (w, x, y, z) in the columns of q."""
+    w, x, y, z = q
+    return np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
 
 
 def _first_event(flags: np.ndarray) -> int | None:
@@ -294,6 +323,7 @@ class World:
         self._sp = np.zeros(dyn.NF)  # while attached: its free-flight form (24), the truth
         self._xf = np.zeros(dyn.NF)  # s_p while free or resting
         self._F_N = 0.0
+        self._released: tuple[int, float] | None = None  # (vehicle, time) of the last release
         if hover:
             self._mode, self._carrier = _ATTACHED, 0
             self._refresh_pole()
@@ -508,6 +538,7 @@ class World:
             k = _first_event(st.Y[dyn.Y_EV])
             if k is not None and k < k_event:
                 k_event = k + 1
+        catch = None
         if self._mode == _FREE:
             st = self._stepper("free", n, -1)
             st.x0[:] = self._xf
@@ -516,6 +547,9 @@ class World:
             k = _first_event(st.Y[dyn.Y_EV])
             if k is not None and k < k_event:
                 k_event = k + 1
+            hit = self._first_catch(runs, n)
+            if hit is not None and hit[0] < k_event:
+                k_event, catch = hit[0] + 1, hit[1]
         j = k_event - 1  # column of the last substep taken
         k0 = self._k
         for p in points:
@@ -528,7 +562,7 @@ class World:
             event = y[dyn.Y_EV] > 0.5
             if i is None:
                 self._xf[:] = st.X[:, j]
-                if event:
+                if event and catch is None:
                     self._pole_to_rest(t, events)
                 continue
             veh = self._vehicles[i]
@@ -552,6 +586,8 @@ class World:
                 elif y[dyn.Y_TILT] > self._sin2_limit:
                     tilt = math.degrees(math.asin(math.sqrt(min(y[dyn.Y_TILT], 1.0))))
                     self._leave(i, t, "fell_off", f"tilt {tilt:.1f} deg from vertical", events)
+        if catch is not None:  # after the vehicles' states at this substep are in
+            self._catch(catch, t, events)
         if self._k in points:
             samples.append(self.sample())
         return k_event
@@ -595,7 +631,57 @@ class World:
         self._xf[:] = self._sp
         self._mode, self._carrier = _FREE, None
         self._F_N = 0.0
+        self._released = (i, t)
         events.append(WorldEvent(t, kind, i, text))
+
+    def _first_catch(self, runs: list, n: int) -> tuple[int, int] | None:
+        """(column, vehicle) of the first substep of this run at which a vehicle catches
+        the free pole, from the steppers' columns (the pole and the vehicles do not
+        interact otherwise, so they are stepped apart and met here)."""
+        radius = self.physics.catch_radius
+        free = next((st for i, st in runs if i is None), None)
+        if radius <= 0.0 or free is None:
+            return None
+        L = self.pole_config.L
+        X = free.X[:, :n]
+        p, v, nn, w = X[0:3], X[3:6], X[6:9], X[9:12]
+        up = nn * np.where(nn[2] >= 0.0, 1.0, -1.0)  # from the lower end to the centre
+        tip = p - L * up
+        v_tip = v - L * np.cross(w, up, axis=0)
+        t = (self._k + 1 + np.arange(n)) / self.rate_hz
+        upright = up[2] >= math.cos(self.pole_config.cup_tilt_limit)
+        best: tuple[int, int] | None = None
+        for i, st in runs:
+            if i is None:
+                continue
+            Xq = st.X[:, :n]
+            near = np.sum((tip - Xq[0:3]) ** 2, axis=0) < radius * radius
+            if not near.any():  # the common case: nowhere near this vehicle
+                continue
+            ez = _body_z(Xq[6:10])
+            into = np.sum((v_tip - Xq[3:6]) * ez, axis=0) < 0.0
+            ok = near & into & upright
+            if self._released is not None and self._released[0] == i:
+                ok &= t - self._released[1] > self.physics.catch_holdoff_s
+            hits = np.flatnonzero(ok)
+            if hits.size and (best is None or hits[0] < best[0]):
+                best = (int(hits[0]), i)
+        return best
+
+    def _catch(self, i: int, t: float, events: list[WorldEvent]) -> None:
+        """Vehicle i caught the free pole at this substep (see the module docstring)."""
+        veh, L = self._vehicles[i], self.pole_config.L
+        s = self._xf
+        up = s[6:9] if s[8] >= 0.0 else -s[6:9]
+        gap = float(np.linalg.norm(s[0:3] - L * up - veh.x[0:3]))
+        v_tip = s[3:6] - L * np.cross(s[9:12], up)
+        speed = float(np.linalg.norm(v_tip - veh.x[3:6]))
+        self._xa[:] = models.free_to_attached(s, veh.x[3:6], L, self.pole_config.mass)
+        self._mode, self._carrier = _ATTACHED, i
+        self._refresh_pole()
+        events.append(
+            WorldEvent(t, "catch", i, f"{gap * 100:.1f} cm from the cup centre at {speed:.2f} m/s")
+        )
 
     def _pole_to_rest(self, t: float, events: list[WorldEvent]) -> None:
         """The lower tip hit the ground: the pole falls over and lies flat, at rest."""

@@ -566,3 +566,105 @@ def test_without_a_c_compiler_the_virtual_machine_is_used(tmp_path, monkeypatch,
     P = dyn.params_vector(1e-3, 0.02, 0.02, 200.0, 0.62, 0.02, 0.0, 0.0, 0.0, 0.0, 0.873)
     x_next, _ = fn(x, [G, 0.0, 0.0, 0.0], [0.0, 0.0], P)
     assert np.allclose(np.array(x_next).ravel(), x)
+
+
+# --------------------------------------------------------------------------- catching
+
+
+def _dropped_on(w: World, i: int, height: float, dx: float = 0.0, tilt: float = 0.0):
+    """The free pole, still, its lower end ``height`` above vehicle i's cup (``dx`` off)."""
+    q = w.vehicle(i).p
+    n = np.array([math.sin(tilt), 0.0, math.cos(tilt)])
+    tip = q + [dx, 0.0, height]
+    w.set_pole_free(np.concatenate([tip + POLE.L * n, np.zeros(3), n, np.zeros(3)]))
+
+
+def test_a_pole_dropped_into_a_hovering_cup_is_caught_there():
+    """Vehicle 2 hovers; the pole falls 0.3 m into its cup: caught by vehicle 2 at the
+    free-fall time (substep resolution), then it sits on it, pressing on the cup."""
+    w = hovering(n_vehicles=2)
+    _dropped_on(w, 1, 0.3)
+    ev = run_until(w, "catch", 1.0)
+    assert ev is not None and ev.vehicle == 1
+    fall = 0.3 - w.physics.catch_radius  # caught as the end comes within the cup's radius
+    assert ev.t == pytest.approx(math.sqrt(2 * fall / G), abs=2e-3)
+    speed = float(ev.text.split(" at ")[1].split()[0])
+    assert speed == pytest.approx(math.sqrt(2 * G * fall), rel=0.02)
+    pole = w.pole()
+    assert pole.attached and pole.carrier == 1
+    np.testing.assert_allclose(pole.p, w.vehicle(1).p + [0.0, 0.0, POLE.L], atol=1e-3)
+    np.testing.assert_allclose(pole.v, w.vehicle(1).v, atol=1e-3)  # plastic: it moves with it
+    assert pole.F_N > 0.0  # resting on the cup
+    assert dict(ev.truth)["/truth/contact"].carrier == 1  # the truth at the catch itself
+    w.step(0.2)
+    assert w.pole().attached and w.pole().carrier == 1
+
+
+def test_a_pole_that_misses_the_cup_or_comes_in_too_tilted_falls_past():
+    for kw in ({"dx": 0.05}, {"tilt": math.radians(60.0)}):
+        w = hovering(n_vehicles=2)
+        _dropped_on(w, 1, 0.3, **kw)
+        assert run_until(w, "catch", 0.6) is None, kw
+        assert not w.pole().attached
+    w = hovering(n_vehicles=2, catch_radius=0.0)  # catching off
+    _dropped_on(w, 1, 0.3)
+    assert run_until(w, "catch", 0.6) is None
+
+
+@pytest.mark.parametrize("holdoff", [0.2, 0.0])
+def test_the_thrower_does_not_catch_the_pole_it_just_released(holdoff):
+    """Just after a release (a push tips the pole off its hovering vehicle), the pole put
+    back 0.1 m over the same cup: it comes down into it ~0.12 s later, within the default
+    ``catch_holdoff_s`` (not caught: it falls past), or caught at once with none."""
+    w = hovering(catch_holdoff_s=holdoff)
+    w.push_pole(3.2)
+    ev = run_until(w, "release", 2.0, dt=w.h)
+    assert ev is not None and ev.vehicle == 0
+    _dropped_on(w, 0, 0.1)
+    caught = run_until(w, "catch", ev.t + 0.5)
+    if holdoff:
+        assert caught is None and not w.pole().attached
+    else:
+        assert caught is not None and caught.vehicle == 0
+        fall = 0.1 - w.physics.catch_radius
+        assert caught.t - ev.t == pytest.approx(math.sqrt(2 * fall / G), abs=2e-3)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    v=st.tuples(st.floats(-2, 2), st.floats(-2, 2), st.floats(-6, -0.5)),
+    w_xy=st.tuples(st.floats(-5, 5), st.floats(-5, 5)),
+    tilt=st.floats(0.0, 0.8),
+    v_q=st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)),
+    flip=st.booleans(),
+)
+def test_the_catch_keeps_the_angular_momentum_about_the_cup_and_loses_energy(
+    v, w_xy, tilt, v_q, flip
+):
+    """Plastic impact at the lower end (planner.models.free_to_attached): the angular
+    momentum about the contact point is the same just before and just after, the
+    kinetic energy seen from the vehicle does not grow, and the end moves with the cup."""
+    L, m = POLE.L, POLE.mass
+    up = np.array([math.sin(tilt), 0.0, math.cos(tilt)])
+    omega = np.array([w_xy[0], w_xy[1], 0.0])
+    omega -= np.dot(omega, up) * up  # a thin pole: no spin about its axis
+    v_p, v_q = np.array(v), np.array(v_q)
+    n = -up if flip else up  # either way round: the lower end is the one caught
+    s_p = np.concatenate([L * up, v_p, n, omega])  # the lower end at the origin
+    a, b, a_dot, b_dot = models.free_to_attached(s_p, v_q, L, m)
+    after = models.attached_to_free(np.zeros(3), v_q, a, b, a_dot, b_dot, L)
+    np.testing.assert_allclose(after[6:9], up, atol=1e-12)  # the axis kept, upward
+    theta = models.pole_inertia(m, L)
+
+    def momentum(vel, w):  # about the contact point, the origin
+        return theta * w + m * np.cross(L * up, vel)
+
+    w_after = after[9:12]
+    np.testing.assert_allclose(momentum(after[3:6], w_after), momentum(v_p, omega), atol=1e-9)
+
+    def energy(vel, w):  # in the vehicle's frame
+        return 0.5 * m * np.sum((vel - v_q) ** 2) + 0.5 * theta * np.sum(w**2)
+
+    assert energy(after[3:6], w_after) <= energy(v_p, omega) + 1e-12
+    v_end = after[3:6] - L * np.cross(w_after, up)
+    np.testing.assert_allclose(v_end, v_q, atol=1e-9)
