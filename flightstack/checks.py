@@ -85,6 +85,7 @@ def check_all(
         if vehicle_ok:
             _check_attitude_rate(link, link.stats.received.get("ATTITUDE", 0), 0.0, out)
             _check_battery(cfgs, link, out)
+            _check_rc(link, out)
         return out
     listened = _listen(cfgs, link if vehicle_ok else None, mocap, bodies, listen_s)
     _check_frames(cfgs, mocap, listened, out)
@@ -108,9 +109,23 @@ def check_all(
             )
         _check_attitude_rate(link, listened.attitudes, listened.seconds, out)
         _check_battery(cfgs, link, out)
+        _check_rc(link, out)
     else:
         out.append(Check("external vision", SKIP, "no vehicle"))
     return out
+
+
+def _check_rc(link, out: list[Check]) -> None:
+    """A safety pilot's RC: PX4 reports the receiver in SYS_STATUS (present, and healthy
+    while it hears its transmitter)."""
+    ok = link.state.rc_ok
+    if ok:
+        out.append(Check("safety pilot RC", PASS, "RC receiver healthy: a pilot can switch "
+                         "modes or kill (the flight stack then keeps its hands off)"))  # fmt: skip
+    else:
+        why = "not reported yet" if ok is None else "no RC receiver with a transmitter"
+        out.append(Check("safety pilot RC", WARN, f"{why} (SYS_STATUS): nobody can take the "
+                         "vehicle over by a switch"))  # fmt: skip
 
 
 def _check_battery(cfgs, link, out: list[Check]) -> None:

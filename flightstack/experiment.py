@@ -936,6 +936,12 @@ class Experiment:
         elif self.phase == STREAM and self.now - self.t_phase >= self.stream_s:
             self._report_still_noise()
             self._check_battery("offboard")
+            if self.link.state.rc_ok is False:
+                self._event(
+                    "no safety pilot RC (SYS_STATUS: no RC receiver with a transmitter): "
+                    "nobody can take the vehicle over by a switch",
+                    "WARNING",
+                )
             self._enter(OFFBOARD)
             res = link.set_offboard()
             if not res.ok:

@@ -852,6 +852,10 @@ class MavlinkLink:
         st.vision_ok = ok
         st.battery_pct = msg.battery_remaining if 0 <= msg.battery_remaining <= 100 else None
         st.battery_v = msg.voltage_battery / 1000.0 if msg.voltage_battery != 0xFFFF else None
+        rc = mavlink2.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
+        st.rc_ok = bool(
+            msg.onboard_control_sensors_present & rc and msg.onboard_control_sensors_health & rc
+        )
         return rec
 
     def _on_command_ack(self, msg: Any, t: float, sysid: int, compid: int, seq: int) -> Telemetry:

@@ -383,6 +383,9 @@ class VehicleLinkState:
     #: -1 and UINT16_MAX without a battery monitor) or no SYS_STATUS yet
     battery_pct: int | None = None
     battery_v: float | None = None
+    #: SYS_STATUS: an RC receiver is there and has its transmitter (a safety pilot can
+    #: switch modes and kill); None before the first SYS_STATUS
+    rc_ok: bool | None = None
     time_boot_s: float = 0.0
 
     @property

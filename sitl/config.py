@@ -191,6 +191,11 @@ class AutopilotConfig:
         hi=600.0,
         doc="hover time on a full battery; it drains in proportion to the thrust while armed",
     )
+    rc_receiver: bool = param(
+        True,
+        unit="-",
+        doc="an RC receiver with a safety pilot's transmitter on (SYS_STATUS RC bits)",
+    )
     battery_cells: int = param(
         4, unit="-", lo=1, hi=14, doc="LiPo cells: 4.2 V each full, 3.5 V empty (SYS_STATUS)"
     )

@@ -471,9 +471,10 @@ class MavlinkVehicle:
 
     def _sys_status(self, t: float, truth: Any) -> mav.MAVLink_message:
         vision_ok = self.ap.vision_ok(t)
-        present = _SENSORS | _VISION
-        enabled = _SENSORS | (_VISION if self.ap.last_vision_t is not None else 0)
-        health = _SENSORS | (_VISION if vision_ok else 0)
+        rc = mav.MAV_SYS_STATUS_SENSOR_RC_RECEIVER if self.ap.config.rc_receiver else 0
+        present = _SENSORS | _VISION | rc
+        enabled = _SENSORS | rc | (_VISION if self.ap.last_vision_t is not None else 0)
+        health = _SENSORS | rc | (_VISION if vision_ok else 0)
         return mav.MAVLink_sys_status_message(
             onboard_control_sensors_present=present,
             onboard_control_sensors_enabled=enabled,

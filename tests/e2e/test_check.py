@@ -85,7 +85,8 @@ def test_check_passes_on_the_simulated_lab(tmp_path, lab):
     for name in ("vehicle", "MPC_THR_HOVER", "COM_OF_LOSS_T", "link round trip",
                  "motion capture", "rigid bodies", "mocap frames", "tracking", "mocap latency",
                  "mocap noise", "vehicle position", "pole on vehicle", "plan inner loop",
-                 "throw in geofence", "external vision", "ATTITUDE rate", "battery"):  # fmt: skip
+                 "throw in geofence", "external vision", "ATTITUDE rate", "battery",
+                 "safety pilot RC"):  # fmt: skip
         assert lines.get(name, "").startswith("PASS"), (name, proc.stdout)
     assert "disarmed" in lines["vehicle"]
     assert lines["battery"] == "PASS 100 %, 16.80 V (least 30 %)"  # the SITL's full 4S pack
@@ -137,10 +138,11 @@ def test_check_warns_of_a_wrong_thrust_mapping_and_noisy_mocap_and_fails_a_low_b
     tmp_path,
 ):
     """vehicle.toml's thrust curve is not the vehicle's (MPC_THR_HOVER says so), and the
-    mocap is 3x noisier than the estimator assumes: two warnings; and the pack is at 25 %,
-    below [safety] battery_min_pct: not ready."""
+    mocap is 3x noisier than the estimator assumes, and no safety pilot's RC: three
+    warnings; and the pack is at 25 %, below [safety] battery_min_pct: not ready."""
     cfg = _config(tmp_path, "cfg", {"vehicle.toml": "thrust_full = 26.0\n"})
-    sitl_toml = "[mocap]\nnoise_pos = 0.003\n[autopilot]\nbattery_start_pct = 25.0\n"
+    sitl_toml = ("[mocap]\nnoise_pos = 0.003\n[autopilot]\nbattery_start_pct = 25.0\n"
+                 "rc_receiver = false\n")  # fmt: skip
     noisy = _config(tmp_path, "noisy", {"sitl.toml": sitl_toml})
     sitl, port, natnet = _sitl(tmp_path, noisy)
     try:
@@ -151,7 +153,8 @@ def test_check_warns_of_a_wrong_thrust_mapping_and_noisy_mocap_and_fails_a_low_b
     assert lines["MPC_THR_HOVER"].startswith("WARN"), lines["MPC_THR_HOVER"]
     assert "0.521 on the vehicle" in lines["MPC_THR_HOVER"]
     assert lines["mocap noise"].startswith("WARN") and "3." in lines["mocap noise"]
-    assert sum(v.startswith("WARN") for v in lines.values()) == 2, lines
+    assert lines["safety pilot RC"].startswith("WARN no RC receiver with a transmitter")
+    assert sum(v.startswith("WARN") for v in lines.values()) == 3, lines
     battery = lines["battery"]
     volts = 4 * (3.5 + 0.7 * 0.25)  # the SITL's 4S pack, linear from 3.5 V to 4.2 V a cell
     expect = f"FAIL 25 %, {volts:.2f} V: below [safety] battery_min_pct = 30 %"

@@ -184,10 +184,11 @@ def test_a_pilot_who_takes_over_our_landing_is_left_alone(tmp_path):
 
 def test_a_battery_that_runs_low_stops_the_run_before_the_throw(tmp_path):
     """A pack at 40 % that empties in 30 s of hover: past OFFBOARD (~35 %), below
-    [safety] battery_min_pct (30 %) by the balance's end: no throw, the vehicle lands."""
+    [safety] battery_min_pct (30 %) by the balance's end: no throw, the vehicle lands.
+    (The vehicle has no RC receiver either: a warning, not an abort.)"""
     cfg = config_dir(tmp_path, "")
     (cfg / "sitl.toml").write_text(
-        "[autopilot]\nbattery_start_pct = 40.0\nbattery_hover_min = 0.5\n"
+        "[autopilot]\nbattery_start_pct = 40.0\nbattery_hover_min = 0.5\nrc_receiver = false\n"
     )
     run = run_demo(tmp_path / "run", "--config", str(cfg), analysis=False)
     _aborted_and_landed(run, "throw: battery")
@@ -196,6 +197,8 @@ def test_a_battery_that_runs_low_stops_the_run_before_the_throw(tmp_path):
     assert "below [safety] battery_min_pct = 30 %" in line, line
     before = [x for _, x in run.events() if x.startswith("battery ") and "before offboard" in x]
     assert before and 30 <= int(before[0].split()[1]) < 40, before  # drained, still enough
+    # and no safety pilot's RC on this vehicle: said before OFFBOARD, as a warning
+    assert any(x.startswith("no safety pilot RC") for _, x in run.events()), run.events()
 
 
 def test_a_refused_command_says_what_the_vehicle_said(tmp_path):
