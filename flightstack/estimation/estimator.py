@@ -24,6 +24,11 @@ Contact vs free flight, from the measurements and the known inputs only:
   ``release_gap`` from the vehicle for ``release_gap_frames`` frames (pole
   knocked off, thrust far off): free flight, no way back.
 
+Caught: a free pole whose measured lower end, once well clear of our vehicle's cup
+(twice ``release_gap``), is back within ``release_gap`` of it for
+``release_gap_frames`` frames is on our vehicle again (attached, from the deflection
+it is seen at): the catcher's side of a catch.
+
 Ground: a free pole whose lowest point reaches the ground (``land_margin``) is
 at rest there: v = Omega = 0 and p, n a slow random walk; for ``rest_settle`` s
 a new pose seen in two rejected frames in a row (the SITL lays a landed pole
@@ -119,6 +124,8 @@ class PoleVehicleEstimator:
         self._validating = False
         self._llr = 0.0
         self._gap_count = 0
+        self._left_cup = False  # the free pole has been clear of our cup since it left it
+        self._catch_count = 0  # frames in a row with the free pole's lower end in our cup
         self.last_gap = math.nan
         self.last_normal_force = math.nan
         self.pole_resets = 0
@@ -344,6 +351,7 @@ class PoleVehicleEstimator:
         self._validating = validate and self.cfg.release_window > 0
         self._llr = 0.0
         self._gap_count = 0
+        self._left_cup, self._catch_count = False, 0
 
     def _free_frame(self, t, segments, p_meas, n_meas, p_q, P_q, fused=None) -> None:
         """``fused``: the compiled frame's innovation."""
@@ -381,6 +389,31 @@ class PoleVehicleEstimator:
         if self.free.consecutive_rejections >= self.cfg.reset_after:
             self._reset_pole(t, "free", p_meas, n_meas, p_q)
         self._check_resting(t)
+        if not self.free.resting and not self._validating:
+            self._check_caught(t, p_meas, n_meas, p_q)
+
+    def _check_caught(self, t, p_meas, n_meas, p_q) -> None:
+        """Free -> attached: the measured lower end, once well clear of our cup (twice
+        ``release_gap``: not the pole still leaving it), back within ``release_gap`` of
+        it for ``release_gap_frames`` frames: our vehicle caught the pole."""
+        L, cfg = self.pole_cfg.L, self.cfg
+        up = n_meas if n_meas[2] >= 0.0 else -n_meas
+        gap = float(np.linalg.norm(p_meas - L * up - p_q))
+        if gap > 2.0 * cfg.release_gap:
+            self._left_cup, self._catch_count = True, 0
+            return
+        if not self._left_cup:
+            return
+        self._catch_count = self._catch_count + 1 if gap <= cfg.release_gap else 0
+        if self._catch_count < cfg.release_gap_frames:
+            return
+        self.mode = ATTACHED
+        self.attached.reset(t, (p_meas - p_q)[0:2], cfg.noise_pos * 2)
+        self.prediction = None
+        self.t_pole = t
+        self._left_cup, self._catch_count = False, 0
+        self._event(t, "INFO", f"pole caught: on the vehicle again (lower end {gap:.3f} m "
+                    "from the cup)")  # fmt: skip
 
     def _validate(self, t, inn_att, inn_free, att_ok: bool) -> bool:
         """Release test against the attached hypothesis; True if the release is undone."""

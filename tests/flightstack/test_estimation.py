@@ -8,6 +8,7 @@ arrived, then ``estimate(now)``, then ``set_inputs``).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import jsonschema
@@ -668,3 +669,72 @@ def test_first_compile_notice_is_about_the_estimator(tmp_path, monkeypatch):
     assert _first_compile()
     (cache / "frame_attached-0123456789abcdef.so").write_bytes(b"x")
     assert not _first_compile()
+
+
+# --------------------------------------------------------------------------- catching
+
+
+def _caught_frames(dx: float, duration: float = 0.5, seed: int = 40):
+    """A vehicle hovering still at 1.5 m and a pole falling onto it from 0.3 m above
+    its cup, tilted a little: ``dx`` = 0 it comes down into the cup and sits there
+    (the SITL's catch: it moves with the vehicle), else it falls past."""
+    rng = np.random.default_rng(seed)
+    p_veh = np.array([0.0, 0.0, 1.5])
+    n0 = np.array([0.05, 0.0, 1.0]) / np.linalg.norm([0.05, 0.0, 1.0])
+    s0 = np.concatenate([p_veh + [dx, 0.0, 0.3] + POLE.L * n0, np.zeros(3), n0, np.zeros(3)])
+
+    def f(_t, s):
+        return models.pole_free_flight(s, POLE.L, POLE.mass, POLE.c_z, POLE.c_xy, POLE.c_rot)
+
+    def into_cup(_t, s):
+        return s[2] - POLE.L * abs(s[8]) - p_veh[2]
+
+    into_cup.terminal = True
+    sol = solve_ivp(f, (0, duration), s0, events=into_cup, dense_output=True, rtol=1e-9)
+    t_catch = float(sol.t_events[0][0]) if dx == 0.0 else math.inf
+    out = []
+    for k in range(int(duration * 200)):
+        t = k / 200
+        if t < min(t_catch, sol.t[-1]):
+            s = sol.sol(t)
+            p, n = s[0:3], s[6:9]
+        elif dx == 0.0:
+            p, n = p_veh + POLE.L * n0, n0  # in the cup, still
+        else:  # past the cup: the rest of the fall (0.5 s: above the ground still)
+            p = s0[0:3] - [0.0, 0.0, 0.5 * G_ACC * t * t]
+            n = n0
+        bodies = {
+            "vehicle": RigidBodyPose(1, "vehicle", p_veh + rng.normal(0, 1e-3, 3),
+                                     np.array([1.0, 0, 0, 0]), True, 0),
+            "pole": RigidBodyPose(2, "pole", p + rng.normal(0, 1e-3, 3), pole_quat(n, rng),
+                                  True, 0),
+        }  # fmt: skip
+        out.append(MocapFrame(k, t, t + 0.03, bodies))
+    return out, t_catch
+
+
+@pytest.mark.parametrize("dx", [0.0, 0.1])
+def test_a_free_pole_that_comes_down_into_our_cup_is_attached_again(dx):
+    """Free from its first frames (clear of the cup), the pole comes down into it: the
+    estimator switches to attached a few frames later, with the deflection it sees;
+    one that falls 10 cm beside the cup stays free."""
+    frames, t_catch = _caught_frames(dx)
+    est = PoleVehicleEstimator(VEH, POLE, EstimatorConfig())
+    modes = []
+    for f in frames:
+        est.update_mocap(f)
+        modes.append((f.t_capture, est.mode))
+    assert modes[10][1] == FREE  # it started free, above the cup
+    if dx:
+        assert all(m == FREE for _, m in modes[10:]) and est.pole_resets == 0
+        return
+    t_att = next(t for t, m in modes if m == "attached" and t > 0.05)
+    # release_gap_frames frames at 200 Hz with the end within release_gap: from a few
+    # ms before the contact (the last 4 cm of a 2.4 m/s fall) to a few after it
+    assert t_catch - 0.02 <= t_att <= t_catch + 0.03
+    assert all(m == "attached" for t, m in modes if t >= t_att)
+    assert any("pole caught" in e.message for e in est.pop_events())
+    _v, p = est.estimate(frames[-1].t_capture + 0.03)
+    assert p.mode == "attached" and est.pole_resets == 0
+    np.testing.assert_allclose(p.ab[0:2], POLE.L * np.array([0.05, 0.0]) / np.hypot(0.05, 1.0),
+                               atol=0.004)  # fmt: skip
