@@ -668,3 +668,57 @@ def test_the_catch_keeps_the_angular_momentum_about_the_cup_and_loses_energy(
     assert energy(after[3:6], w_after) <= energy(v_p, omega) + 1e-12
     v_end = after[3:6] - L * np.cross(w_after, up)
     np.testing.assert_allclose(v_end, v_q, atol=1e-9)
+
+
+def _throw_then_cup(plan, pole: PoleConfig):
+    """Vehicle 1 flies the throw open loop; at the release a second vehicle, held
+    still, is put where planner.flight predicts the pole's lower end comes down
+    through its height at the release. Returns (world, release event, prediction)."""
+    from planner.flight import predict_flight
+
+    fast = dataclasses.replace(VEH, rate_tau=0.0, thrust_tau=0.0, ang_accel_max=2000.0)
+    w = make_world(vehicle=fast, pole=pole, start_position=(0.0, 0.0, 3.0), n_vehicles=2)
+    w.set_held(0, False)
+    release = None
+    while w.t < plan.T + 0.3 and release is None:
+        a_q, omega_y = plan.input_at(w.t + 0.5 * w.h)
+        w.command(0, (0.0, omega_y, 0.0), fast.accel_to_thrust(a_q))
+        release = next((e for e in w.step(w.h) if e.kind == "release"), None)
+    assert release is not None
+    p = w.pole()
+    height = float(p.p[2] - pole.L * abs(p.n[2]))
+    s_p = np.concatenate([p.p, p.v, p.n, p.omega])
+    pred = predict_flight(s_p, pole, tip_height=height, stop_at_tip=True)
+    assert pred.tip_time is not None and pred.tip_time > 0.5
+    w.set_vehicle_state(1, pred.tip_position)  # the cup where the end will come down
+    w.set_held(1, True)
+    return w, release, pred
+
+
+def test_the_sitls_flight_comes_down_where_the_planner_predicts_and_a_cup_there_catches(
+    throw_plan,
+):
+    """The SITL's free flight and the planner's prediction agree: the seed's pole comes
+    down within a millimetre of the cup put at the predicted point, at the predicted
+    time. It comes in lying almost flat (~80 deg from vertical: the seed's throw is no
+    catch for an upright cup), so the 50 deg cup lets it fall past; a cup that takes
+    85 deg catches it there."""
+    w, release, pred = _throw_then_cup(throw_plan, POLE)
+    closest = (math.inf, 0.0, 0.0)
+    while w.t < release.t + pred.tip_time + 0.02:
+        assert not [e for e in w.step(w.h) if e.kind == "catch"]
+        p = w.pole()
+        up = p.n if p.n[2] >= 0 else -p.n
+        gap = float(np.linalg.norm(p.p - POLE.L * up - w.vehicle(1).p))
+        if gap < closest[0]:
+            closest = (gap, w.t - release.t, math.degrees(math.acos(up[2])))
+    gap, t_closest, tilt = closest
+    assert gap < 0.002 and t_closest == pytest.approx(pred.tip_time, abs=0.002)
+    assert tilt > math.degrees(POLE.cup_tilt_limit)
+    wide = dataclasses.replace(POLE, cup_tilt_limit=math.radians(85.0))
+    w, release, pred = _throw_then_cup(throw_plan, wide)
+    ev = run_until(w, "catch", w.t + pred.tip_time + 0.1, dt=w.h)
+    assert ev is not None and ev.vehicle == 1
+    # caught as the end enters the cup's radius: a little before the predicted crossing
+    assert -0.01 < (ev.t - release.t) - pred.tip_time <= 0.001
+    assert w.pole().attached and w.pole().carrier == 1
