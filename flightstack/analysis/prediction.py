@@ -55,9 +55,12 @@ def lower_tip(p: np.ndarray, n: np.ndarray, L: float) -> np.ndarray:
     return p + sign * L * n
 
 
-def crossing(t: np.ndarray, tip: np.ndarray, height: float, after: float) -> tuple | None:
+def crossing(
+    t: np.ndarray, tip: np.ndarray, height: float, after: float, axis: np.ndarray | None = None
+) -> tuple | None:
     """The first downward crossing of ``height`` by the tip samples after ``after``:
-    (time, point), linear between the two samples around it."""
+    (time, point, tilt from the vertical in degrees or None without ``axis``), linear
+    between the two samples around it."""
     keep = t >= after
     t, tip = t[keep], tip[keep]
     g = tip[:, 2] - height
@@ -66,7 +69,11 @@ def crossing(t: np.ndarray, tip: np.ndarray, height: float, after: float) -> tup
         return None
     j = int(hits[0])
     w = g[j] / (g[j] - g[j + 1])
-    return float(t[j] + w * (t[j + 1] - t[j])), tip[j] + w * (tip[j + 1] - tip[j])
+    tilt = None
+    if axis is not None:
+        n = axis[keep][j] + w * (axis[keep][j + 1] - axis[keep][j])
+        tilt = math.degrees(math.acos(min(1.0, abs(float(n[2])) / float(np.linalg.norm(n)))))
+    return float(t[j] + w * (t[j + 1] - t[j])), tip[j] + w * (tip[j + 1] - tip[j]), tilt
 
 
 def actual_crossing(
@@ -76,15 +83,16 @@ def actual_crossing(
     pole = truth.get("/truth/pole") if truth is not None else None
     if pole is not None and pole.n and "n" in pole:
         t = pole.t + offset
-        tip = lower_tip(np.asarray(pole["p"], float), np.asarray(pole["n"], float), L)
-        return "truth", crossing(t, tip, height, after)
+        n = np.asarray(pole["n"], float)
+        tip = lower_tip(np.asarray(pole["p"], float), n, L)
+        return "truth", crossing(t, tip, height, after, n)
     mocap = _mocap_pole(run)
     if mocap is None:
         return "none", None
     t = np.asarray(mocap["t_capture"], float) if "t_capture" in mocap else mocap.t
     q = np.asarray(mocap["q"], float)
     n = np.array([quat_axis_z(qi) for qi in q])
-    return "mocap", crossing(t, lower_tip(np.asarray(mocap["p"], float), n, L), height, after)
+    return "mocap", crossing(t, lower_tip(np.asarray(mocap["p"], float), n, L), height, after, n)
 
 
 def _mocap_pole(run: RunData) -> TopicData | None:
@@ -171,10 +179,13 @@ def section_prediction(run: RunData, truth: RunData | None, plan: Any, offset: f
             else f"the pole's lower tip never came down through {height:.2f} m ({source})"
         )
         return out
-    t_act, p_act = actual
+    t_act, p_act, tilt = actual
     out["crossing"] = {
         "after_release_s": t_act - t_release,
         "point": [float(v) for v in p_act],
+        # how the pole comes in: a cup takes it up to the pole's cup_tilt_limit
+        "tilt_deg": tilt,
+        "cup_tilt_limit_deg": math.degrees(pole.cup_tilt_limit),
     }
     leads, dt_ms, dp_m, missed = [], [], [], 0
     next_t = -math.inf

@@ -339,6 +339,10 @@ def prediction_line(sec: dict[str, Any] | None) -> str:
     within = (sec.get("within") or {}).get("0.02")
     if within is not None:
         parts.append(f"within 2 cm from {within:.2f} s ahead")
+    tilt = (sec.get("crossing") or {}).get("tilt_deg")
+    if tilt is not None:
+        limit = sec["crossing"]["cup_tilt_limit_deg"]
+        parts.append(f"it comes in {tilt:.0f} deg from vertical (a cup takes {limit:.0f})")
     return "; ".join(parts) + f" ({sec['reference']})"
 
 

@@ -88,6 +88,9 @@ def test_exact_estimates_predict_the_crossing_they_make(s0, offset):
     assert sec["available"] and sec["reference"] == "truth"
     exact = predict_flight(s0, POLE, tip_height=tip0 + offset, max_time=3.0)
     assert sec["crossing"]["after_release_s"] == pytest.approx(exact.tip_time, abs=1e-4)
+    n_cross = exact.tip_state[6:9]
+    tilt = math.degrees(math.acos(abs(n_cross[2])))
+    assert sec["crossing"]["tilt_deg"] == pytest.approx(tilt, abs=0.5)
     pred = sec["predictions"]
     assert pred["n"] >= 20 and pred["no_crossing"] == 0
     assert max(np.abs(pred["time_error_ms"])) < 0.5
@@ -172,7 +175,10 @@ def test_crossing_interpolates_the_first_downward_pass_after_a_time():
     t = np.linspace(0.0, 2.0, 201)
     z = 1.0 + 5.0 * t - 0.5 * 9.81 * t**2  # up from 1 m, down through 1 m at ~1.02 s
     tip = np.column_stack([t, np.zeros_like(t), z])
-    tc, pc = crossing(t, tip, 1.0, 0.0)
+    tc, pc, tilt = crossing(t, tip, 1.0, 0.0)
+    assert tilt is None  # no axis given
+    axis = np.column_stack([np.sin(t), np.zeros_like(t), np.cos(t)])  # tilting at 1 rad/s
+    assert crossing(t, tip, 1.0, 0.0, axis)[2] == pytest.approx(math.degrees(tc), abs=0.1)
     assert tc == pytest.approx(2 * 5.0 / 9.81, abs=1e-3) and pc[0] == pytest.approx(tc, abs=1e-9)
     assert crossing(t, tip, 1.0, 1.5) is None  # nothing after 1.5 s
     assert crossing(t, tip, 3.0, 0.0) is None  # never that high
