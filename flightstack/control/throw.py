@@ -183,20 +183,24 @@ class ThrowController:
         lag_omega = np.zeros(3) if lag_omega is None else lag_omega
         k = self.index(t_rel)
         omega_x, omega_z = self._lateral(s, lag_omega)
-        if k < self.N and not self.releasing:
+        omega_y = self.u_ref[self.N][1]  # from T on: the plan's final rate
+        if k < self.N:
             dx = self.deviation(t_rel, s, lag_a_q, lag_omega[1])
             a_q, omega_y = self.u_cmd_ref[k] - self.K[k] @ dx
-            a_kick = self.release_thrust(t_rel, s, lag_a_q)
-            if a_kick is None or a_kick >= a_q:
-                return saturate(a_q, np.array([omega_x, omega_y, omega_z]), self.vehicle)
-            self.releasing = True
+            if not self.releasing:
+                a_kick = self.release_thrust(t_rel, s, lag_a_q)
+                if a_kick is None or a_kick >= a_q:
+                    return saturate(a_q, np.array([omega_x, omega_y, omega_z]), self.vehicle)
+                self.releasing = True
         # The release: F_N (64) is ~0 at T by design, so cutting the thrust makes it
         # clearly negative within milliseconds instead of leaving the release to the
         # sign of small tracking errors; :meth:`release_thrust` times the cut so that
-        # F_N reaches 0 at T through the thrust lag.
+        # F_N reaches 0 at T through the thrust lag. The pitch rate keeps tracking
+        # the plan up to T: a plan whose rate still changes fast there (a harder
+        # throw) would otherwise leave theta off at the release.
         a_kick = self.release_thrust(t_rel, s, lag_a_q)
         a_q = self.vehicle.a_q_min if a_kick is None else a_kick
-        return saturate(a_q, np.array([omega_x, self.u_ref[self.N][1], omega_z]), self.vehicle)
+        return saturate(a_q, np.array([omega_x, omega_y, omega_z]), self.vehicle)
 
     def release_thrust(self, t_rel: float, s: ControlState, lag_a_q: float) -> float | None:
         """Thrust for this tick that makes F_N (64) reach 0 at T.

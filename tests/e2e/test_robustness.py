@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -143,3 +144,17 @@ def test_a_slow_vehicle_set_down_facing_away_throws_along_the_rooms_y_axis(tmp_p
     assert abs(heading(veh[0]["q"]) - 90.0) < 2.0  # within [balance] yaw_tol, 0.03 rad
     start, pole_end = veh[0]["p"], truth["/truth/pole"][-1][1]["p"]
     assert pole_end[1] - start[1] > 4.0 and abs(pole_end[0] - start[0]) < 0.3
+
+
+def test_the_catch_throw_is_flown_to_success_and_comes_down_catchable(tmp_path):
+    """configs/catch: the harder throw whose pole comes back down nearly upright. The
+    pitch rate still changes fast in its last 50 ms: the throw keeps tracking it through
+    the release's thrust cut, so theta meets the criterion too; the pole then crosses
+    its release height inside the cup's limit."""
+    catch = Path(__file__).resolve().parents[2] / "configs" / "catch"
+    run = run_demo(tmp_path / "run", "--config", str(catch))
+    assert run.returncode == 0, run.stderr[-400:]
+    s = run.summary()
+    assert s["success"] is True, s["success_reasons"]
+    cross = s["prediction"]["crossing"]
+    assert cross["tilt_deg"] < cross["cup_tilt_limit_deg"] - 2.0, cross

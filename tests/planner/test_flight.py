@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -166,3 +167,24 @@ def test_stopping_at_the_tip_predicts_the_same_crossing(s0, h):
         assert short.t[-1] <= full.t[-1]
         if full.landing_time is not None and full.landing_time > short.t[-1]:
             assert short.landing_time is None  # not integrated that far
+
+
+def _tilt_at_release_height(config) -> float:
+    """Degrees from vertical at which the planned pole's lower end comes back down
+    through its height at the release."""
+    c = load_planner_configs(config)
+    s = plan_release_state(plan_throw(c.vehicle, c.pole, c.throw))
+    height = s[2] - c.pole.L * abs(s[8])
+    f = predict_flight(s, c.pole, tip_height=height, stop_at_tip=True)
+    assert f.tip_time is not None
+    return float(np.degrees(np.arccos(abs(f.tip_state[8]))))
+
+
+def test_the_catch_throw_brings_the_pole_down_upright_enough_for_a_cup():
+    """Fig. 5's throw brings the pole back down through its release height almost flat,
+    beyond the cup's limit; configs/catch (more tilt rate at the release, the release
+    thrust re-chosen for F_N = 0) well inside it."""
+    limit = np.degrees(POLE.cup_tilt_limit)
+    root = Path(__file__).resolve().parents[2] / "configs"
+    assert _tilt_at_release_height(None) > limit + 20.0
+    assert _tilt_at_release_height(root / "catch") < limit - 3.0
