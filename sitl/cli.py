@@ -48,7 +48,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=[],
         metavar="KIND@T[:DUR[:VALUE]]",
         help="fault injection, T in sim s after the first OFFBOARD entry: link_loss, "
-        "mocap_silence, pole_push, mocap_offset, thrust_loss, pilot_takeover, kill",
+        "mocap_silence, pole_push, mocap_offset, thrust_loss, pilot_takeover, kill, gcs_hold",
     )
     f = p.add_argument_group("offboard link faults (both directions, sim time)")
     f.add_argument("--link-loss", type=float, metavar="P", help="datagram loss probability")

@@ -25,7 +25,7 @@ from sitl.world import PhysicsConfig
 
 INJECT_KINDS = (
     "link_loss", "mocap_silence", "pole_push", "mocap_offset", "thrust_loss",
-    "pilot_takeover", "kill",
+    "pilot_takeover", "kill", "gcs_hold",
 )  # fmt: skip
 
 
@@ -334,6 +334,7 @@ INJECT_DEFAULT_VALUE = {
     "thrust_loss": 0.5,
     "pilot_takeover": 3.0,  # POSCTL
     "kill": 0.0,
+    "gcs_hold": 0.0,
 }
 #: PX4 main modes a pilot's RC switch selects (``pilot_takeover`` value).
 PILOT_MODES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 7: "STABILIZED"}

@@ -8,7 +8,8 @@ about y, instantaneous), ``mocap_offset`` (pole body reported VALUE m off in x f
 DUR s), ``thrust_loss`` (real thrust scaled by VALUE for DUR s), ``pilot_takeover``
 (a safety pilot's RC switch to PX4 main mode VALUE, POSCTL by default: the vehicle
 flies the autopilot's own controller; after DUR s the pilot lands it, AUTO.LAND),
-``kill`` (the kill switch: disarmed where it is, instantaneous).
+``kill`` (the kill switch: disarmed where it is, instantaneous), ``gcs_hold`` (a ground
+station's Hold: AUTO.LOITER, as MAV_CMD_NAV_LOITER_UNLIM asks, instantaneous).
 
 :class:`InjectionSchedule` only decides *when*; the server applies the actions and
 logs each start and end as an ``/events`` entry.
@@ -22,8 +23,8 @@ from dataclasses import dataclass
 from planner.errors import ConfigError
 from sitl.config import INJECT_DEFAULT_VALUE, INJECT_KINDS, InjectConfig
 
-INSTANT_KINDS = ("pole_push", "kill")
-VALUELESS_KINDS = ("link_loss", "mocap_silence", "kill")
+INSTANT_KINDS = ("pole_push", "kill", "gcs_hold")
+VALUELESS_KINDS = ("link_loss", "mocap_silence", "kill", "gcs_hold")
 
 
 def parse_inject(spec: str) -> dict:

@@ -34,7 +34,7 @@ from typing import Any
 
 from planner.config import PoleConfig, VehicleConfig, to_dict
 from runlog import RunLogger, sanitize, to_ns, unix_ns
-from sitl.autopilot import Autopilot
+from sitl.autopilot import MAIN_AUTO, SUB_AUTO_LOITER, Autopilot
 from sitl.clock import LockstepWaiter, RealtimePacer
 from sitl.config import SitlConfig
 from sitl.injection import Action, InjectionSchedule
@@ -528,10 +528,12 @@ class SitlServer:
             self.mocap.set_offset("pole", [a.value if on else 0.0, 0.0, 0.0])
         elif kind == "thrust_loss":
             self.world.set_thrust_scale(i, a.value if on else 1.0)
-        elif kind in ("pilot_takeover", "kill"):
+        elif kind in ("pilot_takeover", "kill", "gcs_hold"):
             ap = self.vehicles[i].ap
             if kind == "kill":
                 ap.kill(t)
+            elif kind == "gcs_hold":
+                ap.request_mode(t, MAIN_AUTO, SUB_AUTO_LOITER, self._truth(i))
             else:  # the pilot holds for DUR s, then lands
                 ap.pilot_switch(t, int(a.value) if on else None, self._truth(i))
             self._sync(i)

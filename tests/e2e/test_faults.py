@@ -216,3 +216,13 @@ def test_a_refused_command_says_what_the_vehicle_said(tmp_path):
     assert any("AUTO.LAND (requested)" in x for _, x in run.events("sitl.mcap"))
     said = [x for _, x in run.events() if x.startswith("vehicle: ")]
     assert "vehicle: armed" in said and "vehicle: OFFBOARD refused: no setpoint stream" in said
+
+
+def test_a_ground_stations_hold_in_the_throw_is_an_abort_that_lands(tmp_path):
+    """Not a pilot: a ground station (or PX4's own failsafe) switches to AUTO.LOITER in
+    the throw. The flight stack aborts, names the mode, and lands the vehicle itself."""
+    run = run_demo(tmp_path / "run", "--sitl-arg=--inject=gcs_hold@2.8", analysis=False)
+    _aborted_and_landed(run, "mode: the vehicle left OFFBOARD for AUTO.LOITER")
+    t_hold = next(t for t, x in run.events("sitl.mcap") if "-> AUTO.LOITER (requested)" in x)
+    assert run.event_time("phase throw") < t_hold
+    assert [x for x in _mode_requests(run, t_hold) if "AUTO.LAND" in x]  # ours, after
