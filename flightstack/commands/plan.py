@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import time
 
 import numpy as np
@@ -40,7 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     parser.add_argument(
         "--catch-height", type=float, metavar="Z",
-        help="also report when and where the pole's lower tip descends through Z (m)",
+        help="report when and where the pole's lower tip descends through Z (m, from the "
+        "throw start; default: its height at the release), and its tilt there",
     )  # fmt: skip
 
 
@@ -71,14 +73,16 @@ def run(args: argparse.Namespace) -> int:
     plan = plan_throw(vehicle, pole, throw)
     total = time.perf_counter() - t0
     # The plan's origin is the throw start, start_height above the floor.
-    flight = predict_flight(
-        plan_release_state(plan), pole, tip_height=args.catch_height, ground=-throw.start_height
-    )
+    s_release = plan_release_state(plan)
+    height = args.catch_height
+    if height is None:  # where a catcher would wait: the lower tip's height at the release
+        height = float(s_release[2] - pole.L * abs(s_release[8]))
+    flight = predict_flight(s_release, pole, tip_height=height, ground=-throw.start_height)
     try:
         out = save_plan(plan, args.out)
     except OSError as exc:
         raise FlightstackError(f"cannot write {args.out}: {exc.strerror or exc}") from None
-    _summary(plan, flight, vehicle, throw, total)
+    _summary(plan, flight, vehicle, throw, total, pole)
     print(f"wrote {out}")
     if args.plot:
         from planner.plot import plot_plan
@@ -90,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _summary(plan, flight, vehicle, throw, total: float) -> None:
+def _summary(plan, flight, vehicle, throw, total: float, pole) -> None:
     from planner.plan import STATE_NAMES
 
     s = plan.solver
@@ -132,10 +136,12 @@ def _summary(plan, flight, vehicle, throw, total: float) -> None:
         f"at +{flight.apex_time:.3f} s"
     )
     if flight.tip_time is not None:
-        tp = flight.tip_position
+        tp, n = flight.tip_position, flight.tip_state[6:9]
+        tilt = math.degrees(math.acos(min(1.0, abs(float(n[2])))))
         print(
-            f"  lower tip through z = {flight.tip_height:g} m at +{flight.tip_time:.3f} s, "
-            f"x = {tp[0]:.3f} m"
+            f"  lower tip through z = {flight.tip_height:.3g} m at +{flight.tip_time:.3f} s, "
+            f"x = {tp[0]:.3f} m, {tilt:.0f} deg from vertical (a cup takes "
+            f"{math.degrees(pole.cup_tilt_limit):.0f}: pole.toml cup_tilt_limit)"
         )
     if flight.landing_time is not None:
         lp = flight.landing_position

@@ -181,6 +181,8 @@ def test_flightstack_plan_command_writes_plan_and_figure(tmp_path):
     text = proc.stdout
     assert "Solve_Succeeded" in text and "re-integration at T" in text
     assert "apex z =" in text and "lands" in text and "lower tip through z = 1.5 m" in text
+    m = re.search(r"lower tip through z = 1.5 m at .* (\d+) deg from vertical \(a cup", text)
+    assert m is not None and 70 < int(m[1]) < 90, text  # Fig. 5's pole comes down near flat
 
 
 @pytest.mark.parametrize("lag", [False, True], ids=["seed", "input lag"])
