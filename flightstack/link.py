@@ -70,7 +70,7 @@ from flightstack.telemetry import (
     px4_custom_mode,
     px4_mode_name,
 )
-from mavwire import SIGNING_EPOCH
+from mavwire import SIGNING_EPOCH, is_signing_key
 from planner import frames
 from planner.config import VehicleConfig, param
 from planner.errors import ConfigError
@@ -172,7 +172,7 @@ class LinkConfig:
 
     def validate(self) -> None:
         key = self.signing_key
-        if key and (len(key) != 64 or any(c not in "0123456789abcdefABCDEF" for c in key)):
+        if key and not is_signing_key(key):
             raise ConfigError(
                 f"signing_key must be 64 hex digits (32 bytes), got {len(key)} characters"
             )

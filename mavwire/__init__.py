@@ -33,6 +33,13 @@ HEADER_LEN = HEADER.size  # 10: the payload starts here
 OVERHEAD = HEADER_LEN + CRC.size  # 12: an unsigned frame is this plus its payload
 SIGNATURE_LEN = 13  # appended when incompat flag 1 (signed) is set
 SIGNING_EPOCH = 1420070400  # 2015-01-01: signing timestamps count 10 us from here
+
+
+def is_signing_key(key: str) -> bool:
+    """A MAVLink 2 signing secret as both ends' configs spell it: 64 hex digits."""
+    return len(key) == 64 and all(c in "0123456789abcdefABCDEF" for c in key)
+
+
 IFLAG_SIGNED = 1
 
 _C_CRC = getattr(mavlink2, "mcrf4xx", None)  # pymavlink's C CRC (fastcrc), if installed

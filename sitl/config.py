@@ -18,6 +18,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from mavwire import is_signing_key
 from planner.config import build_spec, load_spec, param, resolve_file, section
 from planner.errors import ConfigError
 from sitl.mocap import MocapConfig
@@ -255,7 +256,7 @@ class MavlinkConfig:
 
     def validate(self) -> None:
         key = self.signing_key
-        if key and (len(key) != 64 or any(c not in "0123456789abcdefABCDEF" for c in key)):
+        if key and not is_signing_key(key):
             raise ConfigError(f"signing_key must be 64 hex digits (32 bytes), got {len(key)} chars")
 
 
