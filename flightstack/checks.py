@@ -79,7 +79,9 @@ def check_all(
         mocap_ok = _check_body_names(mocap, bodies, out)
     if not mocap_ok:
         names = ["mocap frames", "tracking", "mocap latency", "mocap noise", "vehicle position",
-                 "pole on vehicle"] + ["throw in geofence"] * (plan is not None)  # fmt: skip
+                 "pole on vehicle"]  # fmt: skip
+        if plan is not None:
+            names += ["catch point", "throw in geofence"]
         for name in [*names, "external vision"]:
             out.append(Check(name, SKIP, "no motion capture bodies"))
         if vehicle_ok:
@@ -423,10 +425,31 @@ def _check_plan_inner_loop(vehicle, plan) -> Check:
     )
 
 
+def _catch_point(cfgs, plan, origin, out: list[Check]) -> None:
+    """Where, from here, the plan's pole comes back down through its height at the
+    release (a catcher's, or a catch cup's, place; and nobody's to stand at)."""
+    from planner.flight import plan_release_state, predict_flight
+
+    pole, heading = cfgs.pole, math.radians(cfgs.experiment.throw.heading_deg)
+    s = plan_release_state(plan, origin, heading)
+    height = float(s[2] - pole.L * abs(s[8]))
+    f = predict_flight(s, pole, tip_height=height, stop_at_tip=True)
+    if f.tip_time is None:
+        out.append(Check("catch point", SKIP, "the pole does not come back down through its "
+                         f"height at the release ({height:.2f} m)"))  # fmt: skip
+        return
+    tilt = math.degrees(math.acos(min(1.0, abs(float(f.tip_state[8])))))
+    x, y, z = f.tip_position.tolist()
+    out.append(Check("catch point", PASS, f"({x:.2f}, {y:.2f}, {z:.2f}) m, {f.tip_time:.2f} s "
+                     f"after the release, {tilt:.0f} deg from vertical (a cup takes "
+                     f"{math.degrees(pole.cup_tilt_limit):.0f})"))  # fmt: skip
+
+
 def _check_throw_room(cfgs, plan, p_vehicle, out: list[Check]) -> None:
     """The plan's throw from where the balance would start it, against the geofence
     (as ``fly`` judges it at the balance's start)."""
     if p_vehicle is None:
+        out.append(Check("catch point", SKIP, "vehicle not tracked"))
         out.append(Check("throw in geofence", SKIP, "vehicle not tracked"))
         return
     exp = cfgs.experiment
@@ -437,6 +460,7 @@ def _check_throw_room(cfgs, plan, p_vehicle, out: list[Check]) -> None:
     fp = sweep.footprint(origin, exp.balance.ground_z)
     vehicle, pole = fence_problems(fp, exp.safety.fence_min, exp.safety.fence_max)
     where = "from (" + ", ".join(f"{x:.2f}" for x in origin) + ") m"
+    _catch_point(cfgs, plan, origin, out)
     if vehicle:
         out.append(Check("throw in geofence", FAIL, f"{where}: " + "; ".join(vehicle + pole)))
     elif pole:

@@ -87,10 +87,18 @@ def release_state(x_q: float, z_q: float, vx_q: float, vz_q: float, alpha: float
     )  # fmt: skip
 
 
-def plan_release_state(plan) -> np.ndarray:
-    """s_p at the end of a :class:`planner.plan.Plan` (the release)."""
+def plan_release_state(plan, origin=None, heading: float = 0.0) -> np.ndarray:
+    """s_p at the end of a :class:`planner.plan.Plan` (the release): relative to the
+    throw's start in the xz-plane, or, with ``origin`` (where the throw starts, I) and
+    ``heading`` (rad about z, the throw's plane), in the room."""
     x, z, vx, vz, _theta, alpha, alpha_dot = (float(v) for v in plan.state[-1])
-    return release_state(x, z, vx, vz, alpha, alpha_dot, plan.L)
+    s = release_state(x, z, vx, vz, alpha, alpha_dot, plan.L)
+    if origin is None and heading == 0.0:
+        return s
+    c, si = math.cos(heading), math.sin(heading)
+    rot = np.array([[c, -si, 0.0], [si, c, 0.0], [0.0, 0.0, 1.0]])
+    p0 = np.zeros(3) if origin is None else np.asarray(origin, dtype=float)
+    return np.concatenate([rot @ s[0:3] + p0, rot @ s[3:6], rot @ s[6:9], rot @ s[9:12]])
 
 
 def tip_point(s_p: np.ndarray, L: float, tip: str = "lower") -> np.ndarray:

@@ -131,11 +131,7 @@ def _plan_prediction(run, plan, pole, t_throw, height, ground, horizon) -> tuple
     veh = run.get("/estimate/vehicle")
     if plan is None or veh is None or not veh.n or t_throw is None:
         return None
-    origin = veh.interp("p", t_throw)
-    s = plan_release_state(plan)  # relative to the throw's origin, in the xz-plane
-    c, si = math.cos(throw_heading(run)), math.sin(throw_heading(run))
-    rot = np.array([[c, -si, 0.0], [si, c, 0.0], [0.0, 0.0, 1.0]])
-    s3 = np.concatenate([rot @ s[0:3] + origin, rot @ s[3:6], rot @ s[6:9], rot @ s[9:12]])
+    s3 = plan_release_state(plan, veh.interp("p", t_throw), throw_heading(run))
     t_release = t_throw + float(plan.T)
     pred = predict_pole(t_release, s3, pole, height, ground, horizon, stop_at_tip=True)
     if pred.tip_time is None:

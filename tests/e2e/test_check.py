@@ -13,6 +13,7 @@ from flightstack.commands.demo import SitlProcess, free_udp_port
 from tests.conftest import FLIGHTSTACK
 
 pytestmark = pytest.mark.slow
+NUM = r"-?\d+\.\d+"
 
 
 def _sitl(tmp: Path, sitl_config: Path | None = None) -> tuple[SitlProcess, int, str]:
@@ -98,6 +99,13 @@ def test_check_passes_on_the_simulated_lab(tmp_path, lab):
     facing = re.search(r"facing (-?\d+) deg, the throw's heading 0 deg", position)
     assert facing and abs(int(facing[1])) <= 3, position  # 0, give or take the mocap's noise
     assert "turns it" not in position
+    # where the plan's pole comes back down, from there: downrange along +x, 1.1 s after
+    # the release, nearly flat (Fig. 5's throw is no catch for an upright cup)
+    pattern = rf"PASS \(({NUM}), ({NUM}), ({NUM})\) m, ({NUM}) s after the release, (\d+) deg"
+    catch = re.search(pattern, lines["catch point"])
+    assert catch, lines["catch point"]
+    x, y, z, t, tilt = (float(g) for g in catch.groups())
+    assert 3.0 < x < 6.0 and abs(y) < 0.05 and 3.5 < z < 4.5 and 0.8 < t < 1.4 and tilt > 70
     # the balance starts the throw from the SITL's hover at 2 m: up past 6 m
     room = lines["throw in geofence"].replace("-0.00", "0.00")
     assert "from (0.00, 0.00, 2.00) m: up to z = 6." in room, room
