@@ -188,3 +188,32 @@ def test_the_catch_throw_brings_the_pole_down_upright_enough_for_a_cup():
     root = Path(__file__).resolve().parents[2] / "configs"
     assert _tilt_at_release_height(None) > limit + 20.0
     assert _tilt_at_release_height(root / "catch") < limit - 3.0
+
+
+@pytest.fixture(scope="module")
+def fig5_plan():
+    c = load_planner_configs(None)
+    return plan_throw(c.vehicle, c.pole, c.throw)
+
+
+@settings(max_examples=8, deadline=None)
+@given(
+    heading=st.floats(-np.pi, np.pi),
+    origin=st.tuples(st.floats(-3, 3), st.floats(-3, 3), st.floats(0.5, 3)),
+)
+def test_a_throw_turned_and_moved_in_the_room_flies_the_same_path_turned_and_moved(
+    fig5_plan, heading, origin
+):
+    """plan_release_state(plan, origin, heading) places the release in the room; the
+    flight (drag acts the same in every horizontal direction) is the plane's flight
+    turned by the heading about z and moved to the origin: apex, catch point and time."""
+    s0 = plan_release_state(fig5_plan)
+    s = plan_release_state(fig5_plan, origin, heading)
+    h0 = s0[2] - POLE.L * abs(s0[8])
+    plane = predict_flight(s0, POLE, tip_height=h0, stop_at_tip=True)
+    room = predict_flight(s, POLE, tip_height=h0 + origin[2], stop_at_tip=True)
+    c, si = np.cos(heading), np.sin(heading)
+    rot = np.array([[c, -si, 0.0], [si, c, 0.0], [0.0, 0.0, 1.0]])
+    assert room.tip_time == pytest.approx(plane.tip_time, abs=1e-9)
+    np.testing.assert_allclose(room.tip_position, rot @ plane.tip_position + origin, atol=1e-9)
+    np.testing.assert_allclose(room.apex_position, rot @ plane.apex_position + origin, atol=1e-9)
