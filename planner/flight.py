@@ -24,6 +24,7 @@ import numpy as np
 
 from planner.config import PoleConfig
 from planner.errors import PlannerError
+from planner.frames import yaw_rotation
 from planner.models import attached_to_free, pole_free_flight
 
 #: Fixed RK4 step, s. The pole turns at a few rad/s; RK4's error over a 1.5 s
@@ -95,8 +96,7 @@ def plan_release_state(plan, origin=None, heading: float = 0.0) -> np.ndarray:
     s = release_state(x, z, vx, vz, alpha, alpha_dot, plan.L)
     if origin is None and heading == 0.0:
         return s
-    c, si = math.cos(heading), math.sin(heading)
-    rot = np.array([[c, -si, 0.0], [si, c, 0.0], [0.0, 0.0, 1.0]])
+    rot = yaw_rotation(heading)
     p0 = np.zeros(3) if origin is None else np.asarray(origin, dtype=float)
     return np.concatenate([rot @ s[0:3] + p0, rot @ s[3:6], rot @ s[6:9], rot @ s[9:12]])
 

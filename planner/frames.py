@@ -87,6 +87,12 @@ def quat_to_motive_yup(q) -> np.ndarray:
 # --------------------------------------------------------------------------- quaternions
 
 
+def yaw_rotation(yaw: float) -> np.ndarray:
+    """R_z(yaw): a turn by ``yaw`` (rad) about z, from +x toward +y."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 def quat_multiply(q1, q2) -> np.ndarray:
     """Hamilton product q1 * q2."""
     w1, x1, y1, z1 = q1

@@ -24,9 +24,9 @@ from flightstack.control.state import (
     in_heading,
     rotation_error,
     saturate,
-    yaw_rotation,
 )
 from planner.config import PoleConfig, VehicleConfig
+from planner.frames import yaw_rotation
 from planner.models import G, hover_linearization
 
 #: indices of the hover state (planner.models.HOVER_STATE_NAMES)

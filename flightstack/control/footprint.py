@@ -18,9 +18,9 @@ import numpy as np
 
 from flightstack.config import RecoverConfig
 from flightstack.control.recover import plan_recovery
-from flightstack.control.state import yaw_rotation
 from planner.config import PoleConfig, VehicleConfig
 from planner.flight import plan_release_state, predict_flight
+from planner.frames import yaw_rotation
 from planner.models import G
 
 AXES = "xyz"

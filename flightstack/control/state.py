@@ -58,11 +58,6 @@ def in_heading(c: float, s: float, x: float, y: float) -> tuple[float, float]:
     return c * x + s * y, c * y - s * x
 
 
-def yaw_rotation(yaw: float) -> np.ndarray:
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def rotation_error(R: np.ndarray, R_ref: np.ndarray) -> np.ndarray:
     """phi with R = R_ref exp([phi]x): the body-frame attitude error of the hover model.
 

@@ -23,8 +23,8 @@ from flightstack.control import (
     saturate,
 )
 from flightstack.control.recover import predict_pole, segment_distance, stop_offset
-from flightstack.control.state import yaw_rotation
 from planner.config import PoleConfig, ThrowConfig, VehicleConfig
+from planner.frames import yaw_rotation
 from planner.models import (
     G,
     attached_to_free,
