@@ -226,3 +226,20 @@ def test_a_ground_stations_hold_in_the_throw_is_an_abort_that_lands(tmp_path):
     t_hold = next(t for t, x in run.events("sitl.mcap") if "-> AUTO.LOITER (requested)" in x)
     assert run.event_time("phase throw") < t_hold
     assert [x for x in _mode_requests(run, t_hold) if "AUTO.LAND" in x]  # ours, after
+
+
+def test_the_kill_switch_in_the_balance_ends_the_run_hands_off(tmp_path):
+    """The pilot kills the motors while the vehicle balances: it falls. The flight stack
+    sees the disarm at once, sends no command (no land, no arm), logs the fall until the
+    vehicle is down, and exits with the reason."""
+    run = run_demo(tmp_path / "run", "--sitl-arg=--inject=kill@1.0", analysis=False)
+    assert run.returncode == 3, run.stderr[-400:]
+    (line,) = [ln for ln in run.stderr.splitlines() if ln.startswith("flightstack demo:")]
+    assert "ABORT in balance: mode: the vehicle was disarmed in flight" in line, line
+    t_kill = next(t for t, x in run.events("sitl.mcap") if "disarmed by the kill switch" in x)
+    assert run.event_time("abort: mode: the vehicle was disarmed") - t_kill <= 0.05
+    assert _mode_requests(run, t_kill) == []
+    assert not [x for t, x in run.events("sitl.mcap") if t > t_kill and x.endswith(": armed")]
+    t_ground = next(t for t, x in run.events("sitl.mcap") if "touchdown" in x)
+    t_down = run.event_time("abort: the vehicle is down and disarmed")
+    assert t_down is not None and t_ground <= t_down + 0.05  # logged through the fall
