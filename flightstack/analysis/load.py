@@ -105,6 +105,16 @@ class RunData:
         return {k: v for k, v in self.topics.items() if k.startswith(prefix)}
 
 
+def config_value(run: RunData, *path: str, default: Any = None) -> Any:
+    """A value of the run record's resolved config, e.g. ("experiment", "estimator", ...)."""
+    node: Any = run.run.get("config", {})
+    for key in path:
+        if not isinstance(node, dict) or key not in node:
+            return default
+        node = node[key]
+    return node
+
+
 def _flatten(data: Any, prefix: str, out: dict[str, Any]) -> None:
     if isinstance(data, dict):
         for k, v in data.items():

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from flightstack.analysis.load import RunData, TopicData
+from flightstack.analysis.load import RunData, TopicData, config_value
 from flightstack.analysis.throw import throw_heading, throw_start
 from flightstack.estimation.prediction import predict_pole
 from planner.config import PoleConfig
@@ -38,14 +38,13 @@ TOLERANCES_M = (0.01, 0.02, 0.05)
 
 
 def _pole_config(run: RunData) -> PoleConfig:
-    cfg = (run.run.get("config") or {}).get("pole") or {}
+    cfg = config_value(run, "pole", default={}) or {}
     known = {k: float(v) for k, v in cfg.items() if k in PoleConfig.__dataclass_fields__}
     return PoleConfig(**known)
 
 
 def _estimator_value(run: RunData, name: str, default: float) -> float:
-    cfg = ((run.run.get("config") or {}).get("experiment") or {}).get("estimator") or {}
-    value = cfg.get(name, default)
+    value = config_value(run, "experiment", "estimator", name, default=default)
     return float(value) if isinstance(value, int | float) else default
 
 
@@ -96,8 +95,8 @@ def actual_crossing(
 
 
 def _mocap_pole(run: RunData) -> TopicData | None:
-    body = ((run.run.get("config") or {}).get("experiment") or {}).get("estimator") or {}
-    data = run.get(f"/mocap/{body.get('pole_body', 'pole')}")
+    body = config_value(run, "experiment", "estimator", "pole_body", default="pole")
+    data = run.get(f"/mocap/{body}")
     if data is None or not data.n or "q" not in data:
         return None
     if "tracking_valid" in data:

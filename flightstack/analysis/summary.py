@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from flightstack.analysis.identify import section_vehicle
-from flightstack.analysis.load import RunData, TopicData
+from flightstack.analysis.load import RunData, TopicData, config_value
 from flightstack.analysis.prediction import section_prediction
 from flightstack.analysis.throw import (
     STATE_NAMES,
@@ -405,16 +405,6 @@ def section_estimator(a: Analysis) -> dict[str, Any]:
             g["p_within_2sigma_fraction"] = float(np.mean(inside)) if inside.size else None
         out[gname] = g
     return out
-
-
-def config_value(run: RunData, *path: str, default: Any = None) -> Any:
-    """A value of the run record's resolved config, e.g. ("experiment", "estimator", ...)."""
-    node: Any = run.run.get("config", {})
-    for key in path:
-        if not isinstance(node, dict) or key not in node:
-            return default
-        node = node[key]
-    return node
 
 
 def nis_data(a: Analysis) -> tuple[np.ndarray, np.ndarray, float, int] | None:

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from flightstack.analysis.load import RunData, TopicData
+from flightstack.analysis.load import RunData, TopicData, config_value
 from planner.frames import quat_to_rotmat
 
 STATE_NAMES = ("x_q", "z_q", "vx_q", "vz_q", "theta", "alpha", "alpha_dot")
@@ -87,8 +87,7 @@ class ThrowResult:
 
 def throw_heading(run: RunData) -> float:
     """The throw's heading (rad) from the run's config (0 for logs without one)."""
-    cfg = (run.run.get("config") or {}).get("experiment") or {}
-    deg = (cfg.get("throw") or {}).get("heading_deg", 0.0)
+    deg = config_value(run, "experiment", "throw", "heading_deg", default=0.0)
     return math.radians(float(deg)) if isinstance(deg, int | float) else 0.0
 
 
