@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from flightstack.analysis.load import RunData
+from flightstack.analysis.load import RunData, config_value
 
 FLYING = ("balance", "throw", "recover")  # phases in which the vehicle follows /setpoint
 SETTLE_S = 0.2  # s after the first flying setpoint before samples count (initial state)
@@ -119,7 +119,7 @@ def fit_rate_lag(run: RunData) -> dict[str, Any]:
     i = int(np.argmin(np.sum(e[:, j], axis=1)))
     w = samples[:, 1:]
     spread = float(np.sqrt(np.mean((w - w.mean(axis=0)) ** 2)))
-    configured = (run.run.get("config") or {}).get("vehicle", {}).get("rate_tau")
+    configured = config_value(run, "vehicle", "rate_tau")
     return {
         "available": True,
         "tau_s": float(fine_t[i]),
