@@ -132,6 +132,36 @@ def quat_axis_z(q) -> tuple[float, float, float]:
     return 2 * (x * z + w * y) * s, 2 * (y * z - w * x) * s, 1 - 2 * (x * x + y * y) * s
 
 
+def flip_yz(v) -> tuple[float, float, float]:
+    """(a, -b, -c) as floats: :func:`vec_to_ned` and :func:`rates_flu_to_frd` (and their
+    inverses) of one vector without an array, for messages made at tens of Hz."""
+    a, b, c = v
+    return float(a), -float(b), -float(c)
+
+
+def euler_zyx_from_quat(q) -> tuple[float, float, float]:
+    """:func:`euler_zyx_from_rotmat` of :func:`quat_to_rotmat` (q), from the matrix
+    entries it needs only, as floats."""
+    w, x, y, z = (float(c) for c in q)
+    s = 2.0 / (w * w + x * x + y * y + z * z)
+    pitch = -math.asin(max(-1.0, min(1.0, s * (x * z - w * y))))
+    roll = math.atan2(s * (y * z + w * x), 1.0 - s * (x * x + y * y))
+    yaw = math.atan2(s * (x * y + w * z), 1.0 - s * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+def vec_to_body(q, v) -> tuple[float, float, float]:
+    """R(q)^T v (world to body, :func:`quat_to_rotmat`'s transpose) as floats."""
+    w, x, y, z = (float(c) for c in q)
+    a, b, c = (float(e) for e in v)
+    s = 2.0 / (w * w + x * x + y * y + z * z)
+    return (
+        (1.0 - s * (y * y + z * z)) * a + s * (x * y + w * z) * b + s * (x * z - w * y) * c,
+        s * (x * y - w * z) * a + (1.0 - s * (x * x + z * z)) * b + s * (y * z + w * x) * c,
+        s * (x * z + w * y) * a + s * (y * z - w * x) * b + (1.0 - s * (x * x + y * y)) * c,
+    )
+
+
 def rotmat_to_quat(R) -> np.ndarray:
     """Unit quaternion (w >= 0) of a rotation matrix (Shepperd's method)."""
     R = np.asarray(R, dtype=float)

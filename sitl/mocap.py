@@ -149,6 +149,7 @@ class MocapModel:
         self.config = config
         self.bodies = list(bodies)
         self._rng = np.random.default_rng(seed)
+        self._draws: list = []  # the random numbers of the frames to come, drawn in blocks
         self._k_next = 0
         self._frame_number = 0
         self._queue: deque[MocapSample] = deque()
@@ -191,10 +192,11 @@ class MocapModel:
         self.stats["frames_captured"] += 1
         cfg = self.config
         n = len(self.bodies)
-        # One draw of every random number for every frame, so drops, silences
-        # and missing bodies never shift the noise of later frames.
-        z = self._rng.standard_normal((n, 10)).tolist()
-        u = self._rng.random(n + 1).tolist()
+        # The same random numbers for every frame, so drops, silences and missing
+        # bodies never shift the noise of later frames.
+        if not self._draws:
+            self._draws = self._draw_block(n)
+        z, u = self._draws.pop()
         if self._silenced:
             self.stats["frames_silenced"] += 1
             return
@@ -227,6 +229,15 @@ class MocapModel:
         self._queue.append(
             MocapSample(self._frame_number, float(t), float(t) + cfg.latency, tuple(measured))
         )
+
+    def _draw_block(self, n: int) -> list:
+        """(normals (n, 10), uniforms (n + 1)) of the next _DRAW_BLOCK frames, the next
+        frame's last: one generator call per block, not two per frame (a frame is cheap)."""
+        z = self._rng.standard_normal((_DRAW_BLOCK, n, 10)).tolist()
+        u = self._rng.random((_DRAW_BLOCK, n + 1)).tolist()
+        block = list(zip(z, u, strict=True))
+        block.reverse()
+        return block
 
     def queued(self) -> deque[MocapSample]:
         """The frames waiting for delivery, oldest (and first due) first; do not modify."""
@@ -261,6 +272,7 @@ def _floats(v) -> list[float]:
     return v.tolist() if isinstance(v, np.ndarray) else [float(c) for c in v]
 
 
+_DRAW_BLOCK = 200  # frames per generator call (1 s at the default rate)
 _ZERO3 = (0.0, 0.0, 0.0)
 _IDENTITY = (1.0, 0.0, 0.0, 0.0)
 

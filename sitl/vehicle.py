@@ -599,36 +599,32 @@ _ODOMETRY_TAIL = struct.pack(
 
 
 class _Motion:
-    """One truth sample in NED / FRD (planner.frames), each part converted when first used."""
+    """One truth sample in NED / FRD (planner.frames), as floats; each part made when
+    first used (the telemetry of a tick needs some of them)."""
 
     def __init__(self, truth: Any) -> None:
         self._truth = truth
-        # arrays kept for R and v_body (the same values as from the lists, no conversion)
-        self._q_ned = frames.quat_to_ned_frd(truth.q)
-        self._v_ned = frames.vec_to_ned(truth.v)
-        self.q_ned = self._q_ned.tolist()
-        self.w_frd = frames.rates_flu_to_frd(truth.omega).tolist()
-        self.p_ned = frames.vec_to_ned(truth.p).tolist()
-        self.v_ned = self._v_ned.tolist()
-        self._R: np.ndarray | None = None
+        w, *xyz = _floats(truth.q)
+        self.q_ned = [w, *frames.flip_yz(xyz)]  # frames.quat_to_ned_frd
+        self.w_frd = frames.flip_yz(_floats(truth.omega))
+        self.p_ned = frames.flip_yz(_floats(truth.p))
+        self.v_ned = frames.flip_yz(_floats(truth.v))
         self._euler: tuple[float, float, float] | None = None
-
-    @property
-    def R(self) -> np.ndarray:
-        """FRD body to NED."""
-        if self._R is None:
-            self._R = frames.quat_to_rotmat(self._q_ned)
-        return self._R
 
     @property
     def euler(self) -> tuple[float, float, float]:
         if self._euler is None:
-            self._euler = frames.euler_zyx_from_rotmat(self.R)
+            self._euler = frames.euler_zyx_from_quat(self.q_ned)
         return self._euler
 
     @property
-    def v_body(self) -> list[float]:
-        return (self.R.T @ self._v_ned).tolist()
+    def v_body(self) -> tuple[float, float, float]:
+        """Velocity in the FRD body frame."""
+        return frames.vec_to_body(self.q_ned, self.v_ned)
+
+
+def _floats(v) -> list[float]:
+    return v.tolist() if type(v) is np.ndarray else [float(c) for c in v]
 
 
 def _ms(t: float) -> int:

@@ -119,3 +119,19 @@ def test_quat_axis_z_is_the_rotation_matrix_third_column(q, scale):
     np.testing.assert_allclose(
         fr.quat_axis_z(q * scale), fr.quat_to_rotmat(q)[:, 2], rtol=0, atol=1e-12
     )
+
+
+@given(quats, st.floats(0.2, 5.0), vec3)
+@settings(max_examples=300, deadline=None)
+def test_float_conversions_agree_with_the_matrix_ones(q, scale, v):
+    """The SITL's per-message float helpers (no arrays) against the array functions:
+    flip_yz is vec_to_ned / rates_flu_to_frd, vec_to_body is R^T v, and
+    euler_zyx_from_quat is the matrix's Euler angles (away from pitch +-90 deg, where
+    roll and yaw are not defined and both may pick any split)."""
+    R = fr.quat_to_rotmat(q)
+    np.testing.assert_allclose(fr.flip_yz(v), fr.vec_to_ned(v), rtol=0, atol=0)
+    np.testing.assert_allclose(fr.flip_yz(v), fr.rates_flu_to_frd(v), rtol=0, atol=0)
+    np.testing.assert_allclose(fr.vec_to_body(q * scale, v), R.T @ v, rtol=0, atol=1e-9)
+    if abs(R[2, 0]) < 0.999:
+        d = np.subtract(fr.euler_zyx_from_quat(q * scale), fr.euler_zyx_from_rotmat(R))
+        np.testing.assert_allclose(np.angle(np.exp(1j * d)), 0.0, rtol=0, atol=1e-9)  # mod 2 pi
