@@ -121,6 +121,7 @@ class Autopilot:
         self.sysid = sysid
         self.config = config
         self.vehicle = vehicle
+        self._hover_thrust = vehicle.hover_thrust  # a frozen config: solved once, not per tick
         self.params = params
         self.armed = False
         self.mode: tuple[int, int] = (MAIN_MANUAL, 0)
@@ -299,7 +300,7 @@ class Autopilot:
 
     def _drain_battery(self, dt: float, thrust: float) -> None:
         hover_s = 60.0 * self.config.battery_hover_min
-        use = max(thrust, 0.0) / self.vehicle.hover_thrust
+        use = max(thrust, 0.0) / self._hover_thrust
         self.battery_pct = max(0.0, self.battery_pct - 100.0 * use * dt / hover_s)
 
     def _estimate_thrust_scale(self, dt: float, truth: Any) -> None:
