@@ -149,7 +149,11 @@ class MocapModel:
         self.config = config
         self.bodies = list(bodies)
         self._rng = np.random.default_rng(seed)
-        self._draws: list = []  # the random numbers of the frames to come, drawn in blocks
+        # the random numbers of _DRAW_BLOCK frames, drawn at once (one generator call per
+        # block, not two per frame); frame j of the block takes the j-th share of each
+        self._z: list[float] = []
+        self._u: list[float] = []
+        self._draw_next = _DRAW_BLOCK
         self._k_next = 0
         self._frame_number = 0
         self._queue: deque[MocapSample] = deque()
@@ -194,13 +198,18 @@ class MocapModel:
         n = len(self.bodies)
         # The same random numbers for every frame, so drops, silences and missing
         # bodies never shift the noise of later frames.
-        if not self._draws:
-            self._draws = self._draw_block(n)
-        z, u = self._draws.pop()
+        j = self._draw_next
+        if j == _DRAW_BLOCK:
+            self._z = self._rng.standard_normal(_DRAW_BLOCK * n * 10).tolist()
+            self._u = self._rng.random(_DRAW_BLOCK * (n + 1)).tolist()
+            j = 0
+        self._draw_next = j + 1
+        z, u = self._z, self._u
+        zo, uo = j * n * 10, j * (n + 1)  # this frame's numbers: z[zo + 10 i + c], u[uo + i]
         if self._silenced:
             self.stats["frames_silenced"] += 1
             return
-        if u[n] < cfg.drop_prob:
+        if u[uo + n] < cfg.drop_prob:
             self.stats["frames_dropped"] += 1
             return
         noise_pos, noise_ang = cfg.noise_pos, cfg.noise_ang
@@ -211,10 +220,10 @@ class MocapModel:
                 self.stats["bodies_untracked"] += 1
                 measured.append(BodyMeasurement(name, body_id, _ZERO3, _IDENTITY, 0.0, False))
                 continue
-            zi = z[i]
+            zi = z[zo + 10 * i : zo + 10 * i + 10]
             x, y, w = _floats(pose[0])
             x, y, w = x + noise_pos * zi[0], y + noise_pos * zi[1], w + noise_pos * zi[2]
-            if u[i] < cfg.outlier_prob:
+            if u[uo + i] < cfg.outlier_prob:
                 self.stats["outliers"] += 1
                 d = math.sqrt(zi[6] ** 2 + zi[7] ** 2 + zi[8] ** 2) or 1.0
                 k = cfg.outlier_size / d
@@ -229,15 +238,6 @@ class MocapModel:
         self._queue.append(
             MocapSample(self._frame_number, float(t), float(t) + cfg.latency, tuple(measured))
         )
-
-    def _draw_block(self, n: int) -> list:
-        """(normals (n, 10), uniforms (n + 1)) of the next _DRAW_BLOCK frames, the next
-        frame's last: one generator call per block, not two per frame (a frame is cheap)."""
-        z = self._rng.standard_normal((_DRAW_BLOCK, n, 10)).tolist()
-        u = self._rng.random((_DRAW_BLOCK, n + 1)).tolist()
-        block = list(zip(z, u, strict=True))
-        block.reverse()
-        return block
 
     def queued(self) -> deque[MocapSample]:
         """The frames waiting for delivery, oldest (and first due) first; do not modify."""
