@@ -204,7 +204,7 @@ _FRAME_STRUCTS: dict[tuple[bool, int], struct.Struct] = {}
 def pack_frame(
     version: str,
     frame_number: int,
-    bodies: list[WireBody],
+    bodies: list[WireBody],  # or plain tuples of its fields, in its order
     timestamp: float,
     stamp_mid_exposure: int,
     stamp_data_received: int,
@@ -224,8 +224,8 @@ def pack_frame(
     z = (0, 0) if v4 else (0,)
     values: list = [NAT_FRAMEOFDATA, st.size - _HEADER.size, frame_number & 0x7FFFFFFF, *z, *z]
     values += (n, _RIGID_BODY.size * n) if v4 else (n,)
-    for b in bodies:
-        values += (b.body_id, *b.position, *b.quat_xyzw, b.mean_error, 1 if b.tracking_valid else 0)
+    for body_id, position, quat_xyzw, mean_error, valid in bodies:  # WireBody's order
+        values += (body_id, *position, *quat_xyzw, mean_error, 1 if valid else 0)
     values += z
     if v4:
         values += z  # assets

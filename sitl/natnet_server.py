@@ -299,13 +299,13 @@ class NatNetMocap:
             self._stats["send_errors"] += 1
 
     def _pack(self, sample: MocapSample, t_transmit: float, version: str | None = None) -> bytes:
-        wire = []
-        for b in sample.bodies:
-            p, (w, x, y, z) = b.p, b.q
-            if self._yup and b.tracking_valid:
+        wire = []  # proto.WireBody's fields, as plain tuples (packed at the mocap rate)
+        for _, body_id, p, q, mean_error, valid in sample.bodies:
+            w, x, y, z = q
+            if self._yup and valid:
                 p = tuple(frames.vec_to_motive_yup(p).tolist())
-                w, x, y, z = frames.quat_to_motive_yup(b.q).tolist()
-            wire.append(proto.WireBody(b.body_id, p, (x, y, z, w), b.mean_error, b.tracking_valid))
+                w, x, y, z = frames.quat_to_motive_yup(q).tolist()
+            wire.append((body_id, p, (x, y, z, w), mean_error, valid))
         stamp_capture = _ticks(sample.t_capture)
         return proto.pack_frame(
             version or self._version,

@@ -704,10 +704,9 @@ class World:
     def vehicle(self, i: int) -> VehicleTruth:
         """Truth of vehicle i (copies)."""
         veh = self._check_index(i)
-        x = veh.x
+        x = veh.x.copy()  # one copy, and views of it: nobody else holds it
         return VehicleTruth(
-            self.t, x[0:3].copy(), x[3:6].copy(), x[6:10].copy(), x[10:13].copy(),
-            veh.acc.copy(), veh.on_ground, float(x[13]),
+            self.t, x[0:3], x[3:6], x[6:10], x[10:13], veh.acc.copy(), veh.on_ground, float(x[13]),
         )  # fmt: skip
 
     def pole(self) -> PoleTruth:
