@@ -63,6 +63,16 @@ def pole_quaternion(n) -> tuple[float, float, float, float]:
     return (math.cos(half), -ny * k, nx * k, 0.0)
 
 
+def _split_period(rate_hz: float, mocap_hz: float, truth_every: int) -> tuple[int, int] | None:
+    """(substeps, captures) after which the lockstep tick's split schedule repeats: both
+    rates whole numbers of Hz; None otherwise (the splits are then computed every tick)."""
+    if rate_hz != int(rate_hz) or mocap_hz != int(mocap_hz):
+        return None
+    g = math.gcd(int(rate_hz), int(mocap_hz))
+    p = math.lcm(int(rate_hz) // g, truth_every)  # a whole number of captures and truths
+    return p, p * int(mocap_hz) // int(rate_hz)
+
+
 class SitlServer:
     """The emulator; :meth:`run` until :meth:`stop`, ``duration`` or Ctrl-C."""
 
@@ -117,6 +127,8 @@ class SitlServer:
         self._truth_cache: tuple = (None, None)
         self._after_marker: list = []  # (substep, WorldSample, capture instants) of _step_tick
         self._next_plan: tuple | None = None  # (from k, to k, split points, captures)
+        self._split_memo: dict[tuple[int, int, int], tuple] = {}
+        self._split_period = _split_period(self.rate_hz, config.mocap.rate_hz, self.truth_every)
         self._vehicle_bodies = ["vehicle"] + [f"vehicle{i + 1}" for i in range(1, config.vehicles)]
 
     def _open(self, urls, gcs_url, log_path, run_meta) -> None:
@@ -340,10 +352,36 @@ class SitlServer:
     def _split_points(self, k_end: int) -> tuple[list[int], list[list[float]]]:
         """The substeps up to ``k_end`` at which the tick's loop stops (capture and truth
         instants, and ``k_end``) and the capture instants its ``_captures`` takes at each,
-        computed as that loop computes them (no side effects)."""
+        computed as that loop computes them (no side effects).
+
+        With whole-number rates the schedule repeats every ``_split_period`` substeps
+        (``m_per`` captures): a tick's splits are those of the same phase an earlier
+        period, shifted (the capture instants made anew as next_capture_time makes them)."""
+        period = self._split_period
+        if period is None:
+            return self._split_points_of(self._k, k_end, self.mocap.model.next_index)
+        p, m_per = period
+        k, m = self._k, self.mocap.model.next_index
+        c = k // p
+        key = (k - c * p, k_end - k, m - c * m_per)
+        rel = self._split_memo.get(key)
+        if rel is None:
+            rate = self.mocap.model.config.rate_hz
+            points, captures = self._split_points_of(key[0], key[0] + key[1], key[2])
+            indices = [[round(tc * rate) for tc in taken] for taken in captures]
+            rel = self._split_memo[key] = (points, indices)
+            if len(self._split_memo) > 64:  # a schedule that does not repeat: stop
+                self._split_period = None
+        rate = self.mocap.model.config.rate_hz
+        shift, m_shift = c * p, c * m_per
+        return (
+            [q + shift for q in rel[0]],
+            [[(i + m_shift) / rate for i in taken] for taken in rel[1]],
+        )
+
+    def _split_points_of(self, k: int, k_end: int, m: int) -> tuple[list[int], list[list[float]]]:
         model, rate, every = self.mocap.model, self.rate_hz, self.truth_every
-        m = model.next_index
-        k, points, captures = self._k, [], []
+        points, captures = [], []
         while k < k_end:
             tc = model.next_capture_time(k / rate, m)
             k = min(k_end, max(k + 1, math.ceil(tc * rate - 1e-6)), (k // every + 1) * every)

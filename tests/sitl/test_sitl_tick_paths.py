@@ -22,6 +22,7 @@ from sitl_harness import HOVER, VEHICLE, LockstepClient, client, client_port, ru
 
 import runlog
 from planner.config import PoleConfig
+from sitl.config import load_sitl_config
 from sitl.server import SitlServer
 from sitl.world import PhysicsConfig, World
 
@@ -164,3 +165,41 @@ def test_one_call_ticks_equal_split_ticks(tmp_path, monkeypatch, latency):
     assert truth_a == truth_b
     assert events_a == events_b
     assert len(natnet_a) > 500 and natnet_a == natnet_b
+
+
+@given(
+    st.sampled_from([500.0, 1000.0, 1200.0, 2000.0]),
+    st.sampled_from([50.0, 120.0, 200.0, 300.0, 333.0, 1000.0]),
+    st.sampled_from([200.0, 250.0, 300.0, 500.0]),
+    st.sampled_from([50.0, 100.0]),
+)
+@settings(max_examples=25, deadline=None)
+def test_split_schedule_memo_equals_the_schedule_worked_out(rate, mocap, truth_hz, tick_hz):
+    """The tick's split points and capture instants, taken from the memo of an earlier
+    period (whole-number rates), are exactly those worked out from scratch, tick after
+    tick, for uneven grids too (captures between substeps, truth on its own grid)."""
+    overrides = {
+        "physics": {"rate_hz": rate},
+        "mocap": {"port": 0, "rate_hz": mocap},
+        "clock": {"truth_hz": truth_hz, "tick_hz": tick_hz},
+    }
+    srv = SitlServer(
+        load_sitl_config(None, overrides), VEHICLE, PoleConfig(),
+        mavlink_urls=["udpout:127.0.0.1:9"],
+    )  # fmt: skip
+    try:
+        model = srv.mocap.model
+        memo_used = 0
+        for tick in range(60):
+            k_end = (tick + 1) * srv.substeps_per_tick
+            memo_used += srv._split_period is not None
+            points, captures = srv._split_points(k_end)
+            assert (points, captures) == srv._split_points_of(srv._k, k_end, model.next_index)
+            assert points[-1] == k_end and np.all(np.diff(points) > 0)
+            taken = [tc for c in captures for tc in c]
+            if taken:  # what _captures leaves: the next capture after the last taken
+                model._k_next = model.index_after(taken[-1])
+            srv._k = k_end
+        assert memo_used == 60  # whole-number rates: the memo served every tick
+    finally:
+        srv.close()
