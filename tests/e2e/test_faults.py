@@ -227,6 +227,14 @@ def test_a_ground_stations_hold_in_the_throw_is_an_abort_that_lands(tmp_path):
     assert run.event_time("phase throw") < t_hold
     assert [x for x in _mode_requests(run, t_hold) if "AUTO.LAND" in x]  # ours, after
 
+    # the same in our own landing (LAND starts ~9.8 s after OFFBOARD, down ~2.2 s later):
+    # the throw is done, yet a hold is no pilot's: abort, and land again
+    run = run_demo(tmp_path / "land", "--sitl-arg=--inject=gcs_hold@10.5", analysis=False)
+    _aborted_and_landed(run, "mode: the vehicle left AUTO.LAND for AUTO.LOITER")
+    t_hold = next(t for t, x in run.events("sitl.mcap") if "-> AUTO.LOITER (requested)" in x)
+    assert run.event_time("phase land") < t_hold <= run.event_time("abort: mode:") <= t_hold + 0.05
+    assert [x for x in _mode_requests(run, t_hold) if "AUTO.LAND" in x]  # ours, after
+
 
 def test_the_kill_switch_in_the_balance_ends_the_run_hands_off(tmp_path):
     """The pilot kills the motors while the vehicle balances: it falls. The flight stack
