@@ -208,6 +208,30 @@ def lag_warning(s: dict[str, Any]) -> str | None:
     )
 
 
+def nis_warning(s: dict[str, Any]) -> str | None:
+    """When a pole filter mode's NIS says its noise model is off (``summary`` "nis"
+    "consistency"): what to change."""
+    judged = (s.get("nis") or {}).get("consistency") or {}
+    off = {m: c for m, c in judged.items() if c["verdict"] != "consistent"}
+    if not off:
+        return None
+    parts = []
+    for mode, c in off.items():
+        times = f"{c['ratio']:.1f}x" if c["ratio"] >= 1 else f"{1 / c['ratio']:.1f}x below"
+        parts.append(f"{mode} {c['mean_accepted']:.1f}, {times} the expected {s['nis']['dof']}")
+    if any(c["verdict"] == "high" for c in off.values()):
+        advice = (
+            "the filter expects less noise than it gets: set [estimator] noise_pos / "
+            "noise_ang to the mocap's (its calibration report), or its model misses motion"
+        )
+    else:
+        advice = (
+            "the filter expects more noise than it gets: [estimator] noise_pos / noise_ang "
+            "above the mocap's cost accuracy and slow the release detection"
+        )
+    return f"the pole filter's NIS ({'; '.join(parts)}): {advice}"
+
+
 def key_facts(s: dict[str, Any]) -> list[tuple[str, str]]:
     """The one-glance table: each row says "not in log" when its source is missing."""
     nil = "not in log"
@@ -269,7 +293,8 @@ def key_facts(s: dict[str, Any]) -> list[tuple[str, str]]:
             nil
             if nis.get("available") is False
             else f"{_nis_means(nis)} (expected {nis['dof']}) / "
-            f"{100 * (nis.get('rejected_fraction') or 0):.1f} % rejected",
+            f"{100 * (nis.get('rejected_fraction') or 0):.1f} % rejected"
+            + (f"; **{w}**" if (w := nis_warning(s)) else ""),
         )
     )
     sp = s["setpoints"]

@@ -33,6 +33,12 @@ from runlog import decode_metadata
 ERROR_LEVEL = 4  # foxglove.LogLevel.ERROR
 NIS_GATE_PROBABILITY = 0.9999  # flightstack.estimation's default gate_probability
 POLE_NIS_DOF = 5
+# A filter mode whose mean NIS over its accepted frames is off the expected (its dof) by
+# more than this factor either way is judged inconsistent: 0.5x-2x leaves room for what
+# a conservative tuning gives (the attached filter's ~0.95x in the SITL: its offset's
+# covariance holds the vehicle filter's, tuned for the throw) and for a real room's
+# unmodelled motion, while noise_pos / noise_ang 2x off the mocap's moves it 2-4x
+NIS_CONSISTENT = (0.5, 2.0)
 
 
 def not_in_log(*topics: str) -> dict[str, Any]:
@@ -467,6 +473,25 @@ def section_nis(a: Analysis) -> dict[str, Any]:
             m: float(np.nanmean(nis[modes == m])) if np.isfinite(nis[modes == m]).any() else None
             for m in sorted(set(modes))
         }
+        out["consistency"] = _nis_consistency(nis, modes, est, dof)
+    return out
+
+
+def _nis_consistency(nis: np.ndarray, modes: np.ndarray, est: TopicData, dof: int) -> dict:
+    """Per filter mode: the mean NIS of the frames it accepted (a rejected outlier says
+    nothing of the noise model) against ``dof``: "consistent", "high" (the filter expects
+    less noise than it gets) or "low" (more), by :data:`NIS_CONSISTENT`."""
+    accepted = ~est["rejected"].astype(bool) if "rejected" in est else np.ones(len(nis), bool)
+    lo, hi = NIS_CONSISTENT
+    out = {}
+    for m in sorted(set(modes)):
+        x = nis[(modes == m) & accepted & np.isfinite(nis)]
+        if x.size < 20:  # a mode seen for a few frames (a reset) is not judged
+            continue
+        ratio = float(np.mean(x)) / dof
+        verdict = "high" if ratio > hi else "low" if ratio < lo else "consistent"
+        out[m] = {"mean_accepted": ratio * dof, "ratio": ratio, "n": int(x.size)}
+        out[m]["verdict"] = verdict
     return out
 
 

@@ -34,7 +34,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from flightstack.analysis import analyze_directory, analyze_run
-    from flightstack.analysis.report import RUN_LOG, lag_warning, prediction_line, vehicle_fit_line
+    from flightstack.analysis.report import (
+        RUN_LOG,
+        lag_warning,
+        nis_warning,
+        prediction_line,
+        vehicle_fit_line,
+    )
 
     target: Path = args.target
     if not target.exists():
@@ -73,8 +79,8 @@ def run(args: argparse.Namespace) -> int:
     fit = vehicle_fit_line(summary)
     if fit is not None:
         print(fit)
-    warning = lag_warning(summary)
-    if warning is not None:
-        print(f"warning: {warning}")
+    for warning in (lag_warning(summary), nis_warning(summary)):
+        if warning is not None:
+            print(f"warning: {warning}")
     print(f"report: {out / 'report.md'}")
     return 1 if args.require_success and not summary["success"] else 0

@@ -302,6 +302,11 @@ def format_summary(
         lines.append(
             f"catch point predicted (lead: error): {prediction_line(summary['prediction'])}"
         )
+    if (summary.get("nis") or {}).get("consistency"):
+        from flightstack.analysis.report import nis_warning
+
+        if (warning := nis_warning(summary)) is not None:
+            lines.append(f"warning: {warning}")
     flight_s = getattr(outcome, "wall_s", None)
     if flight_s and fly_s is not None:
         lines.append(

@@ -635,3 +635,48 @@ def test_a_throw_along_any_heading_is_judged_as_along_x(d: tuple[float, ...], de
         for k in ("t_release", "x_q", "z_q", "vx_q", "vz_q", "theta", "alpha", "alpha_dot")
     ]
     assert np.allclose(got, d, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("scale", "verdict"), [(1.0, "consistent"), (0.8, "consistent"), (3.0, "high"), (0.3, "low")]
+)
+def test_nis_consistency_names_a_noise_model_off_the_mocaps(scale: float, verdict: str) -> None:
+    """NIS values of a filter whose innovation covariance is ``1 / scale`` of the truth's
+    (chi-square(5) times ``scale``) in the attached mode, a consistent free mode, outliers
+    the gate rejected (they say nothing of the noise model) and a few frames of a reset
+    (not judged); only a mode off by more than 2x either way is named, with what to do."""
+    from types import SimpleNamespace
+
+    from flightstack.analysis.report import nis_warning
+    from flightstack.analysis.summary import section_nis
+
+    rng = np.random.default_rng(7)
+    n_att, n_free, n_reset = 600, 400, 5
+    nis = np.concatenate([
+        scale * rng.chisquare(5, n_att), rng.chisquare(5, n_free), 50.0 * rng.chisquare(5, n_reset)
+    ])  # fmt: skip
+    modes = np.array(["attached"] * n_att + ["free"] * n_free + ["reset"] * n_reset)
+    rejected = np.zeros(len(nis), bool)
+    rejected[[10, 20, 700]] = True
+    nis[[10, 20, 700]] = 1e4  # the gate's outliers: in the plain mean, not in the judgement
+    t = np.arange(len(nis)) * 0.005
+    est = TopicData(
+        "/estimate/pole", "", (t * 1e9).astype(np.int64),
+        {"t": t, "nis": nis, "mode": modes, "rejected": rejected},
+    )  # fmt: skip
+    s = {"nis": section_nis(SimpleNamespace(run=_run_data({"/estimate/pole": est}, [])))}
+    judged = s["nis"]["consistency"]
+    assert set(judged) == {"attached", "free"}  # the reset's 5 frames are not judged
+    assert judged["free"]["verdict"] == "consistent"
+    assert judged["attached"]["verdict"] == verdict
+    assert judged["attached"]["ratio"] == pytest.approx(scale, rel=0.1)
+    # the plain mean holds the two outliers (2 x 1e4 over 600 frames): the judgement does not
+    assert s["nis"]["mean_by_mode"]["attached"] > judged["attached"]["mean_accepted"] + 30
+    warning = nis_warning(s)
+    if verdict == "consistent":
+        assert warning is None
+    else:
+        assert warning.startswith("the pole filter's NIS (attached ") and "free" not in warning
+        assert ("less noise than it gets" in warning) == (verdict == "high")
+        assert ("more noise than it gets" in warning) == (verdict == "low")
+        assert "noise_pos / noise_ang" in warning
