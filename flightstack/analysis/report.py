@@ -535,6 +535,9 @@ def run_row(name: str, summary: dict[str, Any]) -> dict[str, Any]:
         "dalpha_rad": delta.get("alpha"),
         "dalpha_dot_radps": delta.get("alpha_dot"),
         "catch_0.2s_m": _get(summary, "prediction", "at_lead", "0.2", "position_error_m"),
+        # the pole filter's consistency: its accepted frames' mean NIS per mode (expected 5)
+        "nis_attached": _get(summary, "nis", "consistency", "attached", "mean_accepted"),
+        "nis_free": _get(summary, "nis", "consistency", "free", "mean_accepted"),
         "aborts": len(summary["aborts"]),
         "seed": summary["logs"]["run"]["seed"],
         "complete": summary["logs"]["run"]["complete"],
@@ -592,6 +595,8 @@ DELTA_COLUMNS = (
     "dalpha_rad",
     "dalpha_dot_radps",
     "catch_0.2s_m",  # the catch point predicted 0.2 s ahead: its error
+    "nis_attached",  # the pole filter's mean NIS per mode (expected 5): its consistency
+    "nis_free",
 )
 
 
@@ -628,6 +633,8 @@ def render_table(rows: list[dict[str, Any]]) -> str:
         "dalpha_rad",
         "dalpha_dot_radps",
         "catch_0.2s_m",
+        "nis_attached",
+        "nis_free",
         "aborts",
         "reasons",
     ]
@@ -640,7 +647,8 @@ def render_table(rows: list[dict[str, Any]]) -> str:
         "",
     ]
     if st["deltas"]:
-        lines += ["| release error (catch: the catch point 0.2 s ahead) | mean | std | n |",
+        lines += ["| across the runs (release errors; catch: the catch point 0.2 s ahead's; nis: "
+                  "the pole filter's mean NIS, expected 5) | mean | std | n |",
                   "|---|---|---|---|"]  # fmt: skip
         lines += [
             f"| {c} | {_fmt(d['mean'])} | {_fmt(d['std'])} | {d['n']} |"

@@ -61,7 +61,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=1,
         metavar="N",
         help="a campaign: N runs with seeds SEED..SEED+N-1 in DIR/seed-NNN, then their "
-        "table (DIR/report/runs.md: success rate with its 95 %% interval, release errors)",
+        "table (DIR/report/runs.md: success rate with its 95 %% interval, release errors, "
+        "the pole filter's NIS)",
     )
 
 

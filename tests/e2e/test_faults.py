@@ -48,6 +48,8 @@ def test_lossy_delayed_link_still_succeeds(tmp_path):
     ]  # fmt: skip
     assert table["stats"]["successes"] == 2
     assert all(0.0 < r["catch_0.2s_m"] < 0.05 for r in table["runs"])
+    # the pole filter stays consistent on the lossy link (its mean NIS per mode within 2x of 5)
+    assert all(2.5 < r[m] < 10.0 for r in table["runs"] for m in ("nis_attached", "nis_free"))
     plans = {(run.dir / r["run"] / "plan.json").read_bytes() for r in table["runs"]}
     assert len(plans) == 1  # planned once
     truths = {(run.dir / r["run"] / "sitl.mcap").stat().st_size for r in table["runs"]}
