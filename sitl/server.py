@@ -364,15 +364,14 @@ class SitlServer:
         k, m = self._k, self.mocap.model.next_index
         c = k // p
         key = (k - c * p, k_end - k, m - c * m_per)
+        rate = self.mocap.model.config.rate_hz
         rel = self._split_memo.get(key)
         if rel is None:
-            rate = self.mocap.model.config.rate_hz
             points, captures = self._split_points_of(key[0], key[0] + key[1], key[2])
             indices = [[round(tc * rate) for tc in taken] for taken in captures]
             rel = self._split_memo[key] = (points, indices)
             if len(self._split_memo) > 64:  # a schedule that does not repeat: stop
                 self._split_period = None
-        rate = self.mocap.model.config.rate_hz
         shift, m_shift = c * p, c * m_per
         return (
             [q + shift for q in rel[0]],
