@@ -432,4 +432,6 @@ class MavsdkLink(MavlinkLink):
                 log.debug("MAVSDK destroy failed", exc_info=True)
         self._loop.call_soon_threadsafe(self._loop.stop)
         self._thread.join(timeout=5)
+        if not self._thread.is_alive():
+            self._loop.close()  # stopped: its selector and self-pipe go now, not at exit
         self._wake.close()

@@ -115,6 +115,7 @@ def test_sigkill_keeps_everything_older_than_one_second(tmp_path: Path) -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait(10)
+        proc.stdout.close()
     assert proc.returncode == -signal.SIGKILL
     # The last progress line was printed just before the kill; everything written
     # by one second before it must be on disk.

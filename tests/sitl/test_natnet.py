@@ -169,7 +169,7 @@ def test_natnet_package_sees_motive_y_up_when_configured() -> None:
 def test_ten_thousand_malformed_requests_are_counted_and_connect_still_works() -> None:
     rng = np.random.default_rng(7)
     mocap = NatNetMocap(exact(), BODIES, seed=1)
-    attacker = raw_socket()
+    attacker, client = raw_socket(), None
     sent = {"truncated": 0, "size": 0, "oversize": 0, "unknown_id": 0}
     try:
         for batch in range(500):
@@ -218,6 +218,8 @@ def test_ten_thousand_malformed_requests_are_counted_and_connect_still_works() -
         assert recv_id(client)[0] == proto.NAT_FRAMEOFDATA
     finally:
         attacker.close()
+        if client is not None:
+            client.close()
         mocap.close()
 
 
