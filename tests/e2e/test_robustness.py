@@ -97,6 +97,11 @@ def test_noisier_mocap_is_measured_before_the_flight_and_configured_away(tmp_pat
     assert run.summary()["success"] is True
     assert not [text for _, text in run.events() if "the estimator assumes" in text]
     assert run.event_time("mocap noise while still: 3.") is not None  # measured, no warning
+    # and the filter, told the mocap's noise, is consistent with it (its NIS judged per mode)
+    judged = run.summary()["nis"]["consistency"]
+    assert {"attached", "free"} <= set(judged), judged
+    assert all(c["verdict"] == "consistent" for c in judged.values()), judged
+    assert "NIS" not in run.stdout  # no warning
 
 
 def test_a_slow_vehicle_set_down_facing_away_throws_along_the_rooms_y_axis(tmp_path):
