@@ -647,8 +647,8 @@ def render_table(rows: list[dict[str, Any]]) -> str:
         "",
     ]
     if st["deltas"]:
-        lines += ["| across the runs (release errors; catch: the catch point 0.2 s ahead's; nis: "
-                  "the pole filter's mean NIS, expected 5) | mean | std | n |",
+        lines += ["| across the runs (release errors; catch_0.2s_m: the catch point's error "
+                  "0.2 s ahead; nis_*: the pole filter's mean NIS, expected 5) | mean | std | n |",
                   "|---|---|---|---|"]  # fmt: skip
         lines += [
             f"| {c} | {_fmt(d['mean'])} | {_fmt(d['std'])} | {d['n']} |"

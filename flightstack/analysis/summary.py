@@ -489,9 +489,12 @@ def _nis_consistency(nis: np.ndarray, modes: np.ndarray, est: TopicData, dof: in
         if x.size < 20:  # a mode seen for a few frames (a reset) is not judged
             continue
         ratio = float(np.mean(x)) / dof
-        verdict = "high" if ratio > hi else "low" if ratio < lo else "consistent"
-        out[m] = {"mean_accepted": ratio * dof, "ratio": ratio, "n": int(x.size)}
-        out[m]["verdict"] = verdict
+        out[m] = {
+            "mean_accepted": ratio * dof,
+            "ratio": ratio,
+            "n": int(x.size),
+            "verdict": "high" if ratio > hi else "low" if ratio < lo else "consistent",
+        }
     return out
 
 
