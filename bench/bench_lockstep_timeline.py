@@ -127,6 +127,10 @@ def main() -> int:
     period = np.diff(mid(loop["receive"])) / 1000.0
     print(f"lockstep demo flight: {res['sim_s'] / res['loop_s']:.1f}x real time (loop), "
           f"{len(period)} ticks timed, {np.median(period):.0f} us per tick (median)")  # fmt: skip
+    slow = period > 2 * np.median(period)  # the tail that the median leaves out
+    print(f"tick period: mean {period.mean():.0f} us, p90 {np.percentile(period, 90):.0f}, "
+          f"p99 {np.percentile(period, 99):.0f}; {slow.sum()} ticks over twice the median "
+          f"take {period[slow].sum() / period.sum():.0%} of the time")  # fmt: skip
     print()
     print("| link of the tick | p50 us | p90 us |")
     print("|---|---:|---:|")

@@ -19,7 +19,8 @@ from __future__ import annotations
 import math
 import os
 import time
-from typing import Protocol
+from collections.abc import Callable
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -29,13 +30,15 @@ class TickSource(Protocol):
 
     def enable_lockstep(self) -> None: ...
 
-    def wait_tick(self, timeout_s: float | None = None) -> int: ...
+    def wait_tick(
+        self, timeout_s: float | None = None, meanwhile: tuple[int, Callable[[], Any]] | None = None
+    ) -> int: ...
 
 
 class Clock(Protocol):
     lockstep: bool
 
-    def next_tick(self) -> float: ...
+    def next_tick(self, meanwhile: tuple[int, Callable[[], Any]] | None = None) -> float: ...
 
     def now(self) -> float: ...
 
@@ -52,12 +55,14 @@ class LockstepClock:
         self.ticks = 0
         link.enable_lockstep()
 
-    def next_tick(self) -> float:
+    def next_tick(self, meanwhile: tuple[int, Callable[[], Any]] | None = None) -> float:
         """Block until the next SYSTEM_TIME marker; return its sim time (s).
 
         Raises ``LinkError`` when no marker arrives within the link's tick timeout.
+        ``meanwhile = (fd, work)``: ``work()`` whenever ``fd`` turns readable during
+        the wait (the mocap frames the SITL sends ahead of their tick).
         """
-        ms = self._link.wait_tick(self._timeout_s)
+        ms = self._link.wait_tick(self._timeout_s, meanwhile)
         self._now = ms / 1000.0
         self.ticks += 1
         return self._now
@@ -115,8 +120,10 @@ class RealTimeClock:
     def now(self) -> float:
         return time.monotonic()
 
-    def next_tick(self) -> float:
-        """Wait for the next deadline; return the monotonic time the tick started."""
+    def next_tick(self, meanwhile: tuple[int, Callable[[], Any]] | None = None) -> float:
+        """Wait for the next deadline; return the monotonic time the tick started.
+        (``meanwhile`` is the lockstep clock's: in real time the loop takes its frames
+        as they arrive, before it calls this.)"""
         if self._t0 is None:
             self._t0 = time.monotonic()
             self.last_deadline = self._t0

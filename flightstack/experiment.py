@@ -201,6 +201,8 @@ class Experiment:
         self.still_noise = StillNoiseMeter((est_cfg.vehicle_body, est_cfg.pole_body))
         self._last_frame_receive: float | None = None
         self._tick_frames: list = []  # ingested since the last tick
+        self._ahead_errors: list[str] = []  # estimator errors while waiting for the tick
+        self._meanwhile = None  # lockstep: (mocap fd, ingest) while waiting for a marker
         self._frames_to_log: list = []
         self._t_sent = 0.0  # monotonic time this tick's setpoint went out
         self._w_sent = 0.0  # the same on perf_counter
@@ -298,6 +300,13 @@ class Experiment:
             self.link.connect()
         except FlightstackError as exc:
             raise AbortExperiment(f"connect: {exc}") from None
+        if getattr(self.clock, "lockstep", False) and getattr(self.mocap, "lockstep", False):
+            # The SITL sends a tick's frames once it knows them (mocap latency >= a
+            # tick: right after the marker before): the loop decodes them and takes
+            # them into the estimator while it waits for that tick's marker, when its
+            # work for this tick (setpoint, monitors, log) is done -- the same updates in
+            # the same order as at the tick, off the path to its setpoint.
+            self._meanwhile = (self.mocap.fileno(), self._ingest_ahead)
 
     def _wait_for_tick(self) -> None:
         """Real time: take mocap frames (and telemetry) as they arrive until the tick.
@@ -373,7 +382,10 @@ class Experiment:
     def _tick(self) -> None:
         try:
             self._wait_for_tick()
-            self.now = self.clock.next_tick()
+            meanwhile = self._meanwhile
+            if meanwhile:  # those that came during this tick first, then as they come
+                self._ingest_ahead()
+            self.now = self.clock.next_tick(meanwhile) if meanwhile else self.clock.next_tick()
             self._wait_for_late_frame()
         except FlightstackError as exc:
             raise AbortExperiment(f"clock: {exc}") from None
@@ -426,6 +438,9 @@ class Experiment:
         """This tick's telemetry and mocap frames (those that arrived during the
         real-time wait are in already); the estimate for the control time."""
         self._take_records(self.link.poll(), self.now)
+        for text in self._ahead_errors:  # at this tick, as if its frames came with it
+            self._event(text, "WARNING")
+        self._ahead_errors = []
         self._ingest(self.mocap.poll())
         frames_in, self._tick_frames = self._tick_frames, []
         self._frames_to_log = frames_in
@@ -477,7 +492,13 @@ class Experiment:
             said = f" (the vehicle: {self._complaint[1]!r})"
         return AbortExperiment(f"{what}: {res}{said}")
 
-    def _ingest(self, frames_in: list) -> None:
+    def _ingest_ahead(self) -> None:
+        """Lockstep, waiting for the next marker: the frames due at it, sent ahead."""
+        t_next = self.link.next_tick_time()
+        if t_next is not None:
+            self._ingest(self.mocap.poll(ahead=t_next), ahead=True)
+
+    def _ingest(self, frames_in: list, ahead: bool = False) -> None:
         """Mocap frames into the estimator and the monitors (kept for the tick)."""
         if not frames_in:
             return
@@ -492,7 +513,10 @@ class Experiment:
                 # divergence while flying.
                 self.estimator_errors += 1
                 if self.estimator_errors == 1:
-                    self._event(f"estimator error: {exc}", "WARNING")
+                    if ahead:
+                        self._ahead_errors.append(f"estimator error: {exc}")
+                    else:
+                        self._event(f"estimator error: {exc}", "WARNING")
             monitor.frame(f.t_receive)
             if lock is not None:
                 lock.frame(f.frame_number, f.t_capture)

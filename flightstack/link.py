@@ -459,6 +459,7 @@ class MavlinkLink:
         # so markers that arrive before the LockstepClock exists are not lost.
         self._ticks: collections.deque[int] = collections.deque(maxlen=100_000)
         self._tick_ms: int | None = None  # the marker the loop is answering now
+        self._tick_step_ms: int | None = None  # the spacing of the last two markers
         self._tick_answered = True
         self._decoded: collections.deque[tuple[Any, Any]] = collections.deque()  # (msg, addr)
         self._pending: list[Telemetry] = []  # applied, not yet returned by poll()
@@ -583,11 +584,16 @@ class MavlinkLink:
         out, self._pending = self._pending, []
         return out
 
-    def wait_tick(self, timeout_s: float | None = None) -> int:
+    def wait_tick(
+        self, timeout_s: float | None = None, meanwhile: tuple[int, Callable[[], Any]] | None = None
+    ) -> int:
         """Lockstep: block until the next SYSTEM_TIME marker; return its ``time_boot_ms``.
 
         Markers are handed out in arrival order, each exactly once. Raises
         :class:`LinkError` after ``timeout_s`` (default ``tick_timeout_s``) wall seconds.
+        ``meanwhile = (fd, work)``: ``work()`` whenever descriptor ``fd`` turns readable
+        during the wait (the mocap frames sent ahead of their tick, decoded and taken
+        into the estimator while the SITL steps).
         """
         timeout_s = self.cfg.tick_timeout_s if timeout_s is None else timeout_s
         deadline = time.monotonic() + timeout_s
@@ -601,13 +607,22 @@ class MavlinkLink:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise LinkError(f"no SYSTEM_TIME tick marker on {self.url} within {timeout_s:g} s")
-            self._wait_readable(min(remaining, 0.05))
+            self._wait_readable(min(remaining, 0.05), meanwhile)
         return self._take_tick()
+
+    def next_tick_time(self) -> float | None:
+        """Lockstep: the time of the next tick marker (the last one plus the markers'
+        spacing), None before two markers have come."""
+        if self._tick_ms is None or self._tick_step_ms is None:
+            return None
+        return (self._tick_ms + self._tick_step_ms) / 1000.0
 
     def _take_tick(self) -> int:
         ms = self._ticks.popleft()
         if not self._tick_answered:
             self.stats.ticks_unanswered += 1
+        if self._tick_ms is not None:
+            self._tick_step_ms = ms - self._tick_ms
         self._tick_ms = ms
         self._tick_answered = False
         self._sim_time = ms / 1000.0
@@ -623,11 +638,16 @@ class MavlinkLink:
                 self._send_now(msg)
         return ms
 
-    def _wait_readable(self, timeout_s: float) -> None:
+    def _wait_readable(
+        self, timeout_s: float, meanwhile: tuple[int, Callable[[], Any]] | None = None
+    ) -> None:
+        """Until the transport is readable or ``timeout_s``; ``meanwhile``: see wait_tick."""
         if self._decoded:
             return
         try:
-            fd = self._transport.fileno()
+            fds = [self._transport.fileno()]
+            if meanwhile is not None:
+                fds.append(meanwhile[0])
             budget = self.poll_budget
             spin = budget.spin_s if self._lockstep else 0.0
             if spin > 0.0:
@@ -636,16 +656,20 @@ class MavlinkLink:
                 # took 2-3x as long). The wait does the run log's encoding meanwhile.
                 spin = min(spin, timeout_s)
                 t0 = time.monotonic()
-                answered = spinwait.poll([fd], t0 + spin, self.idle_work)
-                budget.record(answered, time.monotonic() - t0)
-                if answered:
-                    return
+                ready = spinwait.poll(fds, t0 + spin, self.idle_work)
+                budget.record(bool(ready), time.monotonic() - t0)
                 timeout_s -= spin
-            elif self._lockstep:
-                budget.waited()
-            select.select([fd], [], [], max(0.0, timeout_s))
+            else:
+                if self._lockstep:
+                    budget.waited()
+                ready = []
+            if not ready:
+                ready = select.select(fds, [], [], max(0.0, timeout_s))[0]
         except (OSError, ValueError):
             time.sleep(max(0.0, timeout_s))
+            return
+        if meanwhile is not None and meanwhile[0] in ready:
+            meanwhile[1]()
 
     def _read_transport(self) -> bool:
         """Decode one datagram/chunk into ``_decoded``; False when nothing is waiting."""

@@ -245,10 +245,13 @@ class MavsdkLink(MavlinkLink):
     def fileno(self) -> int:
         return self._wake.fileno()
 
-    def _wait_readable(self, timeout_s: float) -> None:
+    def _wait_readable(self, timeout_s: float, meanwhile=None) -> None:
         if self._decoded or self._inbox:
             return
-        select.select([self._wake], [], [], max(0.0, timeout_s))
+        fds = [self._wake] if meanwhile is None else [self._wake, meanwhile[0]]
+        ready = select.select(fds, [], [], max(0.0, timeout_s))[0]
+        if meanwhile is not None and meanwhile[0] in ready:
+            meanwhile[1]()
 
     def _read_transport(self) -> bool:
         if not self._inbox:

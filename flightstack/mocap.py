@@ -561,6 +561,7 @@ class MocapClient:
         now: Callable[[], float] = time.monotonic,
         up_axis: str = "z",
         keepalive_interval: float = 1.0,
+        lockstep: bool = False,
     ) -> None:
         if up_axis not in ("z", "y"):
             raise MocapError(f"mocap up_axis = {up_axis!r} must be 'z' or 'y'")
@@ -592,6 +593,8 @@ class MocapClient:
         self._modeldef_wanted = False
         self._connected = False
         self._pending: list[MocapFrame] = []
+        self._lockstep = lockstep
+        self._held: list[MocapFrame] = []  # lockstep: frames before their due tick
         self._stats = dict.fromkeys(
             (
                 "datagrams",
@@ -611,6 +614,8 @@ class MocapClient:
                 "socket_errors",
                 "keepalives_sent",
                 "reconnects",
+                "held",
+                "ahead",
             ),
             0,
         )
@@ -620,6 +625,11 @@ class MocapClient:
     @property
     def server_info(self) -> ServerInfo | None:
         return self._info
+
+    @property
+    def lockstep(self) -> bool:
+        """Frames are due at the tick of their transmit stamp (see :meth:`poll`)."""
+        return self._lockstep
 
     @property
     def body_names(self) -> dict[int, str]:
@@ -667,8 +677,15 @@ class MocapClient:
         )
         return self._info
 
-    def poll(self) -> list[MocapFrame]:
-        """Frames received since the last call, oldest first; never blocks."""
+    def poll(self, ahead: float | None = None) -> list[MocapFrame]:
+        """Frames received since the last call, oldest first; never blocks.
+
+        Lockstep (``lockstep=True``): a frame is due at the tick of its transmit stamp,
+        its receive time; one that came before that tick's marker (a SITL sends frames
+        as soon as it knows them) is held back until ``now`` reaches it, or until
+        ``ahead`` does (a loop that waits for the marker of tick ``ahead`` takes that
+        tick's frames into its estimator meanwhile, in the same order as at the tick;
+        frames of the tick after it, sent once that marker is out, stay held)."""
         self._keepalive()
         out, self._pending = self._pending, []
         recv_into, view = self._sock.recvfrom_into, self._view
@@ -683,6 +700,23 @@ class MocapClient:
             frame = self._handle(bytes(view[:n]), addr, self._now())
             if frame is not None:
                 out.append(frame)
+        if not self._lockstep:
+            return out
+        held, fresh = self._held, len(out)
+        if held:
+            out = held + out
+            held = []
+        now = self._now()
+        limit = now if ahead is None else max(now, ahead)
+        for i, frame in enumerate(out):
+            if frame.t_receive > limit + 1e-9:  # and every later one: frames stay in order
+                out, held = out[:i], out[i:]
+                break
+        self._held = held
+        stats = self._stats
+        stats["held"] += min(len(held), fresh)  # held for the first time
+        if ahead is not None and out and out[-1].t_receive > now + 1e-9:
+            stats["ahead"] += sum(f.t_receive > now + 1e-9 for f in out)
         return out
 
     def close(self) -> None:
@@ -831,12 +865,24 @@ class MocapClient:
         self._stats["frames"] += 1
         if models_changed:  # Motive's "tracked model list changed" flag
             self._request_modeldef()
+        if self._lockstep:
+            t_receive = self._due_time(transmit, t_receive)
         t_capture = self._capture_time(mid, received, transmit, t_receive)
         poses: dict[str, RigidBodyPose] = {}
         for b in bodies:
             pose = self._pose(b)
             poses[pose.name] = pose
         return MocapFrame(number, t_capture, t_receive, poses)
+
+    def _due_time(self, transmit: int, now: float) -> float:
+        """Lockstep: the tick a frame is due at, its transmit stamp on the tick markers'
+        millisecond grid (``time_boot_ms / 1000``, the clock's own numbers), if later
+        than ``now`` (a frame sent ahead), else ``now``."""
+        freq = self._info.clock_frequency if self._info else 0
+        if freq <= 0 or not transmit:
+            return now
+        due = (transmit * 1000 + freq // 2) // freq / 1000.0
+        return due if due > now else now
 
     def _capture_time(self, mid: int, received: int, transmit: int, t_receive: float) -> float:
         """Motive's capture stamp (mid-exposure, else data received) on our clock (the

@@ -63,6 +63,14 @@ class ClockConfig:
         "process woken from sleep steps 2-3x slower on a VM); only with 2 or more CPUs; "
         "0 = always sleep",
     )
+    lockstep_frames_ahead: bool = param(
+        True,
+        unit="-",
+        doc="lockstep: send each NatNet frame as soon as it is known (right after the tick "
+        "marker before its due tick, when the mocap latency is at least a tick), stamped "
+        "with its due time as always; a lockstep client takes it at that tick's marker "
+        "(flightstack does, and ingests it while it waits). false: with its tick's marker",
+    )
     realtime_priority: int = param(
         0,
         unit="-",

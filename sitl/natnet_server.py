@@ -32,6 +32,7 @@ from __future__ import annotations
 import logging
 import socket
 import time
+from collections import deque
 
 from planner import frames
 from sitl import natnet_protocol as proto
@@ -81,7 +82,8 @@ class NatNetMocap:
             ) from None
         self._sock.setblocking(False)
         self._clients: dict[tuple[str, int], float] = {}  # address -> last heard (monotonic)
-        self._last_sample: MocapSample | None = None
+        self._last_sample: MocapSample | None = None  # the last frame due (a frame request)
+        self._sent_ahead: deque[tuple[float, MocapSample]] = deque()  # (due, frame), see send_ahead
         self._prepacked: dict[int, tuple[float, bytes]] = {}  # frame number -> (t sent, packet)
         self._last_transmit = 0.0
         self._now = 0.0  # the caller's clock at the latest service() (echo stamps)
@@ -172,9 +174,27 @@ class NatNetMocap:
                 self._next_requests = now + self.request_period_s
                 self._handle_requests()
         self._expire_clients()
-        for sample in self.model.due(t_now):
-            self._last_sample = sample
-            self._last_transmit = t_now
+        ahead = self._sent_ahead
+        while ahead and ahead[0][0] <= t_now + 1e-9:  # sent ahead, due now: the last frame
+            self._last_transmit, self._last_sample = ahead.popleft()
+        self._deliver(self.model.due(t_now), t_now)
+
+    def send_ahead(self, t_next: float) -> None:
+        """Send now the frames that fall due by ``t_next``, stamped as sent then (lockstep,
+        right after a tick's marker: what a frame holds is fixed at its capture, so one
+        captured at least a tick before it is due is known a tick early). The client
+        learns their due time from the stamp and holds them until that tick's marker;
+        it can decode them meanwhile, while the sim steps. Frames captured later, inside
+        the next tick, are sent by :meth:`service` at ``t_next``, after these."""
+        samples = self.model.due(t_next)
+        self._deliver(samples, t_next, ahead=True)
+        self._sent_ahead.extend((t_next, s) for s in samples)
+
+    def _deliver(self, samples: list[MocapSample], t_now: float, ahead: bool = False) -> None:
+        for sample in samples:
+            if not ahead:
+                self._last_sample = sample
+                self._last_transmit = t_now
             if not self._clients:
                 self._stats["frames_unheard"] += 1
                 continue

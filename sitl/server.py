@@ -441,7 +441,10 @@ class SitlServer:
         for k, sample, taken in work:
             self._record(k, sample, taken)
         k_next = (self.ticks + 1) * self.substeps_per_tick  # the next tick's end
-        self.mocap.prepare(k_next / self.rate_hz)
+        if self.config.clock.lockstep_frames_ahead:
+            self.mocap.send_ahead(k_next / self.rate_hz)
+        else:
+            self.mocap.prepare(k_next / self.rate_hz)
         # its split points: they depend on the mocap schedule and the substep count only,
         # and nothing captures until the next tick steps
         self._next_plan = (self._k, k_next, *self._split_points(k_next))

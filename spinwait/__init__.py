@@ -40,18 +40,20 @@ def poll(
     until: float,
     work: Callable[[], Any] | None = None,
     piece_s: float = PIECE_S,
-) -> bool:
-    """Poll ``fds`` until one is readable (True) or monotonic ``until`` (False).
+) -> list:
+    """Poll ``fds`` until one is readable or monotonic ``until``: the readable ones
+    (an empty list, false, at ``until``).
 
     ``work()`` (one small piece: a run-log message) runs between polls while at
     least ``piece_s`` remains, so it never makes the wait late by more than a poll.
     """
     while True:
-        if select.select(fds, [], [], 0.0)[0]:
-            return True
+        ready = select.select(fds, [], [], 0.0)[0]
+        if ready:
+            return ready
         remaining = until - time.monotonic()
         if remaining <= 0.0:
-            return False
+            return ready
         if work is not None and remaining > piece_s:
             work()
 

@@ -122,7 +122,9 @@ def fly(args: argparse.Namespace, progress=None, link=None, plan=None):
                 if exp.timing.polls()
                 else RealTimeClock(rate)
             )
-        mocap = MocapClient(server=natnet, now=link.now, up_axis=exp.mocap.up_axis)
+        mocap = MocapClient(
+            server=natnet, now=link.now, up_axis=exp.mocap.up_axis, lockstep=args.lockstep
+        )
         if exp.estimator.jit and not getattr(args, "quiet", False) and _first_compile():
             print(
                 "fly: first run on this machine: compiling the estimator (about 15-30 s, "

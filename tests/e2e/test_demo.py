@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from planner.plan import load_plan
+from tests.e2e.conftest import run_demo
 
 pytestmark = pytest.mark.slow
 
@@ -138,3 +139,42 @@ def test_run_log_topics_and_odometry(demo_run):
     assert topics["/experiment/result"][-1][1]["outcome"] == "success"
     sitl_events = [text for _, text in demo_run.events("sitl.mcap")]
     assert any("receiving ODOMETRY" in e for e in sitl_events)
+
+
+# what a lockstep flight is made of: the same seed and configs give these exactly
+FLIGHT_TOPICS = (
+    "/setpoint", "/estimate/vehicle", "/estimate/pole", "/mocap/vehicle", "/mocap/pole",
+    "/control/throw", "/control/recover", "/scene", "/events",
+)  # fmt: skip
+TRUTH_TOPICS = ("/truth/vehicle", "/truth/pole", "/truth/contact", "/events")
+
+
+def test_frames_sent_ahead_change_nothing_in_the_flight(demo_run, tmp_path):
+    """The lockstep SITL sends each tick's mocap frames right after the marker before
+    it, and the loop takes them into its estimator while it waits for that marker
+    (``[clock] lockstep_frames_ahead``, on by default): a speed-up only. The same
+    flight with the frames sent with their marker logs the very same frames, estimates,
+    setpoints and truth (wall-clock records apart: compute times, the waiting SITL's
+    wall-second heartbeats)."""
+    from mcap.reader import make_reader
+
+    cfg = tmp_path / "config"
+    cfg.mkdir()
+    (cfg / "sitl.toml").write_text("[clock]\nlockstep_frames_ahead = false\n")
+    plain = run_demo(tmp_path / "run", "--config", str(cfg), analysis=False)
+    assert plain.returncode == 0, plain.stderr[-400:]
+
+    def mocap_stats(run) -> dict:
+        with open(run.dir / "run.mcap", "rb") as f:
+            meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+        return {k: int(v) for k, v in meta["mocap_stats"].items()}  # MCAP: strings
+
+    # taken while the loop waited for their marker (both ways: without frames ahead
+    # they come just before it), and never before their tick's marker without
+    for stats in (mocap_stats(demo_run), mocap_stats(plain)):
+        assert stats["ahead"] > 0.9 * stats["frames"]
+    assert mocap_stats(plain)["held"] == 0
+    for log, topics in (("run.mcap", FLIGHT_TOPICS), ("sitl.mcap", TRUTH_TOPICS)):
+        for topic in topics:
+            got, want = demo_run.topics(log).get(topic), plain.topics(log).get(topic)
+            assert got and got == want, f"{log} {topic}"

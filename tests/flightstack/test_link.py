@@ -509,6 +509,42 @@ def test_lockstep_wait_polls_and_does_idle_work_until_the_marker():
     assert times == [ms / 1000.0 for ms in veh.markers_sent[:3]]
 
 
+def test_lockstep_wait_does_the_meanwhile_work_when_its_descriptor_turns_readable():
+    """``wait_tick(meanwhile=(fd, work))`` calls ``work`` when ``fd`` has data while no
+    marker is there yet (the mocap frames a SITL sends ahead), then still returns the
+    marker; ``next_tick_time`` is the last marker plus the markers' spacing."""
+    import socket
+
+    from flightstack.clock import LockstepClock
+
+    with (
+        _link(LinkConfig(lockstep_spin_s=0.01)) as link,
+        ScriptedVehicle(_port(link), lockstep=True, ticks=3) as veh,
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as frames_in,
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sender,
+    ):
+        frames_in.bind(("127.0.0.1", 0))
+        link.connect(timeout_s=3.0)
+        clock = LockstepClock(link)
+        t1 = clock.next_tick()
+        assert link.next_tick_time() is None  # one marker: no spacing yet
+        calls = []
+
+        def work() -> None:
+            calls.append(frames_in.recv(100))
+            # the vehicle's next marker waits for this setpoint: it cannot be there yet
+            link.send_rates_thrust(t1, [0.0, 0.0, 0.0], 9.81)
+
+        sender.sendto(b"frame", frames_in.getsockname())
+        t2 = clock.next_tick((frames_in.fileno(), work))
+        assert calls == [b"frame"]
+        assert link.next_tick_time() == pytest.approx(t2 + (t2 - t1), abs=1e-12)
+        link.send_rates_thrust(t2, [0.0, 0.0, 0.0], 9.81)
+        t3 = clock.next_tick((frames_in.fileno(), work))  # nothing readable: no call
+        assert calls == [b"frame"]
+    assert [t1, t2, t3] == [ms / 1000.0 for ms in veh.markers_sent[:3]]
+
+
 def test_lockstep_poll_keeps_the_tick_timeout():
     with _link(LinkConfig(lockstep_spin_s=0.01)) as link:
         link.enable_lockstep()

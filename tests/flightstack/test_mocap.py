@@ -863,3 +863,44 @@ def test_client_poses_follow_the_decoded_bodies(version, bodies, yup) -> None:
             }  # fmt: skip
             assert got == want
             assert frame.frame_number == raw.frame_number and frame.t_receive == 1.0 + k
+
+
+def test_lockstep_frames_sent_ahead_are_held_to_their_tick_or_taken_meanwhile(rigs) -> None:
+    """A lockstep SITL sends a tick's frames right after the marker before it
+    (``lockstep_frames_ahead``). A lockstep client holds each until its tick (the
+    transmit stamp): ``poll()`` at every tick returns exactly what it returns when the
+    frames come with their marker. ``poll(ahead=t_next)`` meanwhile returns the frames
+    due by ``t_next`` at once, stamped with that tick, and none of the tick after."""
+    seen = {}
+    for mode in ("with the marker", "held", "meanwhile"):
+        rig = rigs(exact(latency=0.03))
+        rig.client._lockstep = True  # as `fly --lockstep` makes it
+        out = []
+        for k in range(1, 101):
+            t = k / 100  # the tick markers' time_boot_ms / 1000
+            while (tc := rig.mocap.next_capture_time(rig.last_capture + 1e-9)) <= t + 1e-12:
+                rig.mocap.capture(tc, truth(tc))
+                rig.last_capture = tc
+            rig.mocap.service(t)
+            rig.t = t  # the marker of tick k
+            taken = rig.client.poll()
+            assert all(f.t_receive == t for f in taken)
+            out += [(k, f.frame_number, f.t_receive, f.t_capture) for f in taken]
+            if mode != "with the marker":
+                rig.mocap.send_ahead((k + 1) / 100)
+            if mode == "held":  # a look before the next marker finds nothing due
+                assert rig.client.poll() == []
+            if mode == "meanwhile":  # waiting for the marker of k + 1 (and again)
+                for _ in range(2):
+                    early = rig.client.poll(ahead=(k + 1) / 100)
+                    assert all(f.t_receive == (k + 1) / 100 for f in early)
+                    out += [(k + 1, f.frame_number, f.t_receive, f.t_capture) for f in early]
+        seen[mode] = (out, rig.client.stats)
+    plain, _ = seen["with the marker"]
+    assert len(plain) > 180
+    for mode in ("held", "meanwhile"):
+        got = [f for f in seen[mode][0] if f[0] <= 100]  # not the tick after the last
+        assert got == plain, mode  # same frames, same ticks, same stamps
+    assert seen["held"][1]["held"] > 180 and seen["held"][1]["ahead"] == 0
+    assert seen["meanwhile"][1]["ahead"] > 180
+    assert seen["with the marker"][1]["held"] == 0

@@ -520,3 +520,57 @@ def test_frames_packed_ahead_are_the_frames_packed_when_sent(up_axis: str) -> No
     assert packets[True] == packets[False]
     stamp_transmit = struct.unpack_from("<Q", packets[True][2], len(packets[True][2]) - 14)[0]
     assert stamp_transmit == 50_000  # 0.05 s in ticks of 1 MHz, not the prepared 0.045
+
+
+def test_frames_sent_ahead_are_the_frames_of_their_tick_and_not_the_last_one_yet() -> None:
+    """Lockstep ``send_ahead`` (right after a tick's marker): the frames due at the
+    next tick go out now, with the bytes ``service`` would send at that tick (the
+    transmit stamp says when they are due); ``service`` at that tick then sends nothing
+    more. A client's frame request meanwhile still gets the last frame that was due."""
+    latency, tick = 0.02, 0.01  # at 200 Hz: two frames a tick, captured two ticks before
+    got = []
+    for ahead in (False, True):
+        mocap = NatNetMocap(exact(latency=latency), BODIES, seed=3)
+        s = raw_socket()
+        s.sendto(request(proto.NAT_CONNECT, b"Ping\0"), mocap.address)
+        mocap.service(0.0)
+        recv_id(s)
+        datagrams: list[tuple[int, bytes]] = []  # (tick at whose end it came, frame)
+        last_answer = None
+        last = -1.0
+        for k in range(1, 31):
+            t = k * tick
+            while (tc := mocap.next_capture_time(last + 1e-9)) <= t + 1e-12:
+                mocap.capture(tc, truth(tc))
+                last = tc
+            if k == 20:  # a frame request during the tick
+                s.sendto(request(proto.NAT_REQUEST_FRAMEOFDATA), mocap.address)
+            mocap.service(t)
+            received = _waiting(s)  # loopback UDP: in the socket once sent
+            if k == 20:
+                last_answer = received.pop(0)
+            datagrams += [(k, frame) for frame in received]
+            if ahead and k < 30:
+                mocap.send_ahead(t + tick)  # the marker of tick k is out
+                datagrams += [(k + 1, frame) for frame in _waiting(s)]  # due then: its stamp
+        s.close()
+        mocap.close()
+        got.append((datagrams, last_answer))
+    (plain, answer_plain), (early, answer_early) = got
+    assert len(plain) >= 50
+    assert all(struct.unpack_from("<H", d)[0] == proto.NAT_FRAMEOFDATA for _, d in plain)
+    assert early == plain  # the same bytes, due at the same ticks
+    assert answer_early == answer_plain  # the frame due by tick 20, not tick 21's
+
+
+def _waiting(s: socket.socket) -> list[bytes]:
+    """The datagrams in the socket now."""
+    out = []
+    s.setblocking(False)
+    try:
+        while True:
+            out.append(s.recv(65536))
+    except BlockingIOError:
+        return out
+    finally:
+        s.settimeout(2.0)
