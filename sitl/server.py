@@ -283,6 +283,11 @@ class SitlServer:
     # ------------------------------------------------------------------ the tick
 
     def _tick(self) -> None:
+        if self.lockstep:
+            # The last tick's survivors (truth records queued for the log writer) out of
+            # the collector's reach, as at the start (Experiment._tick says why); a tick
+            # makes no reference cycles (measured), and a lockstep run ends with its client.
+            gc.freeze()
         k_end = (self.ticks + 1) * self.substeps_per_tick
         t0 = self._k / self.rate_hz
         self._incoming(t0)
