@@ -380,13 +380,15 @@ class Experiment:
         self.now = clock.now()
 
     def _tick(self) -> None:
-        # What the last tick made and kept (run-log records queued for the writer, the
-        # estimator's history) out of the collector's reach as well: the young
-        # generations would otherwise hold thousands of queued records, and a collection
-        # of them paused a lockstep tick for 1-5 ms. freeze() only moves list heads; a
+        # Lockstep: what the last tick made and kept (run-log records queued for the
+        # writer, the estimator's history) out of the collector's reach as well: the
+        # young generations would otherwise hold thousands of queued records, and a
+        # collection of them paused a tick for 1-5 ms. freeze() only moves list heads; a
         # flight makes no reference cycles (measured: none over a demo flight), and
-        # run() unfreezes at its end.
-        gc.freeze()
+        # run() unfreezes at its end. Not in real time: there the p99 frame-to-setpoint
+        # latency came out worse with it (2.3-4.1 ms against 2.0 ms, paired runs).
+        if getattr(self.clock, "lockstep", False):
+            gc.freeze()
         try:
             self._wait_for_tick()
             meanwhile = self._meanwhile
