@@ -250,6 +250,11 @@ def _body_z(q: np.ndarray) -> np.ndarray:
     return np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
 
 
+#: m/s: no body moves faster relative to another (the catch test's prefilter; a thrown
+#: pole and a vehicle reach ~10 m/s)
+_MAX_SPEED = 100.0
+
+
 def _first_event(flags: np.ndarray) -> int | None:
     """Index of the first substep whose event flag is set (> 0.5), or None."""
     for k, f in enumerate(flags.tolist()):  # a handful of floats: cheaper than numpy calls
@@ -644,20 +649,33 @@ class World:
             return None
         L = self.pole_config.L
         X = free.X[:, :n]
-        p, v, nn, w = X[0:3], X[3:6], X[6:9], X[9:12]
-        up = nn * np.where(nn[2] >= 0.0, 1.0, -1.0)  # from the lower end to the centre
-        tip = p - L * up
-        v_tip = v - L * np.cross(w, up, axis=0)
-        t = (self._k + 1 + np.arange(n)) / self.rate_hz
-        upright = up[2] >= math.cos(self.pole_config.cup_tilt_limit)
+        # The tip is within L of the centre, and in this run nothing moves by more than
+        # _MAX_SPEED * its duration: a vehicle farther from the centre at the run's first
+        # substep than L + radius + twice that is not reached (the common case, in floats).
+        reach = L + radius + 2.0 * _MAX_SPEED * n / self.rate_hz
+        centre = X[0:3, 0].tolist()
+        tip = v_tip = None  # the rest only once a vehicle may be near (every free tick runs this)
         best: tuple[int, int] | None = None
         for i, st in runs:
             if i is None:
                 continue
             Xq = st.X[:, :n]
+            if math.dist(centre, Xq[0:3, 0].tolist()) > reach:
+                continue
+            if tip is None:
+                p, v, nn, w = X[0:3], X[3:6], X[6:9], X[9:12]
+                up = nn * np.where(nn[2] >= 0.0, 1.0, -1.0)  # from the lower end to the centre
+                tip = p - L * up
             near = np.sum((tip - Xq[0:3]) ** 2, axis=0) < radius * radius
             if not near.any():  # the common case: nowhere near this vehicle
                 continue
+            if v_tip is None:
+                # Omega x up row by row, as np.cross computes it (the same floats), which
+                # costs ~30 us on a 3 x n array, more than all of this did otherwise
+                (wx, wy, wz), (ux, uy, uz) = w, up
+                v_tip = v - L * np.array([wy * uz - wz * uy, wz * ux - wx * uz, wx * uy - wy * ux])
+                t = (self._k + 1 + np.arange(n)) / self.rate_hz
+                upright = up[2] >= math.cos(self.pole_config.cup_tilt_limit)
             ez = _body_z(Xq[6:10])
             into = np.sum((v_tip - Xq[3:6]) * ez, axis=0) < 0.0
             ok = near & into & upright
