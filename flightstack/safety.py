@@ -40,20 +40,26 @@ class GeofenceMonitor:
     def __init__(self, lo, hi) -> None:
         self.lo = np.asarray(lo, dtype=float)
         self.hi = np.asarray(hi, dtype=float)
+        self._box = tuple(zip(self.lo.tolist(), self.hi.tolist(), strict=True))
 
     def check(self, now: float, p) -> Violation | None:
-        p = np.asarray(p, dtype=float)
-        if not np.all(np.isfinite(p)):
-            return None  # no position is the estimator's and mocap monitors' business
-        out = (p < self.lo) | (p > self.hi)
-        if not out.any():
+        # in floats: every flying tick runs this (numpy's tests of 3 values cost ~5x)
+        p = p.tolist() if isinstance(p, np.ndarray) else [float(c) for c in p]
+        (x0, x1), (y0, y1), (z0, z1) = self._box
+        x, y, z = p
+        if x0 <= x <= x1 and y0 <= y <= y1 and z0 <= z <= z1:
             return None
-        i = int(np.flatnonzero(out)[0])
-        axis = "xyz"[i]
-        bound = self.lo[i] if p[i] < self.lo[i] else self.hi[i]
-        return Violation(
-            self.name, now, f"vehicle {axis} = {p[i]:.2f} m beyond the fence at {bound:.2f} m"
-        )
+        if not all(map(math.isfinite, p)):
+            return None  # no position is the estimator's and mocap monitors' business
+        for i, (c, (lo, hi)) in enumerate(zip(p, self._box, strict=True)):
+            if c < lo or c > hi:
+                bound = lo if c < lo else hi
+                return Violation(
+                    self.name,
+                    now,
+                    f"vehicle {'xyz'[i]} = {c:.2f} m beyond the fence at {bound:.2f} m",
+                )
+        return None
 
 
 class TiltMonitor:

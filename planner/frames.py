@@ -114,7 +114,11 @@ def quat_conjugate(q) -> np.ndarray:
 
 def quat_to_rotmat(q) -> np.ndarray:
     """Rotation matrix (body to world) of a unit quaternion."""
-    w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
+    # in Python floats: numpy's scalars, norm and array ops cost ~3x as much for a 4-vector
+    # (this runs in every control tick and every ODOMETRY message)
+    w, x, y, z = q.tolist() if isinstance(q, np.ndarray) else map(float, q)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
