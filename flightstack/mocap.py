@@ -399,13 +399,16 @@ def _skip_channels(data: bytes, pos: int, n: int) -> int:
 _ZEROS = {n: bytes(n) for n in (2 * 4, 2 * 8, 4 * 4, 5 * 8)}
 
 
-def _rigid_bodies_only(payload: bytes, sized: bool, precision_stamp: bool) -> tuple | None:
-    """The common frame, rigid bodies and every other dataset empty (Motive streaming
-    rigid bodies only, our SITL), read at fixed offsets; None for anything else."""
+def _common_layout(
+    payload: bytes, sized: bool, precision_stamp: bool, start: int = 0
+) -> tuple[int, int, int] | None:
+    """Where the common frame (rigid bodies, every other dataset empty: Motive streaming
+    rigid bodies only, our SITL) keeps its parts, the payload starting at ``start``:
+    (first body byte, end of the bodies, the timestamps); None for any other frame."""
     empty = 8 if sized else 4  # an empty dataset: count 0 (and byte size 0)
-    pos = 4 + 2 * empty  # frame number, marker sets, legacy unlabeled markers
+    pos = start + 4 + 2 * empty  # frame number, marker sets, legacy unlabeled markers
     size = len(payload)
-    if size < pos + empty or payload[4:pos] != _ZEROS[2 * empty]:
+    if size < pos + empty or payload[start + 4 : pos] != _ZEROS[2 * empty]:
         return None
     (n,) = _I32.unpack_from(payload, pos)
     pos += 4
@@ -420,11 +423,28 @@ def _rigid_bodies_only(payload: bytes, sized: bool, precision_stamp: bool) -> tu
     end = stop + tail + _SUFFIX_TIMES.size + (8 if precision_stamp else 0) + _PARAMS.size
     if not 0 <= n <= 100_000 or end > size or payload[stop : stop + tail] != _ZEROS[tail]:
         return None
+    return pos, stop, stop + tail
+
+
+def _rigid_bodies_only(payload: bytes, sized: bool, precision_stamp: bool) -> tuple | None:
+    """The common frame (see :func:`_common_layout`) read at fixed offsets; None for
+    anything else."""
+    layout = _common_layout(payload, sized, precision_stamp)
+    if layout is None:
+        return None
+    pos, stop, times = layout
     bodies = list(_RB.iter_unpack(payload[pos:stop]))
-    _tc, _tcs, timestamp, mid, received, transmit = _SUFFIX_TIMES.unpack_from(payload, stop + tail)
-    (params,) = _PARAMS.unpack_from(payload, end - _PARAMS.size)
+    _tc, _tcs, timestamp, mid, received, transmit = _SUFFIX_TIMES.unpack_from(payload, times)
+    end = times + _SUFFIX_TIMES.size + (8 if precision_stamp else 0)
+    (params,) = _PARAMS.unpack_from(payload, end)
     (frame_number,) = _I32.unpack_from(payload, 0)
     return frame_number, bodies, timestamp, mid, received, transmit, bool(params & 0x02)
+
+
+#: the transmit stamp's place in the timestamps (after timecode, subframe, timestamp,
+#: mid-exposure and data-received stamps)
+_TRANSMIT_AT = _SUFFIX_TIMES.size - 8
+_U64 = struct.Struct("<Q")
 
 
 def _raw_frame(parts: tuple) -> _RawFrame:
@@ -594,7 +614,9 @@ class MocapClient:
         self._connected = False
         self._pending: list[MocapFrame] = []
         self._lockstep = lockstep
-        self._held: list[MocapFrame] = []  # lockstep: frames before their due tick
+        # lockstep: what came before its tick, in arrival order: (due, datagram and
+        # sender, or the frame when it was decoded to learn that)
+        self._held: deque[tuple[float, tuple[bytes, tuple] | MocapFrame]] = deque()
         self._stats = dict.fromkeys(
             (
                 "datagrams",
@@ -688,6 +710,15 @@ class MocapClient:
         frames of the tick after it, sent once that marker is out, stay held)."""
         self._keepalive()
         out, self._pending = self._pending, []
+        lockstep, held = self._lockstep, self._held
+        now = self._now()
+        if lockstep:
+            limit = (now if ahead is None else max(now, ahead)) + 1e-9
+            while held and held[0][0] <= limit:  # due now: decoded in arrival order
+                item = held.popleft()[1]
+                frame = item if type(item) is MocapFrame else self._handle(*item, now)
+                if frame is not None:
+                    out.append(frame)
         recv_into, view = self._sock.recvfrom_into, self._view
         for _ in range(_MAX_DATAGRAMS_PER_POLL):
             try:
@@ -697,27 +728,43 @@ class MocapClient:
             except OSError:  # ICMP port unreachable while the server is down
                 self._stats["socket_errors"] += 1
                 break
-            frame = self._handle(bytes(view[:n]), addr, self._now())
-            if frame is not None:
-                out.append(frame)
-        if not self._lockstep:
-            return out
-        held, fresh = self._held, len(out)
-        if held:
-            out = held + out
-            held = []
-        now = self._now()
-        limit = now if ahead is None else max(now, ahead)
-        for i, frame in enumerate(out):
-            if frame.t_receive > limit + 1e-9:  # and every later one: frames stay in order
-                out, held = out[:i], out[i:]
-                break
-        self._held = held
-        stats = self._stats
-        stats["held"] += min(len(held), fresh)  # held for the first time
+            data = bytes(view[:n])
+            if lockstep:
+                # A frame before its tick is kept as it came, decoded when it is taken:
+                # in lockstep a SITL sends it while the loop computes its setpoint.
+                due = self._due_in_place(data)
+                if held or due > limit:  # and all after it: datagrams stay in order
+                    held.append((due, (data, addr)))
+                    self._stats["held"] += due > limit
+                    continue
+            frame = self._handle(data, addr, now)
+            if frame is None:
+                continue
+            if lockstep and frame.t_receive > limit:  # a frame of another layout
+                held.append((frame.t_receive, frame))
+                self._stats["held"] += 1
+                continue
+            out.append(frame)
         if ahead is not None and out and out[-1].t_receive > now + 1e-9:
-            stats["ahead"] += sum(f.t_receive > now + 1e-9 for f in out)
+            self._stats["ahead"] += sum(f.t_receive > now + 1e-9 for f in out)
         return out
+
+    def _due_in_place(self, data: bytes) -> float:
+        """Lockstep: the tick a common NAT_FRAMEOFDATA datagram is due at, from its
+        transmit stamp read in place (as :meth:`_due_time` makes it from the decoded
+        frame); -inf for anything else (decoded at once, as it comes)."""
+        info = self._info
+        if info is None or len(data) < 8 or data[0] != NAT_FRAMEOFDATA or data[1] != 0:
+            return -math.inf
+        sized = info.natnet_version[:2] >= (4, 1)
+        layout = _common_layout(data, sized, sized, start=_HEADER.size)
+        freq = info.clock_frequency
+        if layout is None or freq <= 0:
+            return -math.inf
+        (transmit,) = _U64.unpack_from(data, layout[2] + _TRANSMIT_AT)
+        if not transmit:
+            return -math.inf
+        return (transmit * 1000 + freq // 2) // freq / 1000.0
 
     def close(self) -> None:
         """Tell the server we are leaving and close the socket."""

@@ -467,6 +467,33 @@ def test_bit_flipped_frames_never_break_poll(relayed, flips) -> None:
     assert rig.step(RESYNC_AFTER), "the stream goes on"
 
 
+@settings(max_examples=60, deadline=None)
+@given(flips=st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 7)), min_size=1, max_size=8))
+def test_bit_flipped_frames_never_break_a_lockstep_poll(relayed, flips) -> None:
+    """Lockstep: the transmit stamp of a datagram is read in place to decide whether it
+    is held (a frame before its tick); a corrupted one is held or decoded, never
+    raises, and is decoded (and counted) once it is taken."""
+    rig = relayed
+    corrupt = bytearray(rig.relay.frames[-1])
+    for pos, bit in flips:
+        corrupt[pos % len(corrupt)] ^= 1 << bit
+    rig.client._lockstep = True
+    try:
+        before = rig.client.stats
+        rig.relay.inject(bytes(corrupt))
+        rig.client.poll()  # held, or decoded now
+        frames_out = rig.client.poll(ahead=1e12)  # whatever was held: due by then
+        after = rig.client.stats
+    finally:
+        rig.client._lockstep = False
+    assert after["datagrams"] == before["datagrams"] + 1
+    kinds = ("frames", "malformed", "duplicates", "out_of_order", "other", "foreign")
+    assert sum(after[k] - before[k] for k in kinds) == 1
+    assert not rig.client._held
+    assert len(frames_out) <= 1
+    assert rig.step(RESYNC_AFTER), "the stream goes on"
+
+
 def test_parse_address() -> None:
     assert parse_address("127.0.0.1:1510") == ("127.0.0.1", 1510)
     assert parse_address("mocap.lab") == ("mocap.lab", 1510)
