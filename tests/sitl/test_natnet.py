@@ -456,7 +456,9 @@ def test_default_bodies_name_more_vehicles_after_the_pole() -> None:
 @pytest.mark.slow
 def test_flightstack_client_follows_the_real_sitl_in_lockstep() -> None:
     """The SITL process's NatNet stream, read by the flight stack's client on the
-    lockstep clock: frames due at each tick arrive before its SYSTEM_TIME marker."""
+    lockstep clock: frames due at each tick arrive before its SYSTEM_TIME marker (a
+    tick early: ``[clock] lockstep_frames_ahead``), and the lockstep client takes each
+    at its tick's marker."""
     from sitl_harness import HOVER, LockstepClient, client, client_port, running_sitl
 
     from flightstack.mocap import MocapClient
@@ -465,7 +467,7 @@ def test_flightstack_client_follows_the_real_sitl_in_lockstep() -> None:
     try:
         with running_sitl([client_port(conn)]) as srv:
             lc = LockstepClient(conn)
-            mocap = MocapClient(server=srv.natnet_address, now=lambda: lc.t)
+            mocap = MocapClient(server=srv.natnet_address, now=lambda: lc.t, lockstep=True)
             mocap.connect(timeout=10.0)  # the SITL answers while it waits for MAVLink
             frames_in = []
 
@@ -481,6 +483,7 @@ def test_flightstack_client_follows_the_real_sitl_in_lockstep() -> None:
         conn.close()
     assert len(frames_in) >= 0.9 * rate * (1.0 - latency)
     assert stats["dropped"] == stats["malformed"] == 0
+    assert stats["held"] > 0.5 * len(frames_in)  # most came before their tick's marker
     for f in frames_in:
         assert f.t_capture * rate == pytest.approx(round(f.t_capture * rate), abs=1e-3)
         assert latency - 1e-6 <= f.t_receive - f.t_capture < latency + 0.0101
