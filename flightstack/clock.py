@@ -188,6 +188,11 @@ class MocapPhaseLock:
     the schedule stays absolute (drift-free against the mocap clock, which is the
     one that matters in a mocap lab). It locks only when the tick period is a whole
     number of frame periods; ticks that start late (a stall) are ignored.
+
+    The first correction once locked (``acquire``) takes the whole error at once: from
+    the schedule's random start phase, up to half a frame period at ``max_step_s`` a
+    tick left the first ~15 ticks' setpoints on a frame up to 5 ms old (the stream
+    before OFFBOARD, where one longer or shorter setpoint period does no harm).
     """
 
     def __init__(
@@ -196,6 +201,7 @@ class MocapPhaseLock:
         lag_s: float = 0.0007,
         gain: float = 0.2,
         max_step_s: float = 0.0002,
+        acquire: bool = True,
     ) -> None:
         self.tick_period_s = tick_period_s
         self.lag_s = lag_s
@@ -203,6 +209,7 @@ class MocapPhaseLock:
         self.max_step_s = max_step_s
         self.frame_period_s: float | None = None
         self._prev: tuple[int, float] | None = None  # (frame number, capture time)
+        self._acquiring = acquire
 
     def frame(self, frame_number: int, t_capture: float) -> None:
         """A received frame: refines the frame period from the capture stamps."""
@@ -242,5 +249,8 @@ class MocapPhaseLock:
         assert fp is not None
         e = deadline - last_arrival - self.lag_s
         e = (e + 0.5 * fp) % fp - 0.5 * fp
+        if self._acquiring:
+            self._acquiring = False
+            return -e
         step = self.max_step_s  # plain floats: np.clip of a scalar costs ~10 us a tick
         return min(step, max(-step, -self.gain * e))

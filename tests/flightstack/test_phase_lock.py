@@ -47,11 +47,27 @@ def _run(lock, tick_period, frame_period, phase0, ticks, jitter=0.0, seed=0):
 @given(phase0=st.floats(0.0, 0.02), ratio=st.sampled_from([1, 2, 4]))
 def test_lock_converges_to_the_lag_from_any_phase(phase0, ratio):
     tick = 0.01
-    lock = MocapPhaseLock(tick, lag_s=0.0007, gain=0.2, max_step_s=0.0002)
+    lock = MocapPhaseLock(tick, lag_s=0.0007, gain=0.2, max_step_s=0.0002, acquire=False)
     ages, shifts = _run(lock, tick, tick / ratio, phase0 + 0.05, ticks=400)
     assert np.all(np.abs(shifts) <= 0.0002 + 1e-12)
     # the longest way round is half a frame period at 0.2 ms per tick: < 40 ticks
     assert np.allclose(ages[-50:], 0.0007, atol=2e-5)
+
+
+@settings(max_examples=40, deadline=None)
+@given(phase0=st.floats(0.0, 0.02), ratio=st.sampled_from([1, 2, 4]))
+def test_the_lock_is_acquired_at_once_and_then_moves_the_period_little(phase0, ratio):
+    """The first correction once locked takes the whole error (at most half a frame
+    period): from any start phase the ticks are ``lag_s`` after an arrival within a
+    tick or two, and after that no correction exceeds ``max_step_s``."""
+    tick = 0.01
+    lock = MocapPhaseLock(tick, lag_s=0.0007, gain=0.2, max_step_s=0.0002)
+    ages, shifts = _run(lock, tick, tick / ratio, phase0 + 0.05, ticks=100)
+    first = int(np.flatnonzero(shifts)[0]) if np.any(shifts) else len(shifts)
+    assert first <= 1  # locked on the first ticks with two frames behind them
+    assert abs(shifts[first]) <= 0.5 * tick / ratio + 1e-12
+    assert np.all(np.abs(shifts[first + 1 :]) <= 0.0002 + 1e-12)
+    assert np.allclose(ages[first + 1 :], 0.0007, atol=2e-5)
 
 
 def test_lock_with_arrival_jitter_keeps_frames_fresh_and_the_period_steady():
