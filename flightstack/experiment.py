@@ -392,6 +392,8 @@ class Experiment:
         try:
             self._wait_for_tick()
             meanwhile = self._meanwhile
+            if meanwhile and self.link.next_tick_time() is None:
+                meanwhile = None  # the first ticks: the markers' spacing not known yet
             if meanwhile:  # those that came during this tick first, then as they come
                 self._ingest_ahead()
             self.now = self.clock.next_tick(meanwhile) if meanwhile else self.clock.next_tick()
@@ -503,9 +505,7 @@ class Experiment:
 
     def _ingest_ahead(self) -> None:
         """Lockstep, waiting for the next marker: the frames due at it, sent ahead."""
-        t_next = self.link.next_tick_time()
-        if t_next is not None:
-            self._ingest(self.mocap.poll(ahead=t_next), ahead=True)
+        self._ingest(self.mocap.poll(ahead=self.link.next_tick_time()), ahead=True)
 
     def _ingest(self, frames_in: list, ahead: bool = False) -> None:
         """Mocap frames into the estimator and the monitors (kept for the tick)."""

@@ -447,6 +447,12 @@ _TRANSMIT_AT = _SUFFIX_TIMES.size - 8
 _U64 = struct.Struct("<Q")
 
 
+def _on_the_ms_grid(stamp: int, freq: int) -> float:
+    """A stamp in ticks of ``freq`` Hz as whole milliseconds in seconds: the lockstep
+    tick markers' ``time_boot_ms / 1000``, the very same float for the same tick."""
+    return (stamp * 1000 + freq // 2) // freq / 1000.0
+
+
 def _raw_frame(parts: tuple) -> _RawFrame:
     number, bodies, *times = parts
     return _RawFrame(
@@ -762,9 +768,7 @@ class MocapClient:
         if layout is None or freq <= 0:
             return -math.inf
         (transmit,) = _U64.unpack_from(data, layout[2] + _TRANSMIT_AT)
-        if not transmit:
-            return -math.inf
-        return (transmit * 1000 + freq // 2) // freq / 1000.0
+        return _on_the_ms_grid(transmit, freq) if transmit else -math.inf
 
     def close(self) -> None:
         """Tell the server we are leaving and close the socket."""
@@ -928,7 +932,7 @@ class MocapClient:
         freq = self._info.clock_frequency if self._info else 0
         if freq <= 0 or not transmit:
             return now
-        due = (transmit * 1000 + freq // 2) // freq / 1000.0
+        due = _on_the_ms_grid(transmit, freq)
         return due if due > now else now
 
     def _capture_time(self, mid: int, received: int, transmit: int, t_receive: float) -> float:
