@@ -117,7 +117,7 @@ def quat_to_rotmat(q) -> np.ndarray:
     # in Python floats: numpy's scalars, norm and array ops cost ~3x as much for a 4-vector
     # (this runs in every control tick and every ODOMETRY message)
     w, x, y, z = q.tolist() if isinstance(q, np.ndarray) else map(float, q)
-    n = math.sqrt(w * w + x * x + y * y + z * z)
+    n = math.sqrt(w * w + x * x + y * y + z * z) or math.nan  # a zero q: NaNs, as numpy's
     w, x, y, z = w / n, x / n, y / n, z / n
     return np.array(
         [

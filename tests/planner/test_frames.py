@@ -135,3 +135,18 @@ def test_float_conversions_agree_with_the_matrix_ones(q, scale, v):
     if abs(R[2, 0]) < 0.999:
         d = np.subtract(fr.euler_zyx_from_quat(q * scale), fr.euler_zyx_from_rotmat(R))
         np.testing.assert_allclose(np.angle(np.exp(1j * d)), 0.0, rtol=0, atol=1e-9)  # mod 2 pi
+
+
+@settings(max_examples=200, deadline=None)
+@given(q=st.lists(st.floats(-2.0, 2.0), min_size=4, max_size=4).filter(
+    lambda q: sum(c * c for c in q) > 1e-6
+))  # fmt: skip
+def test_rotmat_of_any_quaternion_is_a_rotation_and_the_normalised_ones(q):
+    """quat_to_rotmat normalises (in floats): any nonzero q, as a list or an array,
+    gives the rotation of q / |q|, orthonormal with determinant 1; a zero q gives NaNs."""
+    R = fr.quat_to_rotmat(q)
+    np.testing.assert_array_equal(R, fr.quat_to_rotmat(np.array(q)))
+    np.testing.assert_allclose(R, fr.quat_to_rotmat(np.array(q) / np.linalg.norm(q)), atol=1e-12)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-12)
+    assert np.all(np.isnan(fr.quat_to_rotmat([0.0, 0.0, 0.0, 0.0])))
