@@ -168,6 +168,39 @@ _YIELD_S = 0.00002
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")
 
 
+class _ChunkCompressor:
+    """What ``mcap.writer`` calls as ``zstandard.compress`` to compress a chunk: a
+    compressor made once per thread, at level 1. The module function makes a new
+    context per call, holds the GIL for much of its ~1.5 ms per 256 KiB chunk (the
+    writer thread compressing stalled the control loop, ~20 times a flight) and at
+    level 3 made larger chunks of our records than level 1 does in ~0.9 ms. Everything
+    else of ``zstandard`` passes through; the output is an ordinary zstd frame."""
+
+    def __init__(self, module: Any) -> None:
+        self._module = module
+        self._local = threading.local()
+
+    def compress(self, data: bytes) -> bytes:
+        compressor = getattr(self._local, "compressor", None)
+        if compressor is None:  # a ZstdCompressor is not for two threads at once
+            compressor = self._local.compressor = self._module.ZstdCompressor(level=1)
+        return compressor.compress(data)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._module, name)
+
+
+def _install_chunk_compressor() -> None:
+    import mcap.writer as mcap_writer
+
+    module = getattr(mcap_writer, "zstandard", None)
+    if module is not None and not isinstance(module, _ChunkCompressor):
+        mcap_writer.zstandard = _ChunkCompressor(module)
+
+
+_install_chunk_compressor()
+
+
 class _McapWriter(Writer):
     """mcap's Writer with a cheaper :meth:`add_message` for chunked files.
 
