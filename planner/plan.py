@@ -106,6 +106,32 @@ class Plan:
         h11 = s**3 - s**2
         return h00 * x0 + h10 * h * d0 + h01 * x1 + h11 * h * d1
 
+    def inputs_at(self, ts) -> np.ndarray:
+        """:meth:`input_at` at every time of ``ts``: (len(ts), 2)."""
+        ts = np.asarray(ts, dtype=float)
+        return np.column_stack([np.interp(ts, self.t, self.input[:, i]) for i in range(2)])
+
+    def states_at(self, ts) -> np.ndarray:
+        """:meth:`state_at` at every time of ``ts``, (len(ts), 7), in one pass.
+
+        A controller's reference on its tick grid: one call per tick evaluated the
+        model twice each (~70 % of the throw controller's set-up).
+        """
+        ts = np.clip(np.asarray(ts, dtype=float), float(self.t[0]), float(self.t[-1]))
+        k = np.clip(np.searchsorted(self.t, ts, side="right") - 1, 0, len(self.t) - 2)
+        t0 = self.t[k]
+        h = (self.t[k + 1] - t0)[:, None]
+        s = ((ts - t0)[:, None]) / h
+        # the model's slopes at every node: (51)-(60) on the nodes' rows at once
+        # (throw_dynamics_2d is elementwise; its flat result stacks the 7 rows)
+        slopes = throw_dynamics_2d(self.state.T, self.input.T, self.L).reshape(7, -1).T
+        x0, x1, d0, d1 = self.state[k], self.state[k + 1], slopes[k], slopes[k + 1]
+        h00 = 2 * s**3 - 3 * s**2 + 1
+        h10 = s**3 - 2 * s**2 + s
+        h01 = -2 * s**3 + 3 * s**2
+        h11 = s**3 - s**2
+        return h00 * x0 + h10 * h * d0 + h01 * x1 + h11 * h * d1
+
     def final_state(self) -> np.ndarray:
         return self.state[-1].copy()
 

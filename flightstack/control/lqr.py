@@ -12,13 +12,18 @@ import scipy.linalg
 
 
 def c2d(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Zero-order-hold discretisation via the block matrix exponential."""
-    n, m = B.shape
-    M = np.zeros((n + m, n + m))
-    M[:n, :n] = A
-    M[:n, n:] = B
+    """Zero-order-hold discretisation via the block matrix exponential.
+
+    ``A`` (..., n, n) and ``B`` (..., n, m): stacks of models (a time-varying
+    model's steps) are discretised in one call.
+    """
+    A, B = np.asarray(A, dtype=float), np.asarray(B, dtype=float)
+    n, m = B.shape[-2:]
+    M = np.zeros(A.shape[:-2] + (n + m, n + m))
+    M[..., :n, :n] = A
+    M[..., :n, n:] = B
     E = scipy.linalg.expm(M * dt)
-    return E[:n, :n], E[:n, n:]
+    return E[..., :n, :n], E[..., :n, n:]
 
 
 def dlqr(

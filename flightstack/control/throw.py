@@ -63,7 +63,7 @@ def pitch_rotation(theta: float) -> np.ndarray:
 
 
 class ThrowController:
-    """Track a :class:`planner.plan.Plan` (anything with ``T``, ``state_at``, ``input_at``)."""
+    """Track a :class:`planner.plan.Plan` (anything with ``T``, ``states_at``, ``inputs_at``)."""
 
     def __init__(
         self,
@@ -89,8 +89,8 @@ class ThrowController:
         self.lagged = model_lag and vehicle.rate_tau > 0 and vehicle.thrust_tau > 0
         t = np.arange(self.N + 1) * dt
         self.t = t
-        self.s_ref = np.array([plan.state_at(tk) for tk in t])
-        self.u_ref = np.array([plan.input_at(tk) for tk in t])
+        self.s_ref = plan.states_at(t)
+        self.u_ref = plan.inputs_at(t)
         self.u_cmd_ref = self._feedforward(plan)
         self.K = self._gains(weights)
         # Per tick (cold caches make every small numpy call count): the plan's steps
@@ -112,7 +112,7 @@ class ThrowController:
         if not self.lagged:
             return self.u_ref.copy()
         e = np.exp(-self.dt / self._taus())
-        u_next = np.array([plan.input_at(tk + self.dt) for tk in self.t])
+        u_next = plan.inputs_at(self.t + self.dt)
         return (u_next - e * self.u_ref) / (1.0 - e)
 
     def _gains(self, w: TrackingWeights) -> np.ndarray:
@@ -131,14 +131,15 @@ class ThrowController:
         jac = ca.Function("throw_jacobians", [x, u], [ca.jacobian(f, x), ca.jacobian(f, u)])
         Q = np.diag(q)
         R = np.diag([w.thrust, w.rate])
-        As, Bs = [], []
-        for k in range(self.N):
-            xk = np.concatenate([self.s_ref[k], self.u_ref[k]]) if self.lagged else self.s_ref[k]
-            A, B = (np.asarray(m) for m in jac(xk, self.u_cmd_ref[k]))
-            Ad, Bd = c2d(A, B, self.dt)
-            As.append(Ad)
-            Bs.append(Bd)
-        return tvlqr(As, Bs, Q, R, w.final_scale * Q)
+        # the linearisation at every step in one call: the nodes as columns, the
+        # Jacobians side by side (one call per step was most of the set-up)
+        N, nx = self.N, x.shape[0]
+        xs = np.hstack([self.s_ref[:N], self.u_ref[:N]]) if self.lagged else self.s_ref[:N]
+        A_all, B_all = jac.map(N)(xs.T, self.u_cmd_ref[:N].T)
+        As = np.asarray(A_all).reshape(nx, N, nx).transpose(1, 0, 2)
+        Bs = np.asarray(B_all).reshape(nx, N, 2).transpose(1, 0, 2)
+        Ad, Bd = c2d(As, Bs, self.dt)
+        return tvlqr(Ad, Bd, Q, R, w.final_scale * Q)
 
     # ------------------------------------------------------------------ run
 

@@ -574,3 +574,51 @@ def test_the_recovery_backs_off_against_the_heading(plan, deg):
     )
     assert c == pytest.approx(c_ref, abs=1e-6)
     np.testing.assert_allclose(traj.p1, Rz @ ref.p1, atol=1e-9)
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    n_steps=st.integers(1, 6),
+    seed=st.integers(0, 2**32 - 1),
+    dt=st.floats(0.001, 0.05),
+)
+def test_c2d_of_a_stack_is_c2d_of_each(n_steps, seed, dt):
+    # the throw controller discretises its time-varying model's steps in one call
+    from flightstack.control.lqr import c2d
+
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(n_steps, 5, 5)) * 3.0
+    B = rng.normal(size=(n_steps, 5, 2))
+    Ad, Bd = c2d(A, B, dt)
+    assert Ad.shape == (n_steps, 5, 5) and Bd.shape == (n_steps, 5, 2)
+    for k in range(n_steps):
+        ad, bd = c2d(A[k], B[k], dt)
+        np.testing.assert_allclose(Ad[k], ad, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(Bd[k], bd, rtol=1e-12, atol=1e-14)
+    # a pure integrator's exact discretisation: x+ = x + B u dt
+    Ad0, Bd0 = c2d(np.zeros((n_steps, 5, 5)), B, dt)
+    np.testing.assert_allclose(Ad0, np.broadcast_to(np.eye(5), Ad0.shape), atol=1e-15)
+    np.testing.assert_allclose(Bd0, B * dt, rtol=1e-12)
+
+
+def test_throw_gains_are_the_linearisation_at_each_step(plan, balance):
+    # the batched design against one step linearised and discretised by hand
+    import casadi as ca
+
+    from flightstack.control.lqr import c2d, tvlqr
+
+    ctl = ThrowController(plan, VEHICLE, POLE.L, CONTROL.throw, DT, balance)
+    w, taus = CONTROL.throw, np.array([VEHICLE.thrust_tau, VEHICLE.rate_tau])
+    s, lag, u = ca.SX.sym("s", 7), ca.SX.sym("w", 2), ca.SX.sym("u", 2)
+    x = ca.vertcat(s, lag)
+    f = ca.vertcat(throw_dynamics_2d(s, lag, POLE.L), (u - lag) / ca.DM(taus))
+    jac = ca.Function("j", [x, u], [ca.jacobian(f, x), ca.jacobian(f, u)])
+    As, Bs = [], []
+    for k in range(ctl.N):
+        A, B = (np.asarray(m) for m in jac(np.r_[ctl.s_ref[k], ctl.u_ref[k]], ctl.u_cmd_ref[k]))
+        Ad, Bd = c2d(A, B, DT)
+        As.append(Ad)
+        Bs.append(Bd)
+    Q = np.diag([w.x, w.z, w.vx, w.vz, w.theta, w.alpha, w.alpha_dot, 0.0, 0.0])
+    K = tvlqr(As, Bs, Q, np.diag([w.thrust, w.rate]), w.final_scale * Q)
+    np.testing.assert_allclose(ctl.K, K, rtol=1e-10, atol=1e-10)

@@ -7,6 +7,8 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
 from planner.config import load_planner_configs
@@ -120,6 +122,23 @@ def test_state_at_matches_nodes_and_the_model_between_them(plan):
         t = t0 + s * (t1 - t0)
         np.testing.assert_allclose(plan.state_at(t), sol.sol(t), atol=1e-5)
     np.testing.assert_allclose(plan.state_at(plan.T + 5), plan.state[-1])
+
+
+@settings(
+    max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(ts=st.lists(st.floats(-1.0, 4.0), min_size=1, max_size=40))
+def test_states_and_inputs_at_many_times_are_those_at_each(plan, ts):
+    # the throw controller's reference on its tick grid, in one pass
+    states, inputs = plan.states_at(ts), plan.inputs_at(ts)
+    assert states.shape == (len(ts), 7) and inputs.shape == (len(ts), 2)
+    for t, s, u in zip(ts, states, inputs, strict=True):
+        np.testing.assert_allclose(s, plan.state_at(t), rtol=1e-13, atol=1e-13)
+        np.testing.assert_array_equal(u, plan.input_at(t))
+
+
+def test_states_at_the_nodes_are_the_nodes(plan):
+    np.testing.assert_allclose(plan.states_at(plan.t), plan.state, rtol=1e-13, atol=1e-13)
 
 
 def test_a_plan_says_which_inner_loop_it_was_made_for(plan):
