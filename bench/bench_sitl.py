@@ -38,7 +38,9 @@ import socket, struct, sys, time
 from pymavlink.dialects.v20 import common as mav
 port, until_ms = int(sys.argv[1]), int(sys.argv[2])
 natnet = (sys.argv[3], int(sys.argv[4]))
+polls = sys.argv[5] == "poll"  # spin on the socket, as flightstack's lockstep loop waits
 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM); s.bind(("127.0.0.1", port))
+s.setblocking(not polls)
 n = socket.socket(socket.AF_INET, socket.SOCK_DGRAM); n.bind(("127.0.0.1", 0))
 n.setblocking(False)
 n.sendto(struct.pack("<HH", 0, 0), natnet)  # NAT_CONNECT; frames are drained every marker
@@ -49,7 +51,10 @@ hb = bytes(mav.MAVLink_heartbeat_message(18, 8, 0, 0, 0, 3).pack(packer))
 first = peer = None
 markers = 0
 while True:
-    data, addr = s.recvfrom(65536)
+    try:
+        data, addr = s.recvfrom(65536)
+    except BlockingIOError:
+        continue
     if peer is None:
         peer = addr
         s.sendto(hb, peer)
@@ -61,7 +66,7 @@ while True:
             ms = struct.unpack_from("<I", data[i + 10 : i + 10 + plen] + bytes(12), 8)[0]
             now = time.perf_counter()
             if first is None:
-                first = (now, ms)
+                first = (now, ms, time.process_time())
             markers += 1
             sp = mav.MAVLink_set_attitude_target_message(ms, 1, 1, 128, [1, 0, 0, 0], 0, 0, 0, 0.52)
             s.sendto(bytes(sp.pack(packer)), peer)
@@ -74,7 +79,7 @@ while True:
             if ms % 1000 == 0:
                 n.sendto(struct.pack("<HH", 10, 0), natnet)  # keep-alive
             if ms >= until_ms:
-                sim, cpu = (ms - first[1]) / 1000, time.process_time()
+                sim, cpu = (ms - first[1]) / 1000, time.process_time() - first[2]
                 print(f"{sim} {now - first[0]} {markers} {frames} {cpu}", flush=True)
                 sys.exit(0)
         i += 12 + plen + (13 if data[i + 2] & 1 else 0)
@@ -87,7 +92,11 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def bench_lockstep(sim_s: float) -> dict:
+def bench_lockstep(sim_s: float, client_polls: bool = False) -> dict:
+    """``client_polls``: the client spins on its socket between markers (as the flight
+    stack's lockstep loop does) instead of blocking in ``recvfrom``: no wake-up of a
+    sleeping process per marker (on this VM a send that wakes its receiver costs
+    17-32 us against 5 us to one that polls, and the woken process runs cold)."""
     port = free_port()
     cfg = load_sitl_config(
         None,
@@ -99,8 +108,9 @@ def bench_lockstep(sim_s: float) -> dict:
         mavlink_urls=[f"udpout:127.0.0.1:{port}"], duration=sim_s,
     )  # fmt: skip
     host, nport = srv.natnet_address
+    how = "poll" if client_polls else "block"
     client = subprocess.Popen(
-        [sys.executable, "-c", CLIENT, str(port), str(round(sim_s * 1000)), host, str(nport)],
+        [sys.executable, "-c", CLIENT, str(port), str(round(sim_s * 1000)), host, str(nport), how],
         stdout=subprocess.PIPE,
         text=True,
     )
@@ -294,12 +304,15 @@ def main() -> int:
     load = os.getloadavg()[0]
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"load {load:.2f}, Python {platform.python_version()}")  # fmt: skip
-    runs = []
-    for _ in range(0 if args.realtime_only else args.repeat):
-        ls = bench_lockstep(args.sim_s)
-        runs.append(ls)
+    runs: dict[bool, list] = {False: [], True: []}
+    for k in range(0 if args.realtime_only else 2 * args.repeat):
+        polls = k % 2 == 1  # alternate: the host's speed drifts from minute to minute
+        ls = bench_lockstep(args.sim_s, polls)
+        runs[polls].append(ls)
+        client = "client polls" if polls else "client blocks"
         print(
-            f"lockstep 1 kHz physics / 200 Hz mocap / 100 Hz setpoints: {ls['sim_s']:.1f} sim s "
+            f"lockstep 1 kHz physics / 200 Hz mocap / 100 Hz setpoints, {client}: "
+            f"{ls['sim_s']:.1f} sim s "
             f"in {ls['wall_s']:.2f} wall s = {ls['rtf']:.1f}x real time (target >= 50x); "
             f"{ls['markers']} markers, {ls['natnet_frames']} NatNet frames received, "
             f"{ls['lockstep_timeouts']} timeouts"
@@ -310,12 +323,13 @@ def main() -> int:
             f"core each {1e4 / max(srv_us, cl_us):.0f}x, on one shared core "
             f"{1e4 / (srv_us + cl_us):.0f}x"
         )
-    if len(runs) > 1:
-        rtfs = [r["rtf"] for r in runs]
-        print(
-            f"lockstep RTF over {len(runs)} runs: median {np.median(rtfs):.1f}x "
-            f"(min {min(rtfs):.1f}x, max {max(rtfs):.1f}x)"
-        )
+    for polls, rs in runs.items():
+        if len(rs) > 1:
+            rtfs = [r["rtf"] for r in rs]
+            print(
+                f"lockstep RTF, client {'polls' if polls else 'blocks'}, over {len(rs)} runs: "
+                f"median {np.median(rtfs):.1f}x (min {min(rtfs):.1f}x, max {max(rtfs):.1f}x)"
+            )
     for demo in () if args.realtime_only else (False, True):
         tick = bench_tick_cpu(3000, demo)
         what = "demo load (truth log, ODOMETRY, OFFBOARD)" if demo else "bench load"
