@@ -366,6 +366,22 @@ class TimingConfig:
         return self.busy_wait and spinwait.available_cpus() >= 2
 
 
+@dataclass(frozen=True)
+class LogConfig:
+    """[log]: the run log (run.mcap)."""
+
+    writer: str = param(
+        "thread",
+        unit="-",
+        choices=("thread", "process"),
+        doc="who writes run.mcap: a thread of the loop's process, or a writer process (the "
+        "loop's process only encodes the messages; MCAP records, compression and summary run "
+        "on another CPU, and the file is finished, summary included, even if the loop's "
+        "process is killed; its ~0.1 s start-up competes with a short lockstep flight)",
+        source="runlog/sink.py; bench/README.md: tenth session",
+    )
+
+
 # --------------------------------------------------------------------------- mocap
 
 
@@ -416,6 +432,7 @@ class ExperimentConfig:
     safety: SafetyConfig = section(SafetyConfig)
     mocap: MocapClientConfig = section(MocapClientConfig)
     timing: TimingConfig = section(TimingConfig)
+    log: LogConfig = section(LogConfig)
     link: LinkConfig = section(LinkConfig)
     estimator: EstimatorConfig = section(EstimatorConfig)
 

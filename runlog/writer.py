@@ -13,6 +13,10 @@ least every ``flush_interval_s`` of wall time (default 0.25 s), so after
 ``kill -9`` everything written more than about that long ago is on disk (the
 kernel's page cache survives the process; no fsync is needed for that), and
 :func:`runlog.read` reads a file without footer or with a truncated last record.
+
+``writer="process"``: the thread (and ``write_pending``) only encode; the MCAP
+records, compression and summary are made by a writer process (:mod:`runlog.sink`),
+off this process's GIL and CPU, which also finishes the file if this process dies.
 """
 
 from __future__ import annotations
@@ -27,7 +31,6 @@ import logging
 import operator
 import os
 import platform
-import struct
 import subprocess
 import sys
 import threading
@@ -36,13 +39,9 @@ import weakref
 from pathlib import Path
 from typing import Any
 
-from mcap.opcode import Opcode
-from mcap.records import MessageIndex
-from mcap.well_known import MessageEncoding, SchemaEncoding
-from mcap.writer import CompressionType, Writer
-
 from runlog import foxglove
 from runlog.errors import LoggerClosedError, RunlogError, TopicError
+from runlog.mcapfile import COMPRESSION, McapFile
 from runlog.message import (
     JSON_SCHEMA_DIALECT,
     Message,
@@ -50,10 +49,13 @@ from runlog.message import (
     schema_document,
     viewer_problems,
 )
+from runlog.sink import WriterProcess
 
 _log = logging.getLogger(__name__)
 
 CLOCKS = ("sim", "unix")
+#: where the file is written: a thread of the logging process, or a process of its own
+WRITERS = ("thread", "process")
 EVENTS_TOPIC = "/events"
 PACKAGE = "pole-acrobatics"
 _META = object()
@@ -164,102 +166,6 @@ def _package_version() -> str:
 _SLICE_S = 0.0001
 _YIELD_S = 0.00002
 
-#: a Message record's head: opcode, record length, channel id, sequence, log, publish time
-_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
-
-
-class _ChunkCompressor:
-    """What ``mcap.writer`` calls as ``zstandard.compress`` to compress a chunk: a
-    compressor made once per thread, at level 1. The module function makes a new
-    context per call, holds the GIL for much of its ~1.5 ms per 256 KiB chunk (the
-    writer thread compressing stalled the control loop, ~20 times a flight) and at
-    level 3 made larger chunks of our records than level 1 does in ~0.9 ms. Everything
-    else of ``zstandard`` passes through; the output is an ordinary zstd frame."""
-
-    def __init__(self, module: Any) -> None:
-        self._module = module
-        self._local = threading.local()
-
-    def compress(self, data: bytes) -> bytes:
-        compressor = getattr(self._local, "compressor", None)
-        if compressor is None:  # a ZstdCompressor is not for two threads at once
-            compressor = self._local.compressor = self._module.ZstdCompressor(level=1)
-        return compressor.compress(data)
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._module, name)
-
-
-def _install_chunk_compressor() -> None:
-    import mcap.writer as mcap_writer
-
-    module = getattr(mcap_writer, "zstandard", None)
-    if module is not None and not isinstance(module, _ChunkCompressor):
-        mcap_writer.zstandard = _ChunkCompressor(module)
-
-
-_install_chunk_compressor()
-
-
-class _McapWriter(Writer):
-    """mcap's Writer with a cheaper :meth:`add_message` for chunked files.
-
-    mcap 1.x's ``add_message`` builds a record object and packs it field by field,
-    about half of the writer thread's time per message. This packs the same Message
-    record in one go and keeps the same statistics and chunk index, in the Writer's
-    own state; if that state is not as expected (another mcap version), the
-    library's method is used.
-    """
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        builder = getattr(self, "_Writer__chunk_builder", None)
-        record_writer = getattr(builder, "record_writer", None)
-        self._fast = (
-            builder is not None
-            and hasattr(self, "_Writer__statistics")
-            and hasattr(self, "_Writer__finalize_chunk")
-            and hasattr(self, "_Writer__chunk_size")
-            and hasattr(builder, "message_indices")
-            and hasattr(record_writer, "_buffer")
-        )
-
-    def add_message(
-        self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0
-    ) -> None:
-        if not self._fast:
-            super().add_message(channel_id, log_time, data, publish_time, sequence)
-            return
-        # Writer.add_message's statistics ...
-        stats = self._Writer__statistics
-        if stats.message_count == 0 or log_time < stats.message_start_time:
-            stats.message_start_time = log_time
-        if log_time > stats.message_end_time:
-            stats.message_end_time = log_time
-        stats.channel_message_counts[channel_id] += 1
-        stats.message_count += 1
-        # ... ChunkBuilder.add_message's chunk times and message index ...
-        chunk = self._Writer__chunk_builder
-        if chunk.num_messages == 0 or log_time < chunk.message_start_time:
-            chunk.message_start_time = log_time
-        if log_time > chunk.message_end_time:
-            chunk.message_end_time = log_time
-        index = chunk.message_indices.get(channel_id)
-        if index is None:
-            index = chunk.message_indices[channel_id] = MessageIndex(channel_id, [])
-        buf = chunk.record_writer._buffer
-        index.records.append((log_time, buf.tell()))
-        chunk.num_messages += 1
-        # ... and Message.write's bytes
-        head = _MESSAGE_HEAD.pack(
-            Opcode.MESSAGE, 22 + len(data), channel_id, sequence, log_time, publish_time
-        )
-        buf.write(head)
-        buf.write(data)
-        if buf.tell() > self._Writer__chunk_size:  # Writer.__maybe_finalize_chunk
-            self._Writer__finalize_chunk()
-
-
 #: Niceness of the writer thread: the loop that logs (a control loop, the SITL's step)
 #: must win a contended core; the writer catches up when it is idle (lockstep demo on
 #: 2 cores: ~+18 % real-time factor). Its queue still bounds what a starved writer drops.
@@ -307,6 +213,7 @@ class RunLogger:
         chunk_size: int = 256 * 1024,
         flush_interval_s: float = 0.25,
         compression: str = "zstd",
+        writer: str = "thread",
     ) -> None:
         if clock not in CLOCKS:
             raise RunlogError(f"clock must be one of {CLOCKS}, got {clock!r}")
@@ -314,33 +221,36 @@ class RunLogger:
             raise RunlogError(f"queue_size must be >= 1, got {queue_size}")
         if not flush_interval_s > 0:
             raise RunlogError(f"flush_interval_s must be > 0, got {flush_interval_s}")
-        comp = {
-            "zstd": CompressionType.ZSTD,
-            "lz4": CompressionType.LZ4,
-            "none": CompressionType.NONE,
-        }
-        if compression not in comp:
-            raise RunlogError(f"compression must be one of {sorted(comp)}, got {compression!r}")
+        if compression not in COMPRESSION:
+            raise RunlogError(
+                f"compression must be one of {sorted(COMPRESSION)}, got {compression!r}"
+            )
+        if writer not in WRITERS:
+            raise RunlogError(f"writer must be one of {WRITERS}, got {writer!r}")
         self.path = Path(path)
         self.clock = clock
+        self.writer = writer
         self.flush_interval_s = float(flush_interval_s)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = open(self.path, "wb")  # owned until close()
+            file = open(self.path, "wb")  # owned until close() (or by the writer process)
         except OSError as exc:
             raise RunlogError(f"cannot open log file {self.path}: {exc.strerror or exc}") from exc
-        self._writer = _McapWriter(
-            self._file,
-            chunk_size=chunk_size,
-            compression=comp[compression],
-        )
-        self._writer.start(profile="", library=f"runlog ({PACKAGE} {_package_version()})")
+        library = f"runlog ({PACKAGE} {_package_version()})"
+        # where the MCAP records are made: here (the writer thread and write_pending),
+        # or in a writer process fed the encoded messages (runlog.sink)
+        if writer == "process":
+            self._out: McapFile | WriterProcess = WriterProcess(
+                file, chunk_size, compression, library, self.flush_interval_s
+            )
+        else:
+            self._out = McapFile(file, chunk_size, compression, library)
         self.run = self._run_record(run or {})
-        self._writer.add_metadata(
+        self._out.metadata(
             "run", {k: json.dumps(v, default=_json_config_default) for k, v in self.run.items()}
         )
-        self._writer.add_metadata("clock", {"name": clock, "unit": "ns"})
-        self._writer.flush()
+        self._out.metadata("clock", {"name": clock, "unit": "ns"})
+        self._out.flush()
 
         # deque append/popleft are atomic under the GIL: no lock on the hot path.
         self._buffer: collections.deque[Any] = collections.deque()
@@ -495,6 +405,7 @@ class RunLogger:
             while n < limit and (buf or priority):
                 self._write_one(priority.popleft() if priority else buf.popleft())
                 n += 1
+            self._out.ship()  # the writer process's records: into the pipe now and then
         except OSError as exc:  # as the writer thread: count, the caller goes on
             self.errors += 1
             if self.errors <= 10:
@@ -544,14 +455,17 @@ class RunLogger:
             while self._buffer:  # a write racing with close() is counted, not lost silently
                 self._count_drop(self._buffer.popleft()[1])
             try:
-                self._writer.add_metadata(
+                self._out.metadata(
                     "runlog_stats", {k: json.dumps(v) for k, v in self.stats().items()}
                 )
-                self._writer.finish()
+            except OSError as exc:
+                _log.error("runlog could not finish %s: %s", self.path, exc)
+            try:
+                self._out.finish()  # closes the file (the writer process: once it has)
             except (OSError, ValueError) as exc:
+                self.errors += 1
                 _log.error("runlog could not finish %s: %s", self.path, exc)
             finally:
-                self._file.close()
                 _open_loggers.discard(self)
         self._thread.join(timeout_s)  # it exits at its next look (nothing left for it)
         if self._thread.is_alive():
@@ -588,17 +502,12 @@ class RunLogger:
         return spec
 
     def _channel(self, spec: _Topic, topic: str) -> int:
-        schema_id = self._writer.register_schema(
-            name=spec.schema_name, encoding=SchemaEncoding.JSONSchema, data=spec.schema
-        )
-        spec.channel_id = self._writer.register_channel(
-            topic=topic, message_encoding=MessageEncoding.JSON, schema_id=schema_id
-        )
+        spec.channel_id = self._out.channel(topic, spec.schema_name, spec.schema)
         return spec.channel_id
 
     def _write_one(self, item: tuple[Any, ...]) -> None:
         if item[0] is _META:
-            self._writer.add_metadata(item[1], item[2])
+            self._out.metadata(item[1], item[2])
             return
         spec, topic, msg, t = item
         try:
@@ -609,9 +518,9 @@ class RunLogger:
                 _log.error("runlog cannot encode a message on %s: %s", topic, exc)
             return
         channel = spec.channel_id if spec.channel_id is not None else self._channel(spec, topic)
-        self._writer.add_message(
-            channel_id=channel, log_time=t, data=data, publish_time=t, sequence=spec.sequence
-        )
+        if self._out.message(channel, t, data, spec.sequence) is False:
+            self._count_drop(topic)  # the writer process's backlog is full
+            return
         spec.sequence += 1
         self.written += 1
         self._dirty = True
@@ -659,9 +568,11 @@ class RunLogger:
                                 self._write_one(buf.popleft())
                         now = time.monotonic()
                         if now - last_flush >= self.flush_interval_s:
-                            self._writer.flush()
+                            self._out.flush()
                             last_flush = now = time.monotonic()
                             self._dirty = False
+                        else:
+                            self._out.ship()
                     if buf or priority:
                         # A thread waiting for the GIL (the control loop, woken by its
                         # socket) gets it from CPython only after the 5 ms switch
@@ -673,7 +584,7 @@ class RunLogger:
                     self._report_drops()
                     now = time.monotonic()
                     if self._dirty and (stopping or now - last_flush >= self.flush_interval_s):
-                        self._writer.flush()
+                        self._out.flush()
                         last_flush = now
                         self._dirty = False
             except OSError as exc:  # disk full, file gone: count, keep draining

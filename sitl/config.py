@@ -350,6 +350,20 @@ PILOT_MODES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 7: "STABILIZED"}
 
 
 @dataclass(frozen=True)
+class LogConfig:
+    """[log]: the truth log (``--log sitl.mcap``)."""
+
+    writer: str = param(
+        "thread",
+        unit="-",
+        choices=("thread", "process"),
+        doc="who writes the truth log: a thread of the SITL's process, or a writer process "
+        "(the SITL only encodes the records; MCAP, compression and summary run on another "
+        "CPU, and the file is finished even if the SITL is killed)",
+    )
+
+
+@dataclass(frozen=True)
 class SitlConfig:
     """``sitl.toml`` as a whole."""
 
@@ -361,6 +375,7 @@ class SitlConfig:
     links: LinksConfig = section(LinksConfig)
     physics: PhysicsConfig = section(PhysicsConfig)
     mocap: MocapConfig = section(MocapConfig)
+    log: LogConfig = section(LogConfig)
     inject: tuple[InjectConfig, ...] = field(default_factory=tuple)
 
     def validate(self) -> None:

@@ -185,7 +185,12 @@ class SitlServer:
                 "clock_mode": cfg.clock.mode,
                 **run_meta,
             }
-            self.logger = RunLogger(log_path, clock="sim" if self.lockstep else "unix", run=run)
+            self.logger = RunLogger(
+                log_path,
+                clock="sim" if self.lockstep else "unix",
+                run=run,
+                writer=cfg.log.writer,
+            )
 
     # ------------------------------------------------------------------ public API
 

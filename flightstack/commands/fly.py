@@ -148,7 +148,9 @@ def fly(args: argparse.Namespace, progress=None, link=None, plan=None):
             "plan": {"T": plan.T, "L": plan.L, "s_T": plan.final_state().tolist(),
                      "path": args.plan},
         }  # fmt: skip
-        logger = RunLogger(args.log, clock="sim" if args.lockstep else "unix", run=run_meta)
+        logger = RunLogger(
+            args.log, clock="sim" if args.lockstep else "unix", run=run_meta, writer=exp.log.writer
+        )
         logger.add_metadata("plan", plan.to_json())
         unix_offset = None if args.lockstep else time.time() - time.monotonic()
         experiment = Experiment(

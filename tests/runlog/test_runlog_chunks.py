@@ -9,7 +9,7 @@ import mcap.writer
 import zstandard
 
 import runlog  # noqa: F401  (installs the compressor)
-from runlog.writer import _ChunkCompressor
+from runlog.mcapfile import _ChunkCompressor
 
 
 def test_mcap_compresses_chunks_with_a_compressor_per_thread():

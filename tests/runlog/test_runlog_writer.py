@@ -20,8 +20,14 @@ from runlog_types import Everything, Mode, TruthPole, Vec
 
 import runlog
 from runlog import LoggerClosedError, RunlogError, RunLogger, TopicError, foxglove, to_ns
+from runlog.mcapfile import _McapWriter
 from runlog.message import viewer_problems
-from runlog.writer import _McapWriter
+
+
+@pytest.fixture(params=["thread", "process"])
+def writer(request) -> str:
+    """Where the file is written: the logging process's thread, or a writer process."""
+    return request.param
 
 
 def _pole(t: float, nan: bool = False) -> TruthPole:
@@ -43,9 +49,11 @@ DICT_SCHEMA = {
 }
 
 
-def test_every_message_validates_against_its_channel_schema(tmp_path) -> None:
+def test_every_message_validates_against_its_channel_schema(tmp_path, writer) -> None:
     path = tmp_path / "run.mcap"
-    with RunLogger(path, clock="sim", run={"config": {"vehicle": {"mass": 1.2}}, "seed": 7}) as log:
+    with RunLogger(
+        path, writer=writer, clock="sim", run={"config": {"vehicle": {"mass": 1.2}}, "seed": 7}
+    ) as log:
         log.register("/telemetry/ATTITUDE", "mavlink.ATTITUDE", DICT_SCHEMA)
         for k in range(200):
             t = k * 0.01
@@ -113,10 +121,10 @@ def test_every_message_validates_against_its_channel_schema(tmp_path) -> None:
     assert reader.schemas["/truth/pole"][0] == "pole_acrobatics.TruthPole"
 
 
-def test_round_trip_preserves_values_times_and_order(tmp_path) -> None:
+def test_round_trip_preserves_values_times_and_order(tmp_path, writer) -> None:
     path = tmp_path / "rt.mcap"
     sent = [_pole(k * 0.0025) for k in range(500)]
-    with RunLogger(path) as log:
+    with RunLogger(path, writer=writer) as log:
         for m in sent:
             log.write("/truth/pole", m, to_ns(m.t))
     got = list(runlog.read(path))
@@ -124,9 +132,11 @@ def test_round_trip_preserves_values_times_and_order(tmp_path) -> None:
     assert [TruthPole.from_dict(d) for _, _, d in got] == sent
 
 
-def test_run_and_clock_metadata(tmp_path) -> None:
+def test_run_and_clock_metadata(tmp_path, writer) -> None:
     path = tmp_path / "meta.mcap"
-    with RunLogger(path, clock="unix", run={"config": {"a": [1, 2]}, "seed": 3}) as log:
+    with RunLogger(
+        path, writer=writer, clock="unix", run={"config": {"a": [1, 2]}, "seed": 3}
+    ) as log:
         log.add_metadata("plan", {"T": 2.5, "format": "pole-throw-plan/1"})
         log.add_metadata("clock", {"jitter": {"p99_ms": 0.2}})  # merges, hides nothing
     run = runlog.read_run(path)
@@ -138,9 +148,9 @@ def test_run_and_clock_metadata(tmp_path) -> None:
     assert runlog.decode_metadata(meta["runlog_stats"])["dropped"] == 0
 
 
-def test_event_fields_follow_foxglove_log(tmp_path) -> None:
+def test_event_fields_follow_foxglove_log(tmp_path, writer) -> None:
     path = tmp_path / "ev.mcap"
-    with RunLogger(path) as log:
+    with RunLogger(path, writer=writer) as log:
         log.event("armed", 1_500_000_001, level="WARN", name="sitl")
         log.event("landed", 2_000_000_000, level=1, name="sitl", file="x.py", line=9)
     events = [d for _, _, d in runlog.read(path)]
@@ -170,10 +180,10 @@ class _Blocker:
         return [0.0]
 
 
-def test_full_queue_drops_are_counted_and_reported(tmp_path) -> None:
+def test_full_queue_drops_are_counted_and_reported(tmp_path, writer) -> None:
     path = tmp_path / "drops.mcap"
     blocker = _Blocker()
-    log = RunLogger(path, queue_size=2)
+    log = RunLogger(path, writer=writer, queue_size=2)
     log.register("/x", "test.X", {"type": "object"})
     assert log.write("/x", {"v": blocker}, 0)
     assert blocker.entered.wait(10.0)  # the writer is stuck inside the first message
@@ -216,9 +226,9 @@ def test_bad_use_raises_clear_errors(tmp_path) -> None:
     log.close()  # idempotent
 
 
-def test_unencodable_value_is_counted_not_fatal(tmp_path) -> None:
+def test_unencodable_value_is_counted_not_fatal(tmp_path, writer) -> None:
     path = tmp_path / "err.mcap"
-    with RunLogger(path) as log:
+    with RunLogger(path, writer=writer) as log:
         log.register("/x", "test.X", {"type": "object"})
         log.write("/x", {"v": object()}, 0)
         log.write("/x", {"v": 1}, 1)
@@ -226,9 +236,9 @@ def test_unencodable_value_is_counted_not_fatal(tmp_path) -> None:
     assert [d for _, _, d in runlog.read(path)] == [{"v": 1}]
 
 
-def test_concurrent_writers_lose_nothing(tmp_path) -> None:
+def test_concurrent_writers_lose_nothing(tmp_path, writer) -> None:
     path = tmp_path / "mt.mcap"
-    with RunLogger(path) as log:
+    with RunLogger(path, writer=writer) as log:
 
         def worker(k: int) -> None:
             for i in range(500):
@@ -294,13 +304,13 @@ def test_writer_thread_runs_nicer_than_the_loop_that_logs(tmp_path):
         log.close()
 
 
-def test_write_pending_beside_the_writer_thread_keeps_order_and_loses_nothing(tmp_path):
+def test_write_pending_beside_the_writer_thread_keeps_order_and_loses_nothing(tmp_path, writer):
     """A lockstep loop encodes in its waits (write_pending) while the writer thread
     also drains: every message once, in write order, sequence numbers unbroken."""
     path = tmp_path / "pending.mcap"
     sent = [_pole(k * 0.001) for k in range(3000)]
     by_caller = 0
-    with RunLogger(path, flush_interval_s=0.01) as log:
+    with RunLogger(path, writer=writer, flush_interval_s=0.01) as log:
         assert log.write_pending() == 0  # nothing queued
         for k, m in enumerate(sent):
             log.write("/truth/pole", m, to_ns(m.t))

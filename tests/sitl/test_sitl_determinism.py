@@ -33,10 +33,14 @@ def setpoint(t):
     return (0.3 * math.sin(7 * t), 0.8 * math.sin(5 * t), 0.0), HOVER + 0.05 * math.sin(3 * t)
 
 
-def fly(tmp_path, name, seed):
+def fly(tmp_path, name, seed, writer="thread"):
     conn = client()
     path = tmp_path / f"{name}.mcap"
-    overrides = {"seed": seed, "links": {"offboard": {"up": FAULTS, "down": FAULTS}}}
+    overrides = {
+        "seed": seed,
+        "links": {"offboard": {"up": FAULTS, "down": FAULTS}},
+        "log": {"writer": writer},
+    }
     with running_sitl(
         [client_port(conn)], overrides, inject=INJECT, duration=2.5, log_path=path
     ) as srv:
@@ -65,6 +69,19 @@ def test_same_seed_same_truth(tmp_path):
         assert kind in texts
     c, _ = fly(tmp_path, "c", seed=8)  # other faults hit other setpoints
     assert truth(c) != ta
+
+
+def test_a_writer_process_writes_the_same_truth_log(tmp_path):
+    # [log] writer = "process": the records made in another process, the same file content
+    a, _ = fly(tmp_path, "thread", seed=7)
+    b, _ = fly(tmp_path, "process", seed=7, writer="process")
+    assert len(truth(a)) > 3 * 200 * 2
+    # every topic: truth, telemetry, events (events go to the file before the queued
+    # records, whenever the writer drains: the interleaving of topics is the writer's)
+    by_topic = lambda recs: sorted(recs, key=lambda r: r[0])  # noqa: E731  (stable)
+    assert by_topic(a) == by_topic(b)
+    reader = runlog.LogReader(tmp_path / "process.mcap")
+    assert len(list(reader)) == len(b) and reader.complete  # footer reached
 
 
 def test_uplink_delay_shifts_the_response_in_sim_time(tmp_path):

@@ -1,0 +1,148 @@
+"""RunLogger(writer="process"): the file made by a writer process (runlog.sink) — when
+the logging process dies, when the writer process dies, Ctrl-C, bad use."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+from runlog_types import TruthPole
+
+import runlog
+from runlog import RunlogError, RunLogger
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _pole(k: int) -> TruthPole:
+    return TruthPole(k * 0.001, [0.0, 0.0, 1.0], [0.1], [0.0], [0.0], True)
+
+
+def _gone(pid: int, timeout_s: float = 10.0) -> bool:
+    """The process ``pid`` (not our child: nobody else reaps those) has ended."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return True
+        time.sleep(0.01)
+    return False
+
+
+CHILD = textwrap.dedent(
+    """
+    import sys, time
+    sys.path.insert(0, {tests!r})
+    from runlog_types import TruthPole
+    from runlog import RunLogger
+    log = RunLogger(sys.argv[1], run={{"seed": 1}}, writer="process")
+    print("writer", log._out.pid, flush=True)
+    k = 0
+    start = time.monotonic()
+    while True:
+        log.write("/truth/pole", TruthPole(k * 0.001, [0.0, 0.0, 1.0], [], [], [], True), k)
+        if k % 20 == 0:
+            log.write_pending(100)  # encoded and handed over, as a lockstep loop's waits do
+            print(k, time.monotonic() - start, flush=True)
+        k += 1
+        time.sleep(0.001)
+    """
+)
+
+
+def test_sigkill_of_the_logging_process_leaves_a_finished_file(tmp_path: Path) -> None:
+    """The writer process sees its pipe end and finishes the file: summary included,
+    everything handed to it (older than the hand-over interval) in it."""
+    path = tmp_path / "killed.mcap"
+    script = tmp_path / "child.py"
+    script.write_text(CHILD.format(tests=str(Path(__file__).parent)))
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.Popen(
+        [sys.executable, str(script), str(path)], stdout=subprocess.PIPE, text=True, env=env
+    )
+    progress: list[tuple[int, float]] = []
+    try:
+        assert proc.stdout is not None
+        writer_pid = int(proc.stdout.readline().split()[1])
+        for line in proc.stdout:
+            k, elapsed = line.split()
+            progress.append((int(k), float(elapsed)))
+            if float(elapsed) > 1.5:
+                break
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        proc.stdout.close()
+    assert proc.returncode == -signal.SIGKILL
+    assert _gone(writer_pid), "the writer process outlived its logger's process"
+    reader = runlog.LogReader(path)
+    seqs = [r.log_time_ns for r in reader]
+    assert reader.complete  # summary and footer: the writer process finished it
+    assert reader.metadata["run"]["seed"] == "1"
+    assert seqs == list(range(len(seqs)))  # an unbroken prefix
+    # everything handed over more than 0.2 s before the kill (hand-over every 20
+    # messages, shipped at most 10 ms later)
+    last_elapsed = progress[-1][1]
+    handed = [k for k, e in progress if e <= last_elapsed - 0.2]
+    assert handed and seqs[-1] >= handed[-1]
+
+
+def test_a_dead_writer_process_is_counted_and_the_logger_still_closes(tmp_path: Path) -> None:
+    path = tmp_path / "orphan.mcap"
+    log = RunLogger(path, writer="process", flush_interval_s=0.05)
+    for k in range(200):
+        log.write("/truth/pole", _pole(k), k)
+    log.write_pending(1000)
+    log._out.flush()
+    time.sleep(0.3)  # the writer process has written and flushed them
+    os.kill(log._out.pid, signal.SIGKILL)
+    assert log._out._proc.wait(5) == -signal.SIGKILL
+    for k in range(200, 400):
+        log.write("/truth/pole", _pole(k), k)
+    t0 = time.monotonic()
+    log.close()
+    assert time.monotonic() - t0 < 5.0
+    assert log.errors >= 1  # the broken pipe, not silence
+    reader = runlog.LogReader(path)
+    seqs = [r.log_time_ns for r in reader]
+    assert not reader.complete
+    assert seqs == list(range(200))  # what it had flushed before it died
+
+
+def test_ctrl_c_is_the_logging_processs_to_handle(tmp_path: Path) -> None:
+    """SIGINT (the terminal sends it to the whole group) does not end the writer
+    process; the file is finished when the logger closes."""
+    path = tmp_path / "sigint.mcap"
+    log = RunLogger(path, writer="process")
+    for k in range(50):
+        log.write("/truth/pole", _pole(k), k)
+    time.sleep(0.3)  # the child has started (and set its signal handling)
+    os.kill(log._out.pid, signal.SIGINT)
+    time.sleep(0.1)
+    for k in range(50, 100):
+        log.write("/truth/pole", _pole(k), k)
+    log.close()
+    assert log.errors == 0
+    assert log._out._proc.returncode == 0  # it ended when its pipe did, not by the signal
+    reader = runlog.LogReader(path)
+    assert [r.log_time_ns for r in reader] == list(range(100))
+    assert reader.complete
+    assert reader.metadata["runlog_stats"]["written"] == "100"
+
+
+def test_the_writer_is_checked(tmp_path: Path) -> None:
+    with pytest.raises(RunlogError, match="writer must be one of .*'process'.*got 'fork'"):
+        RunLogger(tmp_path / "a.mcap", writer="fork")
+    (tmp_path / "file").write_text("")  # a file where the log's directory should be
+    with pytest.raises(RunlogError, match="cannot open log file"):
+        RunLogger(tmp_path / "file" / "b.mcap", writer="process")
