@@ -32,6 +32,11 @@ def _gone(pid: int, timeout_s: float = 10.0) -> bool:
             os.kill(pid, 0)
         except ProcessLookupError:
             return True
+        try:  # exited, not yet reaped by whoever adopted it (a container's init may not)
+            if Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z":
+                return True
+        except (OSError, IndexError):
+            pass
         time.sleep(0.01)
     return False
 
