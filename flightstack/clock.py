@@ -175,6 +175,10 @@ class RealTimeClock:
         }
 
 
+#: frame intervals whose median is the phase lock's frame period before it smooths
+_FIRST_INTERVALS = 9
+
+
 class MocapPhaseLock:
     """Keep real-time ticks just after a mocap frame arrives (issue 4: frame to setpoint).
 
@@ -210,6 +214,10 @@ class MocapPhaseLock:
         self.frame_period_s: float | None = None
         self._prev: tuple[int, float] | None = None  # (frame number, capture time)
         self._acquiring = acquire
+        # the first intervals' median, before the smoothing takes over: one odd first
+        # interval (3.8 ms of 5 at a real-time start) kept the smoothed period outside
+        # the 2 % that lock for ~25 ticks, their setpoints on frames up to 2.5 ms old
+        self._first_intervals: list[float] | None = []
 
     def frame(self, frame_number: int, t_capture: float) -> None:
         """A received frame: refines the frame period from the capture stamps."""
@@ -219,8 +227,15 @@ class MocapPhaseLock:
         dt = (t_capture - prev[1]) / (frame_number - prev[0])
         if not 1e-4 < dt < 0.1:
             return
+        first = self._first_intervals
+        if first is not None:
+            first.append(dt)
+            self.frame_period_s = sorted(first)[len(first) // 2]
+            if len(first) >= _FIRST_INTERVALS:
+                self._first_intervals = None
+            return
         fp = self.frame_period_s
-        self.frame_period_s = dt if fp is None else fp + 0.05 * (dt - fp)
+        self.frame_period_s = fp + 0.05 * (dt - fp)
 
     def locks(self) -> bool:
         """True when the tick period is (within 2 %) a whole number of frame periods."""

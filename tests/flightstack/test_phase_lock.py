@@ -112,3 +112,24 @@ def test_a_frame_counts_missing_only_when_older_than_half_a_period_before_it_was
     missing = lock.frame_missing(deadline, deadline + arrival)
     assert missing == (deadline + arrival < due - 0.5 * fp)
     assert lock.frame_missing(deadline, None)  # locked, nothing received yet
+
+
+@settings(max_examples=40, deadline=None)
+@given(odd=st.floats(0.001, 0.05), position=st.integers(0, 3))
+def test_an_odd_interval_among_the_first_frames_does_not_hold_the_lock_off(odd, position):
+    """A real-time start once gave 3.8 ms for the first of 5 ms intervals: the lock
+    must still lock (and acquire) within a few frames, on the true period."""
+    lock = MocapPhaseLock(0.01)
+    t, locked_at = 0.0, None
+    for k in range(1, 12):
+        t += odd if k - 1 == position else 0.005
+        lock.frame(k, t)
+        if locked_at is None and lock.locks():
+            locked_at = k
+    assert locked_at is not None and locked_at <= position + 3
+    assert math.isclose(lock.frame_period_s, 0.005, rel_tol=1e-9)
+    # and later the period follows the frames smoothly (a real rate change)
+    for k in range(12, 400):
+        t += 0.0049
+        lock.frame(k, t)
+    assert math.isclose(lock.frame_period_s, 0.0049, rel_tol=1e-3)
