@@ -16,6 +16,7 @@ Both return times on the link's clock base (sim seconds, or monotonic seconds), 
 
 from __future__ import annotations
 
+import collections
 import math
 import os
 import time
@@ -197,7 +198,21 @@ class MocapPhaseLock:
     the schedule's random start phase, up to half a frame period at ``max_step_s`` a
     tick left the first ~15 ticks' setpoints on a frame up to 5 ms old (the stream
     before OFFBOARD, where one longer or shorter setpoint period does no harm).
+
+    ``adapt``: ``lag_s`` is the most the lag may be; the lag in use is the frames' own
+    arrival jitter (the spread of receive less capture time over the last
+    ``ADAPT_FRAMES`` frames, to its ``ADAPT_QUANTILE``) plus ``ADAPT_MARGIN_S``, at
+    least ``ADAPT_MIN_S``: punctual frames (a quiet LAN, the SITL on a quiet host) are
+    used that much sooner, jittery ones keep the configured margin. Re-judged every
+    ``ADAPT_FRAMES`` / 2 frames; the lock moves the schedule to a new lag gradually.
     """
+
+    #: frames whose arrival jitter sets the adapted lag
+    ADAPT_FRAMES = 400
+    #: the share of frames that arrive within the adapted lag
+    ADAPT_QUANTILE = 0.995
+    ADAPT_MARGIN_S = 0.0001
+    ADAPT_MIN_S = 0.0002
 
     def __init__(
         self,
@@ -206,9 +221,14 @@ class MocapPhaseLock:
         gain: float = 0.2,
         max_step_s: float = 0.0002,
         acquire: bool = True,
+        adapt: bool = False,
     ) -> None:
         self.tick_period_s = tick_period_s
         self.lag_s = lag_s
+        self.lag_max_s = lag_s
+        self.adapt = adapt
+        self._delays: collections.deque[float] = collections.deque(maxlen=self.ADAPT_FRAMES)
+        self._since_adapt = 0
         self.gain = gain
         self.max_step_s = max_step_s
         self.frame_period_s: float | None = None
@@ -219,8 +239,11 @@ class MocapPhaseLock:
         # the 2 % that lock for ~25 ticks, their setpoints on frames up to 2.5 ms old
         self._first_intervals: list[float] | None = []
 
-    def frame(self, frame_number: int, t_capture: float) -> None:
-        """A received frame: refines the frame period from the capture stamps."""
+    def frame(self, frame_number: int, t_capture: float, t_receive: float | None = None) -> None:
+        """A received frame: refines the frame period from the capture stamps (and,
+        ``adapt``, the lag from its receive time)."""
+        if self.adapt and t_receive is not None:
+            self._adapt(t_receive - t_capture)
         prev, self._prev = self._prev, (frame_number, t_capture)
         if prev is None or not 1 <= frame_number - prev[0] <= 5:
             return
@@ -236,6 +259,17 @@ class MocapPhaseLock:
             return
         fp = self.frame_period_s
         self.frame_period_s = fp + 0.05 * (dt - fp)
+
+    def _adapt(self, delay: float) -> None:
+        delays = self._delays
+        delays.append(delay)
+        self._since_adapt += 1
+        if self._since_adapt < self.ADAPT_FRAMES // 2 or len(delays) < self.ADAPT_FRAMES // 2:
+            return
+        self._since_adapt = 0
+        d = sorted(delays)  # ~30 us, twice a second at 200 Hz
+        spread = d[int(self.ADAPT_QUANTILE * (len(d) - 1))] - d[0]
+        self.lag_s = min(self.lag_max_s, max(self.ADAPT_MIN_S, spread + self.ADAPT_MARGIN_S))
 
     def locks(self) -> bool:
         """True when the tick period is (within 2 %) a whole number of frame periods."""

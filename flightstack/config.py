@@ -408,7 +408,14 @@ class MocapClientConfig:
         lo=0.0,
         hi=0.01,
         doc="real time, phase lock: a tick starts this long after the frame's arrival "
-        "(margin for the frames' arrival jitter)",
+        "(margin for the frames' arrival jitter; with phase_lag_adapt the most it may be)",
+    )
+    phase_lag_adapt: bool = param(
+        True,
+        unit="-",
+        doc="real time, phase lock: the lag follows the frames' measured arrival jitter "
+        "(99.5 % of the last 400 frames within it, + 0.1 ms, >= 0.2 ms, <= phase_lag_s)",
+        source="bench/README.md: tenth session",
     )
     late_frame_wait_s: float = param(
         0.0006,

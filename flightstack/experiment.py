@@ -207,7 +207,9 @@ class Experiment:
         self._t_sent = 0.0  # monotonic time this tick's setpoint went out
         self._w_sent = 0.0  # the same on perf_counter
         self.phase_lock = (
-            MocapPhaseLock(self.dt, exp.mocap.phase_lag_s) if exp.mocap.phase_lock else None
+            MocapPhaseLock(self.dt, exp.mocap.phase_lag_s, adapt=exp.mocap.phase_lag_adapt)
+            if exp.mocap.phase_lock
+            else None
         )
         self._battery_unknown_said = False
         self._complaint: tuple[float, str] | None = None  # the vehicle's last warning
@@ -528,7 +530,7 @@ class Experiment:
                         self._event(f"estimator error: {exc}", "WARNING")
             monitor.frame(f.t_receive)
             if lock is not None:
-                lock.frame(f.frame_number, f.t_capture)
+                lock.frame(f.frame_number, f.t_capture, f.t_receive)
             if still:
                 self.still_noise.frame(f)
         self._tick_frames.extend(frames_in)

@@ -170,6 +170,11 @@ def fly(args: argparse.Namespace, progress=None, link=None, plan=None):
                     "late_frame_waits": experiment.late_frame_waits,
                     "late_frames_caught": experiment.late_frames_caught,
                     "schedule_shift_ms": clock.shifted_s * 1000.0,
+                    # the phase lock's lag at the end ([mocap] phase_lag_adapt: the frames'
+                    # arrival jitter, else phase_lag_s)
+                    "phase_lag_ms": (
+                        experiment.phase_lock.lag_s * 1000.0 if experiment.phase_lock else None
+                    ),
                 },
             )
         outcome.clock = clock

@@ -31,7 +31,7 @@ def _run(lock, tick_period, frame_period, phase0, ticks, jitter=0.0, seed=0):
             arrival = frame_k * frame_period + abs(rng.normal(0.0, jitter))
             if arrival > deadline:
                 break
-            lock.frame(frame_k, frame_k * frame_period)
+            lock.frame(frame_k, frame_k * frame_period, arrival)
             last_arrival = arrival
             frame_k += 1
         if last_arrival is None:
@@ -133,3 +133,31 @@ def test_an_odd_interval_among_the_first_frames_does_not_hold_the_lock_off(odd, 
         t += 0.0049
         lock.frame(k, t)
     assert math.isclose(lock.frame_period_s, 0.0049, rel_tol=1e-3)
+
+
+@settings(max_examples=25, deadline=None)
+@given(jitter=st.floats(0.0, 0.002), seed=st.integers(0, 1000))
+def test_the_adapted_lag_is_the_frames_arrival_jitter_within_the_configured_one(jitter, seed):
+    """adapt: punctual frames are used sooner, jittery ones keep the configured margin;
+    the lag stays within [ADAPT_MIN_S, lag_s] and ~99.5 % of frames arrive within it."""
+    tick, lag = 0.01, 0.0007
+    lock = MocapPhaseLock(tick, lag_s=lag, adapt=True)
+    ages, _ = _run(lock, tick, 0.005, 0.0431, ticks=1500, jitter=jitter, seed=seed)
+    assert MocapPhaseLock.ADAPT_MIN_S <= lock.lag_s <= lag
+    # |N(0, jitter)|: its 99.5 % quantile is ~2.8 jitter
+    expect = min(lag, max(MocapPhaseLock.ADAPT_MIN_S, 2.8 * jitter + MocapPhaseLock.ADAPT_MARGIN_S))
+    assert abs(lock.lag_s - expect) <= 0.35 * jitter + 2e-5
+    if jitter < 1e-4:  # punctual frames: a fresher setpoint than the configured margin
+        assert lock.lag_s < 0.5 * lag
+        assert np.median(ages[-200:]) < 0.5 * lag
+
+
+def test_without_adapt_or_receive_times_the_lag_is_the_configured_one():
+    tick = 0.01
+    fixed = MocapPhaseLock(tick, lag_s=0.0007)
+    _run(fixed, tick, 0.005, 0.0431, ticks=600, jitter=0.0)
+    assert fixed.lag_s == 0.0007
+    adapting = MocapPhaseLock(tick, lag_s=0.0007, adapt=True)
+    for k in range(1000):  # frames without a receive time (nothing to judge)
+        adapting.frame(k, k * 0.005)
+    assert adapting.lag_s == 0.0007
