@@ -19,6 +19,7 @@ from __future__ import annotations
 import collections
 import math
 import os
+import select
 import time
 from collections.abc import Callable
 from typing import Any, Protocol
@@ -123,8 +124,12 @@ class RealTimeClock:
 
     def next_tick(self, meanwhile: tuple[int, Callable[[], Any]] | None = None) -> float:
         """Wait for the next deadline; return the monotonic time the tick started.
-        (``meanwhile`` is the lockstep clock's: in real time the loop takes its frames
-        as they arrive, before it calls this.)"""
+
+        ``meanwhile = (fd, work)``: ``work()`` whenever ``fd`` turns readable in the
+        final spin (the mocap socket: a frame that comes in the last ``spin_s`` before
+        the deadline -- the very frame the phase lock puts there -- is taken on arrival,
+        its receive time true, not at the tick's start).
+        """
         if self._t0 is None:
             self._t0 = time.monotonic()
             self.last_deadline = self._t0
@@ -136,10 +141,20 @@ class RealTimeClock:
         remaining = deadline - time.monotonic()
         if remaining > self.spin_s:
             time.sleep(remaining - self.spin_s)
-        while True:
-            now = time.monotonic()
-            if now >= deadline:
-                break
+        if meanwhile is None:
+            while True:
+                now = time.monotonic()
+                if now >= deadline:
+                    break
+        else:
+            fds, work = [meanwhile[0]], meanwhile[1]
+            select_ = select.select
+            while True:
+                now = time.monotonic()
+                if now >= deadline:
+                    break
+                if select_(fds, [], [], 0.0)[0]:
+                    work()
         late = now - deadline
         self.last_deadline = deadline
         if late > self.period:
@@ -210,7 +225,7 @@ class MocapPhaseLock:
     #: frames whose arrival jitter sets the adapted lag
     ADAPT_FRAMES = 400
     #: the share of frames that arrive within the adapted lag
-    ADAPT_QUANTILE = 0.995
+    ADAPT_QUANTILE = 0.99
     ADAPT_MARGIN_S = 0.0001
     ADAPT_MIN_S = 0.0002
 

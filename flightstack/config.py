@@ -414,7 +414,7 @@ class MocapClientConfig:
         True,
         unit="-",
         doc="real time, phase lock: the lag follows the frames' measured arrival jitter "
-        "(99.5 % of the last 400 frames within it, + 0.1 ms, >= 0.2 ms, <= phase_lag_s)",
+        "(99 % of the last 400 frames within it, + 0.1 ms, >= 0.2 ms, <= phase_lag_s)",
         source="bench/README.md: tenth session",
     )
     late_frame_wait_s: float = param(

@@ -327,10 +327,21 @@ class Experiment:
         if fileno is None:
             return
         deadline = clock.t0 + (clock.ticks + clock.overruns) * clock.period
-        # the clock's own wait covers what is left: sleeping then spinning 2 * spin_s
-        # before the deadline, or ([timing] busy_wait) spinning the last 0.2 ms
-        margin = _BUSY_MARGIN_S if self.cfg.timing.polls() else 2 * clock.spin_s
+        # the clock's own wait covers what is left: its final spin (spin_s, or with
+        # [timing] busy_wait the last 0.2 ms), taking the frames that come meanwhile
+        # (_arrival_work); select's wake-up may overshoot into it, not past it
+        margin = _BUSY_MARGIN_S if self.cfg.timing.polls() else clock.spin_s
         self._take_frames_until(fileno(), deadline - margin, first_only=False)
+
+    def _arrival_work(self) -> tuple[int, Callable[[], None]] | None:
+        """Real time: (mocap fd, take its frames into the estimator) for the clock's
+        final spin, as ``_wait_for_tick`` takes them before it."""
+        if self.clock.t0 is None:
+            return None
+        fileno = getattr(self.mocap, "fileno", None)
+        if fileno is None:
+            return None
+        return (fileno(), lambda: self._ingest(self.mocap.poll()))
 
     def _take_frames_until(self, fd: int, limit: float, first_only: bool) -> bool:
         """Until monotonic ``limit`` (or the first frame), ingest mocap frames as they
@@ -398,6 +409,8 @@ class Experiment:
                 meanwhile = None  # the first ticks: the markers' spacing not known yet
             if meanwhile:  # those that came during this tick first, then as they come
                 self._ingest_ahead()
+            elif not getattr(self.clock, "lockstep", True):
+                meanwhile = self._arrival_work()  # real time: frames in the final spin
             self.now = self.clock.next_tick(meanwhile) if meanwhile else self.clock.next_tick()
             self._wait_for_late_frame()
         except FlightstackError as exc:

@@ -272,3 +272,48 @@ def test_real_time_wait_takes_frames_as_they_arrive(busy):
     # the telemetry too, logged at its arrival (stamp None), not the tick's
     assert [stamp for _r, stamp in records] == [None]
     assert records[0][0] - sent[0] < start - sent[0] - 0.01
+
+
+def test_a_frame_in_the_clocks_final_spin_is_taken_on_arrival():
+    """The phase lock puts the tick's own frame just before the deadline, in the clock's
+    final spin: next_tick(meanwhile) takes it when it comes (real UDP), so its receive
+    time is its arrival and the tick starts with it in, not reads it at its start."""
+    import socket
+    import threading
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.setblocking(False)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    taken: list[float] = []
+
+    def work():
+        while True:
+            try:
+                rx.recv(64)
+            except BlockingIOError:
+                return
+            taken.append(time.monotonic())
+
+    clock = RealTimeClock(10.0, spin_s=0.08)  # the last 80 ms of each 100 ms spin
+    clock.next_tick()
+    sent: list[float] = []
+
+    def send():
+        sent.append(time.monotonic())
+        tx.sendto(b"frame", rx.getsockname())
+
+    timer = threading.Timer(0.05, send)  # 50 ms before the deadline: in the spin
+    try:
+        timer.start()
+        start = clock.next_tick((rx.fileno(), work))
+        timer.join()
+        plain = clock.next_tick()  # without meanwhile: nothing is taken
+    finally:
+        timer.cancel()
+        rx.close()
+        tx.close()
+    assert len(taken) == 1 and sent
+    assert sent[0] <= taken[0] < start  # during the wait, before the tick began
+    assert start - taken[0] > 0.01  # on arrival, not at the deadline (50 ms later)
+    assert plain > start and len(taken) == 1

@@ -139,13 +139,14 @@ def test_an_odd_interval_among_the_first_frames_does_not_hold_the_lock_off(odd, 
 @given(jitter=st.floats(0.0, 0.002), seed=st.integers(0, 1000))
 def test_the_adapted_lag_is_the_frames_arrival_jitter_within_the_configured_one(jitter, seed):
     """adapt: punctual frames are used sooner, jittery ones keep the configured margin;
-    the lag stays within [ADAPT_MIN_S, lag_s] and ~99.5 % of frames arrive within it."""
+    the lag stays within [ADAPT_MIN_S, lag_s] and ~99 % of frames arrive within it."""
     tick, lag = 0.01, 0.0007
     lock = MocapPhaseLock(tick, lag_s=lag, adapt=True)
     ages, _ = _run(lock, tick, 0.005, 0.0431, ticks=1500, jitter=jitter, seed=seed)
     assert MocapPhaseLock.ADAPT_MIN_S <= lock.lag_s <= lag
-    # |N(0, jitter)|: its 99.5 % quantile is ~2.8 jitter
-    expect = min(lag, max(MocapPhaseLock.ADAPT_MIN_S, 2.8 * jitter + MocapPhaseLock.ADAPT_MARGIN_S))
+    # |N(0, jitter)|: its 99 % quantile is ~2.58 jitter
+    q = 2.576 * jitter + MocapPhaseLock.ADAPT_MARGIN_S
+    expect = min(lag, max(MocapPhaseLock.ADAPT_MIN_S, q))
     assert abs(lock.lag_s - expect) <= 0.35 * jitter + 2e-5
     if jitter < 1e-4:  # punctual frames: a fresher setpoint than the configured margin
         assert lock.lag_s < 0.5 * lag
