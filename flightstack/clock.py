@@ -215,11 +215,13 @@ class MocapPhaseLock:
     before OFFBOARD, where one longer or shorter setpoint period does no harm).
 
     ``adapt``: ``lag_s`` is the most the lag may be; the lag in use is the frames' own
-    arrival jitter (the spread of receive less capture time over the last
+    jitter (the spread of ``t_receive`` less capture time over the last
     ``ADAPT_FRAMES`` frames, to its ``ADAPT_QUANTILE``) plus ``ADAPT_MARGIN_S``, at
     least ``ADAPT_MIN_S``: punctual frames (a quiet LAN, the SITL on a quiet host) are
-    used that much sooner, jittery ones keep the configured margin. Re-judged every
-    ``ADAPT_FRAMES`` / 2 frames; the lock moves the schedule to a new lag gradually.
+    used that much sooner, jittery ones keep the configured margin. The loop passes
+    the time a frame is in its estimate as ``t_receive``, so the lag covers the
+    update too. Re-judged every ``ADAPT_FRAMES`` / 2 frames; the lock moves the
+    schedule to a new lag gradually.
     """
 
     #: frames whose arrival jitter sets the adapted lag

@@ -528,6 +528,7 @@ class Experiment:
             return
         est, monitor, lock = self.est, self.monitors.mocap, self.phase_lock
         still = self.phase in (ARM, STREAM)  # the vehicle stands still: the mocap's noise
+        real_time = lock is not None and not getattr(self.clock, "lockstep", True)
         for f in frames_in:
             try:
                 est.update_mocap(f)
@@ -543,7 +544,9 @@ class Experiment:
                         self._event(f"estimator error: {exc}", "WARNING")
             monitor.frame(f.t_receive)
             if lock is not None:
-                lock.frame(f.frame_number, f.t_capture, f.t_receive)
+                # real time: when the frame is in the estimate (its arrival and this
+                # update): the adapted lag covers both, the tick starts once it is in
+                lock.frame(f.frame_number, f.t_capture, time.monotonic() if real_time else None)
             if still:
                 self.still_noise.frame(f)
         self._tick_frames.extend(frames_in)
