@@ -197,7 +197,9 @@ class RunLogger:
     (lockstep: SITL sim time) or "unix" (real time). ``run`` is the run's
     description (resolved config, seed, ...); package version, git commit, clock,
     host and command line are added to it, and it is written as the `run`
-    metadata record, every value as JSON text.
+    metadata record, every value as JSON text (the file's first record, by the writer
+    thread, which looks up the git commit meanwhile: ``self.run["git_commit"]`` is
+    None for the first ~10 ms).
 
     ``write`` and ``event`` are thread-safe and never block; a message object
     must not be mutated after it was passed to ``write``.
@@ -245,12 +247,10 @@ class RunLogger:
             )
         else:
             self._out = McapFile(file, chunk_size, compression, library)
+        # the run record, its git commit (two git commands: ~10 ms in a big process)
+        # filled in by the writer thread first thing, while the caller goes on; it holds
+        # the io lock from here until the record is written, so it comes first
         self.run = self._run_record(run or {})
-        self._out.metadata(
-            "run", {k: json.dumps(v, default=_json_config_default) for k, v in self.run.items()}
-        )
-        self._out.metadata("clock", {"name": clock, "unit": "ns"})
-        self._out.flush()
 
         # deque append/popleft are atomic under the GIL: no lock on the hot path.
         self._buffer: collections.deque[Any] = collections.deque()
@@ -278,13 +278,35 @@ class RunLogger:
         self._last_log_time = 0
         self._thread = threading.Thread(target=self._run, name=f"runlog:{self.path.name}")
         self._thread.daemon = True
-        self._thread.start()
+        self._io_lock.acquire()  # the writer thread releases it once the run record is out
+        try:
+            self._thread.start()
+        except BaseException:
+            self._io_lock.release()
+            raise
         _open_loggers.add(self)
+
+    def _write_run_record(self) -> None:
+        """(Writer thread, holding the io lock from __init__.) The git commit into the
+        run record, then the `run` and `clock` metadata: the file's first records."""
+        try:
+            self.run["git_commit"] = _git_commit()
+            self._out.metadata(
+                "run",
+                {k: json.dumps(v, default=_json_config_default) for k, v in self.run.items()},
+            )
+            self._out.metadata("clock", {"name": self.clock, "unit": "ns"})
+            self._out.flush()
+        except OSError as exc:
+            self.errors += 1
+            _log.error("runlog cannot write %s: %s", self.path, exc)
+        finally:
+            self._io_lock.release()
 
     def _run_record(self, run: dict[str, Any]) -> dict[str, Any]:
         record: dict[str, Any] = {
             "version": _package_version(),
-            "git_commit": _git_commit(),
+            "git_commit": None,  # the writer thread's first job (_write_run_record)
             "clock": self.clock,
             "start_unix_ns": time.time_ns(),
             "host": platform.node(),
@@ -547,6 +569,7 @@ class RunLogger:
     def _run(self) -> None:
         # Polling instead of waking on every put: at the demo's ~1000 msg/s this
         # keeps the thread at 1/poll_s wake-ups per second, whatever the message rate.
+        self._write_run_record()  # before the niceness: the caller may be waiting for it
         _lower_thread_priority(_WRITER_NICE)
         cpu0 = time.thread_time()
         last_flush = time.monotonic()

@@ -312,6 +312,7 @@ def test_write_pending_beside_the_writer_thread_keeps_order_and_loses_nothing(tm
     by_caller = 0
     with RunLogger(path, writer=writer, flush_interval_s=0.01) as log:
         assert log.write_pending() == 0  # nothing queued
+        time.sleep(0.2)  # the writer thread's first job: the run record (a git lookup)
         for k, m in enumerate(sent):
             log.write("/truth/pole", m, to_ns(m.t))
             if k % 3 == 0:
@@ -332,3 +333,26 @@ def test_write_pending_beside_the_writer_thread_keeps_order_and_loses_nothing(tm
     assert got == sent
     events = [d["message"] for topic, _, d in runlog.read(path) if topic == "/events"]
     assert events == [f"event {k}" for k in range(0, len(sent), 3)]
+
+
+def test_the_run_record_comes_first_though_the_caller_does_not_wait_for_it(tmp_path, writer):
+    """The writer thread looks the git commit up and writes `run` and `clock` first;
+    messages written (and write_pending asked) at once come after them."""
+    from mcap.records import Message as McapMessage
+    from mcap.records import Metadata
+    from mcap.stream_reader import StreamReader
+
+    path = tmp_path / "first.mcap"
+    with RunLogger(path, writer=writer, run={"seed": 5}) as log:
+        for k in range(50):
+            log.write("/truth/pole", _pole(k * 0.01), to_ns(k * 0.01))
+            log.write_pending(5)
+    with open(path, "rb") as f:
+        kinds = [
+            r.name if isinstance(r, Metadata) else "message"
+            for r in StreamReader(f).records
+            if isinstance(r, Metadata | McapMessage)
+        ]
+    assert kinds[:2] == ["run", "clock"] and kinds.count("message") == 50
+    run = runlog.read_run(path)
+    assert run["seed"] == 5 and "git_commit" in run
