@@ -71,6 +71,8 @@ def one_flight(out: Path, plan, realtime: bool, seed: int, config: Path | None =
         argv += ["--config", str(config)]
     sitl = SitlProcess(argv, out / "sitl.log")
     try:
+        import flightstack.estimation.estimator  # noqa: F401  (as the demo, while the SITL starts)
+
         natnet = sitl.wait_ready(60.0)
         args = argparse.Namespace(
             config=str(config) if config else None, connect=link.url,

@@ -200,6 +200,10 @@ def _fly_once(args: argparse.Namespace, out: Path, seed: int, plan: Any) -> tupl
             pc = load_planner_configs(args.config)
             plan = plan_throw(pc.vehicle, pc.pole, pc.throw)
         save_plan(plan, out / "plan.json")
+        # the flight's slowest import (the estimator's filterpy, and scipy.stats with it:
+        # ~0.7 s) while the SITL still starts up, not in the flight's set-up
+        import flightstack.estimation.estimator  # noqa: F401
+
         natnet = sitl.wait_ready(SITL_START_TIMEOUT_S)
         fly_args = argparse.Namespace(
             config=args.config,
