@@ -216,7 +216,8 @@ class MocapPhaseLock:
 
     ``adapt``: ``lag_s`` is the most the lag may be; the lag in use is the frames' own
     jitter (the spread of ``t_receive`` less capture time over the last
-    ``ADAPT_FRAMES`` frames, to its ``ADAPT_QUANTILE``) plus ``ADAPT_MARGIN_S``, at
+    ``ADAPT_FRAMES`` frames the ticks wait for, to its ``ADAPT_QUANTILE``) plus
+    ``ADAPT_MARGIN_S``, at
     least ``ADAPT_MIN_S``: punctual frames (a quiet LAN, the SITL on a quiet host) are
     used that much sooner, jittery ones keep the configured margin. The loop passes
     the time a frame is in its estimate as ``t_receive``, so the lag covers the
@@ -246,6 +247,7 @@ class MocapPhaseLock:
         self.adapt = adapt
         self._delays: collections.deque[float] = collections.deque(maxlen=self.ADAPT_FRAMES)
         self._since_adapt = 0
+        self._deadline: float | None = None  # the latest tick's, from correction()
         self.gain = gain
         self.max_step_s = max_step_s
         self.frame_period_s: float | None = None
@@ -259,7 +261,7 @@ class MocapPhaseLock:
     def frame(self, frame_number: int, t_capture: float, t_receive: float | None = None) -> None:
         """A received frame: refines the frame period from the capture stamps (and,
         ``adapt``, the lag from its receive time)."""
-        if self.adapt and t_receive is not None:
+        if self.adapt and t_receive is not None and self._ticks_frame(t_receive):
             self._adapt(t_receive - t_capture)
         prev, self._prev = self._prev, (frame_number, t_capture)
         if prev is None or not 1 <= frame_number - prev[0] <= 5:
@@ -276,6 +278,16 @@ class MocapPhaseLock:
             return
         fp = self.frame_period_s
         self.frame_period_s = fp + 0.05 * (dt - fp)
+
+    def _ticks_frame(self, t: float) -> bool:
+        """A frame taken within a quarter frame period of a deadline: one a tick waits
+        for (the lag is for those; the others come between ticks, to a loop asleep in
+        select, whose wake-up is no matter)."""
+        deadline, fp = self._deadline, self.frame_period_s
+        if deadline is None or fp is None:
+            return False
+        since = (t - deadline) % self.tick_period_s
+        return since < 0.25 * fp or since > self.tick_period_s - 0.25 * fp
 
     def _adapt(self, delay: float) -> None:
         delays = self._delays
@@ -309,6 +321,7 @@ class MocapPhaseLock:
 
     def correction(self, deadline: float, last_arrival: float, late_s: float) -> float:
         """The schedule shift (s) for this tick; 0 while unlocked or after a late start."""
+        self._deadline = deadline
         if not self.locks() or late_s > 0.001:
             return 0.0
         fp = self.frame_period_s

@@ -162,3 +162,24 @@ def test_without_adapt_or_receive_times_the_lag_is_the_configured_one():
     for k in range(1000):  # frames without a receive time (nothing to judge)
         adapting.frame(k, k * 0.005)
     assert adapting.lag_s == 0.0007
+
+
+def test_frames_between_ticks_do_not_set_the_adapted_lag():
+    """Only the frames a tick waits for count: the ones between ticks reach a loop
+    asleep in select, whose wake-up (here 1.5 ms, every one) is no matter."""
+    tick, fp = 0.01, 0.005
+    lock = MocapPhaseLock(tick, lag_s=0.0007, adapt=True)
+    t0 = 0.0431
+    frame_k = 0
+    for k in range(1500):
+        deadline = t0 + k * tick
+        last = None
+        while frame_k * fp <= deadline - 0.0002:
+            late = 0.0015 if frame_k % 2 else 0.00005  # the in-between frames taken late
+            lock.frame(frame_k, frame_k * fp, frame_k * fp + late)
+            last = frame_k * fp
+            frame_k += 1
+        if last is not None:
+            t0 += lock.correction(deadline, last, late_s=0.0)
+    assert lock.locks()
+    assert lock.lag_s < 0.0004  # the ticks' own frames: punctual
