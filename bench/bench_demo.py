@@ -129,6 +129,9 @@ def one_flight(out: Path, plan, realtime: bool, seed: int, config: Path | None =
         ok = (late[1:m] < 1.0) & (late[: m - 1] < 1.0)
         res["jitter_on_time_ms"] = res["jitter_ms"][: m - 1][ok]
         res["late_ticks"] = int(np.sum(late >= 1.0))
+        clock = runlog.decode_metadata(runlog.read_metadata(out / "run.mcap").get("clock", {}))
+        res["phase_lag_ms"] = clock.get("phase_lag_ms")  # the lock's lag at the end
+        res["late_frame_waits"] = clock.get("late_frame_waits")
         res["clock_lateness_ms"] = late
     return res
 
@@ -210,8 +213,10 @@ def main() -> int:
         print(f"\nreal time, {what}: {ok} of {len(rt)} flights ended in success")
         for i, r in enumerate(rt):
             verdict = "success" if r["success"] else "ABORT " + r["reason"]
+            lag = r["phase_lag_ms"]
             print(f"  run {i + 1}: {r['sim_s']:.1f} s flown, {r['late_ticks']} ticks started "
-                  f">= 1 ms late, {verdict}")  # fmt: skip
+                  f">= 1 ms late, phase lag {'-' if lag is None else f'{lag:.2f} ms'}, "
+                  f"{r['late_frame_waits']} waits for a late frame, {verdict}")  # fmt: skip
         j = np.concatenate([r["jitter_ms"] for r in rt])
         lat = np.concatenate([r["latency_ms"] for r in rt])
         j_ok = np.concatenate([r["jitter_on_time_ms"] for r in rt])
