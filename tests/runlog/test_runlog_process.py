@@ -24,6 +24,16 @@ def _pole(k: int) -> TruthPole:
     return TruthPole(k * 0.001, [0.0, 0.0, 1.0], [0.1], [0.0], [0.0], True)
 
 
+def _until(done, timeout_s: float = 10.0) -> bool:
+    """Poll ``done()`` until true (a slow machine's child takes its time to start)."""
+    deadline = time.monotonic() + timeout_s
+    while not done():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
+
+
 def _gone(pid: int, timeout_s: float = 10.0) -> bool:
     """The process ``pid`` (not our child: nobody else reaps those) has ended."""
     deadline = time.monotonic() + timeout_s
@@ -109,7 +119,8 @@ def test_a_dead_writer_process_is_counted_and_the_logger_still_closes(tmp_path: 
         log.write("/truth/pole", _pole(k), k)
     log.write_pending(1000)
     log._out.flush()
-    time.sleep(0.3)  # the writer process has written and flushed them
+    # the writer process has written and flushed them
+    assert _until(lambda: path.stat().st_size > 0 and len(list(runlog.read(path))) == 200)
     os.kill(log._out.pid, signal.SIGKILL)
     assert log._out._proc.wait(5) == -signal.SIGKILL
     for k in range(200, 400):
@@ -131,7 +142,8 @@ def test_ctrl_c_is_the_logging_processs_to_handle(tmp_path: Path) -> None:
     log = RunLogger(path, writer="process")
     for k in range(50):
         log.write("/truth/pole", _pole(k), k)
-    time.sleep(0.3)  # the child has started (and set its signal handling)
+    # the child has started (its signal handling set before it writes the file's header)
+    assert _until(lambda: path.stat().st_size > 0)
     os.kill(log._out.pid, signal.SIGINT)
     time.sleep(0.1)
     for k in range(50, 100):
