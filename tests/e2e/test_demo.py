@@ -178,3 +178,23 @@ def test_frames_sent_ahead_change_nothing_in_the_flight(demo_run, tmp_path):
         for topic in topics:
             got, want = demo_run.topics(log).get(topic), plain.topics(log).get(topic)
             assert got and got == want, f"{log} {topic}"
+
+
+def test_a_flight_logged_by_writer_processes_logs_the_same(demo_run, tmp_path):
+    """``[log] writer = "process"`` for run.mcap and sitl.mcap: the same records as the
+    writer threads' flight, and both files finished (summary, footer)."""
+    import runlog
+
+    cfg = tmp_path / "config"
+    cfg.mkdir()
+    for name in ("experiment.toml", "sitl.toml"):
+        (cfg / name).write_text('[log]\nwriter = "process"\n')
+    run = run_demo(tmp_path / "run", "--config", str(cfg), analysis=False)
+    assert run.returncode == 0, run.stderr[-400:]
+    for log, topics in (("run.mcap", FLIGHT_TOPICS), ("sitl.mcap", TRUTH_TOPICS)):
+        reader = runlog.LogReader(run.dir / log)
+        assert sum(1 for _ in reader) > 1000 and reader.complete, log
+        assert runlog.decode_metadata(reader.metadata["runlog_stats"])["errors"] == 0
+        for topic in topics:
+            got, want = run.topics(log).get(topic), demo_run.topics(log).get(topic)
+            assert got and got == want, f"{log} {topic}"
