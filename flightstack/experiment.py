@@ -905,7 +905,11 @@ class Experiment:
         v = self.vehicle
         if v.rate_tau > 0:
             step = v.ang_accel_max * v.rate_tau
-            cmd.omega = np.clip(cmd.omega, self.lag.omega - step, self.lag.omega + step)
+            # np.clip's values, in floats (np.clip of three numbers: ~10 us a tick)
+            lag_w = self.lag.omega.tolist()
+            w = np.asarray(cmd.omega, dtype=float).tolist()
+            pairs = zip(w, lag_w, strict=True)
+            cmd.omega = np.array([min(max(c, o - step), o + step) for c, o in pairs])
         k = self._thrust_scale()
         sp = self.link.send_rates_thrust(self.now, cmd.omega, cmd.a_q / k)
         self._t_sent = time.monotonic()

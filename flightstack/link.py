@@ -1141,10 +1141,11 @@ class MavlinkLink:
         p_frd = frames.vec_to_ned(p)
         q_frd = frames.quat_to_ned_frd(q)
         v_world_frd = frames.vec_to_ned(v)
-        if not all(map(math.isfinite, p_frd.tolist() + q_frd.tolist())):
+        q_list = q_frd.tolist()
+        if not all(map(math.isfinite, p_frd.tolist() + q_list)):
             self.stats.invalid_values += 1
             return False
-        norm = float(np.linalg.norm(q_frd))
+        norm = math.sqrt(sum(c * c for c in q_list))  # np.linalg.norm: ~10 us
         if norm < 1e-6:
             self.stats.invalid_values += 1
             return False
