@@ -89,22 +89,10 @@ class Plan:
         """The 2D state at time t (clamped to [0, T]).
 
         Cubic Hermite between the nodes with the slopes of the model (51)-(60),
-        so it is O(h^4) accurate and consistent with the plan's dynamics.
+        so it is O(h^4) accurate and consistent with the plan's dynamics. For many
+        times at once, :meth:`states_at`.
         """
-        t = min(max(float(t), float(self.t[0])), float(self.t[-1]))
-        k = int(np.clip(np.searchsorted(self.t, t, side="right") - 1, 0, len(self.t) - 2))
-        t0, t1 = self.t[k], self.t[k + 1]
-        h = t1 - t0
-        s = (t - t0) / h
-        x0, x1 = self.state[k], self.state[k + 1]
-        L = self.L
-        d0 = throw_dynamics_2d(x0, self.input[k], L)
-        d1 = throw_dynamics_2d(x1, self.input[k + 1], L)
-        h00 = 2 * s**3 - 3 * s**2 + 1
-        h10 = s**3 - 2 * s**2 + s
-        h01 = -2 * s**3 + 3 * s**2
-        h11 = s**3 - s**2
-        return h00 * x0 + h10 * h * d0 + h01 * x1 + h11 * h * d1
+        return self.states_at([t])[0]
 
     def inputs_at(self, ts) -> np.ndarray:
         """:meth:`input_at` at every time of ``ts``: (len(ts), 2)."""
@@ -112,11 +100,8 @@ class Plan:
         return np.column_stack([np.interp(ts, self.t, self.input[:, i]) for i in range(2)])
 
     def states_at(self, ts) -> np.ndarray:
-        """:meth:`state_at` at every time of ``ts``, (len(ts), 7), in one pass.
-
-        A controller's reference on its tick grid: one call per tick evaluated the
-        model twice each (~70 % of the throw controller's set-up).
-        """
+        """:meth:`state_at` at every time of ``ts``, (len(ts), 7), in one pass (a
+        controller's reference on its tick grid: the model evaluated once per node)."""
         ts = np.clip(np.asarray(ts, dtype=float), float(self.t[0]), float(self.t[-1]))
         k = np.clip(np.searchsorted(self.t, ts, side="right") - 1, 0, len(self.t) - 2)
         t0 = self.t[k]

@@ -92,7 +92,7 @@ def plot_plan_vs_flown(a: Analysis, path: Path) -> str:
     span = (-0.5, T + 1.0)
     if a.plan is not None:
         tp = np.linspace(0.0, T, 300)
-        sp = np.array([a.plan.state_at(t) for t in tp])
+        sp = a.plan.states_at(tp)
         for ax, n in zip(axes, names, strict=True):
             ax.plot(tp, sp[:, STATE_NAMES.index(n)], "--", color="tab:blue", label="plan")
     if veh is not None and pole is not None and a.throw.t_throw_start is not None:

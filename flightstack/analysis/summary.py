@@ -296,7 +296,7 @@ def section_tracking(a: Analysis) -> dict[str, Any]:
             heading = throw.heading_rad
             origin = throw_origin_xz(a.truth, throw.t_throw_start, heading)
             flown = flown_states(a.truth, tt, origin, heading)
-            planned = np.array([a.plan.state_at(t - throw.t_throw_start) for t in tt])
+            planned = a.plan.states_at(tt - throw.t_throw_start)
             err = flown - planned
             out["throw_vs_plan"] = {
                 n: {"rms": _rms(err[:, i]), "max_abs": float(np.max(np.abs(err[:, i])))}

@@ -133,11 +133,11 @@ class ThrowController:
         R = np.diag([w.thrust, w.rate])
         # the linearisation at every step in one call: the nodes as columns, the
         # Jacobians side by side (one call per step was most of the set-up)
-        N, nx = self.N, x.shape[0]
+        N, nx, nu = self.N, x.shape[0], u.shape[0]
         xs = np.hstack([self.s_ref[:N], self.u_ref[:N]]) if self.lagged else self.s_ref[:N]
         A_all, B_all = jac.map(N)(xs.T, self.u_cmd_ref[:N].T)
         As = np.asarray(A_all).reshape(nx, N, nx).transpose(1, 0, 2)
-        Bs = np.asarray(B_all).reshape(nx, N, 2).transpose(1, 0, 2)
+        Bs = np.asarray(B_all).reshape(nx, N, nu).transpose(1, 0, 2)
         Ad, Bd = c2d(As, Bs, self.dt)
         return tvlqr(Ad, Bd, Q, R, w.final_scale * Q)
 

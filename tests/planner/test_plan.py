@@ -129,11 +129,25 @@ def test_state_at_matches_nodes_and_the_model_between_them(plan):
 )
 @given(ts=st.lists(st.floats(-1.0, 4.0), min_size=1, max_size=40))
 def test_states_and_inputs_at_many_times_are_those_at_each(plan, ts):
-    # the throw controller's reference on its tick grid, in one pass
+    # the throw controller's reference on its tick grid, in one pass; the Hermite
+    # interpolation written out here for each time, the slopes the model's
     states, inputs = plan.states_at(ts), plan.inputs_at(ts)
     assert states.shape == (len(ts), 7) and inputs.shape == (len(ts), 2)
     for t, s, u in zip(ts, states, inputs, strict=True):
-        np.testing.assert_allclose(s, plan.state_at(t), rtol=1e-13, atol=1e-13)
+        tc = min(max(t, 0.0), plan.T)
+        k = min(int(np.searchsorted(plan.t, tc, side="right")) - 1, len(plan.t) - 2)
+        h = plan.t[k + 1] - plan.t[k]
+        r = (tc - plan.t[k]) / h
+        d0 = throw_dynamics_2d(plan.state[k], plan.input[k], plan.L)
+        d1 = throw_dynamics_2d(plan.state[k + 1], plan.input[k + 1], plan.L)
+        want = (
+            (2 * r**3 - 3 * r**2 + 1) * plan.state[k]
+            + (r**3 - 2 * r**2 + r) * h * d0
+            + (-2 * r**3 + 3 * r**2) * plan.state[k + 1]
+            + (r**3 - r**2) * h * d1
+        )
+        np.testing.assert_allclose(s, want, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(plan.state_at(t), s, rtol=1e-13, atol=1e-13)
         np.testing.assert_array_equal(u, plan.input_at(t))
 
 
