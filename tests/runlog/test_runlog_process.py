@@ -5,19 +5,15 @@ from __future__ import annotations
 
 import os
 import signal
-import subprocess
-import sys
-import textwrap
 import time
 from pathlib import Path
 
 import pytest
+from logging_child import kill_a_logging_child
 from runlog_types import TruthPole
 
 import runlog
 from runlog import RunlogError, RunLogger
-
-REPO = Path(__file__).resolve().parents[2]
 
 
 def _pole(k: int) -> TruthPole:
@@ -51,54 +47,13 @@ def _gone(pid: int, timeout_s: float = 10.0) -> bool:
     return False
 
 
-CHILD = textwrap.dedent(
-    """
-    import sys, time
-    sys.path.insert(0, {tests!r})
-    from runlog_types import TruthPole
-    from runlog import RunLogger
-    log = RunLogger(sys.argv[1], run={{"seed": 1}}, writer="process")
-    print("writer", log._out.pid, flush=True)
-    k = 0
-    start = time.monotonic()
-    while True:
-        log.write("/truth/pole", TruthPole(k * 0.001, [0.0, 0.0, 1.0], [], [], [], True), k)
-        if k % 20 == 0:
-            log.write_pending(100)  # encoded and handed over, as a lockstep loop's waits do
-            print(k, time.monotonic() - start, flush=True)
-        k += 1
-        time.sleep(0.001)
-    """
-)
-
-
 def test_sigkill_of_the_logging_process_leaves_a_finished_file(tmp_path: Path) -> None:
     """The writer process sees its pipe end and finishes the file: summary included,
     everything handed to it (older than the hand-over interval) in it."""
     path = tmp_path / "killed.mcap"
-    script = tmp_path / "child.py"
-    script.write_text(CHILD.format(tests=str(Path(__file__).parent)))
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    proc = subprocess.Popen(
-        [sys.executable, str(script), str(path)], stdout=subprocess.PIPE, text=True, env=env
+    progress, writer_pid = kill_a_logging_child(
+        tmp_path, path, run_s=1.5, writer="process", write_pending=True
     )
-    progress: list[tuple[int, float]] = []
-    try:
-        assert proc.stdout is not None
-        writer_pid = int(proc.stdout.readline().split()[1])
-        for line in proc.stdout:
-            k, elapsed = line.split()
-            progress.append((int(k), float(elapsed)))
-            if float(elapsed) > 1.5:
-                break
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(10)
-        proc.stdout.close()
-    assert proc.returncode == -signal.SIGKILL
     assert _gone(writer_pid), "the writer process outlived its logger's process"
     reader = runlog.LogReader(path)
     seqs = [r.log_time_ns for r in reader]

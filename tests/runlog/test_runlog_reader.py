@@ -4,24 +4,17 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import signal
-import subprocess
-import sys
-import textwrap
-import time
 from pathlib import Path
 
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from logging_child import kill_a_logging_child
 from runlog_types import TruthPole
 
 import runlog
 from runlog import LogReadError, RunLogger, to_ns
 from runlog.reader import _loads
-
-REPO = Path(__file__).resolve().parents[2]
 
 
 def _write_log(path: Path, n: int, chunk_size: int) -> list[int]:
@@ -73,56 +66,14 @@ def test_not_mcap_or_empty_is_a_clear_error(tmp_path: Path) -> None:
         list(runlog.read(tmp_path / "missing.mcap"))
 
 
-CHILD = textwrap.dedent(
-    """
-    import sys, time
-    sys.path.insert(0, {tests!r})
-    from runlog_types import TruthPole
-    from runlog import RunLogger
-    log = RunLogger(sys.argv[1], run={{"seed": 1}}, flush_interval_s=0.1)
-    k = 0
-    start = time.monotonic()
-    while True:
-        log.write("/truth/pole", TruthPole(k * 0.001, [0.0, 0.0, 1.0], [], [], [], True), k)
-        if k % 20 == 0:
-            print(k, time.monotonic() - start, flush=True)
-        k += 1
-        time.sleep(0.001)
-    """
-)
-
-
 def test_sigkill_keeps_everything_older_than_one_second(tmp_path: Path) -> None:
     path = tmp_path / "killed.mcap"
-    script = tmp_path / "child.py"
-    script.write_text(CHILD.format(tests=str(Path(__file__).parent)))
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    proc = subprocess.Popen(
-        [sys.executable, str(script), str(path)], stdout=subprocess.PIPE, text=True, env=env
-    )
-    progress: list[tuple[int, float]] = []
-    try:
-        assert proc.stdout is not None
-        for line in proc.stdout:
-            k, elapsed = line.split()
-            progress.append((int(k), float(elapsed)))
-            if float(elapsed) > 2.5:
-                break
-        kill_time = time.monotonic()
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(10)
-        proc.stdout.close()
-    assert proc.returncode == -signal.SIGKILL
+    progress, _ = kill_a_logging_child(tmp_path, path, run_s=2.5)
     # The last progress line was printed just before the kill; everything written
     # by one second before it must be on disk.
     last_elapsed = progress[-1][1]
     old_enough = [k for k, e in progress if e <= last_elapsed - 1.0]
     assert old_enough, "the child made no progress"
-    assert time.monotonic() - kill_time < 5.0
     reader = runlog.LogReader(path)
     seqs = [r.log_time_ns for r in reader]
     assert not reader.complete
