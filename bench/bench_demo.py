@@ -158,7 +158,15 @@ def main() -> int:
         help="real time with both sides polling: [timing] busy_wait = true and the SITL's "
         "[clock] realtime_spin_s = 3 ms (never sleeps)",
     )
+    ap.add_argument(
+        "--config",
+        type=Path,
+        help="config directory for the real-time runs (files or tables left out keep their "
+        "defaults), e.g. one [mocap] phase_lag_s against another",
+    )
     args = ap.parse_args()
+    if args.busy_wait and args.config is not None:
+        ap.error("--busy-wait makes its own configs: not with --config")
     pc = load_planner_configs(None)
     plan = plan_throw(pc.vehicle, pc.pole, pc.throw)
     load = os.getloadavg()[0]
@@ -198,7 +206,7 @@ def main() -> int:
                   f"{np.median([r['loop_cpu_ms'] for r in rows]):.2f} ms | - |")  # fmt: skip
         if args.skip_realtime:
             return 0
-        config = None
+        config = args.config
         if args.busy_wait:
             config = Path(tmp) / "busy"
             config.mkdir()
@@ -210,6 +218,8 @@ def main() -> int:
         ]
         ok = sum(r["success"] for r in rt)
         what = "both sides polling (--busy-wait)" if args.busy_wait else "default configs"
+        if args.config is not None:
+            what = f"configs from {args.config}"
         print(f"\nreal time, {what}: {ok} of {len(rt)} flights ended in success")
         for i, r in enumerate(rt):
             verdict = "success" if r["success"] else "ABORT " + r["reason"]

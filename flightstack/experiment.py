@@ -564,7 +564,8 @@ class Experiment:
         self._frames_to_log = []
         if self._state is not None:
             veh, pole = self._veh, self._pole
-            self._write("/estimate/vehicle", veh.message(), self.now)
+            vf = self.est.vehicle
+            self._write("/estimate/vehicle", veh.message(vf.nis, vf.frames_rejected), self.now)
             if getattr(pole, "valid", False):
                 self._write("/estimate/pole", pole.message(), self.now)
             if self.ticks % 4 == 0:

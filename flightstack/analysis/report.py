@@ -297,6 +297,16 @@ def key_facts(s: dict[str, Any]) -> list[tuple[str, str]]:
             + (f"; **{w}**" if (w := nis_warning(s)) else ""),
         )
     )
+    if (veh := nis.get("vehicle")) is not None:
+        v = veh["nis"]
+        rows.append(
+            (
+                "vehicle NIS p50 / p99 / frames rejected",
+                f"{v['p50']:.2f} / {v['p99']:.2f} (expected 3) / {veh['frames_rejected']}"
+                if v.get("n")
+                else f"- / - / {veh['frames_rejected']}",
+            )
+        )
     sp = s["setpoints"]
     rows.append(
         (

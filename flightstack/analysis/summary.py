@@ -467,6 +467,8 @@ def section_nis(a: Analysis) -> dict[str, Any]:
     est = a.run.topics["/estimate/pole"]
     if "rejected" in est:
         out["rejected_fraction"] = float(np.mean(est["rejected"].astype(bool)))
+    if (veh := _vehicle_gate(a)) is not None:
+        out["vehicle"] = veh
     if "mode" in est:
         modes = est["mode"].astype(str)
         out["mean_by_mode"] = {
@@ -475,6 +477,19 @@ def section_nis(a: Analysis) -> dict[str, Any]:
         }
         out["consistency"] = _nis_consistency(nis, modes, est, dof)
     return out
+
+
+def _vehicle_gate(a: Analysis) -> dict[str, Any] | None:
+    """The vehicle filter's gate from ``/estimate/vehicle``: the newest frame's NIS at
+    each tick (3 dof) and the frames rejected over the flight (a reset's trail)."""
+    veh = a.run.get("/estimate/vehicle")
+    if veh is None or "frames_rejected" not in veh or "nis" not in veh:
+        return None
+    rejected = veh["frames_rejected"].astype(float)
+    return {
+        "nis": _stats(veh["nis"].astype(float)),
+        "frames_rejected": int(np.nanmax(rejected)) if rejected.size else 0,
+    }
 
 
 def _nis_consistency(nis: np.ndarray, modes: np.ndarray, est: TopicData, dof: int) -> dict:

@@ -552,9 +552,13 @@ class PoleVehicleEstimator:
         now = max(self.t_frame, self._now)  # frames may have stopped coming
         for name, t_reset in (("pole", self._last_reset_t), ("vehicle", self.vehicle.last_reset_t)):
             if t_reset is not None and now - t_reset <= self.cfg.divergence_hold:
+                why = ""
+                if name == "vehicle":  # how far off those frames were, for the log's reader
+                    lo, hi = self.vehicle.last_reset_nis
+                    why = f" (NIS {lo:.1f}-{hi:.1f}, gate {self.vehicle.gate:.1f})"
                 return Divergence(
                     True, f"{name} estimate reset at t = {t_reset:.3f} s after "
-                    f"{self.cfg.reset_after} consecutive rejected mocap frames",
+                    f"{self.cfg.reset_after} consecutive rejected mocap frames{why}",
                 )  # fmt: skip
         if self.t_pole is not None and now - self.t_pole > self.cfg.max_extrapolation:
             return Divergence(True, f"no accepted pole frame for {now - self.t_pole:.3f} s")

@@ -84,6 +84,9 @@ class VehicleEstimateMsg(Message):
     omega: list[float]  # FLU body rates, rad/s
     thrust_scale: float
     cov_diag: list[float]  # variances of (p, v, k)
+    # The filter's gate on the newest frame, to read a rejection or a reset offline:
+    nis: float | None = None  # the newest frame's NIS (3 dof; the default gate 21.1)
+    frames_rejected: int = 0  # mocap frames the gate has rejected since the start
 
 
 @dataclass(frozen=True)
@@ -104,7 +107,8 @@ class VehicleEstimate:
     def R(self) -> np.ndarray:
         return frames.quat_to_rotmat(self.q)
 
-    def message(self) -> VehicleEstimateMsg:
+    def message(self, nis: float | None = None, frames_rejected: int = 0) -> VehicleEstimateMsg:
+        """The log record; ``nis`` and ``frames_rejected`` from the filter's gate."""
         return VehicleEstimateMsg(
             t=self.t,
             p=self.p.tolist(),
@@ -113,6 +117,8 @@ class VehicleEstimate:
             omega=self.omega.tolist(),
             thrust_scale=self.thrust_scale,
             cov_diag=self.cov.diagonal().tolist(),
+            nis=nis,
+            frames_rejected=frames_rejected,
         )
 
 
@@ -291,8 +297,10 @@ class VehicleFilter:
         self.nis: float | None = None
         self.rejected = False
         self.consecutive_rejections = 0
+        self._run_nis = (math.inf, 0.0)  # (min, max) NIS of the rejections in a row
         self.resets = 0
         self.last_reset_t: float | None = None
+        self.last_reset_nis = (math.nan, math.nan)  # that run's (min, max) at the last reset
         self.frames_used = 0
         self._s_prior: np.ndarray | None = None
         self.x_prior = np.zeros(7)
@@ -459,6 +467,7 @@ class VehicleFilter:
         self.t = t
         self.shape = self._initial_shape(t, q)
         self.consecutive_rejections = 0
+        self._run_nis = (math.inf, 0.0)
         self.x_prior, self.P_prior = self.kf.x.copy(), self.kf.P.copy()
         self._s = None
 
@@ -510,12 +519,16 @@ class VehicleFilter:
         if self.rejected:
             self.frames_rejected += 1
             self.consecutive_rejections += 1
+            lo, hi = self._run_nis
+            self._run_nis = (min(lo, nis), max(hi, nis))
             if self.consecutive_rejections >= self.cfg.reset_after:
                 self.resets += 1
                 self.last_reset_t = self.t
+                self.last_reset_nis = self._run_nis
                 self.reset(self.t, p, q)
             return False
         self.consecutive_rejections = 0
+        self._run_nis = (math.inf, 0.0)
         self.frames_used += 1
         return True
 

@@ -171,8 +171,9 @@ def make_run(
                 est_p = (p_q + L * np.array(n) + [err, 0, -err]).tolist()
                 ab = [L * n[0], 0.0, L * math.cos(alpha) * alpha_dot, 0.0]
                 veh_msg = VehicleEstimateMsg(
-                    t, list(p_q), [vx, 0, vz], q, [0, 0, 0], 1.0, [1e-6] * 7
-                )
+                    t, list(p_q), [vx, 0, vz], q, [0, 0, 0], 1.0, [1e-6] * 7,
+                    40.0 if k == 300 else 2.0 + math.cos(t), int(k >= 300),
+                )  # fmt: skip
                 run.write("/estimate/vehicle", veh_msg, ns)
                 run.write(
                     "/estimate/pole",
@@ -278,6 +279,9 @@ def test_summary_sections(good_run) -> None:
     nis = s["nis"]
     assert nis["dof"] == 5 and nis["above_gate_fraction"] == pytest.approx(1 / nis["n"])
     assert nis["rejected_fraction"] == pytest.approx(1 / nis["n"])
+    # the vehicle filter's gate: one frame rejected (NIS 40), the rest within 1-3
+    assert nis["vehicle"]["frames_rejected"] == 1 and nis["vehicle"]["nis"]["max"] == 40.0
+    assert 1.0 <= nis["vehicle"]["nis"]["p50"] <= 3.0
     messages = [e["message"] for e in s["events"]]
     assert (
         messages.index("mode OFFBOARD")
@@ -305,6 +309,8 @@ def test_plots_are_nonempty_pngs_and_report_links_them(good_run) -> None:
         assert info["status"] == "ok", (name, info)
     md = (report / "report.md").read_text()
     assert "succeeded" in md and "(summary.json)" in md
+    v = s["nis"]["vehicle"]["nis"]
+    assert f"| vehicle NIS p50 / p99 / frames rejected | {v['p50']:.2f} / {v['p99']:.2f}" in md
     for name in s["plots"]:
         assert f"]({name})" in md
     assert json.loads((report / "summary.json").read_text())["success"] is True

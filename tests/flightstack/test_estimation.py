@@ -270,13 +270,13 @@ def test_unit_norm_kept_in_flight(throw):
 # --------------------------------------------------------------------------- gating, reset
 
 
-def _shifted(frames, t0: float, t1: float, offset: float):
+def _shifted(frames, t0: float, t1: float, offset: float, body: str = "pole"):
     out = []
     for t_del, f in frames:
         if t0 <= f.t_capture < t1:
-            pb = f.bodies["pole"]
+            pb = f.bodies[body]
             bodies = dict(f.bodies)
-            bodies["pole"] = replace(pb, p=pb.p + np.array([offset, 0, 0]))
+            bodies[body] = replace(pb, p=pb.p + np.array([offset, 0, 0]))
             f = MocapFrame(f.frame_number, f.t_capture, f.t_receive, bodies)
         out.append((t_del, f))
     return out
@@ -312,6 +312,34 @@ def test_reset_after_n_rejections_flags_divergence(balance):
     assert diverged[0][0] - t0 < 0.03 + cfg.reset_after * 0.005 + 0.02
     events = [e.message for e in r.est.pop_events()]
     assert any("reset" in m for m in events)
+
+
+def test_vehicle_reset_reason_and_log_name_the_rejected_frames(balance):
+    """A vehicle body that jumps 0.3 m is rejected ``reset_after`` times, then the
+    filter restarts; the divergence reason gives those frames' NIS range against the
+    gate, and the logged estimate counts the rejections (read offline after an abort)."""
+    frames = mocap_frames(balance, seed=23)
+    cfg = EstimatorConfig(reset_after=5, release_gap=1.0)
+    t0 = 1.0
+    flags, gate = [], []
+
+    def hook(est, now):
+        flags.append(est.diverged.reason)
+        gate.append((est.vehicle.nis, est.vehicle.frames_rejected))
+
+    r = run(balance, _shifted(frames, t0, 10.0, 0.3, body="vehicle"), cfg, hook=hook)
+    logged = [v.message(*g).to_dict() for v, g in zip(r.veh, gate, strict=True)]
+    vf = r.est.vehicle
+    assert vf.resets >= 1 and vf.frames_rejected >= cfg.reset_after
+    lo, hi = vf.last_reset_nis
+    assert vf.gate < lo <= hi  # every frame of the run was beyond the gate
+    reason = next(f for f in flags if f.startswith("vehicle"))
+    assert f"NIS {lo:.1f}-{hi:.1f}, gate {vf.gate:.1f}" in reason
+    jsonschema.validate(logged[-1], VehicleEstimateMsg.json_schema())
+    counts = [d["frames_rejected"] for d in logged]
+    assert counts[0] == 0 and counts[-1] == vf.frames_rejected
+    assert all(b >= a for a, b in zip(counts, counts[1:], strict=False))
+    assert max(d["nis"] or 0.0 for d in logged) > vf.gate
 
 
 # --------------------------------------------------------------------------- messages, config
