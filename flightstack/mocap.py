@@ -726,6 +726,12 @@ class MocapClient:
                 if frame is not None:
                     out.append(frame)
         recv_into, view = self._sock.recvfrom_into, self._view
+        # Real time: each datagram's receive time read after it is read. One time for
+        # the whole poll would stamp a frame that came while this process was held
+        # up inside the poll as received before it was sent, and ClockSync's minimum
+        # then shifts every capture time of the next seconds by that much (at 5 m/s
+        # 3 ms are 15 mm: the vehicle filter rejected frames until it reset).
+        clock = None if lockstep else self._now
         for _ in range(_MAX_DATAGRAMS_PER_POLL):
             try:
                 n, addr = recv_into(view)
@@ -743,7 +749,7 @@ class MocapClient:
                     held.append((due, (data, addr)))
                     self._stats["held"] += due > limit
                     continue
-            frame = self._handle(data, addr, now)
+            frame = self._handle(data, addr, now if clock is None else clock())
             if frame is None:
                 continue
             if lockstep and frame.t_receive > limit:  # a frame of another layout

@@ -634,6 +634,53 @@ def test_frames_left_in_the_socket_keep_their_capture_time(rigs) -> None:
         assert f.t_capture == pytest.approx(rig.truth[f.frame_number][0], abs=1.5e-6)
 
 
+def test_a_frame_that_comes_during_a_poll_is_not_received_before_it_was_sent(rigs) -> None:
+    """Real time: this process held up inside a poll (after its first look at the clock)
+    while the next frame comes. That frame's receive time must be read after it is read:
+    stamped with the poll's start, it looks delivered before it was sent, ClockSync's
+    minimum drops by the hold-up and every capture time of the next seconds is that
+    much early (a real-time throw aborted so: 3 ms early at 5 m/s, 15 mm)."""
+    rig = rigs(exact())
+    clock = {"t": 0.0, "hold_up": None, "held": []}
+
+    def now() -> float:  # the client's clock; a hold-up sends a frame on its first look
+        t = clock["t"]
+        if clock["hold_up"] is not None:
+            t_sent, clock["hold_up"] = clock["hold_up"], None
+            capture_and_send(t_sent)
+            clock["t"] = t_sent
+            clock["held"].append(t_sent)
+        return t
+
+    def capture_and_send(t: float) -> None:
+        while (tc := rig.mocap.next_capture_time(rig.last_capture + 1e-9)) <= t + 1e-12:
+            p = truth(tc)
+            rig.mocap.capture(tc, p)
+            rig.truth[rig.mocap.stats["frames_captured"]] = (tc, p)
+            rig.last_capture = tc
+        rig.mocap.service(t)
+        time.sleep(0.002)  # the datagram through loopback into the client's socket
+
+    rig.client._now = now
+    frames = []
+    for k in range(1, 201):
+        t = k * TICK
+        capture_and_send(t - 0.003 if k % 50 == 0 else t)
+        clock["t"] = t
+        if k % 50 == 0:  # the next frame comes 3 ms after this poll began
+            clock["t"], clock["hold_up"] = t - 0.003, t
+        frames += rig.client.poll()
+    assert len(frames) > 300 and len(clock["held"]) == 4
+    for t_sent in clock["held"]:  # what came in the hold-up: received after it
+        came = [f for f in frames if t_sent - 0.003 < rig.truth[f.frame_number][0] + 0.03]
+        came = [f for f in came if rig.truth[f.frame_number][0] + 0.03 <= t_sent + 1e-9]
+        assert came and all(f.t_receive == pytest.approx(t_sent) for f in came)
+    for f in frames:
+        t_sent = rig.truth[f.frame_number][0] + 0.03  # the SITL's latency: sent when due
+        assert f.t_receive >= t_sent - 1e-9
+        assert f.t_capture == pytest.approx(rig.truth[f.frame_number][0], abs=1.5e-6)
+
+
 # --------------------------------------------------------------------------- decoder oracle
 
 
