@@ -62,6 +62,7 @@ log = logging.getLogger(__name__)
 CONNECT, ARM, STREAM, OFFBOARD, BALANCE = "connect", "arm", "stream", "offboard", "balance"
 THROW, RECOVER, LAND, DISARM, DONE, ABORT = "throw", "recover", "land", "disarm", "done", "abort"
 FLYING = (BALANCE, THROW, RECOVER)
+OWN_MODE = (LAND, DISARM, DONE, ABORT)  # the vehicle flies its own mode, not our setpoints
 
 #: exit status of ``flightstack fly`` after an abort
 EXIT_ABORT = 3
@@ -924,7 +925,10 @@ class Experiment:
         # stamped with the time they act on the vehicle (see _update_delay); the
         # estimator models the thrust that went out, the controllers' lag the one the
         # vehicle makes of it
-        self.est.set_inputs(self.t_ctl, a_sent, w_sent)
+        if self.phase in OWN_MODE:  # AUTO.LAND flies: the stream only keeps the link up
+            self.est.release_inputs(self.t_ctl)
+        else:
+            self.est.set_inputs(self.t_ctl, a_sent, w_sent)
         self.lag.command(self.t_ctl, Command(a_sent * k, w_sent))
         veh = self._veh
         if veh is not None and getattr(veh, "valid", False):

@@ -149,6 +149,10 @@ class PoleVehicleEstimator:
         """The setpoint commanded at ``t``: mass-normalised thrust and FLU body rates."""
         self.inputs.set_inputs(t, a_q, omega_flu)
 
+    def release_inputs(self, t: float) -> None:
+        """From ``t`` the vehicle flies its own mode: the commands no longer act on it."""
+        self.inputs.release(t)
+
     def set_angular_rate(self, t: float, omega_flu) -> None:
         """The vehicle's measured body rate (telemetry), FLU, at time ``t``."""
         self.inputs.set_rate(t, omega_flu)

@@ -20,6 +20,13 @@ Ground: within ``GROUND_MARGIN`` of ``[estimator] ground``, not climbing (faster
 than 0.1 m/s) and with less than hover thrust, the vehicle stands on the ground
 (acceleration 0), so a disarmed or idling vehicle is not predicted to sink.
 
+Own mode: once the loop hands the vehicle to its autopilot (AUTO.LAND),
+:meth:`InputHistory.release` says no command of ours is in force: the model holds
+the thrust and rate it had (the loop's hold setpoints would have pulled the
+thrust scale to its bound), and within ``GROUND_MARGIN`` a sinking vehicle's
+acceleration noise ramps up to ``TOUCHDOWN_ACCEL_NOISE``, since the touchdown
+stops it within a frame in a way no model here knows.
+
 Latency: frames are stamped with their capture time; the filter state lives at
 the newest capture time and :meth:`VehicleFilter.predict_to` carries a copy
 forward to ``now`` through the buffered commands (a delayed-state filter: in
@@ -53,6 +60,21 @@ _EZ = np.array([0.0, 0.0, 1.0])
 _GVEC = np.array([0.0, 0.0, G])
 _EYE7 = np.eye(7)
 GROUND_MARGIN = 0.05  # m: a vehicle this close to the ground may be standing on it
+# m/s^2/sqrt(Hz): the acceleration noise this close to the ground, sinking, with no
+# command of ours in force (its own mode lands it): the touchdown stops it within a
+# frame, which the held-thrust model cannot know (at 0.3 every frame after it was
+# rejected). It ramps in with the sink rate (:func:`touchdown_share`), so once the
+# vehicle stands still the usual noise smooths the estimate again.
+TOUCHDOWN_ACCEL_NOISE = 10.0
+TOUCHDOWN_SINK = (0.1, 0.5)  # m/s: sink rates at which that noise begins and is whole
+
+
+def touchdown_share(vz: float) -> float:
+    """The share of ``TOUCHDOWN_ACCEL_NOISE``'s variance at vertical velocity ``vz``."""
+    lo, hi = TOUCHDOWN_SINK
+    return min(max((-vz - lo) / (hi - lo), 0.0), 1.0)
+
+
 _K_BOUNDS = (0.5, 2.0)  # thrust scale factor: beyond this the thrust mapping is wrong, not off
 
 # With ``[estimator] jit`` the filter's arithmetic runs in two compiled CasADi
@@ -128,7 +150,8 @@ class InputHistory:
 
     keep: float = 1.0  # s of history kept
     # (t, a_q, omega (3,), (a_q, *omega, 1.0) as floats: a compiled segment row's
-    # command part, and that row without telemetry rates and h = 0 as an array)
+    # command part, and that row without telemetry rates and h = 0 as an array);
+    # a_q and omega None from a :meth:`release`
     commands: deque = field(default_factory=deque)
     rates: deque = field(default_factory=deque)  # telemetry body rates (t, omega (3,))
 
@@ -139,6 +162,16 @@ class InputHistory:
         a = float(a_q)
         part = (a, *w.tolist(), 1.0)
         self.commands.append((float(t), a, w, part, np.array([0.0, *part, *_NO_RATES])))
+        while len(self.commands) > 2 and self.commands[1][0] < t - self.keep:
+            self.commands.popleft()
+
+    def release(self, t: float) -> None:
+        """From ``t`` no command of ours is in force (the autopilot flies its own mode,
+        e.g. AUTO.LAND): the model holds the thrust and rate it had, as before the
+        first command, until the next :meth:`set_inputs`."""
+        if self.commands and (t < self.commands[-1][0] or self.commands[-1][1] is None):
+            return
+        self.commands.append((float(t), None, None, _NO_COMMAND, _NO_COMMAND_ROW.copy()))
         while len(self.commands) > 2 and self.commands[1][0] < t - self.keep:
             self.commands.popleft()
 
@@ -161,7 +194,7 @@ class InputHistory:
     def command_at(self, t: float) -> tuple[float, np.ndarray] | None:
         """The command in force at ``t`` (the first one if ``t`` precedes all)."""
         c = self.entry_at(t)
-        return None if c is None else (c[1], c[2])
+        return None if c is None or c[1] is None else (c[1], c[2])
 
     def entry_at(self, t: float) -> tuple | None:
         """The ``commands`` entry of :meth:`command_at`."""
@@ -398,7 +431,7 @@ class VehicleFilter:
         return _Shape(np.array([qw / r, qx / r, qy / r, qz / r]), a1, w1, in_force), c
 
     def _transition(
-        self, h: float, c: np.ndarray, gravity: bool = True
+        self, h: float, c: np.ndarray, gravity: bool = True, touchdown: float = 0.0
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         F = _EYE7.copy()
         F[0, 3] = F[1, 4] = F[2, 5] = h
@@ -410,18 +443,23 @@ class VehicleFilter:
         Q = self._q.get(h)
         if Q is None:
             Q = self._q[h] = self._noise(h)
+        if touchdown > 0.0:  # the variance ramps from the usual to the touchdown's
+            qa0, qa1 = self.cfg.vehicle_accel_noise**2, TOUCHDOWN_ACCEL_NOISE**2
+            Q = Q + self._noise(h, touchdown * (qa1 - qa0), k_noise=False)
         return F, u, Q
 
-    def _noise(self, h: float) -> np.ndarray:
-        """Q over h: white acceleration noise on p, v; random walk of k."""
+    def _noise(self, h: float, qa: float | None = None, k_noise: bool = True) -> np.ndarray:
+        """Q over h: white acceleration noise (``qa``, default the config's) on p, v;
+        random walk of k."""
         if len(self._q) > 64:  # step sizes: a handful in lockstep, more in real time
             self._q.clear()
-        qa = self.cfg.vehicle_accel_noise**2
+        if qa is None:
+            qa = self.cfg.vehicle_accel_noise**2
         Q = np.zeros((7, 7))
         Q[0:3, 0:3] = qa * h**3 / 3 * np.eye(3)
         Q[0:3, 3:6] = Q[3:6, 0:3] = qa * h**2 / 2 * np.eye(3)
         Q[3:6, 3:6] = qa * h * np.eye(3)
-        Q[6, 6] = self.cfg.vehicle_thrust_scale_noise**2 * h
+        Q[6, 6] = self.cfg.vehicle_thrust_scale_noise**2 * h if k_noise else 0.0
         Q.flags.writeable = False  # shared by every step of this size
         return Q
 
@@ -436,17 +474,26 @@ class VehicleFilter:
             rest = tb - ta
             while rest > 1e-9:
                 h = min(rest, self.cfg.max_step)
+                commanded = self.inputs.command_at(tb - rest) is not None
                 shape, c = self._advance_shape(shape, tb - rest, tb - rest + h)
                 acc = float(x[6]) * c - _GVEC
-                if x[2] <= self.cfg.ground + GROUND_MARGIN and acc[2] < 0 and x[5] <= 0.1:
+                if (
+                    commanded
+                    and x[2] <= self.cfg.ground + GROUND_MARGIN
+                    and acc[2] < 0
+                    and x[5] <= 0.1
+                ):
                     # On the ground with less than hover thrust: it holds the vehicle
-                    # (and the thrust scale learns nothing from it).
+                    # (and the thrust scale learns nothing from it). Not without a
+                    # command (its own mode lands it: the held thrust says nothing).
                     F, u, Q = self._transition(h, np.zeros(3), gravity=False)
                     x = x.copy()
                     x[3:6] = 0.0
                     acc = np.zeros(3)
                 else:
-                    F, u, Q = self._transition(h, c)
+                    near = not commanded and x[2] <= self.cfg.ground + GROUND_MARGIN
+                    share = touchdown_share(float(x[5])) if near else 0.0
+                    F, u, Q = self._transition(h, c, touchdown=share)
                 segments.append((h, acc))
                 x = F @ x + u
                 P = F @ P @ F.T + Q
@@ -802,7 +849,8 @@ def _sx_segment(s, row, vehicle: VehicleConfig, cfg: EstimatorConfig):
     q1 = _sx_unit(_sx_quat_times_exp(q, w, h))
     acc = x[6] * c - ca.DM(_GVEC)
     on_ground = ca.logic_and(
-        ca.logic_and(x[2] <= cfg.ground + GROUND_MARGIN, acc[2] < 0), x[5] <= 0.1
+        ca.logic_and(x[2] <= cfg.ground + GROUND_MARGIN, acc[2] < 0),
+        ca.logic_and(x[5] <= 0.1, has_cmd),
     )
     c = ca.if_else(on_ground, ca.SX.zeros(3), c)
     x = ca.if_else(on_ground, ca.vertcat(x[0:3], ca.SX.zeros(3), x[6]), x)
@@ -814,7 +862,11 @@ def _sx_segment(s, row, vehicle: VehicleConfig, cfg: EstimatorConfig):
         F[3 + i, 6] = h * c[i]
     g = ca.if_else(on_ground, 0.0, G)
     u = ca.vertcat(0, 0, -0.5 * h * h * g, 0, 0, -h * g, 0)
-    qa = cfg.vehicle_accel_noise**2
+    near = ca.logic_and(x[2] <= cfg.ground + GROUND_MARGIN, ca.logic_not(has_cmd))
+    lo, hi = TOUCHDOWN_SINK
+    share = ca.if_else(near, ca.fmin(ca.fmax((-x[5] - lo) / (hi - lo), 0.0), 1.0), 0.0)
+    qa0 = cfg.vehicle_accel_noise**2
+    qa = qa0 + share * (TOUCHDOWN_ACCEL_NOISE**2 - qa0)
     i3 = ca.SX.eye(3)
     Q = ca.SX.zeros(7, 7)
     Q[0:3, 0:3] = qa * h**3 / 3 * i3

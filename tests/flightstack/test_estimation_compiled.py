@@ -152,3 +152,64 @@ def test_compiled_path_is_the_python_path_through_resets():
             np.testing.assert_allclose(y[2].s_p, x[2].s_p, rtol=0, atol=1e-9)
             np.testing.assert_allclose(y[2].cov, x[2].cov, rtol=1e-6, atol=1e-15)
     assert [e.message for e in ref.pop_events()] == [e.message for e in fast.pop_events()]
+
+
+def _landing_frames(seed: int, v_sink: float = 0.67, z0: float = 0.4, duration: float = 1.2):
+    """A level vehicle sinking at ``v_sink`` (its autopilot lands it at hover thrust)
+    onto z = 0 and standing there; a pole at rest on the ground beside it."""
+    from test_estimation_sim import pole_quat
+
+    from flightstack.mocap import RigidBodyPose
+
+    rng = np.random.default_rng(seed)
+    t_touch = z0 / v_sink
+    out = []
+    for k in range(int(duration * 200)):
+        t = k / 200
+        p = np.array([0.1, -0.2, max(0.0, z0 - v_sink * t)])
+        n = np.array([1.0, 0.2, 0.0]) / np.linalg.norm([1.0, 0.2, 0.0])
+        bodies = {
+            "vehicle": RigidBodyPose(
+                1, "vehicle", p + rng.normal(0, 1e-3, 3), np.array([1.0, 0, 0, 0]), True, 0
+            ),
+            "pole": RigidBodyPose(
+                2, "pole", np.array([0.8, 0.3, 0.0]) + rng.normal(0, 1e-3, 3), pole_quat(n, rng),
+                True, 0,
+            ),
+        }  # fmt: skip
+        out.append(MocapFrame(k, t, t + 0.03, bodies))
+    return out, t_touch
+
+
+def test_touchdown_in_the_autopilots_own_mode_is_followed_not_rejected():
+    """AUTO.LAND flies the last of the descent (the loop's commands released from
+    t = 0.1 s): the touchdown stops the vehicle within a frame, which the held-thrust
+    model cannot predict. The filter follows it with no frame rejected (with the usual
+    acceleration noise every frame after it was, then a reset) and comes to rest at
+    the ground; compiled and Python paths alike."""
+    frames, t_touch = _landing_frames(seed=61)
+    runs = []
+    for jit in (False, True):
+        est = PoleVehicleEstimator(VEH, POLE, EstimatorConfig(jit=jit))
+        est.set_inputs(-0.1, 9.81, np.zeros(3))  # hover, then its own mode
+        est.release_inputs(0.1)
+        out = []
+        for f in frames:
+            est.update_mocap(f)
+            v, _p = est.estimate(f.t_capture + 0.01)
+            out.append((f.t_capture, v.p.copy(), v.v.copy(), est.vehicle.rejected))
+        runs.append((est, out))
+    (ref, a), (fast, b) = runs
+    assert fast.vehicle._fast and not ref.vehicle._fast
+    for ra, rb in zip(a, b, strict=True):
+        np.testing.assert_allclose(rb[1], ra[1], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(rb[2], ra[2], rtol=0, atol=1e-9)
+    for est, out in runs:
+        assert est.vehicle.resets == 0
+        assert not any(r[3] for r in out if t_touch - 0.05 < r[0] < t_touch + 0.2)
+        assert est.vehicle.inputs.command_at(0.5) is None  # released: no command in force
+    # above GROUND_MARGIN (5 cm, from t = 0.52 s) the usual noise: a smooth descent
+    sinking = [r for r in a if 0.2 < r[0] < 0.5]
+    assert all(abs(r[2][2] + 0.67) < 0.1 for r in sinking)
+    resting = [r for r in a if r[0] > t_touch + 0.15]
+    assert resting and all(abs(r[2][2]) < 0.1 and abs(r[1][2]) < 0.003 for r in resting)
