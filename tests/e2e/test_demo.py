@@ -129,6 +129,20 @@ def test_recovery_keeps_clear_of_the_pole(demo_run):
     assert min(d[first:]) >= clearance
 
 
+def test_the_vehicle_estimate_follows_the_flight_down_to_the_ground(demo_run):
+    """The vehicle filter to the end: once AUTO.LAND flies (the loop's hold setpoints
+    released), its thrust scale stays near the vehicle's 1 (it takes up the autopilot's
+    own thrust changes; commands not in force pulled it to its bound, 0.5), and the
+    touchdown costs no rejected frame (it was ten and a reset); the estimate ends at
+    rest on the ground."""
+    est = demo_run.topics()["/estimate/vehicle"]
+    assert est[-1][1]["frames_rejected"] <= 2  # chance at the 0.9999 gate: ~0.3 a flight
+    t_land = demo_run.event_time("phase land")
+    k = [m["thrust_scale"] for t, m in est if t >= t_land]
+    assert k and max(abs(x - 1.0) for x in k) < 0.1, (min(k), max(k))
+    assert abs(est[-1][1]["p"][2]) < 0.005 and abs(est[-1][1]["v"][2]) < 0.1
+
+
 def test_run_log_topics_and_odometry(demo_run):
     topics = demo_run.topics()
     for name in ("/setpoint", "/mocap/vehicle", "/mocap/pole", "/estimate/pole",
