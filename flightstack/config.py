@@ -417,6 +417,15 @@ class MocapClientConfig:
         "(99 % of the last 400 frames within it, + 0.1 ms, >= 0.2 ms, <= phase_lag_s)",
         source="bench/README.md: tenth session",
     )
+    phase_gain: float = param(
+        0.2,
+        unit="-",
+        lo=0.01,
+        hi=1.0,
+        doc="real time, phase lock: the share of a tick's phase error (its frame's arrival "
+        "against the lag) taken out at that tick, at most 0.2 ms (each correction moves "
+        "one setpoint period)",
+    )
     late_frame_wait_s: float = param(
         0.0006,
         unit="s",

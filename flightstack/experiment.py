@@ -208,7 +208,12 @@ class Experiment:
         self._t_sent = 0.0  # monotonic time this tick's setpoint went out
         self._w_sent = 0.0  # the same on perf_counter
         self.phase_lock = (
-            MocapPhaseLock(self.dt, exp.mocap.phase_lag_s, adapt=exp.mocap.phase_lag_adapt)
+            MocapPhaseLock(
+                self.dt,
+                exp.mocap.phase_lag_s,
+                gain=exp.mocap.phase_gain,
+                adapt=exp.mocap.phase_lag_adapt,
+            )
             if exp.mocap.phase_lock
             else None
         )
