@@ -79,6 +79,23 @@ def test_lock_with_arrival_jitter_keeps_frames_fresh_and_the_period_steady():
     assert np.percentile(np.abs(shifts[100:]), 99) < 1e-4  # period barely moves
 
 
+@settings(max_examples=10, deadline=None)
+@given(jitter=st.floats(5e-5, 4e-4), seed=st.integers(0, 1000))
+def test_a_smaller_gain_keeps_more_of_the_arrival_jitter_out_of_the_period(jitter, seed):
+    """Each correction moves one setpoint period, by the gain times a noisy phase error:
+    the shifts' spread is proportional to the gain (here 0.05 against 0.2: a quarter),
+    while the frame the tick waits for stays as fresh on average (the lag)."""
+    tick, runs = 0.01, {}
+    for gain in (0.05, 0.2):
+        lock = MocapPhaseLock(tick, lag_s=0.0007, gain=gain)
+        runs[gain] = _run(lock, tick, 0.005, 0.0431, ticks=1500, jitter=jitter, seed=seed)
+    (ages_lo, shifts_lo), (ages_hi, shifts_hi) = runs[0.05], runs[0.2]
+    ratio = np.std(shifts_lo[100:]) / np.std(shifts_hi[100:])
+    assert 0.15 < ratio < 0.4
+    for ages in (ages_lo, ages_hi):  # the lag plus the newest frame's mean lateness
+        assert abs(np.mean(ages[100:]) - 0.0007) < 0.5 * jitter + 5e-5
+
+
 def test_no_lock_when_the_tick_is_not_a_whole_number_of_frames():
     tick = 0.01
     lock = MocapPhaseLock(tick)
