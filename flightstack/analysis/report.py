@@ -344,6 +344,22 @@ def key_facts(s: dict[str, Any]) -> list[tuple[str, str]]:
             or nil,
         )
     )
+    steps = {k: v["capture_steps"] for k, v in bodies.items() if v.get("capture_steps")}
+    if steps:
+        rows.append(
+            (
+                "mocap capture-time steps (> 0.5 ms)",
+                ", ".join(
+                    f"{k}: {v['count']}"
+                    + (
+                        f" (largest {v['largest_ms']:+.1f} ms at frame {v['largest_at_frame']})"
+                        if v["count"]
+                        else ""
+                    )
+                    for k, v in steps.items()
+                ),
+            )
+        )
     rows.append(("aborts / failsafes / errors", str(len(s["aborts"]))))
     outcome = s.get("outcome", {})
     if outcome.get("available") is not False:

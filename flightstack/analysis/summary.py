@@ -673,9 +673,41 @@ def section_mocap(a: Analysis) -> dict[str, Any]:
             entry["latency_ms"] = _stats(
                 np.asarray(d["t_receive"], float) - np.asarray(d["t_capture"], float), 1e3
             )
+        if "t_capture" in d and "frame_number" in d and d.n > 2:
+            entry["capture_steps"] = capture_steps(d["frame_number"], d["t_capture"])
         out["bodies"][topic.removeprefix("/mocap/")] = entry
     if "mocap_stats" in a.run.metadata:
         out["client_stats"] = decode_metadata(a.run.metadata["mocap_stats"])
+    return out
+
+
+#: s: a capture interval this far from its frames' share of the period is a step
+CAPTURE_STEP_S = 0.0005
+#: s: the stream's first capture times, while the client's clock offset settles
+CAPTURE_SETTLE_S = 0.25
+
+
+def capture_steps(frame_number: np.ndarray, t_capture: np.ndarray) -> dict[str, Any]:
+    """Steps in the capture times: consecutive frames whose capture interval is off
+    their frame-number interval times the frame period by more than
+    :data:`CAPTURE_STEP_S`. Every later capture time moves by such a step: Motive's
+    clock reset, or the client's offset from it re-estimated (a step of 3 ms at 5 m/s
+    puts every frame 15 mm off the filters' predictions). Not counted: the stream's
+    first :data:`CAPTURE_SETTLE_S`, where the offset settles on the first frames."""
+    n = np.diff(np.asarray(frame_number, dtype=np.int64))
+    tc = np.asarray(t_capture, dtype=float)
+    dt = np.diff(tc)
+    ok = n > 0
+    if not ok.any():
+        return {"count": 0}
+    period = float(np.median(dt[ok] / n[ok]))
+    off = np.where(ok & (tc[1:] > tc[0] + CAPTURE_SETTLE_S), dt - n * period, 0.0)
+    steps = np.flatnonzero(np.abs(off) > CAPTURE_STEP_S)
+    out: dict[str, Any] = {"count": int(steps.size), "period_ms": period * 1e3}
+    if steps.size:
+        i = int(steps[np.argmax(np.abs(off[steps]))])
+        out["largest_ms"] = float(off[i] * 1e3)
+        out["largest_at_frame"] = int(frame_number[i + 1])
     return out
 
 

@@ -282,6 +282,7 @@ def test_summary_sections(good_run) -> None:
     # the vehicle filter's gate: one frame rejected (NIS 40), the rest within 1-3
     assert nis["vehicle"]["frames_rejected"] == 1 and nis["vehicle"]["nis"]["max"] == 40.0
     assert 1.0 <= nis["vehicle"]["nis"]["p50"] <= 3.0
+    assert s["mocap"]["bodies"]["vehicle"]["capture_steps"]["count"] == 0  # 7 of 100 lost
     messages = [e["message"] for e in s["events"]]
     assert (
         messages.index("mode OFFBOARD")
@@ -686,3 +687,22 @@ def test_nis_consistency_names_a_noise_model_off_the_mocaps(scale: float, verdic
         assert ("less noise than it gets" in warning) == (verdict == "high")
         assert ("more noise than it gets" in warning) == (verdict == "low")
         assert "noise_pos / noise_ang" in warning
+
+
+def test_capture_time_steps_are_found_where_every_later_frame_moves() -> None:
+    """200 Hz frames with drops (a frame-number gap is not a step), the client's clock
+    offset settling on the first frames (not counted), then a step of -3.2 ms and its
+    return 2 s later (a real-time flight's capture times when one frame came inside a
+    poll and set ClockSync's minimum): two steps, the larger named with its frame."""
+    from flightstack.analysis.summary import capture_steps
+
+    rng = np.random.default_rng(3)
+    fn = np.array([k for k in range(2000) if k % 97 != 5])
+    tc = fn * 0.005 + rng.normal(0.0, 2e-5, fn.size)
+    tc[:3] += [0.004, 0.002, 0.001]  # the offset's first estimates
+    tc[fn >= 700] -= 0.0032
+    tc[fn >= 1100] += 0.0031
+    got = capture_steps(fn, tc)
+    assert got["count"] == 2 and got["period_ms"] == pytest.approx(5.0, abs=0.01)
+    assert got["largest_ms"] == pytest.approx(-3.2, abs=0.1) and got["largest_at_frame"] == 700
+    assert capture_steps(fn, fn * 0.005)["count"] == 0
