@@ -219,6 +219,7 @@ class Experiment:
         )
         self._battery_unknown_said = False
         self._complaint: tuple[float, str] | None = None  # the vehicle's last warning
+        self._clock_steps = 0  # the mocap client's clock-offset steps reported so far
         self.stalls = 0  # real-time ticks that started more than a period late
         self.late_frame_waits = 0  # real-time ticks that waited for their frame
         self.late_frames_caught = 0  # ... and got it within late_frame_wait_s
@@ -568,6 +569,15 @@ class Experiment:
             for topic, msg in f.log_records():
                 self._write(topic, msg, f.t_receive)
         self._frames_to_log = []
+        steps = getattr(self.mocap, "clock_steps", None)
+        if steps is not None and steps[0] != self._clock_steps:
+            self._clock_steps = steps[0]
+            self._event(
+                f"mocap: capture times moved by {steps[1] * 1000:+.1f} ms at once (the clock "
+                f"offset to the server re-estimated; {steps[0]} so far): at speed the "
+                "estimates' frames are that far off in time",
+                "WARNING",
+            )
         if self._state is not None:
             veh, pole = self._veh, self._pole
             vf = self.est.vehicle

@@ -554,9 +554,18 @@ class ClockSync:
     window of seconds follows the slow drift of two crystal clocks.
     """
 
+    #: s: an offset that moves this much from one frame to the next is a step (every
+    #: later capture time moves with it); the first ``SETTLE_FRAMES`` settle it
+    STEP_S = 0.0005
+    SETTLE_FRAMES = 50
+
     def __init__(self, window_s: float = 2.0) -> None:
         self.window_s = window_s
         self._q: deque[tuple[float, float]] = deque()  # (t_receive, sample), samples increasing
+        self._last: float | None = None
+        self._n = 0
+        self.steps = 0  # steps of the offset since the start (see STEP_S)
+        self.last_step_s = 0.0
 
     def offset(self, t_receive: float, t_transmit: float) -> float:
         sample = t_receive - t_transmit
@@ -566,11 +575,18 @@ class ClockSync:
         q.append((t_receive, sample))
         while q[0][0] < t_receive - self.window_s:
             q.popleft()
-        return q[0][1]
+        out = q[0][1]
+        last, self._last = self._last, out
+        self._n += 1
+        if last is not None and self._n > self.SETTLE_FRAMES and abs(out - last) > self.STEP_S:
+            self.steps += 1
+            self.last_step_s = out - last
+        return out
 
     def reset(self) -> None:
         """Forget the offset (the server restarted its clock)."""
         self._q.clear()
+        self._last, self._n = None, 0
 
 
 class MocapClient:
@@ -666,8 +682,15 @@ class MocapClient:
 
     @property
     def stats(self) -> dict[str, int]:
-        """Counters: frames, dropped, duplicates, out_of_order, invalid, malformed, ..."""
-        return dict(self._stats)
+        """Counters: frames, dropped, duplicates, out_of_order, invalid, malformed, ...,
+        and ``clock_steps`` (:attr:`clock_steps`)."""
+        return dict(self._stats, clock_steps=self._sync.steps)
+
+    @property
+    def clock_steps(self) -> tuple[int, float]:
+        """Steps of the clock offset to the server (every later capture time moved by
+        more than ``ClockSync.STEP_S`` at once), and the last one's size (s)."""
+        return self._sync.steps, self._sync.last_step_s
 
     @property
     def local_address(self) -> tuple[str, int]:

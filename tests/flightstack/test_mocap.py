@@ -675,10 +675,34 @@ def test_a_frame_that_comes_during_a_poll_is_not_received_before_it_was_sent(rig
         came = [f for f in frames if t_sent - 0.003 < rig.truth[f.frame_number][0] + 0.03]
         came = [f for f in came if rig.truth[f.frame_number][0] + 0.03 <= t_sent + 1e-9]
         assert came and all(f.t_receive == pytest.approx(t_sent) for f in came)
+    assert rig.client.clock_steps[0] == 0 == rig.client.stats["clock_steps"]
     for f in frames:
         t_sent = rig.truth[f.frame_number][0] + 0.03  # the SITL's latency: sent when due
         assert f.t_receive >= t_sent - 1e-9
         assert f.t_capture == pytest.approx(rig.truth[f.frame_number][0], abs=1.5e-6)
+
+
+def test_clock_offset_steps_are_counted_after_it_settles() -> None:
+    """ClockSync's offset is the least-delayed sample of its window: one sample 3 ms
+    below the rest moves every later capture time by -3 ms at once, and back when it
+    leaves the window; both are steps. The first frames' settling is not."""
+    from flightstack.mocap import ClockSync
+
+    sync = ClockSync(window_s=2.0)
+    rng = np.random.default_rng(1)
+    offsets = []
+    for k in range(1200):  # 200 Hz, 6 s; delivery 0.1-0.3 ms, the first frames slower
+        t = k * 0.005
+        delay = 0.003 / (k + 1) + rng.uniform(1e-4, 3e-4)
+        if k == 400:
+            delay = -0.0028  # received "before it was sent": a stale receive time
+        offsets.append(sync.offset(t + 10.0 + delay, t))
+    assert sync.steps == 2 and sync.last_step_s == pytest.approx(0.0029, abs=2e-4)
+    offsets = np.array(offsets)
+    assert offsets[500] - offsets[399] == pytest.approx(-0.003, abs=3e-4)
+    assert abs(offsets[-1] - 10.0001) < 1e-4  # the window forgot it
+    sync.reset()
+    assert sync.steps == 2  # a server restart does not forget the count
 
 
 # --------------------------------------------------------------------------- decoder oracle
