@@ -165,6 +165,19 @@ class RealTimeClock:
         self._record(late)
         return now
 
+    def hold_until(self, after_start_s: float) -> bool:
+        """Spin until ``after_start_s`` past the latest tick's scheduled start (a fixed
+        phase for what the tick sends, ``[timing] send_phase_s``); False, at once, if
+        that time has passed."""
+        if self.last_deadline is None:
+            return False
+        t = self.last_deadline + after_start_s
+        if time.monotonic() >= t:
+            return False
+        while time.monotonic() < t:
+            pass
+        return True
+
     def shift(self, delta_s: float) -> None:
         """Move every later deadline by ``delta_s`` (phase adjustment, see MocapPhaseLock)."""
         if self._t0 is not None:

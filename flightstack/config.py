@@ -361,6 +361,17 @@ class TimingConfig:
         source="bench/README.md: real-time demo",
     )
 
+    send_phase_s: float = param(
+        0.0007,
+        unit="s",
+        lo=0.0,
+        hi=0.005,
+        doc="real time: send each setpoint this long after its tick's scheduled start, "
+        "not as soon as it is computed (0): a steady setpoint period for a little latency "
+        "(about the tick's compute time; a tick whose command is later sends it at once)",
+        source="bench/README.md: twelfth session (jitter p99 0.2-0.6 ms against 0.8-1.3)",
+    )
+
     def polls(self) -> bool:
         """busy_wait, where there is a CPU to spare for it."""
         return self.busy_wait and spinwait.available_cpus() >= 2

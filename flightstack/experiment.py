@@ -220,6 +220,8 @@ class Experiment:
         self._battery_unknown_said = False
         self._complaint: tuple[float, str] | None = None  # the vehicle's last warning
         self._clock_steps = 0  # the mocap client's clock-offset steps reported so far
+        lockstep = getattr(clock, "lockstep", True)
+        self._send_phase = 0.0 if lockstep else self.cfg.timing.send_phase_s
         self.stalls = 0  # real-time ticks that started more than a period late
         self.late_frame_waits = 0  # real-time ticks that waited for their frame
         self.late_frames_caught = 0  # ... and got it within late_frame_wait_s
@@ -928,6 +930,8 @@ class Experiment:
             pairs = zip(w, lag_w, strict=True)
             cmd.omega = np.array([min(max(c, o - step), o + step) for c, o in pairs])
         k = self._thrust_scale()
+        if self._send_phase > 0.0:  # real time: at a fixed phase of the tick
+            self.clock.hold_until(self._send_phase)
         sp = self.link.send_rates_thrust(self.now, cmd.omega, cmd.a_q / k)
         self._t_sent = time.monotonic()
         self._w_sent = time.perf_counter()

@@ -133,6 +133,23 @@ def test_realtime_clock_skips_missed_deadlines_after_an_overrun():
     assert clock.jitter_stats()["ticks"] == 4
 
 
+def test_hold_until_a_phase_of_the_tick_never_returns_before_it():
+    """[timing] send_phase_s: the setpoint goes out at a fixed phase of its tick, so
+    hold_until returns no earlier than that past the tick's scheduled start, and at
+    once (False) when the tick's work already took longer."""
+    clock = RealTimeClock(100.0)
+    assert not clock.hold_until(0.001)  # no tick yet
+    clock.next_tick()
+    for k in range(5):
+        clock.next_tick()
+        if k % 2:
+            time.sleep(0.004)  # the command took longer than the phase
+            assert not clock.hold_until(0.003)
+        else:  # (True unless this process stalled 3 ms: either way not before)
+            clock.hold_until(0.003)
+            assert time.monotonic() >= clock.last_deadline + 0.003
+
+
 def test_realtime_clock_rejects_bad_rate():
     with pytest.raises(ValueError, match="rate_hz"):
         RealTimeClock(0.0)
