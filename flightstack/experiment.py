@@ -139,6 +139,7 @@ class Experiment:
         self.clock = clock
         self.mocap = mocap
         self.est = estimator
+        self._vehicle_filter = getattr(estimator, "vehicle", None)
         self.logger = logger
         self.progress = progress
         self.stream_s = exp.offboard.stream_s
@@ -582,8 +583,9 @@ class Experiment:
             )
         if self._state is not None:
             veh, pole = self._veh, self._pole
-            vf = self.est.vehicle
-            self._write("/estimate/vehicle", veh.message(vf.nis, vf.frames_rejected), self.now)
+            vf = self._vehicle_filter  # its gate, for reading a rejection offline
+            gate = () if vf is None else (vf.nis, vf.frames_rejected)
+            self._write("/estimate/vehicle", veh.message(*gate), self.now)
             if getattr(pole, "valid", False):
                 self._write("/estimate/pole", pole.message(), self.now)
             if self.ticks % 4 == 0:
