@@ -142,15 +142,19 @@ class Rig:
             done.set()
             thread.join(5)
 
+    def capture_until(self, t: float, poses=truth) -> None:
+        """Every capture instant up to ``t``, its truth kept by frame number."""
+        while (tc := self.mocap.next_capture_time(self.last_capture + 1e-9)) <= t + 1e-12:
+            p = poses(tc)
+            self.mocap.capture(tc, p)
+            self.truth[self.mocap.stats["frames_captured"]] = (tc, p)
+            self.last_capture = tc
+
     def step(self, ticks: int, poses=truth) -> list[MocapFrame]:
         new = []
         for _ in range(ticks):
             t = round(self.t / TICK + 1) * TICK
-            while (tc := self.mocap.next_capture_time(self.last_capture + 1e-9)) <= t + 1e-12:
-                p = poses(tc)
-                self.mocap.capture(tc, p)
-                self.truth[self.mocap.stats["frames_captured"]] = (tc, p)
-                self.last_capture = tc
+            self.capture_until(t, poses)
             self.mocap.service(t)
             if self.relay:
                 self.relay.pump()
@@ -618,11 +622,7 @@ def test_frames_left_in_the_socket_keep_their_capture_time(rigs) -> None:
     frames = []
     for k in range(1, 301):
         t = k * TICK
-        while (tc := rig.mocap.next_capture_time(rig.last_capture + 1e-9)) <= t + 1e-12:
-            p = truth(tc)
-            rig.mocap.capture(tc, p)
-            rig.truth[rig.mocap.stats["frames_captured"]] = (tc, p)
-            rig.last_capture = tc
+        rig.capture_until(t)
         rig.mocap.service(t)
         late = rng.uniform(0.0, 0.04) if rng.random() < 0.3 else 0.0
         read_at["t"] = t + late
@@ -653,11 +653,7 @@ def test_a_frame_that_comes_during_a_poll_is_not_received_before_it_was_sent(rig
         return t
 
     def capture_and_send(t: float) -> None:
-        while (tc := rig.mocap.next_capture_time(rig.last_capture + 1e-9)) <= t + 1e-12:
-            p = truth(tc)
-            rig.mocap.capture(tc, p)
-            rig.truth[rig.mocap.stats["frames_captured"]] = (tc, p)
-            rig.last_capture = tc
+        rig.capture_until(t)
         rig.mocap.service(t)
         time.sleep(0.002)  # the datagram through loopback into the client's socket
 
