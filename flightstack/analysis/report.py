@@ -314,7 +314,12 @@ def key_facts(s: dict[str, Any]) -> list[tuple[str, str]]:
             nil
             if sp.get("available") is False
             else f"{_fmt(sp['rate_hz'])} Hz / {sp['jitter_ms'].get('p99', 0):.3f} ms "
-            f"({sp['clock']} clock)",
+            f"({sp['clock']} clock)"
+            + (
+                f"; as sent {sp['sent_jitter_ms']['p99']:.3f} ms"
+                if sp.get("sent_jitter_ms", {}).get("n")
+                else ""
+            ),
         )
     )
     tm = s.get("timing", {})

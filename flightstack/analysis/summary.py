@@ -527,6 +527,11 @@ def section_setpoints(a: Analysis) -> dict[str, Any]:
         "jitter_ms": _stats(np.abs(period - nominal), 1e3),
         "clock": a.run.clock,
     }
+    sent = _send_times(a, sp)
+    if sent is not None:  # real time: the period as the vehicle got it
+        gaps = np.diff(sent)
+        out["sent_period_ms"] = _stats(gaps, 1e3)
+        out["sent_jitter_ms"] = _stats(np.abs(gaps - nominal), 1e3)
     if "saturated" in sp:
         out["saturated_fraction"] = float(np.mean(sp["saturated"].astype(float)))
     if "sent" in sp:
@@ -534,6 +539,22 @@ def section_setpoints(a: Analysis) -> dict[str, Any]:
     if "thrust" in sp:
         out["thrust"] = _stats(sp["thrust"])
     return out
+
+
+def _send_times(a: Analysis, sp: TopicData) -> np.ndarray | None:
+    """Real time: when each setpoint went out, its tick's time plus that tick's time to
+    the send (``/timing/loop`` ``compute_ms``, the same tick's record); None in lockstep
+    (sim time) or without those records."""
+    loop = a.run.get("/timing/loop")
+    if a.run.clock == "sim" or loop is None or "compute_ms" not in loop or loop.n < 2:
+        return None
+    i = np.clip(np.searchsorted(loop.t, sp.t), 0, loop.n - 1)
+    same = np.abs(loop.t[i] - sp.t) < 1e-6
+    if "sent" in sp:
+        same &= sp["sent"].astype(bool)
+    if np.count_nonzero(same) < 2:
+        return None
+    return sp.t[same] + np.asarray(loop["compute_ms"], dtype=float)[i[same]] / 1e3
 
 
 def section_timing(a: Analysis) -> dict[str, Any]:

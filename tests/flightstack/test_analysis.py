@@ -706,3 +706,29 @@ def test_capture_time_steps_are_found_where_every_later_frame_moves() -> None:
     assert got["count"] == 2 and got["period_ms"] == pytest.approx(5.0, abs=0.01)
     assert got["largest_ms"] == pytest.approx(-3.2, abs=0.1) and got["largest_at_frame"] == 700
     assert capture_steps(fn, fn * 0.005)["count"] == 0
+
+
+@pytest.mark.parametrize("clock", ["unix", "sim"])
+def test_setpoints_as_sent_add_each_ticks_time_to_the_send(clock: str) -> None:
+    """Real time: a setpoint leaves its tick's compute time after the tick's start
+    (``/timing/loop``), so ticks on a perfect 10 ms grid whose sends alternate 0.5 and
+    1.5 ms after them reach the vehicle 9 and 11 ms apart: jitter 1 ms as sent, 0 by
+    the ticks. Lockstep (sim clock) has no send times of its own."""
+    from types import SimpleNamespace
+
+    from flightstack.analysis.summary import section_setpoints
+
+    t = 1.8e9 + np.arange(200) * 0.01
+    ns = (t * 1e9).astype(np.int64)
+    sp = TopicData("/setpoint", "", ns, {"t": t, "sent": np.ones(200, bool)})
+    compute = np.where(np.arange(200) % 2 == 0, 0.5, 1.5)
+    loop = TopicData("/timing/loop", "", ns[:-1], {"t": t[:-1], "compute_ms": compute[:-1]})
+    run = RunData(Path("mem"), {"/setpoint": sp, "/timing/loop": loop}, {}, {}, clock, True)
+    s = section_setpoints(SimpleNamespace(run=run))
+    assert s["jitter_ms"]["p99"] == pytest.approx(0.0, abs=1e-3)
+    if clock == "sim":
+        assert "sent_jitter_ms" not in s
+        return
+    assert s["sent_jitter_ms"]["n"] == 198  # the last setpoint's tick has no record
+    assert s["sent_jitter_ms"]["p50"] == pytest.approx(1.0, abs=1e-3)
+    assert s["sent_period_ms"]["min"] == pytest.approx(9.0, abs=1e-3)
