@@ -11,7 +11,10 @@
    all ticks and over the ticks that started on time (< 1 ms late: what the loop
    does when the machine lets it run).
 
-Usage: ``/work/venv/bin/python bench/bench_demo.py [--runs N] [--skip-realtime]``.
+Usage: ``/work/venv/bin/python bench/bench_demo.py [--runs N] [--skip-realtime]
+[--realtime-runs N] [--busy-wait | --config DIR]`` (``--runs 0``: real time only;
+``--config``: one config against another, e.g. a directory holding an
+``experiment.toml`` of ``[timing] send_phase_s = 0.0``).
 Prints a Markdown table for bench/README.md.
 """
 
