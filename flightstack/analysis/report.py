@@ -552,6 +552,11 @@ def find_runs(directory: Path) -> list[Path]:
     return sorted(p for p in directory.iterdir() if p.is_dir() and (p / RUN_LOG).is_file())
 
 
+def _capture_step_counts(summary: dict[str, Any]) -> list[int]:
+    bodies = _get(summary, "mocap", "bodies") or {}
+    return [v["capture_steps"]["count"] for v in bodies.values() if v.get("capture_steps")]
+
+
 def run_row(name: str, summary: dict[str, Any]) -> dict[str, Any]:
     rel = summary["release"]
     delta = rel.get("delta", {}) if rel.get("available", True) else {}
@@ -569,6 +574,9 @@ def run_row(name: str, summary: dict[str, Any]) -> dict[str, Any]:
         # the pole filter's consistency: its accepted frames' mean NIS per mode (expected 5)
         "nis_attached": _get(summary, "nis", "consistency", "attached", "mean_accepted"),
         "nis_free": _get(summary, "nis", "consistency", "free", "mean_accepted"),
+        # the vehicle filter's rejected frames, and steps in the mocap capture times
+        "veh_rejected": _get(summary, "nis", "vehicle", "frames_rejected"),
+        "capture_steps": max(steps) if (steps := _capture_step_counts(summary)) else None,
         "aborts": len(summary["aborts"]),
         "seed": summary["logs"]["run"]["seed"],
         "complete": summary["logs"]["run"]["complete"],
@@ -666,6 +674,8 @@ def render_table(rows: list[dict[str, Any]]) -> str:
         "catch_0.2s_m",
         "nis_attached",
         "nis_free",
+        "veh_rejected",
+        "capture_steps",
         "aborts",
         "reasons",
     ]

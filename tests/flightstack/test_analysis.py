@@ -347,6 +347,9 @@ def test_directory_of_runs_gives_a_table(tmp_path: Path, capsys) -> None:
     assert "1 of 2 succeeded" in table and "[a](" in table
     table_json = json.loads((tmp_path / "campaign" / "report" / "runs.json").read_text())
     assert table_json["runs"][1]["run"] == "b"
+    # no estimates in these logs: no vehicle gate; their capture times are steady
+    assert "| veh_rejected | capture_steps |" in table
+    assert [(r["veh_rejected"], r["capture_steps"]) for r in table_json["runs"]] == [(None, 0)] * 2
     stats = table_json["stats"]
     assert stats["successes"] == 1 and stats["success_rate"] == 0.5
     lo, hi = stats["success_rate_95ci"]
