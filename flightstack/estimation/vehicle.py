@@ -161,7 +161,12 @@ class InputHistory:
             return  # a command from the past cannot be applied any more
         a = float(a_q)
         part = (a, *w.tolist(), 1.0)
-        self.commands.append((float(t), a, w, part, np.array([0.0, *part, *_NO_RATES])))
+        self._append((float(t), a, w, part, np.array([0.0, *part, *_NO_RATES])))
+
+    def _append(self, entry: tuple) -> None:
+        """A command entry, and the history trimmed to ``keep`` behind it."""
+        self.commands.append(entry)
+        t = entry[0]
         while len(self.commands) > 2 and self.commands[1][0] < t - self.keep:
             self.commands.popleft()
 
@@ -171,9 +176,7 @@ class InputHistory:
         first command, until the next :meth:`set_inputs`."""
         if self.commands and (t < self.commands[-1][0] or self.commands[-1][1] is None):
             return
-        self.commands.append((float(t), None, None, _NO_COMMAND, _NO_COMMAND_ROW.copy()))
-        while len(self.commands) > 2 and self.commands[1][0] < t - self.keep:
-            self.commands.popleft()
+        self._append((float(t), None, None, _NO_COMMAND, _NO_COMMAND_ROW.copy()))
 
     def set_rate(self, t: float, omega) -> None:
         if self.rates and t <= self.rates[-1][0]:
